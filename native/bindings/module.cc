@@ -1,0 +1,227 @@
+// Thin nanobind layer: validates arrays, calls the native core, returns numpy
+// arrays. Malformed input raises ValueError naming the problem.
+#include <cmath>
+#include <cstring>
+#include <string>
+#include <vector>
+
+#include <nanobind/nanobind.h>
+#include <nanobind/ndarray.h>
+#include <nanobind/stl/string.h>
+#include <nanobind/stl/tuple.h>
+#include <nanobind/stl/optional.h>
+
+#include "p35p/p35p.h"
+#include "p35p/pose_focal_ransac.h"
+
+namespace nb = nanobind;
+using namespace nb::literals;
+
+namespace {
+
+using InArray = nb::ndarray<const double, nb::c_contig, nb::device::cpu>;
+using OutArray = nb::ndarray<nb::numpy, double>;
+using OutIndex = nb::ndarray<nb::numpy, std::int64_t>;
+using OutBool = nb::ndarray<nb::numpy, bool>;
+
+std::string shape_of(const InArray& a) {
+  std::string s = "(";
+  for (size_t i = 0; i < a.ndim(); ++i) s += (i ? ", " : "") + std::to_string(a.shape(i));
+  return s + (a.ndim() == 1 ? ",)" : ")");
+}
+
+// Checks that `a` has shape (lead..., cols) where lead dims are given; -1 = any.
+void check_shape(const InArray& a, const char* name, std::initializer_list<long> shape) {
+  bool ok = a.ndim() == shape.size();
+  size_t i = 0;
+  for (long d : shape) {
+    if (ok && d >= 0 && a.shape(i) != static_cast<size_t>(d)) ok = false;
+    ++i;
+  }
+  if (!ok) {
+    std::string want = "(";
+    i = 0;
+    for (long d : shape) want += (i++ ? ", " : "") + (d < 0 ? std::string("N") : std::to_string(d));
+    throw nb::value_error((std::string(name) + " must have shape " + want + "), got " + shape_of(a)).c_str());
+  }
+}
+
+void check_finite(const InArray& a, const char* name) {
+  const double* p = a.data();
+  for (size_t i = 0; i < a.size(); ++i) {
+    if (!std::isfinite(p[i])) {
+      throw nb::value_error((std::string(name) + " contains a non-finite value (NaN or inf)").c_str());
+    }
+  }
+}
+
+template <typename T, typename Out>
+Out to_numpy(std::vector<T>&& values, std::initializer_list<size_t> shape) {
+  auto* heap = new std::vector<T>(std::move(values));
+  nb::capsule owner(heap, [](void* p) noexcept { delete static_cast<std::vector<T>*>(p); });
+  return Out(heap->data(), shape.size(), shape.begin(), owner);
+}
+
+p35p::HalfCoordinate parse_half(const std::string& half) {
+  if (half == "x") return p35p::HalfCoordinate::X;
+  if (half == "y") return p35p::HalfCoordinate::Y;
+  throw nb::value_error(("half must be 'x' or 'y', got '" + half + "'").c_str());
+}
+
+p35p::P35POptions make_solver_options(bool filter, double epsilon, const std::string& half) {
+  if (!(epsilon > 0.0) || !std::isfinite(epsilon)) throw nb::value_error("epsilon must be a positive finite number");
+  p35p::P35POptions options;
+  options.filter = filter;
+  options.epsilon = epsilon;
+  options.half = parse_half(half);
+  return options;
+}
+
+// Solutions flattened as rows [R (9, row-major), t (3), focal, residual].
+constexpr size_t kRow = 14;
+
+void append_rows(const std::vector<p35p::CameraPoseFocal>& solutions, std::vector<double>* rows) {
+  for (const auto& s : solutions) {
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 3; ++c) rows->push_back(s.R(r, c));
+    for (int k = 0; k < 3; ++k) rows->push_back(s.t(k));
+    rows->push_back(s.focal);
+    rows->push_back(s.residual);
+  }
+}
+
+void load_problem(const double* x2, const double* x3, double cx, double cy,
+                  std::array<Eigen::Vector2d, 4>* x, std::array<Eigen::Vector3d, 4>* X) {
+  for (int i = 0; i < 4; ++i) {
+    (*x)[i] = Eigen::Vector2d(x2[2 * i] - cx, x2[2 * i + 1] - cy);
+    (*X)[i] = Eigen::Vector3d(x3[3 * i], x3[3 * i + 1], x3[3 * i + 2]);
+  }
+}
+
+std::tuple<OutArray, std::string> solve_one(const InArray& points2D, const InArray& points3D, double cx,
+                                            double cy, bool filter, double epsilon, const std::string& half) {
+  check_shape(points2D, "points2D", {4, 2});
+  check_shape(points3D, "points3D", {4, 3});
+  check_finite(points2D, "points2D");
+  check_finite(points3D, "points3D");
+  if (!std::isfinite(cx) || !std::isfinite(cy)) throw nb::value_error("principal_point must be finite");
+  const p35p::P35POptions options = make_solver_options(filter, epsilon, half);
+  std::array<Eigen::Vector2d, 4> x;
+  std::array<Eigen::Vector3d, 4> X;
+  load_problem(points2D.data(), points3D.data(), cx, cy, &x, &X);
+  std::vector<p35p::CameraPoseFocal> solutions;
+  p35p::P35PStatus status;
+  {
+    nb::gil_scoped_release release;
+    p35p::solve_p35p(x, X, options, &solutions, &status);
+  }
+  std::vector<double> rows;
+  append_rows(solutions, &rows);
+  const size_t n = solutions.size();
+  return {to_numpy<double, OutArray>(std::move(rows), {n, kRow}), p35p::to_string(status)};
+}
+
+std::tuple<OutArray, OutIndex> solve_batch(const InArray& points2D, const InArray& points3D, double cx,
+                                           double cy, bool filter, double epsilon, const std::string& half) {
+  check_shape(points2D, "points2D", {-1, 4, 2});
+  check_shape(points3D, "points3D", {-1, 4, 3});
+  const size_t n = points2D.shape(0);
+  if (n == 0) throw nb::value_error("points2D holds no problems (N = 0)");
+  if (points3D.shape(0) != n) {
+    throw nb::value_error(("points2D and points3D hold different numbers of problems: " +
+                           std::to_string(n) + " vs " + std::to_string(points3D.shape(0))).c_str());
+  }
+  check_finite(points2D, "points2D");
+  check_finite(points3D, "points3D");
+  if (!std::isfinite(cx) || !std::isfinite(cy)) throw nb::value_error("principal_point must be finite");
+  const p35p::P35POptions options = make_solver_options(filter, epsilon, half);
+  std::vector<double> rows;
+  std::vector<std::int64_t> index;
+  {
+    nb::gil_scoped_release release;
+    rows.reserve(n * kRow * 2);
+    std::vector<p35p::CameraPoseFocal> solutions;
+    std::array<Eigen::Vector2d, 4> x;
+    std::array<Eigen::Vector3d, 4> X;
+    for (size_t k = 0; k < n; ++k) {
+      load_problem(points2D.data() + 8 * k, points3D.data() + 12 * k, cx, cy, &x, &X);
+      p35p::solve_p35p(x, X, options, &solutions);
+      append_rows(solutions, &rows);
+      index.insert(index.end(), solutions.size(), static_cast<std::int64_t>(k));
+    }
+  }
+  const size_t m = index.size();
+  return {to_numpy<double, OutArray>(std::move(rows), {m, kRow}),
+          to_numpy<std::int64_t, OutIndex>(std::move(index), {m})};
+}
+
+// Returns (row [R, t, focal, 0], inlier mask, num_inliers, num_iterations, num_hypotheses),
+// or None-equivalent (empty row) when no model was found.
+std::tuple<std::optional<OutArray>, OutBool, int, int, int> estimate(
+    const InArray& points2D, const InArray& points3D, double cx, double cy, const p35p::RansacOptions& options) {
+  check_shape(points2D, "points2D", {-1, 2});
+  check_shape(points3D, "points3D", {-1, 3});
+  const size_t n = points2D.shape(0);
+  if (points3D.shape(0) != n) {
+    throw nb::value_error(("points2D and points3D differ in length: " + std::to_string(n) + " vs " +
+                           std::to_string(points3D.shape(0))).c_str());
+  }
+  if (n < 4) throw nb::value_error(("at least 4 correspondences are needed, got " + std::to_string(n)).c_str());
+  check_finite(points2D, "points2D");
+  check_finite(points3D, "points3D");
+  if (!std::isfinite(cx) || !std::isfinite(cy)) throw nb::value_error("principal_point must be finite");
+  std::vector<Eigen::Vector2d> x(n);
+  std::vector<Eigen::Vector3d> X(n);
+  const double* p2 = points2D.data();
+  const double* p3 = points3D.data();
+  for (size_t i = 0; i < n; ++i) {
+    x[i] = Eigen::Vector2d(p2[2 * i] - cx, p2[2 * i + 1] - cy);
+    X[i] = Eigen::Vector3d(p3[3 * i], p3[3 * i + 1], p3[3 * i + 2]);
+  }
+  p35p::PoseFocalEstimate result;
+  bool found;
+  {
+    nb::gil_scoped_release release;
+    found = p35p::estimate_pose_focal(x, X, options, &result);
+  }
+  auto* mask = new bool[n];
+  for (size_t i = 0; i < n; ++i) mask[i] = found && i < result.inlier_mask.size() && result.inlier_mask[i];
+  nb::capsule mask_owner(mask, [](void* p) noexcept { delete[] static_cast<bool*>(p); });
+  OutBool mask_array(mask, {n}, mask_owner);
+  std::optional<OutArray> row;
+  if (found) {
+    std::vector<double> values;
+    append_rows({result.camera}, &values);
+    row = to_numpy<double, OutArray>(std::move(values), {kRow});
+  }
+  return {row, mask_array, result.num_inliers, result.num_iterations, result.num_hypotheses};
+}
+
+}  // namespace
+
+NB_MODULE(_core, m) {
+  m.doc() = "Native core of p35p_sfm: the P3.5P minimal solver and the LO-RANSAC pose + focal estimator.";
+
+  nb::class_<p35p::RansacOptions>(m, "RansacOptions")
+      .def(nb::init<>())
+      .def_rw("max_error", &p35p::RansacOptions::max_error)
+      .def_rw("confidence", &p35p::RansacOptions::confidence)
+      .def_rw("min_iterations", &p35p::RansacOptions::min_iterations)
+      .def_rw("max_iterations", &p35p::RansacOptions::max_iterations)
+      .def_rw("min_num_inliers", &p35p::RansacOptions::min_num_inliers)
+      .def_rw("seed", &p35p::RansacOptions::seed)
+      .def_rw("filter_epsilon", &p35p::RansacOptions::filter_epsilon)
+      .def_rw("local_optimization", &p35p::RansacOptions::local_optimization)
+      .def_rw("final_refinement", &p35p::RansacOptions::final_refinement)
+      .def_rw("min_focal", &p35p::RansacOptions::min_focal)
+      .def_rw("max_focal", &p35p::RansacOptions::max_focal)
+      .def_rw("focal_prior", &p35p::RansacOptions::focal_prior)
+      .def_rw("focal_prior_sigma", &p35p::RansacOptions::focal_prior_sigma);
+
+  m.def("solve_p35p", &solve_one, "points2D"_a, "points3D"_a, "cx"_a, "cy"_a, "filter"_a, "epsilon"_a,
+        "half"_a, "Solve one P3.5P problem; rows [R(9), t(3), focal, residual] and the solver status.");
+  m.def("solve_p35p_batch", &solve_batch, "points2D"_a, "points3D"_a, "cx"_a, "cy"_a, "filter"_a,
+        "epsilon"_a, "half"_a, "Solve N problems in one call; rows and the problem index of each row.");
+  m.def("estimate_pose_focal", &estimate, "points2D"_a, "points3D"_a, "cx"_a, "cy"_a, "options"_a,
+        "LO-RANSAC pose + focal; (row or None, inlier mask, inliers, iterations, hypotheses).");
+}

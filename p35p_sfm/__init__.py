@@ -1,0 +1,39 @@
+"""p35p_sfm: structure from motion for photos of unknown focal length.
+
+The heart is Wu's P3.5P minimal solver (CVPR 2015) in a native core, with a
+LO-RANSAC pose + focal estimator around it; the pipeline builds on pycolmap.
+
+The geometry API is re-exported here lazily, so that pipeline modules which
+do not need the native core import without it.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__version__ = "0.1.0"
+
+_GEOMETRY_EXPORTS = (
+    "P35PBatchSolutions",
+    "P35PSolution",
+    "PoseFocalEstimate",
+    "RansacOptions",
+    "camera_from_estimate",
+    "estimate_pose_focal",
+    "focal_bounds_from_field_of_view",
+    "solve_p35p",
+    "solve_p35p_batch",
+)
+
+__all__ = list(_GEOMETRY_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _GEOMETRY_EXPORTS:
+        return getattr(importlib.import_module(".geometry", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(list(globals()) + __all__)

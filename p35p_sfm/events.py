@@ -1,0 +1,58 @@
+"""What the mapper and the registration report while they work.
+
+The pipeline never imports a viewer or a progress bar: it calls the observers
+it was given with one of these events. An observer is any callable taking an
+event; a run with no observers is the plain library call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Iterable, Literal, Union
+
+import numpy as np
+import pycolmap
+
+
+@dataclass(frozen=True)
+class ImageRegistered:
+    """An image joined the model (the model already holds its pose and inlier observations)."""
+
+    reconstruction: pycolmap.Reconstruction
+    image_id: int
+    points2D: np.ndarray  # (N, 2) pixel positions of the 2D-3D matches tried
+    inlier_mask: np.ndarray  # (N,) bool, which of them were inliers
+    focal_length: float
+    estimator: str  # "p35p" (unknown focal) or "p3p" (trusted focal) or "initial-pair"
+
+
+@dataclass(frozen=True)
+class BundleAdjusted:
+    """A bundle adjustment finished; the model holds the adjusted state."""
+
+    reconstruction: pycolmap.Reconstruction
+    scope: Literal["local", "global"]
+
+
+@dataclass(frozen=True)
+class PointsFiltered:
+    reconstruction: pycolmap.Reconstruction
+    num_filtered: int
+
+
+@dataclass(frozen=True)
+class ModelFinished:
+    """One model is complete (a scene may split into several)."""
+
+    reconstruction: pycolmap.Reconstruction
+    model_index: int
+
+
+Event = Union[ImageRegistered, BundleAdjusted, PointsFiltered, ModelFinished]
+Observer = Callable[[Event], None]
+
+
+def notify(observers: Iterable[Observer], event: Event) -> None:
+    """Deliver one event to every observer, in order."""
+    for observer in observers:
+        observer(event)

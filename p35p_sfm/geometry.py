@@ -1,0 +1,278 @@
+"""Geometry API: the P3.5P minimal solver and the robust pose + focal estimator.
+
+Arrays in, pycolmap objects out. The work happens in the native core
+(``p35p_sfm._core``); this module converts inputs, names the results and turns
+them into ``pycolmap.Rigid3d`` / ``pycolmap.Camera``.
+
+Camera convention (as pycolmap's SIMPLE_PINHOLE):
+``x - c = focal * (R X + t)[:2] / (R X + t)[2]`` with ``c`` the principal point.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import NamedTuple, Sequence
+
+import numpy as np
+import pycolmap
+
+from . import _core
+
+__all__ = [
+    "P35PSolution",
+    "P35PBatchSolutions",
+    "RansacOptions",
+    "PoseFocalEstimate",
+    "solve_p35p",
+    "solve_p35p_batch",
+    "estimate_pose_focal",
+    "camera_from_estimate",
+    "focal_bounds_from_field_of_view",
+]
+
+
+def _as_float64(values: object, name: str) -> np.ndarray:
+    """Contiguous float64 view/copy of ``values``; ValueError naming ``name`` otherwise."""
+    try:
+        return np.ascontiguousarray(values, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name} must be a numeric array: {error}") from None
+
+
+def _principal_point(principal_point: Sequence[float]) -> tuple[float, float]:
+    pp = _as_float64(principal_point, "principal_point")
+    if pp.shape != (2,):
+        raise ValueError(f"principal_point must have 2 values, got shape {pp.shape}")
+    return float(pp[0]), float(pp[1])
+
+
+def _rigid3d(R: np.ndarray, t: np.ndarray) -> pycolmap.Rigid3d:
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
+
+
+class P35PSolution:
+    """One camera from the P3.5P solver: ``cam_from_world`` = (R, t) and a focal length (pixels)."""
+
+    __slots__ = ("R", "t", "focal", "residual")
+
+    def __init__(self, row: np.ndarray) -> None:
+        self.R: np.ndarray = row[:9].reshape(3, 3)
+        self.t: np.ndarray = row[9:12]
+        self.focal: float = float(row[12])
+        # Error (pixels) of the coordinate not used to solve (the filtering coordinate).
+        self.residual: float = float(row[13])
+
+    @property
+    def cam_from_world(self) -> pycolmap.Rigid3d:
+        """The pose as a ``pycolmap.Rigid3d``."""
+        return _rigid3d(self.R, self.t)
+
+    def __repr__(self) -> str:
+        return f"P35PSolution(focal={self.focal:.6g}, residual={self.residual:.3g}, t={self.t})"
+
+
+def solve_p35p(
+    points2D: np.ndarray,
+    points3D: np.ndarray,
+    principal_point: Sequence[float] = (0.0, 0.0),
+    *,
+    filter: bool = True,
+    epsilon: float = 0.01,
+    half: str = "x",
+) -> list[P35PSolution]:
+    """Solve Wu's P3.5P minimal problem: pose + focal from 4 points, 7 coordinates used.
+
+    Args:
+        points2D: (4, 2) image points in pixels.
+        points3D: (4, 3) world points.
+        principal_point: (cx, cy) in pixels.
+        filter: Keep only candidates whose 8th (filtering) coordinate reprojects
+            within ``epsilon * focal`` pixels and whose 4 depths are positive.
+        epsilon: Filter threshold relative to the focal length (0.01 ≈ 0.57°).
+        half: Which coordinate of the 4th point is used to solve, ``"x"`` or ``"y"``;
+            the other one filters.
+
+    Returns:
+        Up to 10 solutions (usually 1 with filtering on good data, 0 for outliers).
+        Degenerate configurations (collinear or repeated points) give an empty list.
+
+    Raises:
+        ValueError: wrong shapes, non-finite values, bad ``half`` / ``epsilon``.
+    """
+    cx, cy = _principal_point(principal_point)
+    rows, _status = _core.solve_p35p(
+        _as_float64(points2D, "points2D"), _as_float64(points3D, "points3D"), cx, cy, filter, epsilon, half
+    )
+    return [P35PSolution(row) for row in rows]
+
+
+class P35PBatchSolutions(NamedTuple):
+    """All solutions of a batch, one row each; ``problem_index`` says which problem a row solves."""
+
+    R: np.ndarray  # (M, 3, 3)
+    t: np.ndarray  # (M, 3)
+    focal: np.ndarray  # (M,)
+    residual: np.ndarray  # (M,)
+    problem_index: np.ndarray  # (M,) int64, into the N problems
+
+
+def solve_p35p_batch(
+    points2D: np.ndarray,
+    points3D: np.ndarray,
+    principal_point: Sequence[float] = (0.0, 0.0),
+    *,
+    filter: bool = True,
+    epsilon: float = 0.01,
+    half: str = "x",
+) -> P35PBatchSolutions:
+    """Solve N P3.5P problems in one native call (see :func:`solve_p35p`).
+
+    Args:
+        points2D: (N, 4, 2) image points in pixels.
+        points3D: (N, 4, 3) world points.
+    """
+    cx, cy = _principal_point(principal_point)
+    rows, index = _core.solve_p35p_batch(
+        _as_float64(points2D, "points2D"), _as_float64(points3D, "points3D"), cx, cy, filter, epsilon, half
+    )
+    return P35PBatchSolutions(rows[:, :9].reshape(-1, 3, 3), rows[:, 9:12], rows[:, 12], rows[:, 13], index)
+
+
+@dataclass
+class RansacOptions:
+    """Options of the LO-RANSAC pose + focal estimator (the inlier threshold is ``max_error``)."""
+
+    confidence: float = 0.9999
+    min_iterations: int = 50
+    max_iterations: int = 10000
+    min_num_inliers: int = 6
+    seed: int = 0
+    filter_epsilon: float = 0.01
+    local_optimization: bool = True
+    final_refinement: bool = True
+    min_focal: float = 0.0  # pixels; hypotheses outside [min_focal, max_focal] are rejected early
+    max_focal: float = math.inf
+    focal_prior: float = 0.0  # pixels; > 0 adds a prior to the refinement (e.g. from EXIF)
+    focal_prior_sigma: float = 0.1  # relative standard deviation of the prior
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.confidence < 1.0:
+            raise ValueError(f"confidence must be in (0, 1), got {self.confidence}")
+        if self.min_iterations < 0 or self.max_iterations < 1 or self.min_iterations > self.max_iterations:
+            raise ValueError(
+                f"need 0 <= min_iterations <= max_iterations, max_iterations >= 1; "
+                f"got {self.min_iterations}, {self.max_iterations}"
+            )
+        if self.min_num_inliers < 4:
+            raise ValueError(f"min_num_inliers must be >= 4, got {self.min_num_inliers}")
+        if not (self.filter_epsilon > 0 and math.isfinite(self.filter_epsilon)):
+            raise ValueError(f"filter_epsilon must be positive and finite, got {self.filter_epsilon}")
+        if not (0.0 <= self.min_focal < self.max_focal) or math.isnan(self.max_focal):
+            raise ValueError(f"need 0 <= min_focal < max_focal, got [{self.min_focal}, {self.max_focal}]")
+        if not (self.focal_prior >= 0 and math.isfinite(self.focal_prior)):
+            raise ValueError(f"focal_prior must be >= 0 and finite, got {self.focal_prior}")
+        if not (self.focal_prior_sigma > 0 and math.isfinite(self.focal_prior_sigma)):
+            raise ValueError(f"focal_prior_sigma must be positive, got {self.focal_prior_sigma}")
+        if not 0 <= self.seed < 2**64:
+            raise ValueError(f"seed must be in [0, 2**64), got {self.seed}")
+
+    def to_native(self, max_error: float) -> _core.RansacOptions:
+        """The native options struct, with the inlier threshold ``max_error`` (pixels)."""
+        if not (max_error > 0 and math.isfinite(max_error)):
+            raise ValueError(f"max_error must be a positive number of pixels, got {max_error}")
+        native = _core.RansacOptions()
+        native.max_error = float(max_error)
+        for f in fields(self):
+            setattr(native, f.name, getattr(self, f.name))
+        return native
+
+
+def focal_bounds_from_field_of_view(
+    size: float, min_fov_deg: float, max_fov_deg: float
+) -> tuple[float, float]:
+    """Focal bounds (pixels) for a field of view range across an image dimension of ``size`` pixels.
+
+    A wider field of view means a shorter focal, so ``max_fov_deg`` gives ``min_focal``.
+    """
+    if not 0 < min_fov_deg < max_fov_deg < 180:
+        raise ValueError(f"need 0 < min_fov < max_fov < 180 degrees, got {min_fov_deg}, {max_fov_deg}")
+    def focal(fov: float) -> float:
+        return 0.5 * size / math.tan(math.radians(fov) / 2)
+    return focal(max_fov_deg), focal(min_fov_deg)
+
+
+@dataclass
+class PoseFocalEstimate:
+    """Result of :func:`estimate_pose_focal`."""
+
+    cam_from_world: pycolmap.Rigid3d
+    focal_length: float
+    inlier_mask: np.ndarray  # (N,) bool
+    num_inliers: int
+    num_iterations: int
+    num_hypotheses: int  # models scored, after the P3.5P filter and the focal bounds
+    principal_point: tuple[float, float] = field(default=(0.0, 0.0))
+
+
+def estimate_pose_focal(
+    points2D: np.ndarray,
+    points3D: np.ndarray,
+    principal_point: Sequence[float],
+    *,
+    max_error: float = 4.0,
+    options: RansacOptions | None = None,
+) -> PoseFocalEstimate | None:
+    """Estimate camera pose and focal length from 2D-3D matches with outliers (LO-RANSAC + P3.5P).
+
+    Args:
+        points2D: (N, 2) image points in pixels, N >= 4.
+        points3D: (N, 3) world points.
+        principal_point: (cx, cy) in pixels (usually the image centre).
+        max_error: Inlier threshold on the reprojection error, pixels.
+        options: Further RANSAC options; defaults when None.
+
+    Returns:
+        The estimate, or None when no model reaches ``options.min_num_inliers``.
+
+    Raises:
+        ValueError: wrong shapes, N < 4, non-finite values, invalid options.
+    """
+    options = options or RansacOptions()
+    cx, cy = _principal_point(principal_point)
+    row, mask, num_inliers, num_iterations, num_hypotheses = _core.estimate_pose_focal(
+        _as_float64(points2D, "points2D"), _as_float64(points3D, "points3D"), cx, cy, options.to_native(max_error)
+    )
+    if row is None:
+        return None
+    return PoseFocalEstimate(
+        cam_from_world=_rigid3d(row[:9].reshape(3, 3), row[9:12]),
+        focal_length=float(row[12]),
+        inlier_mask=mask,
+        num_inliers=num_inliers,
+        num_iterations=num_iterations,
+        num_hypotheses=num_hypotheses,
+        principal_point=(cx, cy),
+    )
+
+
+def camera_from_estimate(
+    estimate: PoseFocalEstimate,
+    width: int,
+    height: int,
+    *,
+    model: str = "SIMPLE_RADIAL",
+    camera_id: int = pycolmap.INVALID_CAMERA_ID,
+) -> pycolmap.Camera:
+    """A ``pycolmap.Camera`` (SIMPLE_PINHOLE or SIMPLE_RADIAL) with the estimated focal length.
+
+    The principal point is the one the estimate was made with; radial distortion starts at 0.
+    """
+    if model not in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL"):
+        raise ValueError(f"model must be SIMPLE_PINHOLE or SIMPLE_RADIAL, got {model!r}")
+    if width <= 0 or height <= 0:
+        raise ValueError(f"image size must be positive, got {width}x{height}")
+    camera = pycolmap.Camera.create_from_model_name(camera_id, model, estimate.focal_length, width, height)
+    camera.principal_point_x, camera.principal_point_y = estimate.principal_point
+    camera.has_prior_focal_length = False
+    return camera

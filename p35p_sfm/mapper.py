@@ -1,0 +1,943 @@
+"""Incremental structure from motion with P3.5P registration of images of unknown focal.
+
+The loop is ours; the pieces are pycolmap's: ``DatabaseCache`` and
+``IncrementalMapper`` (initial pair, next-best-view order, triangulation,
+track completion, retriangulation, point filtering), its
+``ObservationManager`` and ``IncrementalTriangulator``, and the Ceres bundle
+adjuster. What we replace is registration: an image whose focal length is not
+trusted is registered by :func:`p35p_sfm.geometry.estimate_pose_focal`
+(LO-RANSAC around Wu's P3.5P, which, unlike P4Pf, also works on planar
+scenes); an image with a trusted focal goes through pycolmap's calibrated
+absolute pose estimator.
+
+Registering frames from outside ``IncrementalMapper.register_next_image``
+leaves the mapper's private per-camera/per-rig counters behind, so the
+mapper's own local bundle adjustment and frame filtering would fail
+(``IndexError: unordered_map::at``). Local and global bundle adjustment are
+therefore configured here (``BundleAdjustmentConfig`` +
+``create_default_bundle_adjuster``), and frames are filtered through the
+observation manager.
+
+The two steps the ``register`` feature reuses on an existing model are
+:func:`register_image` and :func:`adjust_local_bundle`, both working on a
+:class:`MappingSession`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import pycolmap
+
+from .events import BundleAdjusted, ImageRegistered, ModelFinished, Observer, PointsFiltered, notify
+from .geometry import RansacOptions, estimate_pose_focal
+
+logger = logging.getLogger(__name__)
+
+_INVALID_POINT3D_ID = pycolmap.INVALID_POINT3D_ID
+
+#: Ways to treat a focal length from EXIF (``has_prior_focal_length=True``).
+EXIF_FOCAL_MODES = ("trust", "soft", "ignore")
+
+
+@dataclass
+class MapperConfig:
+    """Every knob of the incremental mapper (plain values, so it round-trips through TOML)."""
+
+    # Database
+    min_num_matches: int = 15  # image pairs with fewer verified matches are ignored
+    # Initial pair
+    init_min_num_inliers: int = 100
+    init_max_error: float = 4.0  # pixels
+    init_max_forward_motion: float = 0.95
+    init_min_tri_angle: float = 16.0  # degrees
+    init_max_reg_trials: int = 2
+    init_num_relaxations: int = 2  # halve min inliers, then min angle, this many times
+    init_num_trials: int = 50  # initial pairs tried per model before giving up
+    # Registration of the next images
+    abs_pose_max_error: float = 8.0  # pixels, RANSAC inlier threshold
+    abs_pose_min_num_inliers: int = 30
+    abs_pose_min_inlier_ratio: float = 0.25
+    max_reg_trials: int = 3  # attempts per image and model; retried only after the model changed
+    ransac_confidence: float = 0.9999
+    ransac_max_iterations: int = 10000
+    # Focal length
+    exif_focal: str = "trust"  # "trust": fixed-focal registration; "soft": P3.5P with a prior; "ignore"
+    exif_focal_sigma: float = 0.1  # relative standard deviation of the EXIF prior in "soft" mode
+    min_focal_ratio: float = 0.1  # plausible focal range, multiples of max(width, height)
+    max_focal_ratio: float = 10.0
+    max_extra_param: float = 1.0  # larger distortion parameters mark a camera as bogus
+    # Triangulation
+    tri_min_angle: float = 1.5  # degrees
+    tri_create_max_angle_error: float = 2.0  # degrees
+    tri_continue_max_angle_error: float = 2.0  # degrees
+    tri_merge_max_reproj_error: float = 4.0  # pixels
+    tri_complete_max_reproj_error: float = 4.0  # pixels
+    tri_ignore_two_view_tracks: bool = True
+    # Bundle adjustment
+    ba_refine_focal_length: bool = True
+    ba_refine_principal_point: bool = False
+    ba_refine_extra_params: bool = True
+    ba_local_num_images: int = 6
+    ba_local_max_num_iterations: int = 25
+    ba_local_max_refinements: int = 2
+    ba_local_max_refinement_change: float = 0.001
+    ba_global_images_ratio: float = 1.1  # global BA once the model grew by 10 % ...
+    ba_global_points_ratio: float = 1.1
+    ba_global_images_freq: int = 500  # ... or by this many images / points
+    ba_global_points_freq: int = 250000
+    ba_global_max_num_iterations: int = 50
+    ba_global_max_refinements: int = 5
+    ba_global_max_refinement_change: float = 0.0005
+    # Filtering
+    filter_max_reproj_error: float = 4.0  # pixels
+    filter_min_tri_angle: float = 1.5  # degrees
+    # Models
+    multiple_models: bool = True
+    max_num_models: int = 50
+    min_model_size: int = 3  # smaller models are discarded
+    # Run
+    extract_colors: bool = True
+    num_threads: int = 2  # -1: all cores
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.exif_focal not in EXIF_FOCAL_MODES:
+            raise ValueError(f"exif_focal must be one of {EXIF_FOCAL_MODES}, got {self.exif_focal!r}")
+        if not 0 < self.min_focal_ratio < self.max_focal_ratio:
+            raise ValueError(
+                f"need 0 < min_focal_ratio < max_focal_ratio, got {self.min_focal_ratio}, {self.max_focal_ratio}"
+            )
+        positive = (
+            "init_min_num_inliers", "init_max_error", "abs_pose_max_error", "abs_pose_min_num_inliers",
+            "max_reg_trials", "ba_local_max_num_iterations", "ba_local_max_refinements",
+            "ba_global_max_num_iterations", "ba_global_max_refinements", "max_num_models",
+            "filter_max_reproj_error", "exif_focal_sigma", "init_max_reg_trials", "init_num_trials",
+        )
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.abs_pose_min_num_inliers < 4:
+            raise ValueError("abs_pose_min_num_inliers must be at least 4")
+        if self.ba_local_num_images < 2:
+            raise ValueError("ba_local_num_images must be at least 2")
+        if self.ba_global_images_ratio <= 1 or self.ba_global_points_ratio <= 1:
+            raise ValueError("ba_global_*_ratio must be greater than 1")
+        if not 0 <= self.abs_pose_min_inlier_ratio <= 1:
+            raise ValueError("abs_pose_min_inlier_ratio must be in [0, 1]")
+        if not 0 <= self.init_max_forward_motion <= 1:
+            raise ValueError("init_max_forward_motion must be in [0, 1]")
+        if self.num_threads == 0 or self.num_threads < -1:
+            raise ValueError("num_threads must be -1 (all cores) or positive")
+        if self.seed < 0:
+            raise ValueError("seed must be non-negative")
+
+
+# --------------------------------------------------------------------------- options
+
+
+def _mapper_options(config: MapperConfig) -> pycolmap.IncrementalMapperOptions:
+    return pycolmap.IncrementalMapperOptions(
+        init_min_num_inliers=config.init_min_num_inliers,
+        init_max_error=config.init_max_error,
+        init_max_forward_motion=config.init_max_forward_motion,
+        init_min_tri_angle=config.init_min_tri_angle,
+        init_max_reg_trials=config.init_max_reg_trials,
+        abs_pose_max_error=config.abs_pose_max_error,
+        abs_pose_min_num_inliers=config.abs_pose_min_num_inliers,
+        abs_pose_min_inlier_ratio=config.abs_pose_min_inlier_ratio,
+        ba_local_num_images=config.ba_local_num_images,
+        min_focal_length_ratio=config.min_focal_ratio,
+        max_focal_length_ratio=config.max_focal_ratio,
+        max_extra_param=config.max_extra_param,
+        filter_max_reproj_error=config.filter_max_reproj_error,
+        filter_min_tri_angle=config.filter_min_tri_angle,
+        max_reg_trials=config.max_reg_trials,
+        num_threads=config.num_threads,
+        random_seed=config.seed,
+    )
+
+
+def _triangulation_options(config: MapperConfig, min_angle: float | None = None) -> pycolmap.IncrementalTriangulatorOptions:
+    return pycolmap.IncrementalTriangulatorOptions(
+        create_max_angle_error=config.tri_create_max_angle_error,
+        continue_max_angle_error=config.tri_continue_max_angle_error,
+        merge_max_reproj_error=config.tri_merge_max_reproj_error,
+        complete_max_reproj_error=config.tri_complete_max_reproj_error,
+        min_angle=config.tri_min_angle if min_angle is None else min_angle,
+        ignore_two_view_tracks=config.tri_ignore_two_view_tracks,
+        min_focal_length_ratio=config.min_focal_ratio,
+        max_focal_length_ratio=config.max_focal_ratio,
+        max_extra_param=config.max_extra_param,
+        random_seed=config.seed,
+    )
+
+
+def _ba_options(config: MapperConfig, scope: str, *, robust: bool = False) -> pycolmap.BundleAdjustmentOptions:
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = config.ba_refine_focal_length
+    options.refine_principal_point = config.ba_refine_principal_point
+    options.refine_extra_params = config.ba_refine_extra_params
+    options.print_summary = False
+    solver = options.ceres.solver_options
+    solver.num_threads = config.num_threads
+    solver.function_tolerance = 0.0
+    solver.parameter_tolerance = 0.0
+    solver.max_linear_solver_iterations = 100
+    if scope == "local":
+        # Loose tolerance: the local problem is re-solved after every registration anyway.
+        solver.gradient_tolerance = 10.0
+        solver.max_num_iterations = config.ba_local_max_num_iterations
+    else:
+        solver.gradient_tolerance = 1.0
+        solver.max_num_iterations = config.ba_global_max_num_iterations
+    if robust:
+        options.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
+        options.ceres.loss_function_scale = 1.0
+    return options
+
+
+# --------------------------------------------------------------------------- session
+
+
+class MappingSession:
+    """One model under construction: pycolmap's mapper around it plus our own bookkeeping.
+
+    ``IncrementalMapper`` owns the reconstruction's observation manager and
+    triangulator between :meth:`begin_model` and :meth:`end_model`. One
+    mapper serves several models in a row (it remembers which initial pairs
+    failed), so a session is reused after :meth:`end_model`.
+    """
+
+    def __init__(
+        self,
+        database_cache: pycolmap.DatabaseCache,
+        config: MapperConfig,
+        observers: Sequence[Observer] = (),
+    ) -> None:
+        self.database_cache = database_cache
+        self.config = config
+        self.observers = tuple(observers)
+        self.mapper = pycolmap.IncrementalMapper(database_cache)
+        self.mapper_options = _mapper_options(config)
+        self.triangulation_options = _triangulation_options(config)
+        self._reconstruction: pycolmap.Reconstruction | None = None
+        self._keypoints: dict[int, np.ndarray] = {}
+        #: Frames registered by the mapper itself (the initial pair), which its counters know.
+        self.mapper_frame_ids: set[int] = set()
+        #: How often the initial-pair requirements have been relaxed.
+        self.init_relaxations = 0
+
+    # -- model lifetime
+    def begin_model(self, reconstruction: pycolmap.Reconstruction) -> None:
+        """Attach ``reconstruction`` (empty, or an existing model) and load the database into it."""
+        self.mapper.begin_reconstruction(reconstruction)
+        self._reconstruction = reconstruction
+
+    def end_model(self, discard: bool = False) -> None:
+        """Detach the current model; ``discard=True`` de-registers all its frames first."""
+        if discard:
+            # The mapper's end_reconstruction(discard=True) decrements its private counters
+            # for every registered frame; frames registered from outside it were never
+            # counted, so those are de-registered here first.
+            rec = self.reconstruction
+            for frame_id in list(rec.reg_frame_ids()):
+                if frame_id not in self.mapper_frame_ids:
+                    self.observation_manager.deregister_frame(frame_id)
+        self.mapper.end_reconstruction(discard)
+        self._reconstruction = None
+        self.mapper_frame_ids = set()
+
+    # -- views of pycolmap's state
+    @property
+    def reconstruction(self) -> pycolmap.Reconstruction:
+        if self._reconstruction is None:
+            raise RuntimeError("no model attached: call begin_model first")
+        return self._reconstruction
+
+    @property
+    def observation_manager(self) -> pycolmap.ObservationManager:
+        return self.mapper.observation_manager
+
+    @property
+    def triangulator(self) -> pycolmap.IncrementalTriangulator:
+        return self.mapper.triangulator
+
+    @property
+    def correspondence_graph(self) -> pycolmap.CorrespondenceGraph:
+        return self.database_cache.correspondence_graph
+
+    def keypoints(self, image_id: int) -> np.ndarray:
+        """(N, 2) pixel positions of an image's 2D points (fixed for the run, so cached)."""
+        xy = self._keypoints.get(image_id)
+        if xy is None:
+            points2D = self.reconstruction.images[image_id].points2D
+            xy = np.array([p.xy for p in points2D], dtype=np.float64).reshape(-1, 2)
+            self._keypoints[image_id] = xy
+        return xy
+
+    def notify(self, event) -> None:
+        notify(self.observers, event)
+
+
+# --------------------------------------------------------------------------- registration
+
+
+@dataclass
+class RegistrationResult:
+    """Outcome of :func:`register_image`."""
+
+    image_id: int
+    registered: bool
+    reason: str  # why it failed; "" on success
+    estimator: str  # "p35p" (focal estimated) or "p3p" (focal trusted)
+    num_correspondences: int = 0
+    num_inliers: int = 0
+    focal_length: float = math.nan
+    points2D: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+
+
+def _point3D_ids_of(image: pycolmap.Image) -> np.ndarray:
+    """point3D_id per 2D point of ``image`` (INVALID for untriangulated ones)."""
+    ids = np.full(image.num_points2D(), _INVALID_POINT3D_ID, dtype=np.uint64)
+    idxs = image.get_observation_point2D_idxs()
+    if idxs:
+        points2D = image.points2D
+        ids[idxs] = [points2D[i].point3D_id for i in idxs]
+    return ids
+
+
+def find_2d3d_correspondences(session: MappingSession, image_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """2D-3D correspondences of an unregistered image through the correspondence graph.
+
+    Every 2D point of ``image_id`` matched to a triangulated point of a
+    registered image (whose camera is not bogus) gives one pair; a 2D point
+    seen with several 3D points keeps each of them once.
+
+    Returns:
+        ``(point2D_idxs, point3D_ids)``, two equal-length integer arrays.
+    """
+    rec = session.reconstruction
+    graph = session.correspondence_graph
+    config = session.config
+    pairs = []
+    for other_id in rec.reg_image_ids():
+        if other_id == image_id or graph.num_correspondences_between_images(image_id, other_id) == 0:
+            continue
+        other = rec.images[other_id]
+        if rec.cameras[other.camera_id].has_bogus_params(
+            config.min_focal_ratio, config.max_focal_ratio, config.max_extra_param
+        ):
+            continue
+        matches = graph.extract_matches_between_images(image_id, other_id)
+        point3D_ids = _point3D_ids_of(other)[matches[:, 1]]
+        valid = point3D_ids != _INVALID_POINT3D_ID
+        pairs.append(np.stack([matches[valid, 0].astype(np.uint64), point3D_ids[valid]], axis=1))
+    if not pairs:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.uint64)
+    unique = np.unique(np.concatenate(pairs), axis=0)
+    return unique[:, 0].astype(np.int64), unique[:, 1]
+
+
+def _focal_is_trusted(session: MappingSession, camera: pycolmap.Camera) -> bool:
+    """Whether registration may keep ``camera``'s focal fixed."""
+    config = session.config
+    if camera.has_bogus_params(config.min_focal_ratio, config.max_focal_ratio, config.max_extra_param):
+        return False
+    # A camera shared with an image already in the model has been refined from it.
+    rec = session.reconstruction
+    if any(rec.images[i].camera_id == camera.camera_id for i in rec.reg_image_ids()):
+        return True
+    return camera.has_prior_focal_length and config.exif_focal == "trust"
+
+
+def _ransac_options(session: MappingSession, camera: pycolmap.Camera, image_id: int) -> RansacOptions:
+    config = session.config
+    size = max(camera.width, camera.height)
+    prior = 0.0
+    if camera.has_prior_focal_length and config.exif_focal == "soft":
+        prior = session.database_cache.camera(camera.camera_id).mean_focal_length()
+    return RansacOptions(
+        confidence=config.ransac_confidence,
+        max_iterations=config.ransac_max_iterations,
+        min_num_inliers=config.abs_pose_min_num_inliers,
+        seed=config.seed * 1_000_003 + image_id,
+        min_focal=config.min_focal_ratio * size,
+        max_focal=config.max_focal_ratio * size,
+        focal_prior=prior,
+        focal_prior_sigma=config.exif_focal_sigma,
+    )
+
+
+def _estimate_with_unknown_focal(
+    session: MappingSession, camera: pycolmap.Camera, image_id: int, points2D: np.ndarray, points3D: np.ndarray
+) -> tuple[pycolmap.Rigid3d, np.ndarray] | None:
+    """P3.5P LO-RANSAC; on success the camera gets the focal, its principal point the image centre."""
+    # Start from the database camera: an earlier, filtered attempt may have left bogus values.
+    params = np.array(session.database_cache.camera(camera.camera_id).params, dtype=np.float64)
+    centre = (camera.width / 2.0, camera.height / 2.0)
+    estimate = estimate_pose_focal(
+        points2D,
+        points3D,
+        centre,
+        max_error=session.config.abs_pose_max_error,
+        options=_ransac_options(session, camera, image_id),
+    )
+    if estimate is None:
+        return None
+    params[list(camera.focal_length_idxs())] = estimate.focal_length
+    params[list(camera.principal_point_idxs())] = centre
+    camera.params = params
+    return estimate.cam_from_world, np.asarray(estimate.inlier_mask, dtype=bool)
+
+
+def _estimate_with_known_focal(
+    session: MappingSession, camera: pycolmap.Camera, points2D: np.ndarray, points3D: np.ndarray
+) -> tuple[pycolmap.Rigid3d, np.ndarray] | None:
+    """pycolmap's calibrated absolute pose (P3P LO-RANSAC + refinement), intrinsics fixed."""
+    config = session.config
+    estimation = pycolmap.AbsolutePoseEstimationOptions()
+    estimation.estimate_focal_length = False
+    estimation.ransac.max_error = config.abs_pose_max_error
+    estimation.ransac.min_inlier_ratio = config.abs_pose_min_inlier_ratio
+    estimation.ransac.confidence = config.ransac_confidence
+    estimation.ransac.max_num_trials = config.ransac_max_iterations
+    estimation.ransac.random_seed = config.seed
+    refinement = pycolmap.AbsolutePoseRefinementOptions()
+    refinement.refine_focal_length = False
+    refinement.refine_extra_params = False
+    answer = pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, camera, estimation, refinement)
+    if answer is None:
+        return None
+    return answer["cam_from_world"], np.asarray(answer["inlier_mask"], dtype=bool)
+
+
+def register_image(
+    session: MappingSession, image_id: int, *, estimate_focal: bool | None = None
+) -> RegistrationResult:
+    """Register one image into the session's model from its 2D-3D correspondences.
+
+    The focal length is estimated with P3.5P when the camera's focal is not
+    trusted (no EXIF prior, EXIF ignored or ``soft``, or bogus values) and the
+    camera has no other image in the model; otherwise the pose is estimated
+    with the focal fixed. ``estimate_focal`` forces either path.
+
+    On success the camera holds the focal (principal point at the image
+    centre), the frame holds the pose and is registered, and every inlier 2D
+    point continues its 3D point's track (the points are marked modified for
+    the next local bundle adjustment). Nothing is triangulated and no event is
+    sent: :func:`run_mapper` and the ``register`` feature do that next. On
+    failure the model is unchanged.
+    """
+    rec = session.reconstruction
+    config = session.config
+    image = rec.images[image_id]
+    camera = rec.cameras[image.camera_id]
+    if estimate_focal is None:
+        estimate_focal = not _focal_is_trusted(session, camera)
+    estimator = "p35p" if estimate_focal else "p3p"
+    result = RegistrationResult(image_id=image_id, registered=False, reason="", estimator=estimator)
+    if image.has_pose:
+        result.reason = "already registered"
+        return result
+
+    point2D_idxs, point3D_ids = find_2d3d_correspondences(session, image_id)
+    result.num_correspondences = len(point2D_idxs)
+    if len(point2D_idxs) < config.abs_pose_min_num_inliers:
+        result.reason = f"{len(point2D_idxs)} 2D-3D correspondences < {config.abs_pose_min_num_inliers}"
+        return result
+    points2D = session.keypoints(image_id)[point2D_idxs]
+    points3D = np.array([rec.points3D[int(i)].xyz for i in point3D_ids])
+    result.points2D = points2D
+
+    saved_params = np.array(camera.params)
+    if estimate_focal:
+        found = _estimate_with_unknown_focal(session, camera, image_id, points2D, points3D)
+    else:
+        found = _estimate_with_known_focal(session, camera, points2D, points3D)
+    if found is None:
+        camera.params = saved_params
+        result.reason = f"{estimator} estimation found no model"
+        return result
+    cam_from_world, inlier_mask = found
+    num_inliers = int(inlier_mask.sum())
+    result.num_inliers, result.inlier_mask = num_inliers, inlier_mask
+    result.focal_length = camera.mean_focal_length()
+    min_inliers = max(config.abs_pose_min_num_inliers, config.abs_pose_min_inlier_ratio * len(inlier_mask))
+    if num_inliers < min_inliers:
+        camera.params = saved_params
+        result.reason = f"{num_inliers} inliers < {min_inliers:.0f}"
+        return result
+
+    rec.frames[image.frame_id].set_cam_from_world(image.camera_id, cam_from_world)
+    session.observation_manager.register_frame(image.frame_id)
+    _continue_tracks(session, image_id, point2D_idxs[inlier_mask], point3D_ids[inlier_mask])
+    result.registered = True
+    logger.debug(
+        "registered image %d by %s: %d/%d inliers, focal %.1f",
+        image_id, estimator, num_inliers, len(inlier_mask), result.focal_length,
+    )
+    return result
+
+
+def _continue_tracks(session: MappingSession, image_id: int, point2D_idxs: np.ndarray, point3D_ids: np.ndarray) -> None:
+    """Add the inlier observations: each 2D point and each 3D point at most once."""
+    manager = session.observation_manager
+    triangulator = session.triangulator
+    used2D: set[int] = set()
+    used3D: set[int] = set()
+    for point2D_idx, point3D_id in zip(point2D_idxs.tolist(), point3D_ids.tolist()):
+        if point2D_idx in used2D or point3D_id in used3D:
+            continue
+        used2D.add(point2D_idx)
+        used3D.add(point3D_id)
+        manager.add_observation(point3D_id, pycolmap.TrackElement(image_id, point2D_idx))
+        triangulator.add_modified_point3D(point3D_id)
+
+
+# --------------------------------------------------------------------------- bundle adjustment
+
+
+@dataclass
+class LocalBundleReport:
+    """What one local bundle adjustment changed (observation counts)."""
+
+    num_adjusted: int = 0
+    num_merged: int = 0
+    num_completed: int = 0
+    num_filtered: int = 0
+
+    @property
+    def change_ratio(self) -> float:
+        if self.num_adjusted == 0:
+            return 0.0
+        return (self.num_merged + self.num_completed + self.num_filtered) / self.num_adjusted
+
+
+def _registered_counts(rec: pycolmap.Reconstruction) -> tuple[dict[int, int], dict[int, int]]:
+    """Registered images per camera and registered frames per rig."""
+    per_camera: dict[int, int] = {}
+    per_rig: dict[int, int] = {}
+    for image_id in rec.reg_image_ids():
+        camera_id = rec.images[image_id].camera_id
+        per_camera[camera_id] = per_camera.get(camera_id, 0) + 1
+    for frame_id in rec.reg_frame_ids():
+        rig_id = rec.frames[frame_id].rig_id
+        per_rig[rig_id] = per_rig.get(rig_id, 0) + 1
+    return per_camera, per_rig
+
+
+def _adjust_local_bundle_once(
+    session: MappingSession, image_id: int, point3D_ids: set[int], *, robust: bool
+) -> LocalBundleReport:
+    rec = session.reconstruction
+    config = session.config
+    report = LocalBundleReport()
+    local_bundle = session.mapper.find_local_bundle(session.mapper_options, image_id)
+    image_ids: set[int] = set()
+    if local_bundle:
+        ba_config = pycolmap.BundleAdjustmentConfig()
+        ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
+        frame_ids = {rec.images[i].frame_id for i in [image_id, *local_bundle]}
+        for frame_id in frame_ids:
+            for data_id in rec.frames[frame_id].image_ids:
+                ba_config.add_image(data_id.id)
+        image_ids = set(ba_config.images)
+        # Cameras and rigs also seen outside the bundle stay fixed: the bundle alone
+        # would pull them towards its own few images.
+        per_camera, per_rig = _registered_counts(rec)
+        in_bundle: dict[int, int] = {}
+        for i in image_ids:
+            camera_id = rec.images[i].camera_id
+            in_bundle[camera_id] = in_bundle.get(camera_id, 0) + 1
+        for camera_id, count in in_bundle.items():
+            if count < per_camera.get(camera_id, 0):
+                ba_config.set_constant_cam_intrinsics(camera_id)
+        frames_in_bundle: dict[int, int] = {}
+        for frame_id in frame_ids:
+            rig_id = rec.frames[frame_id].rig_id
+            frames_in_bundle[rig_id] = frames_in_bundle.get(rig_id, 0) + 1
+        for rig_id, count in frames_in_bundle.items():
+            if count < per_rig.get(rig_id, 0):
+                for sensor_id in rec.rigs[rig_id].non_ref_sensors:
+                    ba_config.set_constant_sensor_from_rig_pose(sensor_id)
+        # New and short-track points move; long tracks are already stable and slow BA down.
+        variable = set()
+        for point3D_id in point3D_ids:
+            if rec.exists_point3D(point3D_id) and rec.points3D[point3D_id].track.length() <= 15:
+                ba_config.add_variable_point(point3D_id)
+                variable.add(point3D_id)
+        options = _ba_options(config, "local", robust=robust)
+        summary = pycolmap.create_default_bundle_adjuster(options, ba_config, rec).solve()
+        report.num_adjusted = summary.num_residuals // 2
+        tri_options = session.triangulation_options
+        report.num_merged = session.triangulator.merge_tracks(tri_options, variable)
+        report.num_completed = session.triangulator.complete_tracks(tri_options, variable)
+        report.num_completed += session.triangulator.complete_image(tri_options, image_id)
+    manager = session.observation_manager
+    report.num_filtered = manager.filter_points3D_in_images(
+        config.filter_max_reproj_error, config.filter_min_tri_angle, image_ids
+    )
+    report.num_filtered += manager.filter_points3D(
+        config.filter_max_reproj_error, config.filter_min_tri_angle, point3D_ids
+    )
+    return report
+
+
+def adjust_local_bundle(session: MappingSession, image_id: int) -> LocalBundleReport:
+    """Bundle-adjust ``image_id`` with its most connected images, then merge, complete and filter.
+
+    The local bundle holds ``config.ba_local_num_images`` images (the given one
+    and those sharing most 3D points with it); focal lengths of cameras seen
+    only inside the bundle are refined. The points modified since the last
+    refinement (new or continued tracks) are adjusted too. Repeats up to
+    ``ba_local_max_refinements`` times while more than
+    ``ba_local_max_refinement_change`` of the observations change; the first
+    round uses a robust loss. Sends :class:`BundleAdjusted` (``"local"``) and,
+    if points were dropped, :class:`PointsFiltered`.
+    """
+    config = session.config
+    total = LocalBundleReport()
+    for round_index in range(config.ba_local_max_refinements):
+        point3D_ids = set(session.triangulator.get_modified_points3D())
+        report = _adjust_local_bundle_once(session, image_id, point3D_ids, robust=round_index == 0)
+        total.num_adjusted = max(total.num_adjusted, report.num_adjusted)
+        total.num_merged += report.num_merged
+        total.num_completed += report.num_completed
+        total.num_filtered += report.num_filtered
+        if report.change_ratio < config.ba_local_max_refinement_change:
+            break
+    session.triangulator.clear_modified_points3D()
+    session.notify(BundleAdjusted(session.reconstruction, "local"))
+    if total.num_filtered:
+        session.notify(PointsFiltered(session.reconstruction, total.num_filtered))
+    return total
+
+
+def adjust_global_bundle(session: MappingSession, *, refine_intrinsics: bool = True) -> bool:
+    """One bundle adjustment of the whole model (gauge: two camera poses). False if not possible.
+
+    ``refine_intrinsics=False`` keeps every camera fixed whatever the config says.
+    """
+    rec = session.reconstruction
+    session.observation_manager.filter_observations_with_negative_depth()
+    reg_frame_ids = rec.reg_frame_ids()
+    ba_config = pycolmap.BundleAdjustmentConfig()
+    for frame_id in reg_frame_ids:
+        for data_id in rec.frames[frame_id].image_ids:
+            ba_config.add_image(data_id.id)
+    if len(ba_config.images) < 2:
+        return False
+    ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    options = _ba_options(session.config, "global")
+    if not refine_intrinsics:
+        options.refine_focal_length = options.refine_extra_params = options.refine_principal_point = False
+    if len(reg_frame_ids) < 10:
+        # Small models are cheap and their calibration is still poor: solve them tighter.
+        options.ceres.solver_options.gradient_tolerance /= 10
+        options.ceres.solver_options.max_num_iterations *= 2
+    summary = pycolmap.create_default_bundle_adjuster(options, ba_config, rec).solve()
+    return summary.is_solution_usable()
+
+
+def _filter_frames(session: MappingSession) -> int:
+    """De-register frames with implausible intrinsics or no observations left."""
+    config = session.config
+    manager = session.observation_manager
+    frame_ids = manager.filter_frames(config.min_focal_ratio, config.max_focal_ratio, config.max_extra_param, 1)
+    for frame_id in frame_ids:
+        manager.deregister_frame(frame_id)
+    if frame_ids:
+        logger.info("filtered %d frame(s) with implausible intrinsics: %s", len(frame_ids), frame_ids)
+    return len(frame_ids)
+
+
+def refine_globally(session: MappingSession) -> None:
+    """Complete/merge tracks, retriangulate, then alternate global BA and filtering until stable.
+
+    Sends :class:`BundleAdjusted` (``"global"``) and, if points were dropped,
+    :class:`PointsFiltered`.
+    """
+    config = session.config
+    rec = session.reconstruction
+    mapper = session.mapper
+    tri_options = session.triangulation_options
+    mapper.complete_and_merge_tracks(tri_options)
+    mapper.retriangulate(tri_options)
+    num_filtered = 0
+    for _ in range(config.ba_global_max_refinements):
+        num_observations = rec.compute_num_observations()
+        if not adjust_global_bundle(session):
+            break
+        rec.normalize()
+        filtered = mapper.filter_points(session.mapper_options)
+        num_filtered += filtered
+        changed = mapper.complete_and_merge_tracks(tri_options) + filtered
+        if num_observations == 0 or changed / num_observations < config.ba_global_max_refinement_change:
+            break
+    triangulator = session.triangulator
+    triangulator.clear_modified_points3D()
+    _filter_frames(session)
+    session.notify(BundleAdjusted(rec, "global"))
+    if num_filtered:
+        session.notify(PointsFiltered(rec, num_filtered))
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+def _notify_registered(session: MappingSession, result: RegistrationResult) -> None:
+    session.notify(
+        ImageRegistered(
+            reconstruction=session.reconstruction,
+            image_id=result.image_id,
+            points2D=result.points2D,
+            inlier_mask=result.inlier_mask,
+            focal_length=result.focal_length,
+            estimator=result.estimator,
+        )
+    )
+
+
+def _find_initial_pair(session: MappingSession) -> tuple[int, int, pycolmap.Rigid3d] | None:
+    """The next untried initial pair, relaxing the requirements when none is left."""
+    mapper = session.mapper
+    options = session.mapper_options
+    while True:
+        found = mapper.find_initial_image_pair(options, -1, -1)  # -1: let the mapper choose
+        if found is not None:
+            (image_id1, image_id2), cam2_from_cam1 = found
+            return image_id1, image_id2, cam2_from_cam1
+        if session.init_relaxations >= session.config.init_num_relaxations:
+            return None
+        # Like stock COLMAP: accept fewer inliers first, then a smaller angle too.
+        session.init_relaxations += 1
+        options.init_min_num_inliers = max(1, options.init_min_num_inliers // 2)
+        if session.init_relaxations > 1:
+            options.init_min_tri_angle /= 2
+        mapper.reset_initialization_stats()
+        logger.info(
+            "relaxing the initial pair: min inliers %d, min angle %.1f°",
+            options.init_min_num_inliers, options.init_min_tri_angle,
+        )
+
+
+def _initialize(session: MappingSession) -> bool | None:
+    """Register, triangulate and bundle-adjust an initial pair.
+
+    Returns True on success, False when the pair was bad (discard the model and
+    try again: the mapper will not offer the pair again), None when no pair is left.
+    """
+    config = session.config
+    mapper = session.mapper
+    rec = session.reconstruction
+    options = session.mapper_options
+    pair = _find_initial_pair(session)
+    if pair is None:
+        return None
+    image_id1, image_id2, cam2_from_cam1 = pair
+    # Positional: the binding's keyword names are wrong.
+    mapper.register_initial_image_pair(options, image_id1, image_id2, cam2_from_cam1)
+    session.mapper_frame_ids = {rec.images[i].frame_id for i in (image_id1, image_id2)}
+    init_tri = _triangulation_options(config, min_angle=options.init_min_tri_angle)
+    for image_id in (image_id1, image_id2):
+        mapper.triangulate_image(init_tri, image_id)
+    # Two views hardly constrain focal lengths (not at all when the optical axes meet):
+    # refined here they wander off; the third image and global BA calibrate them.
+    adjust_global_bundle(session, refine_intrinsics=False)
+    rec.normalize()
+    mapper.filter_points(options)
+    if rec.num_reg_frames() < 2 or rec.num_points3D() < config.abs_pose_min_num_inliers:
+        logger.info("initial pair %d + %d failed: %d points", image_id1, image_id2, rec.num_points3D())
+        return False
+    for image_id in (image_id1, image_id2):
+        image = rec.images[image_id]
+        xy = session.keypoints(image_id)[image.get_observation_point2D_idxs()]
+        _notify_registered(
+            session,
+            RegistrationResult(
+                image_id=image_id,
+                registered=True,
+                reason="",
+                estimator="initial-pair",
+                num_correspondences=len(xy),
+                num_inliers=len(xy),
+                focal_length=rec.cameras[image.camera_id].mean_focal_length(),
+                points2D=xy,
+                inlier_mask=np.ones(len(xy), dtype=bool),
+            ),
+        )
+    logger.info(
+        "initial pair %s + %s: %d points", rec.images[image_id1].name, rec.images[image_id2].name, rec.num_points3D()
+    )
+    return True
+
+
+class _GrowthSchedule:
+    """When to run a global bundle adjustment: after relative or absolute growth of the model."""
+
+    def __init__(self, config: MapperConfig, rec: pycolmap.Reconstruction) -> None:
+        self.config = config
+        self.mark(rec)
+
+    def mark(self, rec: pycolmap.Reconstruction) -> None:
+        self.images = rec.num_reg_images()
+        self.points = rec.num_points3D()
+
+    def due(self, rec: pycolmap.Reconstruction) -> bool:
+        c = self.config
+        images, points = rec.num_reg_images(), rec.num_points3D()
+        return (
+            images >= c.ba_global_images_ratio * self.images
+            or images >= c.ba_global_images_freq + self.images
+            or points >= c.ba_global_points_ratio * self.points
+            or points >= c.ba_global_points_freq + self.points
+        )
+
+
+def _grow_model(session: MappingSession) -> None:
+    """Register images one at a time (next best first) until none can join."""
+    config = session.config
+    rec = session.reconstruction
+    mapper = session.mapper
+    trials: dict[int, int] = {}
+    failed_at: dict[int, int] = {}  # image -> model epoch of its last failure
+    epoch = 0  # grows whenever the model changes enough to retry failed images
+    schedule = _GrowthSchedule(config, rec)
+    refined_since_last_registration = True
+    while True:
+        candidates = [
+            image_id
+            for image_id in mapper.find_next_images(session.mapper_options, False)
+            if trials.get(image_id, 0) < config.max_reg_trials and failed_at.get(image_id, -1) < epoch
+        ]
+        registered = None
+        for image_id in candidates:
+            trials[image_id] = trials.get(image_id, 0) + 1
+            result = register_image(session, image_id)
+            if result.registered:
+                registered = result
+                break
+            failed_at[image_id] = epoch
+            logger.debug("image %d not registered: %s", image_id, result.reason)
+        if registered is None:
+            if refined_since_last_registration:
+                break
+            # A global refinement may rescue the failed images: retry them once after it.
+            refine_globally(session)
+            schedule.mark(rec)
+            refined_since_last_registration = True
+            epoch += 1
+            continue
+        epoch += 1
+        refined_since_last_registration = False
+        mapper.triangulate_image(session.triangulation_options, registered.image_id)
+        _notify_registered(session, registered)
+        logger.info(
+            "registered %s (%s, %d/%d inliers, focal %.1f): %d images, %d points",
+            rec.images[registered.image_id].name, registered.estimator, registered.num_inliers,
+            registered.num_correspondences, registered.focal_length, rec.num_reg_images(), rec.num_points3D(),
+        )
+        adjust_local_bundle(session, registered.image_id)
+        if schedule.due(rec):
+            refine_globally(session)
+            schedule.mark(rec)
+            refined_since_last_registration = True
+
+
+def _remaining_cache(
+    cache: pycolmap.DatabaseCache, done: set[str], config: MapperConfig
+) -> pycolmap.DatabaseCache | None:
+    """A database cache of the images no model holds yet (None if fewer than two)."""
+    names = {image.name for image in cache.images.values()} - done
+    if len(names) < 2:
+        return None
+    options = pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches, image_names=names)
+    return pycolmap.DatabaseCache.create_from_cache(cache, options)
+
+
+def run_mapper(
+    database_path: Path,
+    image_dir: Path | None,
+    config: MapperConfig,
+    observers: Sequence[Observer] = (),
+) -> list[pycolmap.Reconstruction]:
+    """Reconstruct the scene in a feature/match database, one model per connected part.
+
+    Args:
+        database_path: pycolmap database with keypoints, matches and two-view geometries.
+        image_dir: where the images are, for point colours (None: no colours).
+        config: the mapper's knobs.
+        observers: called with :mod:`p35p_sfm.events` as the models grow.
+
+    Returns:
+        The models, largest first. Images that joined no model are in none of them
+        (each model holds all database images; only its registered ones have poses).
+    """
+    database_path = Path(database_path)
+    if not database_path.is_file():
+        raise FileNotFoundError(f"no database at {database_path}")
+    pycolmap.set_random_seed(config.seed)
+    start = time.perf_counter()
+    with pycolmap.Database.open(database_path) as database:
+        cache = pycolmap.DatabaseCache.create(
+            database, pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches)
+        )
+    logger.info("database %s: %d images, %d cameras", database_path, cache.num_images(), cache.num_cameras())
+    models: list[pycolmap.Reconstruction] = []
+    done: set[str] = set()
+    remaining: pycolmap.DatabaseCache | None = cache if cache.num_images() >= 2 else None
+    while remaining is not None and len(models) < config.max_num_models:
+        session = MappingSession(remaining, config, observers)
+        model = _reconstruct_one(session, image_dir, len(models))
+        if model is None:
+            break
+        models.append(model)
+        done |= {model.images[i].name for i in model.reg_image_ids()}
+        if not config.multiple_models:
+            break
+        # A fresh cache (and mapper) without the registered images: the next model
+        # cannot start from, or re-register, images a model already holds.
+        remaining = _remaining_cache(cache, done, config)
+    models.sort(key=lambda m: m.num_reg_images(), reverse=True)
+    logger.info(
+        "mapping done in %.1f s: %d model(s), %s images registered of %d",
+        time.perf_counter() - start, len(models), "+".join(str(m.num_reg_images()) for m in models),
+        cache.num_images(),
+    )
+    return models
+
+
+def _reconstruct_one(session: MappingSession, image_dir: Path | None, model_index: int) -> pycolmap.Reconstruction | None:
+    """Build one model; discard bad starts and too small models and try another pair.
+
+    None when no initial pair is left (or ``init_num_trials`` starts failed).
+    """
+    config = session.config
+    for _ in range(config.init_num_trials):
+        rec = pycolmap.Reconstruction()
+        session.begin_model(rec)
+        status = _initialize(session)
+        if status is None:
+            session.end_model(discard=True)
+            return None
+        if status:
+            _grow_model(session)
+            refine_globally(session)
+            if rec.num_reg_images() >= config.min_model_size:
+                session.end_model(discard=False)
+                if image_dir is not None and config.extract_colors:
+                    rec.extract_colors_for_all_images(str(image_dir))
+                session.notify(ModelFinished(rec, model_index))
+                logger.info("model %d: %d images, %d points", model_index, rec.num_reg_images(), rec.num_points3D())
+                return rec
+            logger.info("discarding a model of %d images (< %d)", rec.num_reg_images(), config.min_model_size)
+        session.end_model(discard=True)
+    return None

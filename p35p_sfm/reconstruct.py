@@ -1,0 +1,208 @@
+"""The main job: a folder of images in, COLMAP models out.
+
+Steps: features → matching → mapper → outputs. Output layout of ``OUT_DIR``::
+
+    database.db              features, matches, two-view geometries (reused by later runs)
+    sparse/<k>/              COLMAP binary model k (largest first) and its points.ply
+    summary.json             images registered, per-image focal and inliers, timings per stage
+
+Every model, point cloud and report is written under a temporary name and
+renamed into place, so an interrupted run leaves the previous output intact.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import pycolmap
+
+from .config import Config
+from .errors import PipelineError
+from .events import Event, ImageRegistered, Observer
+from .features import Progress, extract_features
+from .io import atomic_path, write_json_atomic
+from .mapper import run_mapper
+from .matching import match_features
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class RegistrationStats:
+    """What registration reported for one image."""
+
+    estimator: str
+    num_matches: int
+    num_inliers: int
+    focal_at_registration: float
+
+
+class RegistrationLog:
+    """Observer keeping the last registration report of each image, by name."""
+
+    def __init__(self) -> None:
+        self.by_name: dict[str, RegistrationStats] = {}
+
+    def __call__(self, event: Event) -> None:
+        if isinstance(event, ImageRegistered):
+            name = event.reconstruction.images[event.image_id].name
+            self.by_name[name] = RegistrationStats(
+                event.estimator, int(len(event.inlier_mask)), int(event.inlier_mask.sum()), float(event.focal_length)
+            )
+
+
+@dataclass
+class ReconstructionSummary:
+    """The result of :func:`reconstruct`, as written to ``summary.json``."""
+
+    image_dir: str
+    output_dir: str
+    num_images: int
+    models: list[dict[str, Any]] = field(default_factory=list)
+    unregistered: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def num_registered(self) -> int:
+        return sum(m["num_registered"] for m in self.models)
+
+    def to_json(self) -> dict[str, Any]:
+        return {**asdict(self), "num_registered": self.num_registered}
+
+
+def _model_report(model: pycolmap.Reconstruction, log: RegistrationLog) -> dict[str, Any]:
+    images = []
+    for image_id in sorted(model.reg_image_ids()):
+        image = model.images[image_id]
+        camera = model.cameras[image.camera_id]
+        stats = log.by_name.get(image.name)
+        images.append({
+            "name": image.name,
+            "camera_model": camera.model.name,
+            "focal_length": float(camera.mean_focal_length()),
+            "width": camera.width,
+            "height": camera.height,
+            "num_observations": image.num_points3D,
+            **({} if stats is None else asdict(stats)),
+        })
+    return {
+        "num_registered": model.num_reg_images(),
+        "num_points3D": model.num_points3D(),
+        "mean_reprojection_error": float(model.compute_mean_reprojection_error()),
+        "images": images,
+    }
+
+
+def write_models(models: Sequence[pycolmap.Reconstruction], sparse_dir: Path, config: Config) -> None:
+    """Write ``models`` as ``sparse_dir/<k>/`` with a coloured points.ply each, replacing the old set atomically."""
+    with atomic_path(sparse_dir, directory=True) as tmp:
+        for k, model in enumerate(models):
+            model_dir = tmp / str(k)
+            model_dir.mkdir()
+            model.write(model_dir)
+            if config.export.write_ply:
+                from .export import write_point_cloud
+
+                try:
+                    write_point_cloud(model, model_dir / "points.ply", config=config.export)
+                except PipelineError as error:  # open3d unavailable: the model itself still counts
+                    logger.warning("no points.ply for model %d: %s", k, error)
+
+
+def reconstruct(
+    image_dir: Path,
+    output_dir: Path,
+    config: Config,
+    *,
+    database_path: Path | None = None,
+    observers: Sequence[Observer] = (),
+    progress: Progress | None = None,
+) -> ReconstructionSummary:
+    """Reconstruct the images in ``image_dir`` into ``output_dir`` (layout in the module docstring).
+
+    Args:
+        image_dir: the photos.
+        output_dir: created if missing; an existing database there is reused.
+        config: the whole run's settings (validated already).
+        database_path: use this database instead of ``output_dir/database.db``.
+        observers: receive the mapper's events (progress bars, rerun recorder).
+        progress: called as ``progress(done, total)`` during feature extraction.
+
+    Raises:
+        PipelineError: no usable images, or nothing could be reconstructed.
+    """
+    image_dir, output_dir = Path(image_dir), Path(output_dir)
+    if not image_dir.is_dir():
+        raise PipelineError(f"image folder not found: {image_dir}")
+    created = not output_dir.exists()
+    output_dir.mkdir(parents=True, exist_ok=True)
+    database_path = Path(database_path) if database_path else output_dir / "database.db"
+    timings: dict[str, float] = {}
+    try:
+        start = time.perf_counter()
+        names = extract_features(image_dir, database_path, config.features, progress=progress)
+        timings["features"] = time.perf_counter() - start
+    except BaseException:
+        if created:  # nothing of value was made: leave no half-made output directory behind
+            shutil.rmtree(output_dir, ignore_errors=True)
+        raise
+    if len(names) < 2:
+        raise PipelineError(f"need at least 2 images with features in {image_dir}, found {len(names)}")
+
+    start = time.perf_counter()
+    match_features(database_path, config.matching)
+    timings["matching"] = time.perf_counter() - start
+
+    log = RegistrationLog()
+    start = time.perf_counter()
+    models = run_mapper(database_path, image_dir, config.mapper, [log, *observers])
+    timings["mapping"] = time.perf_counter() - start
+    if not models:
+        raise PipelineError(
+            f"no model could be built from {len(names)} images (no image pair with enough verified matches)"
+        )
+
+    start = time.perf_counter()
+    write_models(models, output_dir / "sparse", config)
+    timings["writing"] = time.perf_counter() - start
+
+    registered = {models[k].images[i].name for k in range(len(models)) for i in models[k].reg_image_ids()}
+    summary = ReconstructionSummary(
+        image_dir=str(image_dir),
+        output_dir=str(output_dir),
+        num_images=len(names),
+        models=[_model_report(m, log) for m in models],
+        unregistered=sorted(set(names) - registered),
+        timings=timings,
+    )
+    write_json_atomic(output_dir / "summary.json", summary.to_json())
+    return summary
+
+
+def format_summary(summary: ReconstructionSummary) -> str:
+    """A one-screen account of a reconstruction."""
+    lines = [
+        f"registered {summary.num_registered} of {summary.num_images} images in {len(summary.models)} model(s)",
+    ]
+    for k, model in enumerate(summary.models):
+        lines.append(
+            f"model {k}: {model['num_registered']} images, {model['num_points3D']} points, "
+            f"mean reprojection error {model['mean_reprojection_error']:.2f} px"
+        )
+        lines.append(f"  {'image':<28} {'focal':>9} {'estimator':>12} {'inliers':>9}")
+        for image in model["images"]:
+            inliers = f"{image['num_inliers']}/{image['num_matches']}" if "num_inliers" in image else "-"
+            lines.append(
+                f"  {image['name'][:28]:<28} {image['focal_length']:9.1f} "
+                f"{image.get('estimator', '-'):>12} {inliers:>9}"
+            )
+    if summary.unregistered:
+        lines.append(f"not registered: {', '.join(summary.unregistered)}")
+    lines.append("time: " + ", ".join(f"{stage} {seconds:.1f} s" for stage, seconds in summary.timings.items()))
+    lines.append(f"output: {summary.output_dir}")
+    return "\n".join(lines)

@@ -1,0 +1,339 @@
+"""Synthetic scenes with a different, known focal length per image.
+
+pycolmap's ``synthesize_dataset`` gives every camera the same intrinsics. Here
+each image gets its own camera (one rig per image) and its own focal length;
+the camera is moved back along its viewing direction when a long focal would
+push the scene out of the frame, and every observation is re-projected with the
+new camera. Two products:
+
+- :func:`synthesize_scene_database`: a feature/match database (keypoints with
+  pixel noise, verified matches with a share of outliers) whose cameras carry
+  only the default guess ``f = 1.2 * max(w, h)``, as for photos without EXIF;
+  the mapper has to find each focal length itself.
+- :func:`render_scene_images`: textured PNG images of such a scene, for the
+  end-to-end demo (features and matching run on the pictures).
+
+Both return the ground-truth :class:`pycolmap.Reconstruction`.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import pycolmap
+
+logger = logging.getLogger(__name__)
+
+#: Focal length guessed for a photo without EXIF, as a multiple of max(width, height).
+DEFAULT_PRIOR_FACTOR = 1.2
+
+#: Part of the half-frame the scene fills (along its wider extent) after the dolly.
+_FILL = 0.85
+#: Closest camera distance to the scene centre, in scene radii.
+_MIN_DISTANCE_RADII = 1.5
+
+#: Demo focal factors (multiples of the default guess): some far from it on both sides.
+DEMO_FOCAL_FACTORS = (0.5, 0.7, 1.0, 1.3, 1.7, 2.2, 2.6, 3.0)
+
+
+def default_prior_focal(width: int, height: int) -> float:
+    """The focal length pycolmap assumes for an image without EXIF: 1.2·max(w, h)."""
+    return DEFAULT_PRIOR_FACTOR * max(width, height)
+
+
+def _draw_focal_factors(
+    num_images: int,
+    focal_factors: Sequence[float] | None,
+    focal_range: tuple[float, float],
+    rng: np.random.Generator,
+) -> np.ndarray:
+    if focal_factors is not None:
+        factors = np.asarray(focal_factors, dtype=float)
+        if factors.shape != (num_images,):
+            raise ValueError(f"focal_factors needs {num_images} entries, got {factors.shape}")
+    else:
+        low, high = focal_range
+        # Log-uniform: zooming in by 2x is as likely as zooming out by 2x.
+        factors = np.exp(rng.uniform(np.log(low), np.log(high), num_images))
+    if np.any(factors <= 0):
+        raise ValueError("focal factors must be positive")
+    return factors
+
+
+def _project(camera: pycolmap.Camera, cam_from_world: pycolmap.Rigid3d, xyz: np.ndarray):
+    """Pixel positions and depths of world points ``xyz`` (N, 3)."""
+    in_cam = xyz @ cam_from_world.rotation.matrix().T + cam_from_world.translation
+    depth = in_cam[:, 2]
+    uv = in_cam[:, :2] / depth[:, None]
+    f, cx, cy = camera.focal_length, camera.principal_point_x, camera.principal_point_y
+    return uv * f + np.array([cx, cy]), depth
+
+
+def _set_focal_and_frame(
+    rec: pycolmap.Reconstruction, image: pycolmap.Image, focal: float, xyz: np.ndarray
+) -> None:
+    """Give ``image`` its focal and dolly it until its points fill about the same part of the frame.
+
+    Without the dolly a long focal would push the scene out of the frame and a
+    short one would leave it a small blob in the middle, where focal length
+    and distortion are poorly observable.
+    """
+    camera = rec.cameras[image.camera_id]
+    params = np.array(camera.params)
+    params[camera.focal_length_idxs()] = focal
+    camera.params = params
+    frame = rec.frames[image.frame_id]
+    pose = frame.rig_from_world  # one camera per rig: cam_from_world == rig_from_world
+    rotation = pose.rotation.matrix()
+    centre = -rotation.T @ pose.translation
+    target = xyz.mean(axis=0)
+    # Never closer than this to the scene centre: the camera stays outside the point cloud.
+    min_distance = _MIN_DISTANCE_RADII * np.max(np.linalg.norm(xyz - target, axis=1))
+    half = np.array([camera.width, camera.height]) / 2.0
+    # Fixed orientation, centre moved along the line to the scene centre; a few
+    # rounds because the perspective changes as the camera moves.
+    for _ in range(6):
+        uv, depth = _project(camera, pycolmap.Rigid3d(pose.rotation, -rotation @ centre), xyz)
+        fill = np.max(np.abs(uv - half) / half) if np.all(depth > 0) else np.inf
+        if abs(fill - _FILL) < 0.02:
+            break
+        scale = fill / _FILL if np.isfinite(fill) else 2.0
+        offset = (centre - target) * scale
+        distance = np.linalg.norm(offset)
+        centre = target + offset * max(1.0, min_distance / distance)
+    frame.rig_from_world = pycolmap.Rigid3d(pose.rotation, -rotation @ centre)
+
+
+def _reproject_observations(rec: pycolmap.Reconstruction, rng: np.random.Generator) -> None:
+    """Re-project every observation; drop those that leave the frame.
+
+    A dropped observation's 2D point is moved to a random place in the image so
+    it stays a plain unmatched keypoint (as the synthesizer's distractors are).
+    """
+    for image in rec.images.values():
+        camera = rec.cameras[image.camera_id]
+        cam_from_world = image.cam_from_world()
+        for idx, point2D in enumerate(image.points2D):
+            if not point2D.has_point3D():
+                continue
+            xyz = rec.points3D[point2D.point3D_id].xyz
+            uv, depth = _project(camera, cam_from_world, xyz[None])
+            inside = depth[0] > 0 and 0 <= uv[0, 0] < camera.width and 0 <= uv[0, 1] < camera.height
+            if inside:
+                point2D.xy = uv[0]
+            else:
+                rec.delete_observation(image.image_id, idx)
+                image.points2D[idx].xy = rng.uniform([0, 0], [camera.width, camera.height])
+
+
+def _ground_truth(
+    *,
+    num_images: int,
+    width: int,
+    height: int,
+    focal_factors: Sequence[float] | None,
+    focal_range: tuple[float, float],
+    num_points3D: int,
+    num_distractors: int,
+    seed: int,
+    database: pycolmap.Database | None = None,
+) -> tuple[pycolmap.Reconstruction, np.random.Generator]:
+    rng = np.random.default_rng(seed)
+    pycolmap.set_random_seed(seed)
+    prior = default_prior_focal(width, height)
+    options = pycolmap.SyntheticDatasetOptions(
+        num_rigs=num_images,
+        num_cameras_per_rig=1,
+        num_frames_per_rig=1,
+        num_points3D=num_points3D,
+        camera_width=width,
+        camera_height=height,
+        camera_model_id=pycolmap.CameraModelId.SIMPLE_RADIAL,
+        camera_params=[prior, width / 2.0, height / 2.0, 0.0],
+        camera_has_prior_focal_length=False,
+        num_points2D_without_point3D=num_distractors,
+        inlier_match_ratio=1.0,
+    )
+    rec = pycolmap.synthesize_dataset(options, database)
+    factors = _draw_focal_factors(num_images, focal_factors, focal_range, rng)
+    xyz = np.array([p.xyz for p in rec.points3D.values()])
+    for factor, image_id in zip(factors, sorted(rec.images)):
+        _set_focal_and_frame(rec, rec.images[image_id], factor * prior, xyz)
+    _reproject_observations(rec, rng)
+    return rec, rng
+
+
+def _scene_matches(
+    rec: pycolmap.Reconstruction,
+    image_id1: int,
+    image_id2: int,
+    outlier_ratio: float,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, int]:
+    """True matches between two images plus random wrong ones; returns (matches, num_true)."""
+    image1, image2 = rec.images[image_id1], rec.images[image_id2]
+    by_point = {
+        p.point3D_id: idx for idx, p in enumerate(image2.points2D) if p.has_point3D()
+    }
+    true = np.array(
+        [
+            (idx, by_point[p.point3D_id])
+            for idx, p in enumerate(image1.points2D)
+            if p.has_point3D() and p.point3D_id in by_point
+        ],
+        dtype=np.uint32,
+    ).reshape(-1, 2)
+    num_wrong = int(round(outlier_ratio / (1.0 - outlier_ratio) * len(true)))
+    # Wrong matches use keypoints not matched yet, so each keypoint appears once per pair.
+    free1 = np.setdiff1d(np.arange(image1.num_points2D()), true[:, 0])
+    free2 = np.setdiff1d(np.arange(image2.num_points2D()), true[:, 1])
+    num_wrong = min(num_wrong, len(free1), len(free2))
+    wrong = np.stack(
+        [rng.choice(free1, num_wrong, replace=False), rng.choice(free2, num_wrong, replace=False)],
+        axis=1,
+    ).astype(np.uint32)
+    return np.concatenate([true, wrong]), len(true)
+
+
+def _fundamental(rec: pycolmap.Reconstruction, image_id1: int, image_id2: int) -> np.ndarray:
+    image1, image2 = rec.images[image_id1], rec.images[image_id2]
+    cam2_from_cam1 = image2.cam_from_world() * image1.cam_from_world().inverse()
+    t = cam2_from_cam1.translation
+    cross = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    k1 = rec.cameras[image1.camera_id].calibration_matrix()
+    k2 = rec.cameras[image2.camera_id].calibration_matrix()
+    return np.linalg.inv(k2).T @ cross @ cam2_from_cam1.rotation.matrix() @ np.linalg.inv(k1)
+
+
+def synthesize_scene_database(
+    database_path: Path,
+    *,
+    num_images: int = 10,
+    width: int = 1024,
+    height: int = 768,
+    focal_factors: Sequence[float] | None = None,
+    focal_range: tuple[float, float] = (0.5, 3.0),
+    num_points3D: int = 400,
+    num_distractors: int = 100,
+    noise_px: float = 0.5,
+    outlier_ratio: float = 0.1,
+    num_groups: int = 1,
+    min_num_matches: int = 15,
+    seed: int = 0,
+) -> pycolmap.Reconstruction:
+    """Write a synthetic feature/match database and return its ground truth.
+
+    Each image has its own camera (SIMPLE_RADIAL, no distortion) whose focal
+    length is ``factor * 1.2 * max(width, height)``; the factors are
+    ``focal_factors`` or drawn log-uniformly from ``focal_range``. The database
+    cameras hold only the guess ``1.2 * max(width, height)`` with
+    ``has_prior_focal_length=False``.
+
+    Keypoints get Gaussian noise of ``noise_px`` (the ground truth stays
+    noise-free). The verified matches of every pair contain a share
+    ``outlier_ratio`` of wrong matches. With ``num_groups > 1`` the images are
+    split into that many groups with no matches between groups: a scene that
+    falls apart into several models. Pairs with fewer than ``min_num_matches``
+    true matches get no matches at all.
+
+    An existing file at ``database_path`` is replaced.
+    """
+    if not 0 <= outlier_ratio < 1:
+        raise ValueError("outlier_ratio must be in [0, 1)")
+    if not 1 <= num_groups <= num_images:
+        raise ValueError("num_groups must be between 1 and num_images")
+    database_path = Path(database_path)
+    database_path.unlink(missing_ok=True)
+    with pycolmap.Database.open(database_path) as database:
+        rec, rng = _ground_truth(
+            num_images=num_images,
+            width=width,
+            height=height,
+            focal_factors=focal_factors,
+            focal_range=focal_range,
+            num_points3D=num_points3D,
+            num_distractors=num_distractors,
+            seed=seed,
+            database=database,
+        )
+        prior = default_prior_focal(width, height)
+        for camera in database.read_all_cameras():
+            params = np.array(camera.params)
+            params[camera.focal_length_idxs()] = prior
+            camera.params = params
+            camera.has_prior_focal_length = False
+            database.update_camera(camera)
+        for image_id, image in rec.images.items():
+            keypoints = database.read_keypoints(image_id)
+            xy = np.array([p.xy for p in image.points2D])
+            keypoints[:, :2] = xy + rng.normal(0.0, noise_px, xy.shape)
+            database.update_keypoints(image_id, keypoints.astype(np.float32))
+        database.clear_matches()
+        database.clear_two_view_geometries()
+        image_ids = sorted(rec.images)
+        group = {image_id: k * num_groups // num_images for k, image_id in enumerate(image_ids)}
+        for i, image_id1 in enumerate(image_ids):
+            for image_id2 in image_ids[i + 1 :]:
+                if group[image_id1] != group[image_id2]:
+                    continue
+                matches, num_true = _scene_matches(rec, image_id1, image_id2, outlier_ratio, rng)
+                if num_true < min_num_matches:
+                    continue
+                database.write_matches(image_id1, image_id2, matches)
+                geometry = pycolmap.TwoViewGeometry()
+                geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+                geometry.F = _fundamental(rec, image_id1, image_id2)
+                geometry.inlier_matches = matches
+                database.write_two_view_geometry(image_id1, image_id2, geometry)
+    logger.info(
+        "synthetic database %s: %d images, %d points, focal factors %s",
+        database_path,
+        num_images,
+        rec.num_points3D(),
+        ", ".join(f"{rec.cameras[rec.images[i].camera_id].focal_length / prior:.2f}" for i in image_ids),
+    )
+    return rec
+
+
+def render_scene_images(
+    image_dir: Path,
+    *,
+    num_images: int = 8,
+    width: int = 1024,
+    height: int = 768,
+    focal_factors: Sequence[float] | None = DEMO_FOCAL_FACTORS,
+    focal_range: tuple[float, float] = (0.5, 3.0),
+    num_points3D: int = 1500,
+    num_distractors: int = 100,
+    seed: int = 0,
+) -> pycolmap.Reconstruction:
+    """Render a synthetic textured scene, one PNG per image, and return its ground truth.
+
+    The images show a textured patch at each ground-truth 2D point (pycolmap's
+    ``synthesize_images``), so SIFT features and matching work on them. Each
+    image has its own focal length, ``factor * 1.2 * max(width, height)``;
+    by default the demo factors 0.5×–3×, several far from the guess a
+    reconstruction without EXIF starts from. ``focal_factors=None`` draws them
+    log-uniformly from ``focal_range``. ``image_dir`` is created if needed; the
+    image names are those of the returned ground truth.
+    """
+    if focal_factors is not None and len(focal_factors) != num_images:
+        focal_factors = [focal_factors[k % len(focal_factors)] for k in range(num_images)]
+    image_dir = Path(image_dir)
+    image_dir.mkdir(parents=True, exist_ok=True)
+    rec, _ = _ground_truth(
+        num_images=num_images,
+        width=width,
+        height=height,
+        focal_factors=focal_factors,
+        focal_range=focal_range,
+        num_points3D=num_points3D,
+        num_distractors=num_distractors,
+        seed=seed,
+    )
+    pycolmap.synthesize_images(pycolmap.SyntheticImageOptions(), rec, image_dir)
+    logger.info("rendered %d synthetic images into %s", num_images, image_dir)
+    return rec

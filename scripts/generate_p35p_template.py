@@ -1,0 +1,406 @@
+#!/usr/bin/env python3
+"""Derive the P3.5P polynomial system (Wu, CVPR 2015) with sympy and write the
+C++ that builds its elimination template:
+native/src/solvers/p35p_template.generated.h.
+
+Derivation (paper Sec. 4):
+  * camera P = [K_theta R_rho | T], K_theta = [[fc,-fs,0],[fs,fc,0],[0,0,1]],
+    R_rho from the homogeneous quaternion [1, qx, qy, 0] (Eq. 11);
+  * T is eliminated through the depth of one point; the four quadruple
+    constraints {(x1,y1),x2,y3}, {(x1,y1),x3,y2}, {(x2,y2),x4,y3},
+    {(x3,y3),x4,y2} (Eq. 17) are linear in (fc, fs, 1): F(qx,qy) [fc,fs,1]^T = 0;
+  * the four 3x3 minors of F are sextics in (qx, qy); multiplied by
+    {qx^2, qx*qy, qx, qy, 1} they give 20 polynomials;
+  * on an exact (rational) instance the script checks which monomials the
+    template needs and picks its 30 columns, then emits the code.
+
+Usage: generate_p35p_template.py [--output PATH] [--check]
+"""
+from __future__ import annotations
+
+import argparse
+import difflib
+import sys
+from pathlib import Path
+
+import sympy as sp
+from sympy.polys.matrices import DomainMatrix
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_OUTPUT = REPO / "native" / "src" / "solvers" / "p35p_template.generated.h"
+
+qx, qy = sp.symbols("qx qy")
+fc, fs = sp.symbols("fc fs")
+
+# Quadruple constraints {(x_i, y_i), x_j, y_k} as (i, j, k), 0-based (paper Sec. 4.1).
+QUADS = [(0, 1, 2), (0, 2, 1), (1, 3, 2), (2, 3, 1)]
+# Multipliers of each minor in the template (paper Sec. 4.3).
+MULTIPLIERS = [(2, 0), (1, 1), (1, 0), (0, 1), (0, 0)]
+
+# Data symbols, printed as the C++ array accesses of the generated functions.
+XS = [sp.Symbol(f"x[{i}]") for i in range(4)]
+YS = [sp.Symbol(f"y[{i}]") for i in range(4)]
+WS = [[sp.Symbol(f"X[{i}][{c}]") for c in range(3)] for i in range(4)]
+
+# Structured parameters of one row of F (13 numbers):
+#   columns 0, 1 (fc, fs): p0 + p1 qx + p2 qy + p3 (qx^2 - qy^2) + p4 qx qy
+#   column 2 (constant):    p0 qx + p1 qy + p2 (1 - qx^2 - qy^2)
+BASIS_FCFS = [sp.Integer(1), qx, qy, qx**2 - qy**2, qx * qy]
+BASIS_CONST = [qx, qy, 1 - qx**2 - qy**2]
+ROW_PARAMS = 13
+
+
+def mono_index(a: int, b: int) -> int:
+    """Index of qx^a qy^b in a graded coefficient array: degree d = a + b
+    occupies [d(d+1)/2, (d+1)(d+2)/2), ordered by decreasing power of qx."""
+    d = a + b
+    return d * (d + 1) // 2 + b
+
+
+def monomials(max_degree: int) -> list[tuple[int, int]]:
+    return [(d - b, b) for d in range(max_degree + 1) for b in range(d + 1)]
+
+
+def grevlex_key(m: tuple[int, int]) -> tuple[int, int]:
+    """Sort key, larger = greater in GRevLex with qx > qy."""
+    return (m[0] + m[1], m[0])
+
+
+def rotation_rho() -> sp.Matrix:
+    return sp.Matrix([
+        [1 + qx**2 - qy**2, 2 * qx * qy, 2 * qy],
+        [2 * qx * qy, 1 - qx**2 + qy**2, -2 * qx],
+        [-2 * qy, 2 * qx, 1 - qx**2 - qy**2],
+    ])
+
+
+def quadruple_constraint(rot: sp.Matrix, i: int, j: int, k: int) -> sp.Expr:
+    """Eq. 17 for a camera [[fc,-fs,0],[fs,fc,0],[0,0,1]] * rot."""
+    r1, r2, r3 = rot.row(0), rot.row(1), rot.row(2)
+    dj = sp.Matrix([WS[j][c] - WS[i][c] for c in range(3)])
+    dk = sp.Matrix([WS[k][c] - WS[i][c] for c in range(3)])
+    row_x = fc * r1 - fs * r2 - XS[j] * r3
+    row_y = fs * r1 + fc * r2 - YS[k] * r3
+    return sp.expand((YS[i] - YS[k]) * (row_x * dj)[0] - (XS[i] - XS[j]) * (row_y * dk)[0])
+
+
+def derive_f_params() -> list[list[sp.Expr]]:
+    """The 13 structured parameters of each row of F, as expressions in the data."""
+    rot = rotation_rho()
+    rows = []
+    for (i, j, k) in QUADS:
+        g = sp.Poly(quadruple_constraint(rot, i, j, k), fc, fs)
+        entries = [g.coeff_monomial(fc), g.coeff_monomial(fs), g.coeff_monomial(1)]
+        params: list[sp.Expr] = []
+        for col, entry in enumerate(entries):
+            p = sp.Poly(entry, qx, qy)
+            c = {m: p.coeff_monomial(qx**m[0] * qy**m[1]) for m in monomials(2)}
+            if col < 2:
+                vals = [c[(0, 0)], c[(1, 0)], c[(0, 1)], c[(2, 0)], c[(1, 1)]]
+                basis = BASIS_FCFS
+            else:
+                vals = [c[(1, 0)], c[(0, 1)], c[(0, 0)]]
+                basis = BASIS_CONST
+            rebuilt = sum(v * b for v, b in zip(vals, basis))
+            assert sp.expand(rebuilt - entry) == 0, "unexpected structure of F"
+            params.extend(vals)
+        rows.append(params)
+    return rows
+
+
+def derive_degeneracy_rows() -> list[list[sp.Expr]]:
+    """Rows of D: the quadruple constraints for P = [[a,b,0,.],[b,-a,0,.],[0,0,1,.]]
+    (Eq. 19) are linear in (a, b, 1). Written with fc = 1, fs = 0 and rot the
+    rotation part of that P."""
+    a, b = sp.symbols("a b")
+    rot = sp.Matrix([[a, b, 0], [b, -a, 0], [0, 0, 1]])
+    rows = []
+    for (i, j, k) in QUADS:
+        g = sp.Poly(quadruple_constraint(rot, i, j, k).subs({fc: 1, fs: 0}), a, b)
+        rows.append([g.coeff_monomial(a), g.coeff_monomial(b), g.coeff_monomial(1)])
+    return rows
+
+
+def row_entries(params) -> list[sp.Expr]:
+    """The three entries of a row of F from its 13 structured parameters."""
+    e0 = sum(params[n] * BASIS_FCFS[n] for n in range(5))
+    e1 = sum(params[5 + n] * BASIS_FCFS[n] for n in range(5))
+    e2 = sum(params[10 + n] * BASIS_CONST[n] for n in range(3))
+    return [e0, e1, e2]
+
+
+def coeff_array(expr: sp.Expr, degree: int) -> list[sp.Expr]:
+    p = sp.Poly(sp.expand(expr), qx, qy)
+    out = [sp.Integer(0)] * len(monomials(degree))
+    for (ea, eb), c in p.terms():
+        out[mono_index(ea, eb)] = c
+    return out
+
+
+def derive_minor2():
+    """2x2 minor of columns (fc, fs) of rows a, b: a quartic (15 coefficients)."""
+    a = [sp.Symbol(f"a[{n}]") for n in range(ROW_PARAMS)]
+    b = [sp.Symbol(f"b[{n}]") for n in range(ROW_PARAMS)]
+    ea, eb = row_entries(a), row_entries(b)
+    return coeff_array(ea[0] * eb[1] - ea[1] * eb[0], 4)
+
+
+def derive_minor3():
+    """3x3 minor of rows (r0, r1, r2) of F, expanded along the constant column:
+    c0 * M(r1,r2) - c1 * M(r0,r2) + c2 * M(r0,r1), with c_i the constant-column
+    parameters (3 each) and M the 2x2 minors (15 coefficients each)."""
+    cs = [[sp.Symbol(f"c{i}[{n}]") for n in range(3)] for i in range(3)]
+    ms = [[sp.Symbol(f"m{i}[{n}]") for n in range(15)] for i in range(3)]
+    quartic = [monomials(4)[n] for n in range(15)]
+    total = 0
+    for i, sign in enumerate((1, -1, 1)):
+        const_entry = sum(cs[i][n] * BASIS_CONST[n] for n in range(3))
+        m2 = sum(ms[i][n] * qx**e[0] * qy**e[1] for n, e in enumerate(quartic))
+        total += sign * const_entry * m2
+    return coeff_array(total, 6)
+
+
+# --- the template structure, found on an exact instance --------------------------
+
+# Generic small integers for the exact instance: image points then world points.
+EXACT_IMAGE = [(3, -7), (-11, 5), (8, 13), (-4, -9)]
+EXACT_WORLD = [(2, -5, 7), (-6, 3, 1), (9, 4, -8), (-1, -7, 5)]
+
+
+def exact_minors(f_params) -> list[list[sp.Rational]]:
+    subs = {}
+    for i in range(4):
+        subs[XS[i]] = sp.Integer(EXACT_IMAGE[i][0])
+        subs[YS[i]] = sp.Integer(EXACT_IMAGE[i][1])
+        for c in range(3):
+            subs[WS[i][c]] = sp.Integer(EXACT_WORLD[i][c])
+    rows = [[sp.expand(p.subs(subs)) for p in r] for r in f_params]
+    entries = [row_entries(r) for r in rows]
+    out = []
+    for drop in range(4):
+        keep = [r for r in range(4) if r != drop]
+        m = sp.Matrix([[entries[r][c] for c in range(3)] for r in keep]).det()
+        out.append(coeff_array(m, 6))
+    return out
+
+
+def rank_qq(rows) -> int:
+    if not rows or not rows[0]:
+        return 0
+    return DomainMatrix.from_list_sympy(len(rows), len(rows[0]), rows).convert_to(sp.QQ).rank()
+
+
+def template_structure(minors):
+    """Columns of the elimination template and the rows of its quartic part."""
+    full_rows = []  # 20 x 45 over monomials(8)
+    all_monos = monomials(8)
+    for k in range(4):
+        for (ma, mb) in MULTIPLIERS:
+            row = [sp.Integer(0)] * len(all_monos)
+            for n, (ea, eb) in enumerate(monomials(6)):
+                row[mono_index(ea + ma, eb + mb)] = minors[k][n]
+            full_rows.append(row)
+    used = sorted({all_monos[c] for r in full_rows for c, v in enumerate(r) if v != 0},
+                  key=grevlex_key, reverse=True)
+    col = {m: mono_index(*m) for m in used}
+    assert len(used) == 44 and rank_qq([[r[col[m]] for m in used] for r in full_rows]) == 20
+
+    # Monomials of degree >= 5 are eliminated; their block has rank 15, so the
+    # row space holds 5 quartics. Take 15 of those columns forming a basis of
+    # the block's column space (greedy, GRevLex-descending): the left null
+    # space of these 15 also annihilates the other 14, which can be dropped.
+    high = [m for m in used if sum(m) >= 5]
+    assert rank_qq([[r[col[m]] for m in high] for r in full_rows]) == 15
+    chosen: list[tuple[int, int]] = []
+    for m in high:
+        trial = chosen + [m]
+        if rank_qq([[r[col[t]] for t in trial] for r in full_rows]) == len(trial):
+            chosen = trial
+    assert len(chosen) == 15
+    quartics = [(4, 0), (3, 1), (2, 2), (1, 3), (0, 4)]
+    basis = sorted([m for m in used if sum(m) <= 3], key=grevlex_key, reverse=True)
+    assert len(basis) == 10
+    columns = chosen + quartics + basis
+    # The 20x20 block [chosen | quartics] must be invertible: then the quartic
+    # rows of its G-J form are the Groebner basis elements with leading terms
+    # qx^4 ... qy^4 and the standard monomials are all monomials of degree <= 3.
+    assert rank_qq([[r[col[m]] for m in chosen + quartics] for r in full_rows]) == 20
+    return columns, basis, quartics
+
+
+# --- C++ emission -----------------------------------------------------------------
+
+def cpp(expr: sp.Expr) -> str:
+    return sp.ccode(expr, standard="c99")
+
+
+def emit_assignments(lhs: list[str], exprs: list[sp.Expr], indent: str, prefix: str) -> list[str]:
+    repl, reduced = sp.cse(exprs, symbols=sp.numbered_symbols(prefix), order="canonical")
+    lines = [f"{indent}const double {s} = {cpp(e)};" for s, e in repl]
+    lines += [f"{indent}{l} = {cpp(e)};" for l, e in zip(lhs, reduced)]
+    return lines
+
+
+def mono_str(m: tuple[int, int]) -> str:
+    parts = []
+    for name, e in (("qx", m[0]), ("qy", m[1])):
+        if e == 1:
+            parts.append(name)
+        elif e > 1:
+            parts.append(f"{name}^{e}")
+    return "*".join(parts) or "1"
+
+
+def generate() -> str:
+    f_params = derive_f_params()
+    d_rows = derive_degeneracy_rows()
+    minor2 = derive_minor2()
+    minor3 = derive_minor3()
+    columns, basis, quartics = template_structure(exact_minors(f_params))
+    col_of = {m: c for c, m in enumerate(columns)}
+
+    out: list[str] = []
+    w = out.append
+    w("// generated by scripts/generate_p35p_template.py, do not edit.")
+    w("//")
+    w("// Elimination template of the P3.5P solver (Wu, CVPR 2015, Sec. 4): the")
+    w("// quadruple constraints F(qx,qy) [fc, fs, 1]^T = 0, the four 3x3 minors of F")
+    w("// (sextics in qx, qy) and the 20x30 template they fill.")
+    w("//")
+    w("// Polynomial coefficient arrays are graded: qx^a qy^b sits at index")
+    w("// d(d+1)/2 + b with d = a + b (1, qx, qy, qx^2, qx*qy, qy^2, ...).")
+    w("#pragma once")
+    w("")
+    w("#include <Eigen/Core>")
+    w("")
+    w("namespace p35p {")
+    w("namespace generated {")
+    w("")
+    w("// Quadruple constraints {(x_i, y_i), x_j, y_k} as {i, j, k} (0-based).")
+    w("constexpr int kQuads[4][3] = {" + ", ".join("{%d, %d, %d}" % q for q in QUADS) + "};")
+    w("")
+    w(f"constexpr int kRowParams = {ROW_PARAMS};")
+    w("")
+    w("// Structured parameters p[0..12] of each row of F:")
+    w("//   F(r,0) = p0 + p1 qx + p2 qy + p3 (qx^2 - qy^2) + p4 qx qy")
+    w("//   F(r,1) = p5 + p6 qx + p7 qy + p8 (qx^2 - qy^2) + p9 qx qy")
+    w("//   F(r,2) = p10 qx + p11 qy + p12 (1 - qx^2 - qy^2)")
+    w("// Uses x[0..3], y[0..2] (y[3] is the filtering coordinate) and X[0..3].")
+    w("inline void compute_f_params(const double x[4], const double y[4], const double X[4][3],")
+    w("                             double p[4][kRowParams]) {")
+    lhs = [f"p[{r}][{n}]" for r in range(4) for n in range(ROW_PARAMS)]
+    out.extend(emit_assignments(lhs, [e for r in f_params for e in r], "  ", "t"))
+    w("}")
+    w("")
+    w("// D (Sec. 4.4): the quadruple constraints of cameras [[a,b,0,.],[b,-a,0,.],[0,0,1,.]]")
+    w("// (rotation quaternion [0, *, *, 0]) read D [a, b, 1]^T = 0.")
+    w("inline void compute_degeneracy_matrix(const double x[4], const double y[4],")
+    w("                                      const double X[4][3], double D[4][3]) {")
+    lhs = [f"D[{r}][{c}]" for r in range(4) for c in range(3)]
+    out.extend(emit_assignments(lhs, [e for r in d_rows for e in r], "  ", "t"))
+    w("}")
+    w("")
+    w("// 2x2 minor F(a,0) F(b,1) - F(a,1) F(b,0) of rows with parameters a, b (quartic).")
+    w("inline void minor2(const double* a, const double* b, double m[15]) {")
+    out.extend(emit_assignments([f"m[{n}]" for n in range(15)], minor2, "  ", "t"))
+    w("}")
+    w("")
+    w("// 3x3 minor of rows (r0, r1, r2) by expansion along the constant column:")
+    w("// c_i = constant-column parameters of r_i, m0 = minor2(r1, r2),")
+    w("// m1 = minor2(r0, r2), m2 = minor2(r0, r1). Result: a sextic (28 coefficients).")
+    w("inline void minor3(const double* c0, const double* c1, const double* c2,")
+    w("                   const double* m0, const double* m1, const double* m2, double out[28]) {")
+    out.extend(emit_assignments([f"out[{n}]" for n in range(28)], minor3, "  ", "t"))
+    w("}")
+    w("")
+    w("// The four 3x3 minors of F; minor k omits row k.")
+    w("inline void compute_minors(const double p[4][kRowParams], double minors[4][28]) {")
+    pairs = [(a, b) for a in range(4) for b in range(a + 1, 4)]
+    w("  double m2[6][15];  // pairs " + ", ".join(f"({a},{b})" for a, b in pairs))
+    for n, (a, b) in enumerate(pairs):
+        w(f"  minor2(p[{a}], p[{b}], m2[{n}]);")
+    pair_index = {pr: n for n, pr in enumerate(pairs)}
+    for drop in range(4):
+        r = [k for k in range(4) if k != drop]
+        m = [pair_index[(r[1], r[2])], pair_index[(r[0], r[2])], pair_index[(r[0], r[1])]]
+        w(f"  minor3(p[{r[0]}] + 10, p[{r[1]}] + 10, p[{r[2]}] + 10, "
+          f"m2[{m[0]}], m2[{m[1]}], m2[{m[2]}], minors[{drop}]);")
+    w("}")
+    w("")
+    w("// Template columns (GRevLex-descending within each group): 15 eliminated")
+    w("// monomials of degree >= 5, the 5 quartics, the 10 standard monomials.")
+    w("// The other 14 monomials of degree >= 5 lie in the span of the first 15")
+    w("// columns and are dropped.")
+    w("constexpr int kTemplateColumns[30][2] = {")
+    for n in range(0, 30, 6):
+        w("    " + " ".join("{%d, %d}," % m for m in columns[n:n + 6]))
+    w("};")
+    w("// Standard monomials = template columns 20..29, the action-matrix basis.")
+    w("constexpr int kBasis[10][2] = {" + ", ".join("{%d, %d}" % m for m in basis) + "};")
+    qy_pairs = [(i, basis.index((a, b - 1))) for i, (a, b) in enumerate(basis) if b > 0]
+    w("// {i, j} with kBasis[i] = qy * kBasis[j]: qy = b_i / b_j on an eigenvector.")
+    w(f"constexpr int kQyPairs[{len(qy_pairs)}][2] = {{" + ", ".join("{%d, %d}" % p for p in qy_pairs) + "};")
+    w(f"constexpr int kBasisOne = {basis.index((0, 0))};")
+    w("")
+    w("// Row 5k + s of the template is minor k times multiplier s of")
+    w("// {" + ", ".join(mono_str(m) for m in MULTIPLIERS) + "}; entries outside the 30 columns are dropped.")
+    w("inline void fill_template(const double minors[4][28], Eigen::Matrix<double, 20, 30>& T) {")
+    w("  T.setZero();")
+    w("  for (int k = 0; k < 4; ++k) {")
+    w("    const double* m = minors[k];")
+    mono6 = monomials(6)
+    for s, (ma, mb) in enumerate(MULTIPLIERS):
+        parts = []
+        for n, (ea, eb) in enumerate(mono6):
+            c = col_of.get((ea + ma, eb + mb))
+            if c is not None:
+                parts.append((c, n))
+        parts.sort()
+        for c, n in parts:
+            w(f"    T(5 * k + {s}, {c}) = m[{n}];")
+    w("  }")
+    w("}")
+    w("")
+    w("// Action matrix of multiplication by qx on the basis kBasis:")
+    w("// A b(q) = qx b(q). Y = (template columns 0..19)^-1 (columns 20..29); row")
+    w("// 15 + r of Y expresses quartic r as -Y(15 + r, :) b(q).")
+    w("inline void fill_action_matrix(const Eigen::Matrix<double, 20, 10>& Y,")
+    w("                               Eigen::Matrix<double, 10, 10>& A) {")
+    w("  A.setZero();")
+    for i, (a, b) in enumerate(basis):
+        m = (a + 1, b)
+        if m in basis:
+            w(f"  A({i}, {basis.index(m)}) = 1.0;  // qx * {mono_str((a, b))} = {mono_str(m)}")
+        else:
+            r = quartics.index(m)
+            w(f"  A.row({i}) = -Y.row({15 + r});  // qx * {mono_str((a, b))} = {mono_str(m)}")
+    w("}")
+    w("")
+    w("}  // namespace generated")
+    w("}  // namespace p35p")
+    return "\n".join(out) + "\n"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
+    parser.add_argument("--check", action="store_true",
+                        help="exit non-zero if the output file differs from what would be written")
+    args = parser.parse_args()
+    text = generate()
+    if args.check:
+        current = args.output.read_text() if args.output.exists() else ""
+        if current != text:
+            sys.stdout.writelines(difflib.unified_diff(
+                current.splitlines(True), text.splitlines(True),
+                str(args.output), "generated", n=1))
+            print(f"{args.output} is out of date; rerun {Path(__file__).name}", file=sys.stderr)
+            return 1
+        return 0
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
