@@ -18,6 +18,7 @@ from tqdm import tqdm
 from .config import Config, add_config_arguments, config_from_args
 from .errors import run_cli
 from .events import Event, ImageRegistered, ModelFinished
+from .register import add_arguments as add_register_arguments
 
 logger = logging.getLogger("p35p_sfm")
 
@@ -97,6 +98,17 @@ def _reconstruct_command(args: argparse.Namespace) -> None:
     print(format_summary(summary))
 
 
+def _register_command(args: argparse.Namespace) -> None:
+    from .register import run
+
+    config = _with_shortcuts(args)
+    observers = _observers(config, None, len(args.images))
+    try:
+        run(args, config, observers)
+    finally:
+        _close(observers)
+
+
 def _demo_command(args: argparse.Namespace) -> None:
     from .evaluate import evaluate_model, load_model
     from .io import atomic_path, write_json_atomic
@@ -152,11 +164,13 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("image_dir", type=Path, help="folder of images")
     rec.add_argument("output_dir", type=Path, help="output folder (database.db, sparse/<k>/, summary.json)")
     rec.add_argument("--database", type=Path, help="use this feature/match database instead of OUT/database.db")
+    reg = sub.add_parser("register", help="place new photos of unknown focal into an existing model")
+    add_register_arguments(reg)
     demo = sub.add_parser("demo", help="reconstruct a built-in synthetic scene and evaluate it")
     demo.add_argument("output_dir", type=Path, nargs="?", default=Path("demo-output"))
     demo.add_argument("--num-images", type=int, default=8)
     demo.add_argument("--seed", type=int, default=0)
-    for p in (rec, demo):
+    for p in (rec, reg, demo):
         p.add_argument("--max-image-size", type=int, help="shortcut for --set features.max_image_size=N")
         p.add_argument("--rerun", type=Path, metavar="FILE.rrd", help="write a rerun recording of the process")
         p.add_argument("--spawn", action="store_true", help="also open the rerun viewer (needs a display)")
@@ -172,7 +186,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if argv and argv[0] in _FORWARDED:
             return _forward(_FORWARDED[argv[0]])(argv[1:])
         args = build_parser().parse_args(argv)
-        command = {"reconstruct": _reconstruct_command, "demo": _demo_command}[args.command]
+        command = {"reconstruct": _reconstruct_command, "register": _register_command, "demo": _demo_command}[
+            args.command
+        ]
         return run_cli(lambda: command(args))
     except KeyboardInterrupt:
         print("\ninterrupted; outputs written so far are intact", file=sys.stderr)

@@ -19,8 +19,11 @@ from pathlib import Path
 from typing import Any, Literal, Sequence, Union, get_args, get_origin, get_type_hints
 
 from p35p_sfm.errors import ConfigError
+from p35p_sfm.export import ExportConfig
 from p35p_sfm.features import FeaturesConfig
+from p35p_sfm.mapper import MapperConfig
 from p35p_sfm.matching import MatchingConfig
+from p35p_sfm.viz.rerun_recorder import RerunConfig
 
 __all__ = ["Config", "ConfigError", "add_config_arguments", "config_from_args", "load_config", "sections"]
 
@@ -31,6 +34,9 @@ class Config:
 
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)
+    mapper: MapperConfig = field(default_factory=MapperConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
+    rerun: RerunConfig = field(default_factory=RerunConfig)
 
 
 def sections() -> dict[str, type]:

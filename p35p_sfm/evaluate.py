@@ -99,13 +99,13 @@ class Evaluation:
     def format_table(self) -> str:
         """Per-image rows and a summary, for a terminal."""
         width = max([len("image")] + [len(row.name) for row in self.images])
-        lines = [f"{'image':<{width}}  reg  rot err °  centre err      focal   GT focal  focal err"]
+        lines = [f"{'image':<{width}}  reg  rot err °  centre err      focal   GT focal  focal err %"]
         for row in self.images:
             lines.append(
                 f"{row.name:<{width}}  {'yes' if row.registered else ' no'}"
                 f"  {_fmt(row.rotation_error_deg, '9.3f')}  {_fmt(row.center_error, '10.4g')}"
                 f"  {_fmt(row.focal_length, '9.1f')}  {row.ground_truth_focal_length:9.1f}"
-                f"  {_fmt(_percent(row.focal_error), '8.2f')}%"
+                f"  {_fmt(_percent(row.focal_error), '11.2f')}"
             )
         stats = self.summary()
         lines += [
@@ -134,7 +134,11 @@ def _percent(value: float | None) -> float | None:
 
 
 def evaluate_model(model: pycolmap.Reconstruction, ground_truth: pycolmap.Reconstruction) -> Evaluation:
-    """Compare ``model`` with ``ground_truth``; images are matched by name."""
+    """Compare ``model`` with ``ground_truth``; images are matched by name.
+
+    Only images with a pose count: a ground-truth image is registered when the model has a
+    pose for an image of the same name. The Sim3 maps model coordinates onto ground truth.
+    """
     truth = {image.name: image for image in ground_truth.images.values() if image.has_pose}
     posed = {image.name: image for image in model.images.values() if image.has_pose}
     names = sorted(truth)
@@ -295,7 +299,7 @@ def _read_strecha_camera(file: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line: ``evaluate MODEL_DIR --ground-truth PATH [--json OUT]``."""
-    parser = argparse.ArgumentParser(prog="p35p-sfm-evaluate", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="p35p-sfm evaluate", description=__doc__.splitlines()[0])
     parser.add_argument("model_dir", type=Path, help="COLMAP model directory (e.g. OUT/sparse/0)")
     parser.add_argument(
         "--ground-truth", type=Path, required=True, help="COLMAP model or Strecha gt_dense_cameras/ directory"

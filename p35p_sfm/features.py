@@ -70,7 +70,7 @@ def extract_features(
     focal prior (re-enabling it later needs a fresh database).
 
     Returns the sorted names of all images in the database that have features.
-    Raises PipelineError when the folder is missing or holds no usable image.
+    Raises PipelineError when the folder is missing or no image in it yields features.
     """
     image_dir, database_path = Path(image_dir), Path(database_path)
     if not image_dir.is_dir():
@@ -98,6 +98,8 @@ def extract_features(
             logger.warning("skipping %s: pycolmap could not import it (see its log)", name)
         elif counts[name] == 0:
             logger.warning("skipping %s: no SIFT features found in it", name)
+    if not any(counts.get(name, 0) for name in candidates):
+        raise PipelineError(f"no features found in any image of {image_dir}")
     return sorted(name for name, count in counts.items() if count > 0)
 
 
@@ -211,7 +213,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Command line for this step alone: ``features IMAGE_DIR DATABASE [--config FILE] [--set k=v]``."""
     from p35p_sfm.config import add_config_arguments, config_from_args  # config imports this module
 
-    parser = argparse.ArgumentParser(prog="p35p-sfm-features", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="p35p-sfm features", description=__doc__.splitlines()[0])
     parser.add_argument("image_dir", type=Path, help="folder of images")
     parser.add_argument("database", type=Path, help="COLMAP database to create or extend")
     add_config_arguments(parser)

@@ -41,10 +41,13 @@ def _as_float64(values: object, name: str) -> np.ndarray:
 
 
 def _principal_point(principal_point: Sequence[float]) -> tuple[float, float]:
-    pp = _as_float64(principal_point, "principal_point")
-    if pp.shape != (2,):
-        raise ValueError(f"principal_point must have 2 values, got shape {pp.shape}")
-    return float(pp[0]), float(pp[1])
+    try:  # fast path for the usual tuple of two numbers (this runs once per minimal solve)
+        cx, cy = principal_point
+        return float(cx), float(cy)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"principal_point must be two numbers (cx, cy), got {np.shape(principal_point)}"
+        ) from None
 
 
 def _rigid3d(R: np.ndarray, t: np.ndarray) -> pycolmap.Rigid3d:
@@ -54,14 +57,32 @@ def _rigid3d(R: np.ndarray, t: np.ndarray) -> pycolmap.Rigid3d:
 class P35PSolution:
     """One camera from the P3.5P solver: ``cam_from_world`` = (R, t) and a focal length (pixels)."""
 
-    __slots__ = ("R", "t", "focal", "residual")
+    # Views into one solver row [R (9), t (3), focal, residual], made on access: most
+    # callers look at a few fields of a few solutions, so nothing is unpacked up front.
+    __slots__ = ("_row",)
 
     def __init__(self, row: np.ndarray) -> None:
-        self.R: np.ndarray = row[:9].reshape(3, 3)
-        self.t: np.ndarray = row[9:12]
-        self.focal: float = float(row[12])
-        # Error (pixels) of the coordinate not used to solve (the filtering coordinate).
-        self.residual: float = float(row[13])
+        self._row = row
+
+    @property
+    def R(self) -> np.ndarray:
+        """(3, 3) rotation of ``cam_from_world``."""
+        return self._row[:9].reshape(3, 3)
+
+    @property
+    def t(self) -> np.ndarray:
+        """(3,) translation of ``cam_from_world``."""
+        return self._row[9:12]
+
+    @property
+    def focal(self) -> float:
+        """Focal length, pixels."""
+        return float(self._row[12])
+
+    @property
+    def residual(self) -> float:
+        """Error (pixels) of the coordinate not used to solve (the filtering coordinate)."""
+        return float(self._row[13])
 
     @property
     def cam_from_world(self) -> pycolmap.Rigid3d:

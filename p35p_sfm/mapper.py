@@ -25,13 +25,16 @@ The two steps the ``register`` feature reuses on an existing model are
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
+import cv2
 import numpy as np
 import pycolmap
 
@@ -60,6 +63,10 @@ class MapperConfig:
     init_max_reg_trials: int = 2
     init_num_relaxations: int = 2  # halve min inliers, then min angle, this many times
     init_num_trials: int = 50  # initial pairs tried per model before giving up
+    init_calibrate_focal: bool = True  # search the initial pair's untrusted focal lengths (third-view score)
+    init_focal_search_min_ratio: float = 0.35  # search range, multiples of max(width, height)
+    init_focal_search_max_ratio: float = 6.0
+    init_focal_search_steps: int = 15
     # Registration of the next images
     abs_pose_max_error: float = 8.0  # pixels, RANSAC inlier threshold
     abs_pose_min_num_inliers: int = 30
@@ -186,7 +193,8 @@ def _ba_options(config: MapperConfig, scope: str, *, robust: bool = False) -> py
     options.refine_extra_params = config.ba_refine_extra_params
     options.print_summary = False
     solver = options.ceres.solver_options
-    solver.num_threads = config.num_threads
+    # Ceres wants a real count; -1 means all cores.
+    solver.num_threads = config.num_threads if config.num_threads > 0 else (os.cpu_count() or 1)
     solver.function_tolerance = 0.0
     solver.parameter_tolerance = 0.0
     solver.max_linear_solver_iterations = 100
@@ -304,6 +312,19 @@ class RegistrationResult:
     inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
 
+def _notify_registered(session: MappingSession, result: RegistrationResult) -> None:
+    session.notify(
+        ImageRegistered(
+            reconstruction=session.reconstruction,
+            image_id=result.image_id,
+            points2D=result.points2D,
+            inlier_mask=result.inlier_mask,
+            focal_length=result.focal_length,
+            estimator=result.estimator,
+        )
+    )
+
+
 def _point3D_ids_of(image: pycolmap.Image) -> np.ndarray:
     """point3D_id per 2D point of ``image`` (INVALID for untriangulated ones)."""
     ids = np.full(image.num_points2D(), _INVALID_POINT3D_ID, dtype=np.uint64)
@@ -329,7 +350,7 @@ def find_2d3d_correspondences(session: MappingSession, image_id: int) -> tuple[n
     config = session.config
     pairs = []
     for other_id in rec.reg_image_ids():
-        if other_id == image_id or graph.num_correspondences_between_images(image_id, other_id) == 0:
+        if other_id == image_id or graph.num_matches_between_images(image_id, other_id) == 0:
             continue
         other = rec.images[other_id]
         if rec.cameras[other.camera_id].has_bogus_params(
@@ -346,34 +367,53 @@ def find_2d3d_correspondences(session: MappingSession, image_id: int) -> tuple[n
     return unique[:, 0].astype(np.int64), unique[:, 1]
 
 
-def _focal_is_trusted(session: MappingSession, camera: pycolmap.Camera) -> bool:
-    """Whether registration may keep ``camera``'s focal fixed."""
+def _focal_plan(session: MappingSession, camera: pycolmap.Camera) -> list[bool]:
+    """Registration attempts for ``camera``: True = estimate the focal (P3.5P), False = keep it."""
     config = session.config
     if camera.has_bogus_params(config.min_focal_ratio, config.max_focal_ratio, config.max_extra_param):
-        return False
+        return [True]
     # A camera shared with an image already in the model has been refined from it.
     rec = session.reconstruction
     if any(rec.images[i].camera_id == camera.camera_id for i in rec.reg_image_ids()):
-        return True
-    return camera.has_prior_focal_length and config.exif_focal == "trust"
+        return [False]
+    if camera.has_prior_focal_length and config.exif_focal == "trust":
+        # EXIF can lie (digital zoom, crops): P3.5P is the fallback.
+        return [False, True]
+    return [True]
 
 
-def _ransac_options(session: MappingSession, camera: pycolmap.Camera, image_id: int) -> RansacOptions:
-    config = session.config
+def _focal_is_trusted(session: MappingSession, camera: pycolmap.Camera) -> bool:
+    """Whether registration would first try ``camera`` with its focal fixed."""
+    return not _focal_plan(session, camera)[0]
+
+
+def _ransac_options(config: MapperConfig, camera: pycolmap.Camera, seed: int, focal_prior: float = 0.0) -> RansacOptions:
+    """P3.5P RANSAC options: plausible focal range of ``camera``, iterations capped for the min inlier ratio."""
     size = max(camera.width, camera.height)
-    prior = 0.0
-    if camera.has_prior_focal_length and config.exif_focal == "soft":
-        prior = session.database_cache.camera(camera.camera_id).mean_focal_length()
+    # Enough samples to find a model at the smallest acceptable inlier ratio; more
+    # would only be spent on images that are then rejected for their ratio anyway.
+    ratio = max(config.abs_pose_min_inlier_ratio, 0.05)
+    needed = math.log(1.0 - config.ransac_confidence) / math.log(1.0 - ratio**4)
+    max_iterations = max(50, min(config.ransac_max_iterations, math.ceil(needed)))
     return RansacOptions(
         confidence=config.ransac_confidence,
-        max_iterations=config.ransac_max_iterations,
+        min_iterations=min(50, max_iterations),
+        max_iterations=max_iterations,
         min_num_inliers=config.abs_pose_min_num_inliers,
-        seed=config.seed * 1_000_003 + image_id,
+        seed=seed,
         min_focal=config.min_focal_ratio * size,
         max_focal=config.max_focal_ratio * size,
-        focal_prior=prior,
+        focal_prior=focal_prior,
         focal_prior_sigma=config.exif_focal_sigma,
     )
+
+
+def _set_focal(camera: pycolmap.Camera, focal: float) -> None:
+    """Set the focal length and put the principal point at the image centre."""
+    params = np.array(camera.params, dtype=np.float64)
+    params[list(camera.focal_length_idxs())] = focal
+    params[list(camera.principal_point_idxs())] = (camera.width / 2.0, camera.height / 2.0)
+    camera.params = params
 
 
 def _estimate_with_unknown_focal(
@@ -382,19 +422,22 @@ def _estimate_with_unknown_focal(
     """P3.5P LO-RANSAC; on success the camera gets the focal, its principal point the image centre."""
     # Start from the database camera: an earlier, filtered attempt may have left bogus values.
     params = np.array(session.database_cache.camera(camera.camera_id).params, dtype=np.float64)
+    config = session.config
     centre = (camera.width / 2.0, camera.height / 2.0)
+    prior = 0.0
+    if camera.has_prior_focal_length and config.exif_focal == "soft":
+        prior = session.database_cache.camera(camera.camera_id).mean_focal_length()
     estimate = estimate_pose_focal(
         points2D,
         points3D,
         centre,
-        max_error=session.config.abs_pose_max_error,
-        options=_ransac_options(session, camera, image_id),
+        max_error=config.abs_pose_max_error,
+        options=_ransac_options(config, camera, config.seed * 1_000_003 + image_id, prior),
     )
     if estimate is None:
         return None
-    params[list(camera.focal_length_idxs())] = estimate.focal_length
-    params[list(camera.principal_point_idxs())] = centre
     camera.params = params
+    _set_focal(camera, estimate.focal_length)
     return estimate.cam_from_world, np.asarray(estimate.inlier_mask, dtype=bool)
 
 
@@ -425,25 +468,26 @@ def register_image(
     """Register one image into the session's model from its 2D-3D correspondences.
 
     The focal length is estimated with P3.5P when the camera's focal is not
-    trusted (no EXIF prior, EXIF ignored or ``soft``, or bogus values) and the
-    camera has no other image in the model; otherwise the pose is estimated
-    with the focal fixed. ``estimate_focal`` forces either path.
+    trusted (no EXIF prior, EXIF ``soft`` or ``ignore``, bogus values). A
+    camera already refined from another image of the model keeps its focal;
+    a trusted EXIF focal is tried fixed first and P3.5P is the fallback.
+    ``estimate_focal`` forces one path.
 
     On success the camera holds the focal (principal point at the image
-    centre), the frame holds the pose and is registered, and every inlier 2D
-    point continues its 3D point's track (the points are marked modified for
-    the next local bundle adjustment). Nothing is triangulated and no event is
-    sent: :func:`run_mapper` and the ``register`` feature do that next. On
+    centre), the frame holds the pose and is registered, every inlier 2D point
+    continues its 3D point's track, the image's other matches are triangulated
+    (all these points are marked modified for the next
+    :func:`adjust_local_bundle`), and :class:`ImageRegistered` is sent. On
     failure the model is unchanged.
     """
     rec = session.reconstruction
     config = session.config
     image = rec.images[image_id]
     camera = rec.cameras[image.camera_id]
-    if estimate_focal is None:
-        estimate_focal = not _focal_is_trusted(session, camera)
-    estimator = "p35p" if estimate_focal else "p3p"
-    result = RegistrationResult(image_id=image_id, registered=False, reason="", estimator=estimator)
+    plan = _focal_plan(session, camera) if estimate_focal is None else [estimate_focal]
+    result = RegistrationResult(
+        image_id=image_id, registered=False, reason="", estimator="p35p" if plan[0] else "p3p"
+    )
     if image.has_pose:
         result.reason = "already registered"
         return result
@@ -456,33 +500,40 @@ def register_image(
     points2D = session.keypoints(image_id)[point2D_idxs]
     points3D = np.array([rec.points3D[int(i)].xyz for i in point3D_ids])
     result.points2D = points2D
+    min_inliers = max(config.abs_pose_min_num_inliers, config.abs_pose_min_inlier_ratio * len(point2D_idxs))
 
     saved_params = np.array(camera.params)
-    if estimate_focal:
-        found = _estimate_with_unknown_focal(session, camera, image_id, points2D, points3D)
+    reasons = []
+    for estimate in plan:
+        result.estimator = "p35p" if estimate else "p3p"
+        if estimate:
+            found = _estimate_with_unknown_focal(session, camera, image_id, points2D, points3D)
+        else:
+            found = _estimate_with_known_focal(session, camera, points2D, points3D)
+        if found is not None:
+            cam_from_world, inlier_mask = found
+            result.num_inliers, result.inlier_mask = int(inlier_mask.sum()), inlier_mask
+            result.focal_length = camera.mean_focal_length()
+            if result.num_inliers >= min_inliers:
+                break
+            reasons.append(f"{result.estimator}: {result.num_inliers} inliers < {min_inliers:.0f}")
+        else:
+            reasons.append(f"{result.estimator}: no model")
+        camera.params = saved_params
     else:
-        found = _estimate_with_known_focal(session, camera, points2D, points3D)
-    if found is None:
-        camera.params = saved_params
-        result.reason = f"{estimator} estimation found no model"
-        return result
-    cam_from_world, inlier_mask = found
-    num_inliers = int(inlier_mask.sum())
-    result.num_inliers, result.inlier_mask = num_inliers, inlier_mask
-    result.focal_length = camera.mean_focal_length()
-    min_inliers = max(config.abs_pose_min_num_inliers, config.abs_pose_min_inlier_ratio * len(inlier_mask))
-    if num_inliers < min_inliers:
-        camera.params = saved_params
-        result.reason = f"{num_inliers} inliers < {min_inliers:.0f}"
+        result.reason = "; ".join(reasons)
         return result
 
     rec.frames[image.frame_id].set_cam_from_world(image.camera_id, cam_from_world)
     session.observation_manager.register_frame(image.frame_id)
     _continue_tracks(session, image_id, point2D_idxs[inlier_mask], point3D_ids[inlier_mask])
+    session.mapper.triangulate_image(session.triangulation_options, image_id)
     result.registered = True
-    logger.debug(
-        "registered image %d by %s: %d/%d inliers, focal %.1f",
-        image_id, estimator, num_inliers, len(inlier_mask), result.focal_length,
+    _notify_registered(session, result)
+    logger.info(
+        "registered %s (%s, %d/%d inliers, focal %.1f): %d images, %d points",
+        image.name, result.estimator, result.num_inliers, len(inlier_mask), result.focal_length,
+        rec.num_reg_images(), rec.num_points3D(),
     )
     return result
 
@@ -690,20 +741,267 @@ def refine_globally(session: MappingSession) -> None:
         session.notify(PointsFiltered(rec, num_filtered))
 
 
-# --------------------------------------------------------------------------- the loop
+# --------------------------------------------------------------------------- initial focal lengths
 
 
-def _notify_registered(session: MappingSession, result: RegistrationResult) -> None:
-    session.notify(
-        ImageRegistered(
-            reconstruction=session.reconstruction,
-            image_id=result.image_id,
-            points2D=result.points2D,
-            inlier_mask=result.inlier_mask,
-            focal_length=result.focal_length,
-            estimator=result.estimator,
-        )
+def _centred_keypoints(session: MappingSession, image_id: int) -> np.ndarray:
+    camera = session.reconstruction.cameras[session.reconstruction.images[image_id].camera_id]
+    return session.keypoints(image_id) - np.array([camera.principal_point_x, camera.principal_point_y])
+
+
+def _essential_focal(F: np.ndarray, focal1: float, candidates2: np.ndarray) -> float:
+    """The focal of image 2 that makes ``K2ᵀ F K1`` closest to an essential matrix (equal singular values).
+
+    ``F`` maps principal-point-centred pixels; ``candidates2`` is a fine log-spaced grid.
+    """
+    m = F @ np.diag([focal1, focal1, 1.0])
+    e = np.repeat(m[None], len(candidates2), axis=0)
+    e[:, :2, :] *= candidates2[:, None, None]
+    sv = np.linalg.svd(e, compute_uv=False)
+    cost = (sv[:, 0] - sv[:, 1]) / (sv[:, 0] + sv[:, 1])
+    k = int(np.argmin(cost))
+    if 0 < k < len(cost) - 1:
+        # Parabola through the neighbours, in log focal.
+        c0, c1, c2 = cost[k - 1 : k + 2]
+        denominator = c0 - 2 * c1 + c2
+        step = 0.5 * (c0 - c2) / denominator if denominator > 0 else 0.0
+        log_f = np.log(candidates2)
+        return float(np.exp(log_f[k] + step * (log_f[k + 1] - log_f[k])))
+    return float(candidates2[k])
+
+
+def _triangulate_midpoint(rotation: np.ndarray, t: np.ndarray, n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
+    """Mid-point triangulation in camera-1 coordinates (camera 2 = ``[R | t]``); NaN behind a camera.
+
+    ``n1``, ``n2`` are (N, 2) normalised image points.
+    """
+    rays1 = np.column_stack([n1, np.ones(len(n1))])
+    rays2 = np.column_stack([n2, np.ones(len(n2))]) @ rotation  # rows: R^T r2
+    centre2 = -rotation.T @ t
+    # Depths l1, l2 minimising |l1 r1 - (c2 + l2 r2)|: a 2x2 system per point.
+    a11 = np.einsum("ij,ij->i", rays1, rays1)
+    a12 = -np.einsum("ij,ij->i", rays1, rays2)
+    a22 = np.einsum("ij,ij->i", rays2, rays2)
+    b1 = rays1 @ centre2
+    b2 = -(rays2 @ centre2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        det = a11 * a22 - a12 * a12
+        l1 = (b1 * a22 - a12 * b2) / det
+        l2 = (a11 * b2 - a12 * b1) / det
+    points = 0.5 * (l1[:, None] * rays1 + centre2 + l2[:, None] * rays2)
+    points[~((l1 > 0) & (l2 > 0))] = np.nan
+    return points
+
+
+def _relative_pose(E: np.ndarray, n1: np.ndarray, n2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) of camera 2: the decomposition of ``E`` with most points in front of both cameras."""
+    u, _, vt = np.linalg.svd(E)
+    u *= np.sign(np.linalg.det(u))
+    vt *= np.sign(np.linalg.det(vt))
+    w = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    candidates = [(r, t) for r in (u @ w @ vt, u @ w.T @ vt) for t in (u[:, 2], -u[:, 2])]
+    in_front = [np.isfinite(_triangulate_midpoint(r, t, n1, n2)[:, 0]).sum() for r, t in candidates]
+    return candidates[int(np.argmax(in_front))]
+
+
+def _view_cost(config: MapperConfig, view: "_ScoringView", points3D: np.ndarray) -> float:
+    """How badly an image fits a triangulated pair: mean truncated squared error (MSAC), pixels².
+
+    The image is registered into ``points3D`` by P3.5P; points the pair could
+    not triangulate count as outliers.
+    """
+    threshold2 = config.init_max_error**2
+    valid = np.all(np.isfinite(points3D), axis=1)
+    if valid.sum() < config.abs_pose_min_num_inliers:
+        return threshold2
+    # Few iterations: good candidates have a high inlier ratio, bad ones score badly anyway.
+    options = dataclasses.replace(_ransac_options(config, view.camera, config.seed + view.image_id), max_iterations=300)
+    estimate = estimate_pose_focal(
+        view.points2D[valid], points3D[valid], (0.0, 0.0), max_error=config.init_max_error, options=options
     )
+    if estimate is None:
+        return threshold2
+    pose = estimate.cam_from_world
+    in_cam = points3D[valid] @ pose.rotation.matrix().T + pose.translation
+    with np.errstate(divide="ignore", invalid="ignore"):
+        projected = estimate.focal_length * in_cam[:, :2] / in_cam[:, 2:3]
+    errors2 = np.sum((projected - view.points2D[valid]) ** 2, axis=1)
+    errors2[~np.isfinite(errors2) | (in_cam[:, 2] <= 0)] = threshold2
+    return float((np.minimum(errors2, threshold2).sum() + (~valid).sum() * threshold2) / len(valid))
+
+
+@dataclass
+class _ScoringView:
+    """An image that judges focal candidates of an initial pair through the tracks it shares with it."""
+
+    image_id: int
+    camera: pycolmap.Camera
+    rows: np.ndarray  # rows of the pair's matches that this image also sees
+    points2D: np.ndarray  # its principal-point-centred pixels of those tracks
+
+
+def _scoring_views(
+    session: MappingSession, image_id1: int, image_id2: int, pair_idx1: np.ndarray, count: int
+) -> list[_ScoringView]:
+    """The ``count`` images sharing most tracks (at least the registration minimum) with the pair."""
+    graph = session.correspondence_graph
+    rec = session.reconstruction
+    config = session.config
+    views = []
+    for image_id in rec.images:
+        if image_id in (image_id1, image_id2) or graph.num_matches_between_images(image_id1, image_id) == 0:
+            continue
+        matches = graph.extract_matches_between_images(image_id1, image_id)
+        _, rows, cols = np.intersect1d(pair_idx1, matches[:, 0], return_indices=True)
+        if len(rows) >= config.abs_pose_min_num_inliers:
+            views.append((len(rows), image_id, rows, matches[cols, 1]))
+    views.sort(key=lambda v: v[0], reverse=True)
+    # A few hundred tracks tell good focal lengths from bad ones; more only cost time.
+    rng = np.random.default_rng(config.seed)
+    chosen = []
+    for _, image_id, rows, idx in views[:count]:
+        if len(rows) > 300:
+            keep = rng.choice(len(rows), 300, replace=False)
+            rows, idx = rows[keep], idx[keep]
+        camera = rec.cameras[rec.images[image_id].camera_id]
+        chosen.append(_ScoringView(image_id, camera, rows, _centred_keypoints(session, image_id)[idx]))
+    return chosen
+
+
+def _grid_search(cost, dims: int, low: float, high: float, steps: int) -> tuple[np.ndarray, object]:
+    """Minimise ``cost(coords)`` over a ``dims``-D grid on [low, high], then a finer grid around the best.
+
+    ``cost`` returns ``(value, payload)``; gives the best coordinates and their payload.
+    """
+    coarse = np.linspace(low, high, steps)
+    step = coarse[1] - coarse[0]
+    best = None
+    for coords in np.array(np.meshgrid(*[coarse] * dims, indexing="ij")).reshape(dims, -1).T:
+        value, payload = cost(coords)
+        if best is None or value < best[0]:
+            best = (value, coords, payload)
+    offsets = np.linspace(-step, step, 7 if dims == 1 else 5)
+    centre = best[1]
+    for delta in np.array(np.meshgrid(*[offsets] * dims, indexing="ij")).reshape(dims, -1).T:
+        if not np.any(delta):
+            continue
+        value, payload = cost(centre + delta)
+        if value < best[0]:
+            best = (value, centre + delta, payload)
+    return best[1], best[2]
+
+
+#: A pair is planar (F meaningless) when a homography explains this share of the F inliers.
+_PLANAR_INLIER_RATIO = 0.8
+
+
+def calibrate_initial_pair(
+    session: MappingSession, image_id1: int, image_id2: int
+) -> tuple[float, float, pycolmap.Rigid3d] | None:
+    """Focal lengths and relative pose for an initial pair whose focal lengths are not trusted.
+
+    Two views hardly fix two focal lengths. In a general scene the fundamental
+    matrix leaves at least a one-parameter family of focal pairs (exactly that
+    when the optical axes meet, as for cameras aimed at one object): for each
+    focal of image 1 on a log grid, the focal of image 2 that makes
+    ``K2ᵀ F K1`` essential. A planar scene (one homography explains the
+    matches) leaves both focal lengths free, searched on a 2-D grid with the
+    poses from the homography (both decompositions that keep the points in
+    front). Each candidate is judged by the two images
+    sharing most tracks with the pair: the pair is triangulated with the
+    candidate focals and each image registered into it by P3.5P; the candidate
+    whose structure they fit best wins and is refined on a finer grid. A
+    trusted focal stays fixed; images sharing one camera get one focal.
+
+    Returns:
+        ``(focal1, focal2, cam2_from_cam1)``, or None when both focal lengths are
+        trusted, the two-view geometry fails or no other image shares enough
+        tracks with the pair.
+    """
+    config = session.config
+    rec = session.reconstruction
+    camera1 = rec.cameras[rec.images[image_id1].camera_id]
+    camera2 = rec.cameras[rec.images[image_id2].camera_id]
+    free1 = not _focal_is_trusted(session, camera1)
+    free2 = not _focal_is_trusted(session, camera2)
+    if not (free1 or free2):
+        return None
+    matches = session.correspondence_graph.extract_matches_between_images(image_id1, image_id2)
+    x1 = _centred_keypoints(session, image_id1)[matches[:, 0]]
+    x2 = _centred_keypoints(session, image_id2)[matches[:, 1]]
+    ransac = pycolmap.RANSACOptions(max_error=config.init_max_error, random_seed=config.seed)
+    fundamental = pycolmap.estimate_fundamental_matrix(x1, x2, ransac)
+    if fundamental is None or fundamental["num_inliers"] < config.abs_pose_min_num_inliers:
+        return None
+    homography = pycolmap.estimate_homography_matrix(x1, x2, ransac)
+    planar = homography is not None and homography["num_inliers"] >= _PLANAR_INLIER_RATIO * fundamental["num_inliers"]
+    inliers = np.asarray((homography if planar else fundamental)["inlier_mask"], dtype=bool)
+    matches, x1, x2 = matches[inliers], x1[inliers], x2[inliers]
+    # A plane leaves one more focal free after three views: it takes a fourth to judge.
+    views = _scoring_views(session, image_id1, image_id2, matches[:, 0], count=2)
+    if not views or (planar and len(views) < 2):
+        return None
+
+    size1 = max(camera1.width, camera1.height)
+    size2 = max(camera2.width, camera2.height)
+    fine2 = size2 * np.exp(np.linspace(np.log(config.min_focal_ratio), np.log(config.max_focal_ratio), 200))
+    shared = camera1.camera_id == camera2.camera_id
+    two_free = free1 and free2 and not shared and planar
+
+    def focals(coords: np.ndarray) -> tuple[float, float]:
+        """Candidate focal pair at search coordinates (log focal ratios of the free images)."""
+        if two_free:
+            return size1 * math.exp(coords[0]), size2 * math.exp(coords[1])
+        f = math.exp(coords[0])
+        if shared:  # one camera for both images (single-camera mode): one focal
+            return size1 * f, size1 * f
+        if not free1:
+            return camera1.mean_focal_length(), size2 * f
+        if not free2:
+            return size1 * f, camera2.mean_focal_length()
+        return size1 * f, _essential_focal(fundamental["F"], size1 * f, fine2)
+
+    def poses(f1: float, f2: float) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Relative poses (R, t) the two-view geometry allows for these focal lengths."""
+        n1, n2 = x1 / f1, x2 / f2
+        if not planar:
+            E = np.diag([f2, f2, 1.0]) @ fundamental["F"] @ np.diag([f1, f1, 1.0])
+            return [_relative_pose(E, n1, n2)]
+        # A plane leaves two decompositions with the points in front; the views decide.
+        normalised = np.diag([1 / f2, 1 / f2, 1.0]) @ homography["H"] @ np.diag([f1, f1, 1.0])
+        _, rotations, translations, _ = cv2.decomposeHomographyMat(normalised, np.eye(3))
+        candidates = [(r, t.ravel()) for r, t in zip(rotations, translations)]
+        in_front = [np.isfinite(_triangulate_midpoint(r, t, n1, n2)[:, 0]).sum() for r, t in candidates]
+        return [c for c, n in zip(candidates, in_front) if n >= 0.9 * max(in_front)]
+
+    def cost(coords: np.ndarray) -> tuple[float, tuple[np.ndarray, np.ndarray]]:
+        f1, f2 = focals(coords)
+        best = None
+        for rotation, translation in poses(f1, f2):
+            total = 0.0
+            for view in views:
+                points = _triangulate_midpoint(rotation, translation, x1[view.rows] / f1, x2[view.rows] / f2)
+                total += _view_cost(config, view, points)
+            if best is None or total < best[0]:
+                best = (total, (rotation, translation))
+        return best
+
+    coords, (rotation, translation) = _grid_search(
+        cost,
+        2 if two_free else 1,
+        math.log(config.init_focal_search_min_ratio),
+        math.log(config.init_focal_search_max_ratio),
+        config.init_focal_search_steps if not two_free else (config.init_focal_search_steps + 1) // 2 + 3,
+    )
+    f1, f2 = focals(coords)
+    logger.info(
+        "initial pair focal lengths %.1f, %.1f (x max(w,h): %.2f, %.2f)%s, judged by images %s",
+        f1, f2, f1 / size1, f2 / size2, " on a plane" if planar else "", [v.image_id for v in views],
+    )
+    return f1, f2, pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), translation)
+
+
+# --------------------------------------------------------------------------- the loop
 
 
 def _find_initial_pair(session: MappingSession) -> tuple[int, int, pycolmap.Rigid3d] | None:
@@ -743,6 +1041,11 @@ def _initialize(session: MappingSession) -> bool | None:
     if pair is None:
         return None
     image_id1, image_id2, cam2_from_cam1 = pair
+    calibration = calibrate_initial_pair(session, image_id1, image_id2) if config.init_calibrate_focal else None
+    if calibration is not None:
+        focal1, focal2, cam2_from_cam1 = calibration
+        for image_id, focal in ((image_id1, focal1), (image_id2, focal2)):
+            _set_focal(rec.cameras[rec.images[image_id].camera_id], focal)
     # Positional: the binding's keyword names are wrong.
     mapper.register_initial_image_pair(options, image_id1, image_id2, cam2_from_cam1)
     session.mapper_frame_ids = {rec.images[i].frame_id for i in (image_id1, image_id2)}
@@ -803,7 +1106,11 @@ class _GrowthSchedule:
 
 
 def _grow_model(session: MappingSession) -> None:
-    """Register images one at a time (next best first) until none can join."""
+    """Register images one at a time (next best first) until none can join.
+
+    Always ends with a global refinement: the last round that registers nothing
+    runs one and retries the failed images after it.
+    """
     config = session.config
     rec = session.reconstruction
     mapper = session.mapper
@@ -838,18 +1145,14 @@ def _grow_model(session: MappingSession) -> None:
             continue
         epoch += 1
         refined_since_last_registration = False
-        mapper.triangulate_image(session.triangulation_options, registered.image_id)
-        _notify_registered(session, registered)
-        logger.info(
-            "registered %s (%s, %d/%d inliers, focal %.1f): %d images, %d points",
-            rec.images[registered.image_id].name, registered.estimator, registered.num_inliers,
-            registered.num_correspondences, registered.focal_length, rec.num_reg_images(), rec.num_points3D(),
-        )
-        adjust_local_bundle(session, registered.image_id)
         if schedule.due(rec):
+            # The global refinement adjusts, completes, merges and filters everything the
+            # local one would, so the local one is skipped (stock COLMAP runs both).
             refine_globally(session)
             schedule.mark(rec)
             refined_since_last_registration = True
+        else:
+            adjust_local_bundle(session, registered.image_id)
 
 
 def _remaining_cache(
@@ -878,8 +1181,11 @@ def run_mapper(
         observers: called with :mod:`p35p_sfm.events` as the models grow.
 
     Returns:
-        The models, largest first. Images that joined no model are in none of them
-        (each model holds all database images; only its registered ones have poses).
+        The models in the order they were built (``ModelFinished.model_index``);
+        the first starts from the best initial pair and is usually the largest.
+        A model holds the database images it was built from (all images for
+        the first, those left over for later ones); only its registered images
+        have poses.
     """
     database_path = Path(database_path)
     if not database_path.is_file():
@@ -906,7 +1212,6 @@ def run_mapper(
         # A fresh cache (and mapper) without the registered images: the next model
         # cannot start from, or re-register, images a model already holds.
         remaining = _remaining_cache(cache, done, config)
-    models.sort(key=lambda m: m.num_reg_images(), reverse=True)
     logger.info(
         "mapping done in %.1f s: %d model(s), %s images registered of %d",
         time.perf_counter() - start, len(models), "+".join(str(m.num_reg_images()) for m in models),
@@ -930,7 +1235,6 @@ def _reconstruct_one(session: MappingSession, image_dir: Path | None, model_inde
             return None
         if status:
             _grow_model(session)
-            refine_globally(session)
             if rec.num_reg_images() >= config.min_model_size:
                 session.end_model(discard=False)
                 if image_dir is not None and config.extract_colors:

@@ -105,7 +105,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Command line for this step alone: ``matching DATABASE [--config FILE] [--set k=v]``."""
     from p35p_sfm.config import add_config_arguments, config_from_args  # config imports this module
 
-    parser = argparse.ArgumentParser(prog="p35p-sfm-matching", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="p35p-sfm matching", description=__doc__.splitlines()[0])
     parser.add_argument("database", type=Path, help="COLMAP database with features")
     add_config_arguments(parser)
     args = parser.parse_args(argv)

@@ -100,13 +100,15 @@ def make_pose_focal_problem(
     width: int = 1920,
     height: int = 1080,
     fov_deg: tuple[float, float] = (30.0, 90.0),
-    max_tilt_deg: float = 40.0,
+    tilt_deg: tuple[float, float] = (15.0, 40.0),
 ) -> PoseFocalProblem:
     """A camera with a horizontal field of view in ``fov_deg`` seeing ``num_points`` matches.
 
     ``general``: depths 4–8 in a box filling the image. ``planar``: points on one
-    plane at depth ~6 tilted up to ``max_tilt_deg``. ``near-planar``: the same plane
-    with 3D noise of ``plane_noise`` times the scene extent.
+    plane at depth ~6 whose normal is tilted from the optical axis by an angle in
+    ``tilt_deg`` (a plane seen head-on does not determine the focal length at all:
+    its image only fixes focal/distance). ``near-planar``: the same plane with 3D
+    noise of ``plane_noise`` times the scene extent.
     """
     fov = np.radians(rng.uniform(*fov_deg))
     focal = 0.5 * width / np.tan(fov / 2)
@@ -119,7 +121,7 @@ def make_pose_focal_problem(
         depth = rng.uniform(4, 8, size=num_points)
     else:
         # Plane n·X = d with normal tilted from the optical axis.
-        tilt = np.radians(rng.uniform(0, max_tilt_deg))
+        tilt = np.radians(rng.uniform(*tilt_deg))
         azimuth = rng.uniform(0, 2 * np.pi)
         normal = np.array([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)])
         depth = 6.0 / (rays @ normal)

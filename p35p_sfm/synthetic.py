@@ -129,6 +129,33 @@ def _reproject_observations(rec: pycolmap.Reconstruction, rng: np.random.Generat
                 image.points2D[idx].xy = rng.uniform([0, 0], [camera.width, camera.height])
 
 
+def _look_at(centre: np.ndarray, target: np.ndarray, roll: float) -> pycolmap.Rigid3d:
+    """cam_from_world of a camera at ``centre`` looking at ``target``, rolled by ``roll`` radians."""
+    z = target - centre
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c, s = np.cos(roll), np.sin(roll)
+    rotation = np.array([c * x + s * y, -s * x + c * y, z])  # rows: camera axes in world
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), -rotation @ centre)
+
+
+def _flatten(rec: pycolmap.Reconstruction, rng: np.random.Generator) -> None:
+    """Put every point on the plane z = 0 and the cameras on a cap above it, looking at its centre.
+
+    Cameras all around a plane would see it edge-on or from behind; on the cap
+    (10°–50° from the normal) each sees it obliquely from the same side.
+    """
+    for point in rec.points3D.values():
+        point.xyz = np.array([point.xyz[0], point.xyz[1], 0.0])
+    for frame in rec.frames.values():
+        tilt = np.radians(rng.uniform(10.0, 50.0))
+        azimuth = rng.uniform(0.0, 2.0 * np.pi)
+        direction = np.array([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)])
+        frame.rig_from_world = _look_at(5.0 * direction, np.zeros(3), rng.uniform(-0.3, 0.3))
+
+
 def _ground_truth(
     *,
     num_images: int,
@@ -138,6 +165,7 @@ def _ground_truth(
     focal_range: tuple[float, float],
     num_points3D: int,
     num_distractors: int,
+    planar: bool,
     seed: int,
     database: pycolmap.Database | None = None,
 ) -> tuple[pycolmap.Reconstruction, np.random.Generator]:
@@ -158,6 +186,8 @@ def _ground_truth(
         inlier_match_ratio=1.0,
     )
     rec = pycolmap.synthesize_dataset(options, database)
+    if planar:
+        _flatten(rec, rng)
     factors = _draw_focal_factors(num_images, focal_factors, focal_range, rng)
     xyz = np.array([p.xyz for p in rec.points3D.values()])
     for factor, image_id in zip(factors, sorted(rec.images)):
@@ -222,6 +252,7 @@ def synthesize_scene_database(
     outlier_ratio: float = 0.1,
     num_groups: int = 1,
     min_num_matches: int = 15,
+    planar: bool = False,
     seed: int = 0,
 ) -> pycolmap.Reconstruction:
     """Write a synthetic feature/match database and return its ground truth.
@@ -237,7 +268,8 @@ def synthesize_scene_database(
     ``outlier_ratio`` of wrong matches. With ``num_groups > 1`` the images are
     split into that many groups with no matches between groups: a scene that
     falls apart into several models. Pairs with fewer than ``min_num_matches``
-    true matches get no matches at all.
+    true matches get no matches at all. ``planar=True`` puts every point
+    exactly on one plane (z = 0), seen obliquely by all cameras.
 
     An existing file at ``database_path`` is replaced.
     """
@@ -256,6 +288,7 @@ def synthesize_scene_database(
             focal_range=focal_range,
             num_points3D=num_points3D,
             num_distractors=num_distractors,
+            planar=planar,
             seed=seed,
             database=database,
         )
@@ -306,8 +339,9 @@ def render_scene_images(
     height: int = 768,
     focal_factors: Sequence[float] | None = DEMO_FOCAL_FACTORS,
     focal_range: tuple[float, float] = (0.5, 3.0),
-    num_points3D: int = 1500,
+    num_points3D: int = 400,
     num_distractors: int = 100,
+    planar: bool = False,
     seed: int = 0,
 ) -> pycolmap.Reconstruction:
     """Render a synthetic textured scene, one PNG per image, and return its ground truth.
@@ -318,7 +352,12 @@ def render_scene_images(
     by default the demo factors 0.5×–3×, several far from the guess a
     reconstruction without EXIF starts from. ``focal_factors=None`` draws them
     log-uniformly from ``focal_range``. ``image_dir`` is created if needed; the
-    image names are those of the returned ground truth.
+    image names are those of the returned ground truth. ``planar=True`` as in
+    :func:`synthesize_scene_database`.
+
+    The textured patches overlap when there are too many of them, which costs
+    SIFT matches: 400 points give about 230 verified matches per pair at
+    1024×768, 1500 points only about 100.
     """
     if focal_factors is not None and len(focal_factors) != num_images:
         focal_factors = [focal_factors[k % len(focal_factors)] for k in range(num_images)]
@@ -332,6 +371,7 @@ def render_scene_images(
         focal_range=focal_range,
         num_points3D=num_points3D,
         num_distractors=num_distractors,
+        planar=planar,
         seed=seed,
     )
     pycolmap.synthesize_images(pycolmap.SyntheticImageOptions(), rec, image_dir)

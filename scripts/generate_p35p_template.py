@@ -160,6 +160,46 @@ def derive_minor3():
     return coeff_array(total, 6)
 
 
+PENCIL_DEGREES = [4, 3, 2, 1]  # degree in qx of column b of the pencil below
+
+
+def derive_pencil_determinant():
+    """det of the 4x4 pencil M(qx): entry (r, b) is a polynomial in qx of degree
+    below PENCIL_DEGREES[b] (coefficient symbols M[r][b][e]), plus qx^deg on the
+    diagonal (the leading monomial of quartic r lies in column r). Expanded
+    along columns 3, 2, then 1, then 0: returns (2x2 minors, 3x3 minors,
+    determinant) as coefficient expressions in the previous stage's symbols."""
+    lam = sp.Symbol("lam")
+
+    def entry(r, b):
+        deg = PENCIL_DEGREES[b]
+        lead = lam**deg if r == b else 0
+        return lead + sum(sp.Symbol(f"M[{r}][{b}][{e}]") * lam**e for e in range(deg))
+
+    def coeffs(expr, degree):
+        p = sp.Poly(sp.expand(expr), lam)
+        return [p.coeff_monomial(lam**e) for e in range(degree + 1)]
+
+    pairs = [(a, b) for a in range(4) for b in range(a + 1, 4)]
+    m2 = {pr: coeffs(entry(pr[0], 2) * entry(pr[1], 3) - entry(pr[0], 3) * entry(pr[1], 2), 3)
+          for pr in pairs}
+    m2_sym = {pr: sum(sp.Symbol(f"m2[{n}][{e}]") * lam**e for e in range(4))
+              for n, pr in enumerate(pairs)}
+    triples = [tuple(r for r in range(4) if r != d) for d in range(4)]
+    m3 = {}
+    for tr in triples:
+        expr = 0
+        for i, sign in enumerate((1, -1, 1)):
+            rest = tuple(r for r in tr if r != tr[i])
+            expr += sign * entry(tr[i], 1) * m2_sym[rest]
+        m3[tr] = coeffs(expr, 6)
+    det = 0
+    for d, tr in enumerate(triples):
+        m3_sym = sum(sp.Symbol(f"m3[{d}][{e}]") * lam**e for e in range(7))
+        det += (-1) ** d * entry(d, 0) * m3_sym
+    return pairs, m2, triples, m3, coeffs(det, 10)
+
+
 # --- the template structure, found on an exact instance --------------------------
 
 # Generic small integers for the exact instance: image points then world points.
@@ -344,7 +384,8 @@ def generate() -> str:
     w("")
     w("// Row 5k + s of the template is minor k times multiplier s of")
     w("// {" + ", ".join(mono_str(m) for m in MULTIPLIERS) + "}; entries outside the 30 columns are dropped.")
-    w("inline void fill_template(const double minors[4][28], Eigen::Matrix<double, 20, 30>& T) {")
+    w("inline void fill_template(const double minors[4][28],\n"
+      "                          Eigen::Matrix<double, 20, 30, Eigen::RowMajor>& T) {")
     w("  T.setZero();")
     w("  for (int k = 0; k < 4; ++k) {")
     w("    const double* m = minors[k];")
@@ -361,19 +402,41 @@ def generate() -> str:
     w("  }")
     w("}")
     w("")
-    w("// Action matrix of multiplication by qx on the basis kBasis:")
-    w("// A b(q) = qx b(q). Y = (template columns 0..19)^-1 (columns 20..29); row")
-    w("// 15 + r of Y expresses quartic r as -Y(15 + r, :) b(q).")
-    w("inline void fill_action_matrix(const Eigen::Matrix<double, 20, 10>& Y,")
-    w("                               Eigen::Matrix<double, 10, 10>& A) {")
-    w("  A.setZero();")
-    for i, (a, b) in enumerate(basis):
-        m = (a + 1, b)
-        if m in basis:
-            w(f"  A({i}, {basis.index(m)}) = 1.0;  // qx * {mono_str((a, b))} = {mono_str(m)}")
-        else:
-            r = quartics.index(m)
-            w(f"  A.row({i}) = -Y.row({15 + r});  // qx * {mono_str((a, b))} = {mono_str(m)}")
+    # The quartics g_r = Q5[r] + sum_j red[r][j] b_j (r < 4, leading terms
+    # qx^4, qx^3 qy, qx^2 qy^2, qx qy^3) are linear in u = (1, qy, qy^2, qy^3)
+    # with coefficients polynomial in qx: M(qx) u = 0. This is the eigenproblem
+    # of the action matrix of qx on kBasis with its trivial rows eliminated, so
+    # det M(qx) (monic, degree 10) is that matrix's characteristic polynomial.
+    w("// Pencil M(qx) (u = [1, qy, qy^2, qy^3]^T, M(qx) u = 0) from the reduced")
+    w("// quartics: row r is Q5[r] + sum_j red[r][j] kBasis[j], Q5 = qx^4, qx^3 qy,")
+    w("// qx^2 qy^2, qx qy^3 (red = rows 15..18 of the template's G-J form,")
+    w("// columns 20..29). Entry (r, b) is a polynomial in qx, ascending.")
+    w("constexpr int kPencilDegree[4] = {" + ", ".join(str(d) for d in PENCIL_DEGREES) + "};")
+    w("inline void fill_pencil(const double red[4][10], double M[4][4][5]) {")
+    w("  for (int r = 0; r < 4; ++r)")
+    w("    for (int b = 0; b < 4; ++b)")
+    w("      for (int e = 0; e < 5; ++e) M[r][b][e] = 0.0;")
+    for r in range(4):
+        for j, (a, b) in enumerate(basis):
+            assert a < PENCIL_DEGREES[b]
+            w(f"  M[{r}][{b}][{a}] = red[{r}][{j}];  // {mono_str((a, b))}")
+        qa, qb = quartics[r]
+        assert qb == r and qa == PENCIL_DEGREES[qb]
+        w(f"  M[{r}][{qb}][{qa}] = 1.0;  // {mono_str((qa, qb))}")
+    w("}")
+    w("")
+    pairs2, m2, triples, m3, det = derive_pencil_determinant()
+    w("// det M(qx): coefficients c[0..10] ascending; c[10] = 1.")
+    w("inline void pencil_determinant(const double M[4][4][5], double c[11]) {")
+    w("  double m2[6][4];  // 2x2 minors of columns 2, 3; rows " +
+      ", ".join(f"({a},{b})" for a, b in pairs2))
+    lhs = [f"m2[{n}][{e}]" for n in range(6) for e in range(4)]
+    out.extend(emit_assignments(lhs, [e for pr in pairs2 for e in m2[pr]], "  ", "t"))
+    w("  double m3[4][7];  // 3x3 minors of columns 1..3; minor d omits row d")
+    lhs = [f"m3[{d}][{e}]" for d in range(4) for e in range(7)]
+    out.extend(emit_assignments(lhs, [e for tr in triples for e in m3[tr]], "  ", "s"))
+    lhs = [f"c[{e}]" for e in range(11)]
+    out.extend(emit_assignments(lhs, det, "  ", "r"))
     w("}")
     w("")
     w("}  // namespace generated")

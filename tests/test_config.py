@@ -26,10 +26,15 @@ def test_default_toml_matches_the_dataclass_defaults() -> None:
     written = tomllib.loads(DEFAULT_TOML.read_text())
     # TOML cannot write None: such keys are left out of the file.
     expected = {
-        name: {key: _plain(value) for key, value in dataclasses.asdict(section).items() if value is not None}
+        f"{name}.{key}": _plain(value)
         for name, section in vars(Config()).items()
+        for key, value in dataclasses.asdict(section).items()
+        if value is not None
     }
-    assert written == expected
+    found = {f"{name}.{key}": value for name, table in written.items() for key, value in table.items()}
+    assert sorted(expected.keys() - found.keys()) == [], "keys missing from configs/default.toml"
+    assert sorted(found.keys() - expected.keys()) == [], "keys in configs/default.toml that no dataclass has"
+    assert {key: value for key, value in found.items() if expected[key] != value} == {}, "defaults differ"
     assert load_config(DEFAULT_TOML) == Config()
 
 
@@ -125,6 +130,7 @@ class _Typed:
     label: str | None = None
     mode: Literal["a", "b"] | None = None
     path: Path = Path("x")
+    output: Path | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,8 +148,8 @@ def test_loader_handles_every_field_type(monkeypatch: pytest.MonkeyPatch, tmp_pa
     assert isinstance(typed.ratio, float)
 
     overrides = ["typed.size=5,6", "typed.weights=[1.5, 2]", "typed.label=none", "typed.mode=b", "typed.ratio=1e-3"]
-    typed = load_config(None, overrides).typed
-    assert typed == _Typed(ratio=1e-3, size=(5, 6), weights=(1.5, 2.0), label=None, mode="b")
+    typed = load_config(path, [*overrides, "typed.output=run.rrd"]).typed
+    assert typed == _Typed(1e-3, (5, 6), (1.5, 2.0), None, "b", Path("a/b"), Path("run.rrd"))
 
     with pytest.raises(ConfigError, match=r"typed.size must have 2 items, got 3"):
         load_config(None, ["typed.size=1,2,3"])

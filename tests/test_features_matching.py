@@ -137,6 +137,10 @@ def test_folders_without_usable_images_are_clear_errors(tmp_path: Path) -> None:
     with pytest.raises(PipelineError, match="no usable images"):
         extract_features(tmp_path / "bad", database, FEATURES)
     assert not database.exists()
+    (tmp_path / "blank").mkdir()
+    cv2.imwrite(str(tmp_path / "blank" / "white.png"), np.full((200, 300), 255, np.uint8))
+    with pytest.raises(PipelineError, match="no features found"):
+        extract_features(tmp_path / "blank", database, FEATURES)
 
 
 def test_single_camera_mode_keeps_one_camera_when_extended(rendered: Path, tmp_path: Path) -> None:

@@ -19,7 +19,7 @@ WIDTH, HEIGHT, FOCAL = 320, 240, 300.0
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory: pytest.TempPathFactory) -> tuple[pycolmap.Reconstruction, Path]:
-    """A 10-image ground-truth model (tracks of 3, so points grow with the images) and its images."""
+    """A 10-image ground-truth model and its images; tracks of 3, so points grow with images."""
     pycolmap.logging.minloglevel = 2
     root = tmp_path_factory.mktemp("scene")
     options = pycolmap.SyntheticDatasetOptions()
@@ -89,11 +89,27 @@ def camera_first_steps(rows: dict) -> dict[str, int]:
 
 
 def values(rows: dict, entity: str, component: str) -> list[tuple[int, object]]:
-    return [(step, data[component]) for step, data in rows[entity] if data.get(component) is not None]
+    return [(step, data[component]) for step, data in rows[entity]
+            if data.get(component) is not None]
 
 
-def run_incremental(rec: pycolmap.Reconstruction, image_dir: Path, config: RerunConfig):
-    """Feed the recorder a 10-image run: one global BA at step 5 that moves image 2."""
+def with_pose(
+    rec: pycolmap.Reconstruction, image_id: int, cam_from_world: pycolmap.Rigid3d
+) -> pycolmap.Reconstruction:
+    """A copy of ``rec`` where ``image_id`` has the pose ``cam_from_world``."""
+    copy = pycolmap.Reconstruction(rec)
+    image = copy.images[image_id]
+    image.frame.set_cam_from_world(image.camera_id, cam_from_world)
+    return copy
+
+
+def run_incremental(
+    rec: pycolmap.Reconstruction, image_dir: Path | None, config: RerunConfig
+) -> list[pycolmap.Reconstruction]:
+    """Feed the recorder a 10-image run, with a global BA at step 5 that moves image 2.
+
+    Returns the model after each step.
+    """
     ids = sorted(rec.images)
     models = []
     with RerunRecorder(config, image_dir) as recorder:
@@ -102,28 +118,15 @@ def run_incremental(rec: pycolmap.Reconstruction, image_dir: Path, config: Rerun
             recorder(registered_event(part, image_id))
             recorder(BundleAdjusted(part, "local"))
             if k == 5:
-                moved = part.images[ids[1]]
-                pose = moved.cam_from_world()
-                moved.frame.set_cam_from_world(
-                    moved.camera_id,
-                    pycolmap.Rigid3d(pose.rotation, pose.translation + np.array([0.5, 0.0, 0.0])),
-                )
+                pose = part.images[ids[1]].cam_from_world()
+                moved = pycolmap.Rigid3d(pose.rotation, pose.translation + np.array([0.5, 0, 0]))
+                part = with_pose(part, ids[1], moved)
+                rec = with_pose(rec, ids[1], moved)  # the later steps keep the new pose
                 recorder(BundleAdjusted(part, "global"))
-                rec = part_with_moved(rec, ids[1], moved.cam_from_world())
             recorder(PointsFiltered(part, 0))
             models.append(part)
         recorder(ModelFinished(models[-1], 0))
     return models
-
-
-def part_with_moved(
-    rec: pycolmap.Reconstruction, image_id: int, cam_from_world: pycolmap.Rigid3d
-) -> pycolmap.Reconstruction:
-    """A copy of ``rec`` where ``image_id`` keeps the pose the global BA gave it."""
-    moved = pycolmap.Reconstruction(rec)
-    image = moved.images[image_id]
-    image.frame.set_cam_from_world(image.camera_id, cam_from_world)
-    return moved
 
 
 def test_incremental_recording(scene, tmp_path: Path) -> None:
@@ -161,7 +164,8 @@ def test_incremental_recording(scene, tmp_path: Path) -> None:
     (step, K), *_ = values(rows, entity + "/image", "Pinhole:image_from_camera")
     # Downscaled by 160 / 320; rerun stores the matrix column-major.
     np.testing.assert_allclose(
-        np.reshape(K[0], (3, 3)).T, [[FOCAL / 2, 0, WIDTH / 4], [0, FOCAL / 2, HEIGHT / 4], [0, 0, 1]]
+        np.reshape(K[0], (3, 3)).T,
+        [[FOCAL / 2, 0, WIDTH / 4], [0, FOCAL / 2, HEIGHT / 4], [0, 0, 1]],
     )
     assert values(rows, entity + "/image", "Pinhole:resolution")[0][1] == [[WIDTH / 2, HEIGHT / 2]]
     assert len(values(rows, entity + "/image", "EncodedImage:blob")) == 1
@@ -181,7 +185,8 @@ def test_incremental_recording(scene, tmp_path: Path) -> None:
     assert len(inliers[7]) == models[6].images[image.image_id].num_points3D
     np.testing.assert_allclose(outliers[7], [[5.0, 5.0], [10.0, 15.0]])  # scaled by 1/2
 
-    registered = {step: v[0] for step, v in values(rows, "/" + rrec.NUM_REGISTERED, "Scalars:scalars")}
+    series = values(rows, "/" + rrec.NUM_REGISTERED, "Scalars:scalars")
+    registered = {step: v[0] for step, v in series}
     assert registered == {k: k for k in range(1, 11)}
     focal = values(rows, "/" + rrec.focal_entity(names[3]), "Scalars:scalars")
     assert focal == [(4, [FOCAL])]
@@ -230,3 +235,29 @@ def test_failed_run_writes_nothing(scene, tmp_path: Path) -> None:
 def test_needs_a_destination() -> None:
     with pytest.raises(ValueError):
         RerunRecorder(RerunConfig(path=None, spawn=False))
+
+
+def test_new_model_and_deregistered_image(scene, tmp_path: Path) -> None:
+    rec, _ = scene
+    ids = sorted(rec.images)
+    path = tmp_path / "two.rrd"
+    with RerunRecorder(RerunConfig(path=path)) as recorder:
+        for k in range(1, 4):
+            recorder(registered_event(partial_model(rec, k), ids[k - 1]))
+        # The mapper drops the second image again: its camera disappears.
+        part = partial_model(rec, 3)
+        part.deregister_frame(part.images[ids[1]].frame_id)
+        recorder(BundleAdjusted(part, "global"))
+        recorder(ModelFinished(part, 0))
+        recorder(registered_event(partial_model(rec, 4), ids[3]))
+    rows = read_recording(path)
+    dropped = "/" + rrec.camera_entity(rec.images[ids[1]].name)
+    assert values(rows, dropped, "Clear:is_recursive") == [(3, [True])]
+    assert values(rows, "/" + rrec.CAMERAS, "Clear:is_recursive") == [(4, [True])]
+    assert values(rows, "/" + rrec.POINTS, "Clear:is_recursive") == [(4, [True])]
+    assert camera_first_steps(rows)["/" + rrec.camera_entity(rec.images[ids[3]].name)] == 4
+
+
+def test_entity_paths_escape_image_names() -> None:
+    assert rrec.camera_entity("sub dir/a.jpg") == "world/cameras/sub\\ dir\\/a.jpg"
+    assert rrec.focal_entity("a.jpg") == "stats/focal/a.jpg"

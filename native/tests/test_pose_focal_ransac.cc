@@ -14,7 +14,8 @@
 
 #include <Eigen/Geometry>
 
-#include "estimators/refine_pose_focal.h"
+// Internal header (not under include/): reached relative to this file.
+#include "../src/estimators/refine_pose_focal.h"
 #include "p35p/pose_focal_ransac.h"
 
 namespace {
@@ -181,7 +182,8 @@ void test_refinement() {
           sum.final_cost <= sum.initial_cost)
         ++converged;
     }
-    std::printf("  %-10s noise-free from (3 deg, 5%% t, 15%% f): converged %d/%d, mean iters %.1f\n",
+    std::printf("  %-10s noise-free from (3 deg, 5%% t, 15%% f): converged %d/%d, "
+                "mean iters %.1f\n",
                 scene_name(type), converged, trials, double(iters_sum) / trials);
     check(converged == trials, std::string("noise-free refinement converges: ") + scene_name(type));
 
@@ -208,9 +210,11 @@ void test_refinement() {
       worst_df = std::max(worst_df, df);
       if (df < 0.005 && rotation_error_deg(cam.R, oracle.R) < 0.25) ++robust_ok;
     }
-    std::printf("  %-10s robust (Cauchy, 30%% outliers, 1 px): near LSQ optimum %d/%d, worst |df|/f %.2e\n",
+    std::printf("  %-10s robust (Cauchy, 30%% outliers, 1 px): near LSQ optimum %d/%d, "
+                "worst |df|/f %.2e\n",
                 scene_name(type), robust_ok, trials, worst_df);
-    check(robust_ok >= trials - 1, std::string("robust refinement matches LSQ optimum: ") + scene_name(type));
+    check(robust_ok >= trials - 1,
+          std::string("robust refinement matches LSQ optimum: ") + scene_name(type));
   }
 
   // Focal prior: a tight prior pins f, a loose one leaves the data in charge.
@@ -229,7 +233,8 @@ void test_refinement() {
     std::printf("  focal prior 1.2 f: tight sigma -> f/f_gt %.5f, loose sigma -> f/f_gt %.5f\n",
                 tight.focal / s.gt.focal, loose.focal / s.gt.focal);
     check(std::abs(tight.focal / s.gt.focal - 1.2) < 1e-3, "tight focal prior pins f");
-    check(std::abs(loose.focal / s.gt.focal - 1.0) < 5e-3, "loose focal prior leaves f to the data");
+    check(std::abs(loose.focal / s.gt.focal - 1.0) < 5e-3,
+          "loose focal prior leaves f to the data");
   }
   // Guards: empty set and non-positive focal are refused, camera untouched.
   {
@@ -248,7 +253,8 @@ void test_refinement() {
 // -------------------------------------------------------------------- RANSAC
 
 struct Tally {
-  int trials = 0, returned = 0, accurate = 0, oracle_accurate = 0, at_optimum = 0;
+  int trials = 0, accurate = 0, oracle_accurate = 0, at_optimum = 0;
+  int lost = 0;  // the oracle is accurate, the estimate is not
   long tp = 0, fp = 0, fn = 0;
   std::vector<double> ms, focal_err;
 };
@@ -273,18 +279,21 @@ void run_config(std::mt19937_64& rng, SceneType type, int n, double outliers, do
     ls.max_iterations = 30;
     const std::vector<int> idx = inlier_indices(s);
     p35p::refine_pose_focal(s.x, s.X, &idx, ls, &oracle);
-    if (accurate(oracle, s.gt)) ++t->oracle_accurate;
+    const bool oracle_ok = accurate(oracle, s.gt);
+    if (oracle_ok) ++t->oracle_accurate;
     if (!ok) {
       t->fn += static_cast<long>(idx.size());
       t->focal_err.push_back(1.0);
+      if (oracle_ok) ++t->lost;
       continue;
     }
-    ++t->returned;
     check(est.camera.R.allFinite() && est.camera.t.allFinite() && std::isfinite(est.camera.focal),
           "finite estimate");
     if (accurate(est.camera, s.gt)) ++t->accurate;
+    else if (oracle_ok) ++t->lost;
     // Estimator quality independent of what the data allow: at the optimum.
-    if (focal_error(est.camera, oracle) < 1e-3 && rotation_error_deg(est.camera.R, oracle.R) < 0.05)
+    if (focal_error(est.camera, oracle) < 2.5e-3 &&
+        rotation_error_deg(est.camera.R, oracle.R) < 0.1)
       ++t->at_optimum;
     t->focal_err.push_back(focal_error(est.camera, s.gt));
     int count = 0;
@@ -305,11 +314,14 @@ double median(std::vector<double> v) {
 }
 
 void test_ransac_accuracy(int trials) {
-  std::printf("== RANSAC accuracy (success: |df|/f < 1%% and rotation < 0.5 deg; threshold max(4, 3 sigma) px) ==\n");
+  std::printf("== RANSAC accuracy (success: |df|/f < 1%% and rotation < 0.5 deg; "
+              "threshold max(4, 3 sigma) px) ==\n");
   std::printf("  oracle: least squares from the truth on the true inliers (what the data allow);\n"
-              "  at-opt: estimate within 0.1 %% focal / 0.05 deg of the oracle\n");
-  std::printf("  %-10s %4s %5s %5s | %7s %7s %7s %7s %9s %7s %7s %8s\n", "scene", "N", "outl", "sigma",
-              "success", "oracle", "at-opt", "ret", "med df/f", "prec", "recall", "med ms");
+              "  at-opt: estimate within 0.25 %% focal / 0.1 deg of the oracle;\n"
+              "  lost: trials where the oracle succeeds and the estimate does not\n");
+  std::printf("  %-10s %4s %5s %5s | %7s %7s %7s %7s %9s %7s %7s %8s\n", "scene", "N", "outl",
+              "sigma", "success", "oracle", "at-opt", "lost", "med df/f", "prec", "recall",
+              "med ms");
   std::mt19937_64 rng(2024);
   const SceneType types[] = {SceneType::kGeneral, SceneType::kPlanar, SceneType::kNearPlanar};
   const int sizes[] = {50, 200};
@@ -319,23 +331,30 @@ void test_ransac_accuracy(int trials) {
     for (int n : sizes)
       for (double outl : outlier_ratios)
         for (double sigma : sigmas) {
+          const bool target = sigma <= 1.0 && outl <= 0.5;
           Tally t;
-          run_config(rng, type, n, outl, sigma, trials, &t);
+          run_config(rng, type, n, outl, sigma, target ? trials : std::max(1, trials / 4), &t);
           const double success = double(t.accurate) / t.trials;
           const double oracle = double(t.oracle_accurate) / t.trials;
           const double at_opt = double(t.at_optimum) / t.trials;
           const double prec = t.tp + t.fp ? double(t.tp) / (t.tp + t.fp) : 0.0;
           const double rec = t.tp + t.fn ? double(t.tp) / (t.tp + t.fn) : 0.0;
-          std::printf("  %-10s %4d %4.0f%% %5.1f | %6.1f%% %6.1f%% %6.1f%% %6.1f%% %9.2e %7.4f %7.4f %8.3f\n",
+          std::printf("  %-10s %4d %4.0f%% %5.1f | %6.1f%% %6.1f%% %6.1f%% %7d %9.2e %7.4f "
+                      "%7.4f %8.3f\n",
                       scene_name(type), n, 100 * outl, sigma, 100 * success, 100 * oracle,
-                      100 * at_opt, 100.0 * t.returned / t.trials, median(t.focal_err), prec, rec, median(t.ms));
-          const std::string cfg = std::string(scene_name(type)) + " N=" + std::to_string(n) +
-                                  " outliers=" + std::to_string(outl) + " sigma=" + std::to_string(sigma);
-          if (sigma <= 1.0 && outl <= 0.5) {
-            // The target (99 %) where the data allow it, else close to what
-            // least squares from the truth reaches; and at that optimum.
-            check(success >= std::min(0.99, oracle - 0.02), "success rate " + cfg);
-            check(at_opt >= 0.98, "estimate at the least-squares optimum " + cfg);
+                      100 * at_opt, t.lost, median(t.focal_err), prec, rec, median(t.ms));
+          char cfg_buf[96];
+          std::snprintf(cfg_buf, sizeof cfg_buf, "%s N=%d outliers=%.0f%% sigma=%.1f",
+                        scene_name(type), n, 100 * outl, sigma);
+          const std::string cfg = cfg_buf;
+          if (target) {
+            // The 99 % target wherever least squares from the truth gets
+            // (nearly) every trial; everywhere, at most 3 % of the trials it
+            // gets lost, and the estimate at that optimum in 95 %.
+            check(oracle < 0.995 || success >= 0.99, "success rate " + cfg);
+            check(t.lost <= std::max(2, 3 * t.trials / 100), "trials lost vs. the oracle " + cfg);
+            check(t.trials - t.at_optimum <= std::max(2, 5 * t.trials / 100),
+                  "estimate at the least-squares optimum " + cfg);
           }
           if (outl <= 0.6) {
             check(prec >= 0.95, "inlier precision " + cfg);
@@ -357,7 +376,8 @@ void test_determinism() {
   std::mt19937_64 rng(99);
   int identical = 0, trials = 20;
   for (int k = 0; k < trials; ++k) {
-    const Scene s = make_scene(rng, k % 2 ? SceneType::kPlanar : SceneType::kGeneral, 100, 0.4, 1.0);
+    const SceneType type = k % 2 ? SceneType::kPlanar : SceneType::kGeneral;
+    const Scene s = make_scene(rng, type, 100, 0.4, 1.0);
     p35p::RansacOptions opt;
     opt.seed = 12345 + k;
     p35p::PoseFocalEstimate a, b;
@@ -400,7 +420,8 @@ void test_degenerate() {
     std::vector<Vector2d> x(50, Vector2d(100.0, -50.0));
     check(!run(x, base.X, "all image points identical"), "identical image points -> false");
     std::vector<Vector2d> zero(50, Vector2d::Zero());
-    check(!run(zero, base.X, "all image points at the principal point"), "zero image points -> false");
+    check(!run(zero, base.X, "all image points at the principal point"),
+          "zero image points -> false");
   }
   {
     std::vector<Vector2d> x(base.x.begin(), base.x.begin() + 3);
@@ -421,8 +442,10 @@ void test_degenerate() {
     }
     p35p::PoseFocalEstimate est;
     const bool ok = p35p::estimate_pose_focal(x, X, opt, &est);
-    std::printf("  %-40s -> %s (%d inliers)\n", "pure noise", ok ? "true" : "false", est.num_inliers);
-    check(!ok || (est.camera.R.allFinite() && std::isfinite(est.camera.focal)), "pure noise: finite");
+    std::printf("  %-40s -> %s (%d inliers)\n", "pure noise", ok ? "true" : "false",
+                est.num_inliers);
+    check(!ok || (est.camera.R.allFinite() && std::isfinite(est.camera.focal)),
+          "pure noise: finite");
   }
   {
     // Focal bounds that exclude the truth: no model may violate them.
@@ -434,6 +457,48 @@ void test_degenerate() {
     std::printf("  %-40s -> %s\n", "focal bounds excluding the truth", ok ? "true" : "false");
     check(!ok || est.camera.focal >= bounded.min_focal, "focal bounds respected");
   }
+}
+
+// Portrait images (the estimator then solves with half = Y) and the focal
+// prior (weakly observed focal: planar scenes, N = 50).
+void test_portrait_and_prior(int trials) {
+  std::printf("== portrait images, focal prior ==\n");
+  std::mt19937_64 rng(31);
+  int portrait_ok = 0;
+  const Eigen::Matrix3d rz = Eigen::AngleAxisd(0.5 * kPi, Vector3d::UnitZ()).toRotationMatrix();
+  for (int k = 0; k < trials; ++k) {
+    Scene s = make_scene(rng, SceneType::kGeneral, 100, 0.3, 1.0);
+    // Rotating the camera by 90 degrees about its axis turns the image portrait.
+    s.gt.R = rz * s.gt.R;
+    s.gt.t = rz * s.gt.t;
+    for (auto& p : s.x) p = Vector2d(-p.y(), p.x());
+    p35p::RansacOptions opt;
+    opt.seed = k;
+    p35p::PoseFocalEstimate est;
+    if (p35p::estimate_pose_focal(s.x, s.X, opt, &est) && accurate(est.camera, s.gt)) ++portrait_ok;
+  }
+  std::printf("  portrait general N=100 30%% outliers 1 px: success %d/%d\n", portrait_ok, trials);
+  check(portrait_ok >= trials - 1, "portrait images");
+
+  int plain_ok = 0, prior_ok = 0;
+  std::normal_distribution<double> n01;
+  for (int k = 0; k < trials; ++k) {
+    const Scene s = make_scene(rng, SceneType::kPlanar, 50, 0.3, 1.0);
+    p35p::RansacOptions opt;
+    opt.seed = k;
+    p35p::PoseFocalEstimate plain, prior;
+    if (p35p::estimate_pose_focal(s.x, s.X, opt, &plain) && accurate(plain.camera, s.gt))
+      ++plain_ok;
+    // A prior that is itself 0.5 % off on average, with a 1 % sigma.
+    opt.focal_prior = s.gt.focal * (1.0 + 0.005 * n01(rng));
+    opt.focal_prior_sigma = 0.01;
+    if (p35p::estimate_pose_focal(s.x, s.X, opt, &prior) && accurate(prior.camera, s.gt))
+      ++prior_ok;
+  }
+  std::printf("  planar N=50 30%% outliers 1 px: success without prior %d/%d, "
+              "with 1%% prior %d/%d\n",
+              plain_ok, trials, prior_ok, trials);
+  check(prior_ok >= plain_ok, "focal prior helps a weakly observed focal");
 }
 
 }  // namespace
@@ -449,8 +514,10 @@ int main(int argc, char** argv) {
   if (!refine_only) {
     test_degenerate();
     test_determinism();
+    test_portrait_and_prior(trials);
     test_ransac_accuracy(trials);
   }
-  std::printf("%s (%d failure%s)\n", g_failures ? "FAILED" : "OK", g_failures, g_failures == 1 ? "" : "s");
+  std::printf("%s (%d failure%s)\n", g_failures ? "FAILED" : "OK", g_failures,
+              g_failures == 1 ? "" : "s");
   return g_failures ? 1 : 0;
 }

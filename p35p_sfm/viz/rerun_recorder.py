@@ -1,46 +1,42 @@
 """Rerun recordings of the incremental reconstruction, and of finished COLMAP models.
 
 :class:`RerunRecorder` is an observer of the mapper's events (:mod:`p35p_sfm.events`):
-it writes what happens to a ``.rrd`` file that the rerun viewer opens
-(``rerun FILE.rrd``). :func:`record_model` turns any COLMAP model into such a
+it writes what happens to a `.rrd` file that the rerun viewer opens
+(`rerun FILE.rrd`). :func:`record_model` turns any COLMAP model into such a
 recording.
 
-Timeline ``registration``: step *k* is the state once *k* images have been
+Timeline `registration`: step *k* is the state once *k* images have been
 registered (counted over the whole run, also across models). A global bundle
 adjustment is logged at the step of the registration before it, so each step
 shows the state after that adjustment.
 
-Entity paths (``<name>`` is the image name, escaped as one path part):
+Entity paths (`<name>` is the image name, escaped as one path part with
+`rr.escape_entity_path_part`; see :func:`camera_entity`):
 
-================================ ====================== ==============================================
-entity path                      archetypes             content
-================================ ====================== ==============================================
-``world``                        ViewCoordinates        right-handed, Y down (COLMAP's frame), static
-``world/points``                 Points3D               sparse points coloured from the images,
-                                                        subsampled to ``max_points``
-``world/cameras/<name>``         Transform3D            ``cam_from_world`` (relation ChildFromParent)
-``world/cameras/<name>/image``   Pinhole, EncodedImage  K and resolution scaled to the downscaled
-                                                        image, ``camera_xyz`` RDF; frustum drawn in
-                                                        the highlight colour for the newest image;
-                                                        JPEG copy of the image when found
-``new_image``                    EncodedImage           the newest registered image (2D view)
-``new_image/inliers``            Points2D               its 2D-3D matches kept by the estimator
-``new_image/outliers``           Points2D               its 2D-3D matches rejected by the estimator
-``stats/focal/<name>``           Scalars                focal length estimate of each image (px)
-``stats/num_registered_images``  Scalars                images in the current model
-``stats/num_points3D``           Scalars                3D points in the current model
-``stats/mean_reprojection_error`` Scalars               mean reprojection error (px)
-``log``                          TextLog                one line per registration / adjustment
-================================ ====================== ==============================================
+| entity path | archetypes | content |
+|---|---|---|
+| `world` | ViewCoordinates | right-handed, Y down (as COLMAP's cameras); static |
+| `world/points` | Points3D | sparse points coloured from the images, at most `max_points` |
+| `world/cameras/<name>` | Transform3D | `cam_from_world`, relation ChildFromParent |
+| `world/cameras/<name>/image` | Pinhole, EncodedImage | K and resolution of the downscaled image, `camera_xyz` RDF; frustum orange for the newest image, grey otherwise; JPEG copy of the image when found |
+| `new_image` | EncodedImage | the newest registered image (the blueprint's 2D view) |
+| `new_image/inliers` | Points2D | its 2D-3D matches the estimator kept (green) |
+| `new_image/outliers` | Points2D | its 2D-3D matches the estimator rejected (red) |
+| `stats/focal/<name>` | Scalars | focal length estimate of each image (px) |
+| `stats/num_registered_images` | Scalars | images in the current model |
+| `stats/num_points3D` | Scalars | 3D points in the current model |
+| `stats/mean_reprojection_error` | Scalars | mean reprojection error (px) |
+| `log` | TextLog | one line per registration, global adjustment and finished model |
 
-2D positions (Pinhole, ``new_image/*``) are in pixels of the downscaled image:
-full-resolution pixels times ``min(1, image_max_size / max(width, height))``.
+2D positions (Pinhole, `new_image/*`) are in pixels of the downscaled image:
+full-resolution pixels times `min(1, image_max_size / max(width, height))`.
 
 A camera is logged when it is registered and re-logged only when a bundle
-adjustment moved it meaningfully (see the ``*_TOLERANCE`` constants), so a run
+adjustment moved it meaningfully (see the `*_TOLERANCE` constants), so a run
 over *n* images logs O(n) camera poses, not O(n²). When a new model starts
-(after a ``ModelFinished`` event) ``world/cameras`` and ``world/points`` are
-cleared.
+(after a `ModelFinished` event) `world/cameras` and `world/points` are
+cleared. The file also holds a default blueprint: the 3D view, the newest image,
+the focal and model series, the log.
 """
 
 from __future__ import annotations
@@ -60,10 +56,35 @@ import pycolmap
 import rerun as rr
 import rerun.blueprint as rrb
 
+from p35p_sfm.errors import PipelineError, run_cli
 from p35p_sfm.events import BundleAdjusted, Event, ImageRegistered, ModelFinished
 from p35p_sfm.io import atomic_path
 
 logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RerunConfig:
+    """Settings of a rerun recording.
+
+    Attributes:
+        path: the ``.rrd`` file to write; None writes no file (only useful with ``spawn``).
+        max_points: most 3D points logged per snapshot (a stable random subset beyond it).
+        image_max_size: longest side, in pixels, of the image copies in the recording;
+            0 keeps full resolution.
+        points_interval: log the point cloud every this many registrations (and always
+            after a global bundle adjustment and when a model is finished).
+        spawn: also stream to a rerun viewer started on this machine (needs a display).
+        application_id: the rerun application id.
+    """
+
+    path: Path | None = None
+    max_points: int = 50_000
+    image_max_size: int = 320
+    points_interval: int = 1
+    spawn: bool = False
+    application_id: str = "p35p_sfm"
+
 
 TIMELINE = "registration"
 WORLD = "world"
@@ -91,30 +112,18 @@ _HIGHLIGHT_COLOR = (255, 140, 0)
 _INLIER_COLOR = (40, 200, 70)
 _OUTLIER_COLOR = (230, 40, 40)
 _UNKNOWN_POINT_COLOR = (128, 128, 128)
+_MATCH_RADIUS = rr.Radius.ui_points(3.0)
 _JPEG_QUALITY = 85
+#: Longest side at which images are decoded to colour the points (finer than the copies).
+_COLOR_MAX_SIZE = 1024
 
 
-@dataclass(frozen=True)
-class RerunConfig:
-    """Settings of a rerun recording.
-
-    Attributes:
-        path: the ``.rrd`` file to write; None writes no file (only useful with ``spawn``).
-        max_points: most 3D points logged per snapshot (a stable random subset beyond it).
-        image_max_size: longest side, in pixels, of the image copies in the recording;
-            0 keeps full resolution.
-        points_interval: log the point cloud every this many registrations (and always
-            after a global bundle adjustment and when a model is finished).
-        spawn: also stream to a rerun viewer started on this machine (needs a display).
-        application_id: the rerun application id.
-    """
-
-    path: Path | None = None
-    max_points: int = 50_000
-    image_max_size: int = 320
-    points_interval: int = 1
-    spawn: bool = False
-    application_id: str = "p35p_sfm"
+def _resize(bgr: np.ndarray, camera: pycolmap.Camera, scale: float) -> np.ndarray:
+    """``bgr`` resized to the camera's size times ``scale`` (files may differ from cameras)."""
+    size = (round(camera.width * scale), round(camera.height * scale))
+    if (bgr.shape[1], bgr.shape[0]) == size:
+        return bgr
+    return cv2.resize(bgr, size, interpolation=cv2.INTER_AREA)
 
 
 def camera_entity(image_name: str) -> str:
@@ -146,6 +155,16 @@ def _default_blueprint() -> rrb.Blueprint:
         ),
         collapse_panels=True,
     )
+
+
+@dataclass(frozen=True)
+class _Picture:
+    """One image: decoded to colour points, and its downscaled JPEG copy for the recording."""
+
+    image_id: int
+    rgb: np.ndarray  # at ``scale`` times the camera's size
+    scale: float
+    jpeg: bytes
 
 
 @dataclass(frozen=True)
@@ -182,8 +201,8 @@ class RerunRecorder:
         self.stream = rr.RecordingStream(config.application_id)
         sinks: list[rr.FileSink | rr.GrpcSink] = []
         if config.path is not None:
-            self._tmp = self._files.enter_context(atomic_path(Path(config.path)))
-            sinks.append(rr.FileSink(str(self._tmp)))
+            tmp = self._files.enter_context(atomic_path(Path(config.path)))
+            sinks.append(rr.FileSink(str(tmp)))
         if config.spawn:
             self.stream.spawn(connect=False)
             sinks.append(rr.GrpcSink())
@@ -193,8 +212,8 @@ class RerunRecorder:
         self._logged: dict[int, _LoggedCamera] = {}
         self._newest: int | None = None  # image_id of the highlighted camera
         self._colors: dict[int, tuple[int, int, int]] = {}
-        # (image_id, picture, scale) of the newest image, to colour its new points later.
-        self._pending_colors: tuple[int, np.ndarray, float] | None = None
+        # The newest image, to colour the points triangulated after its event.
+        self._pending_colors: _Picture | None = None
         self._new_model = False
         self._closed = False
 
@@ -271,7 +290,7 @@ class RerunRecorder:
         *,
         highlight: bool,
         focal: float | None = None,
-    ) -> np.ndarray | None:
+    ) -> _Picture | None:
         """Log pose, frustum and (first time only) picture; return the picture if loaded."""
         camera = rec.cameras[image.camera_id]
         cam_from_world = image.cam_from_world()
@@ -293,12 +312,11 @@ class RerunRecorder:
         self.stream.log(focal_entity(image.name), rr.Scalars(focal))
         if not first_time:
             return None
-        scale = self._scale(camera)
-        pixels = self._load_image(image.name, camera, scale)
-        if pixels is not None:
-            self._log_jpeg(f"{entity}/image", pixels)
-            self._sample_colors(image, pixels, scale)
-        return pixels
+        picture = self._load_picture(image, camera)
+        if picture is not None:
+            self._log_jpeg(f"{entity}/image", picture)
+            self._sample_colors(image, picture)
+        return picture
 
     def _log_pinhole(self, camera: pycolmap.Camera, entity: str, highlight: bool) -> None:
         scale = self._scale(camera)
@@ -310,7 +328,8 @@ class RerunRecorder:
                 resolution=[round(camera.width * scale), round(camera.height * scale)],
                 camera_xyz=rr.ViewCoordinates.RDF,
                 color=_HIGHLIGHT_COLOR if highlight else _CAMERA_COLOR,
-                line_width=0.004 if highlight else 0.001,
+                # UI points, not scene units: COLMAP models have no fixed scale.
+                line_width=rr.Radius.ui_points(3.0 if highlight else 1.0),
             ),
         )
 
@@ -328,7 +347,8 @@ class RerunRecorder:
         """
         registered = set(rec.reg_image_ids())
         for image_id in [i for i in self._logged if i not in registered]:
-            self.stream.log(camera_entity(self._logged.pop(image_id).name), rr.Clear(recursive=True))
+            name = self._logged.pop(image_id).name
+            self.stream.log(camera_entity(name), rr.Clear(recursive=True))
         for image_id in sorted(registered - self._logged.keys()):
             self._log_camera(rec, rec.images[image_id], highlight=False)
         if not self._logged:
@@ -353,74 +373,79 @@ class RerunRecorder:
 
     # -- images ---------------------------------------------------------------------------
 
-    def _load_image(self, name: str, camera: pycolmap.Camera, scale: float) -> np.ndarray | None:
-        """The image as RGB at the camera's size times ``scale``, or None if not readable."""
+    def _load_picture(self, image: pycolmap.Image, camera: pycolmap.Camera) -> _Picture | None:
+        """Decode ``image`` from the image directory; None without one or if unreadable."""
         if self.image_dir is None:
             return None
-        path = self.image_dir / name
+        path = self.image_dir / image.name
         if not path.is_file():
             return None
+        display_scale = self._scale(camera)
+        scale = max(display_scale, min(1.0, _COLOR_MAX_SIZE / max(camera.width, camera.height)))
         # Decoding at 1/2, 1/4 or 1/8 size is several times faster for large JPEGs.
-        reduce = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-                  8: cv2.IMREAD_REDUCED_COLOR_8}
-        factor = max(f for f in reduce if f == 1 or f * scale <= 1.0)
+        reduced = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2,
+                   4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+        factor = max(f for f in reduced if f * scale <= 1.0 or f == 1)
         # COLMAP's keypoints are in the stored pixel order: do not apply EXIF rotation.
-        bgr = cv2.imread(str(path), reduce[factor] | cv2.IMREAD_IGNORE_ORIENTATION)
+        bgr = cv2.imread(str(path), reduced[factor] | cv2.IMREAD_IGNORE_ORIENTATION)
         if bgr is None:
             logger.warning("rerun: cannot read image %s", path)
             return None
-        size = (round(camera.width * scale), round(camera.height * scale))
-        if (bgr.shape[1], bgr.shape[0]) != size:
-            bgr = cv2.resize(bgr, size, interpolation=cv2.INTER_AREA)
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-    def _log_jpeg(self, entity: str, rgb: np.ndarray) -> None:
+        bgr = _resize(bgr, camera, scale)
         ok, jpeg = cv2.imencode(
-            ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, _JPEG_QUALITY]
+            ".jpg", _resize(bgr, camera, display_scale), [cv2.IMWRITE_JPEG_QUALITY, _JPEG_QUALITY]
         )
-        if ok:
-            self.stream.log(entity, rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
+        if not ok:
+            logger.warning("rerun: cannot encode image %s", path)
+            return None
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return _Picture(image.image_id, rgb, scale, jpeg.tobytes())
+
+    def _log_jpeg(self, entity: str, picture: _Picture) -> None:
+        self.stream.log(entity, rr.EncodedImage(contents=picture.jpeg, media_type="image/jpeg"))
 
     def _log_new_image(
         self,
         image: pycolmap.Image,
         camera: pycolmap.Camera,
-        picture: np.ndarray | None,
+        picture: _Picture | None,
         event: ImageRegistered,
     ) -> None:
-        scale = self._scale(camera)
-        if picture is None:
-            picture = self._load_image(image.name, camera, scale)
+        if picture is None:  # logged before (re-registered) or no file
+            picture = self._load_picture(image, camera)
         if picture is not None:
             self._log_jpeg(NEW_IMAGE, picture)
-            # Its points triangulated after this event get their colours at the next one.
-            self._pending_colors = (image.image_id, picture, scale)
+            self._pending_colors = picture
         else:
             self.stream.log(NEW_IMAGE, rr.Clear(recursive=False))
-        xy = np.asarray(event.points2D, dtype=np.float64).reshape(-1, 2) * scale
+        xy = np.asarray(event.points2D, dtype=np.float64).reshape(-1, 2) * self._scale(camera)
         mask = np.asarray(event.inlier_mask, dtype=bool)
-        self.stream.log(NEW_INLIERS, rr.Points2D(xy[mask], colors=_INLIER_COLOR, radii=1.5))
-        self.stream.log(NEW_OUTLIERS, rr.Points2D(xy[~mask], colors=_OUTLIER_COLOR, radii=1.5))
+        for entity, points, color in ((NEW_INLIERS, xy[mask], _INLIER_COLOR),
+                                      (NEW_OUTLIERS, xy[~mask], _OUTLIER_COLOR)):
+            self.stream.log(entity, rr.Points2D(points, colors=color, radii=_MATCH_RADIUS))
         self._newest = image.image_id
 
     # -- points ---------------------------------------------------------------------------
 
-    def _sample_colors(self, image: pycolmap.Image, rgb: np.ndarray, scale: float) -> None:
+    def _sample_colors(self, image: pycolmap.Image, picture: _Picture) -> None:
         """Remember a colour for every 3D point ``image`` observes that has none yet."""
-        for point2D in image.get_observation_points2D():
-            point3D_id = point2D.point3D_id
-            if point3D_id not in self._colors:
-                x, y = (point2D.xy * scale).astype(int)
-                y = min(max(y, 0), rgb.shape[0] - 1)
-                x = min(max(x, 0), rgb.shape[1] - 1)
-                self._colors[point3D_id] = tuple(int(c) for c in rgb[y, x])
+        observations = [
+            (p.point3D_id, p.xy) for p in image.get_observation_points2D()
+            if p.point3D_id not in self._colors
+        ]
+        if not observations:
+            return
+        ids, xy = zip(*observations)
+        height, width = picture.rgb.shape[:2]
+        # COLMAP puts pixel centres at +0.5: flooring picks the pixel containing the point.
+        cols = np.clip((np.array(xy) * picture.scale).astype(int), 0, [width - 1, height - 1])
+        colors = picture.rgb[cols[:, 1], cols[:, 0]]
+        self._colors.update(zip(ids, map(tuple, colors.tolist())))
 
     def _sample_pending_colors(self, rec: pycolmap.Reconstruction) -> None:
-        if self._pending_colors is not None:
-            image_id, rgb, scale = self._pending_colors
-            if rec.exists_image(image_id):
-                self._sample_colors(rec.images[image_id], rgb, scale)
-            self._pending_colors = None
+        picture, self._pending_colors = self._pending_colors, None
+        if picture is not None and rec.exists_image(picture.image_id):
+            self._sample_colors(rec.images[picture.image_id], picture)
 
     def _log_points(self, rec: pycolmap.Reconstruction) -> None:
         ids = np.fromiter(rec.point3D_ids(), dtype=np.int64)
@@ -429,14 +454,13 @@ class RerunRecorder:
             # Smallest hashes of the ids: the same points stay chosen as the model grows.
             keys = (ids.astype(np.uint64) * np.uint64(2654435761)) % np.uint64(2**32)
             ids = ids[np.argpartition(keys, cap)[:cap]]
-        xyz = np.empty((len(ids), 3), dtype=np.float32)
-        rgb = np.empty((len(ids), 3), dtype=np.uint8)
-        for row, point3D_id in enumerate(ids.tolist()):
-            point = rec.points3D[point3D_id]
-            xyz[row] = point.xyz
-            color = point.color
-            # Points just triangulated by the mapper have no colour yet (black).
-            rgb[row] = color if color.any() else self._colors.get(point3D_id, _UNKNOWN_POINT_COLOR)
+        points = [rec.point3D(i) for i in ids.tolist()]
+        xyz = np.array([p.xyz for p in points], dtype=np.float32).reshape(-1, 3)
+        rgb = np.array([p.color for p in points], dtype=np.uint8).reshape(-1, 3)
+        # Points just triangulated by the mapper have no colour yet (black).
+        black = ~rgb.any(axis=1)
+        if black.any():
+            rgb[black] = [self._colors.get(i, _UNKNOWN_POINT_COLOR) for i in ids[black].tolist()]
         self.stream.log(POINTS, rr.Points3D(xyz, colors=rgb, radii=rr.Radius.ui_points(2.0)))
 
     def _log_stats(self, rec: pycolmap.Reconstruction) -> None:
@@ -505,20 +529,25 @@ def record_model(
                 )
             )
             if step == 1:
-                recorder._log_points(reconstruction)
+                recorder._log_points(reconstruction)  # same module: no public snapshot API needed
     return Path(path)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command line: ``python -m p35p_sfm.viz.rerun_recorder MODEL_DIR --rrd FILE.rrd``."""
-    from p35p_sfm.errors import PipelineError, run_cli
-
-    parser = argparse.ArgumentParser(description="Turn a COLMAP model into a rerun recording.")
+    """`p35p-sfm view MODEL_DIR --rrd FILE.rrd [--images DIR]`; returns the exit code."""
+    parser = argparse.ArgumentParser(
+        prog="p35p-sfm view", description="Turn a COLMAP model into a rerun recording."
+    )
     parser.add_argument("model_dir", type=Path, help="COLMAP model (cameras/images/points3D)")
-    parser.add_argument("--rrd", type=Path, required=True, help="recording to write")
-    parser.add_argument("--images", type=Path, help="image directory (pictures in the recording)")
-    parser.add_argument("--max-points", type=int, default=RerunConfig.max_points)
-    parser.add_argument("--image-max-size", type=int, default=RerunConfig.image_max_size)
+    parser.add_argument("--rrd", type=Path, required=True, metavar="FILE.rrd",
+                        help="recording to write")
+    parser.add_argument("--images", type=Path, metavar="DIR",
+                        help="image directory (pictures in the recording)")
+    parser.add_argument("--max-points", type=int, default=RerunConfig.max_points, metavar="N",
+                        help="3D points kept, a random subset beyond (default %(default)s)")
+    parser.add_argument("--image-max-size", type=int, default=RerunConfig.image_max_size,
+                        metavar="PX", help="longest side of the image copies, 0: full size "
+                        "(default %(default)s)")
     parser.add_argument("--spawn", action="store_true", help="also open a rerun viewer")
     args = parser.parse_args(argv)
 
@@ -533,7 +562,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             max_points=args.max_points, image_max_size=args.image_max_size, spawn=args.spawn
         )
         written = record_model(reconstruction, args.images, args.rrd, config)
-        logging.getLogger(__name__).info(
+        logger.info(
             "wrote %s (%d images, %d points)",
             written,
             reconstruction.num_reg_images(),

@@ -3,7 +3,6 @@
 #include <algorithm>
 #include <array>
 #include <cmath>
-#include <cstdlib>
 #include <limits>
 #include <random>
 
@@ -15,32 +14,24 @@
 namespace p35p {
 namespace {
 
-// LO: rounds of (collect inliers, robust LM on them) while the MSAC score improves.
+// LO: rounds of (collect inliers, robust LM on them) while the MSAC score
+// improves and the inlier set changes. LO uses Cauchy: the inliers of a raw
+// minimal model still hold outliers near the threshold. The final refinement
+// uses Huber, i.e. least squares on the (now clean) inliers with bounded
+// influence, which lands closest to the least-squares optimum. Inside RANSAC a
+// relative cost tolerance of 1e-6 leaves the parameters ~1 % of their standard
+// deviation from the optimum; the final refinement converges tighter.
 constexpr int kLoRounds = 3;
 constexpr int kLoIterations = 10;
+constexpr double kLoTolerance = 1e-6;
 constexpr int kFinalRounds = 3;
 constexpr int kFinalIterations = 25;
+constexpr double kFinalTolerance = 1e-10;
 // LM on fewer points is barely over-determined (2 residuals each, 7 unknowns).
 constexpr int kMinRefineInliers = 6;
 // 3D point sets whose second covariance eigenvalue is below this fraction of
 // the first are treated as collinear (std ratio 1e-5): pose is unobservable.
 constexpr double kCollinearEigenRatio = 1e-10;
-
-// Development switch for the half-coordinate experiment: 0 = X, 1 = X then Y,
-// 2 = alternate per sample. Read from P35P_HALF_MODE.
-int half_mode() {
-  static const int mode = [] {
-    const char* s = std::getenv("P35P_HALF_MODE");
-    return s ? std::atoi(s) : 0;
-  }();
-  return mode;
-}
-
-RobustLoss dev_loss(const char* var) {
-  const char* s = std::getenv(var);
-  const int v = s ? std::atoi(s) : 2;
-  return v == 0 ? RobustLoss::kTrivial : v == 1 ? RobustLoss::kHuber : RobustLoss::kCauchy;
-}
 
 // Unbiased index in [0, n) from the raw 64-bit stream, so the sequence is the
 // same on every standard library (std::uniform_int_distribution is not).
@@ -81,32 +72,37 @@ bool is_finite(const CameraPoseFocal& cam) {
 class Estimator {
  public:
   Estimator(const std::vector<Eigen::Vector2d>& x, const std::vector<Eigen::Vector3d>& X,
-            const RansacOptions& options, double tau, double min_focal, double max_focal)
-      : x_(x), X_(X), options_(options), n_(static_cast<int>(x.size())),
-        tau_(tau), tau2_(tau * tau), min_focal_(min_focal), max_focal_(max_focal) {
+            double tau, double min_focal, double max_focal)
+      : x_(x), X_(X), n_(static_cast<int>(x.size())), tau_(tau), tau2_(tau * tau),
+        min_focal_(min_focal), max_focal_(max_focal) {
     inliers_.reserve(x.size());
+    previous_.reserve(x.size());
   }
 
-  // MSAC score: sum of squared reprojection errors truncated at tau^2, points
-  // behind the camera charged tau^2. Stops once above `bound` (the result is
-  // then only known to exceed it).
+  // Squared reprojection error of correspondence i; infinite behind the camera.
+  double squared_error(const CameraPoseFocal& cam, int i) const {
+    const Eigen::Vector3d p = cam.R * X_[i] + cam.t;
+    if (!(p.z() > 0.0)) return std::numeric_limits<double>::infinity();
+    const double iz = 1.0 / p.z();
+    const double du = cam.focal * p.x() * iz - x_[i].x();
+    const double dv = cam.focal * p.y() * iz - x_[i].y();
+    return du * du + dv * dv;
+  }
+
+  // MSAC score: squared reprojection errors truncated at tau^2 (points behind
+  // the camera cost tau^2). Stops once above `bound`, since such a model cannot
+  // become the best; the result then only tells it exceeds the bound.
   double score(const CameraPoseFocal& cam, double bound, int* num_inliers) const {
     double s = 0.0;
     int inl = 0;
     for (int i = 0; i < n_; ++i) {
-      const Eigen::Vector3d p = cam.R * X_[i] + cam.t;
-      double e2 = tau2_;
-      if (p.z() > 0.0) {
-        const double iz = 1.0 / p.z();
-        const double du = cam.focal * p.x() * iz - x_[i].x();
-        const double dv = cam.focal * p.y() * iz - x_[i].y();
-        const double d2 = du * du + dv * dv;
-        if (d2 < tau2_) {
-          e2 = d2;
-          ++inl;
-        }
+      const double e2 = squared_error(cam, i);
+      if (e2 < tau2_) {
+        s += e2;
+        ++inl;
+      } else {
+        s += tau2_;
       }
-      s += e2;
       if (s > bound) break;
     }
     *num_inliers = inl;
@@ -115,34 +111,42 @@ class Estimator {
 
   void collect_inliers(const CameraPoseFocal& cam, std::vector<int>* idx) const {
     idx->clear();
-    for (int i = 0; i < n_; ++i) {
-      const Eigen::Vector3d p = cam.R * X_[i] + cam.t;
-      if (!(p.z() > 0.0)) continue;
-      const double iz = 1.0 / p.z();
-      const double du = cam.focal * p.x() * iz - x_[i].x();
-      const double dv = cam.focal * p.y() * iz - x_[i].y();
-      if (du * du + dv * dv < tau2_) idx->push_back(i);
-    }
+    for (int i = 0; i < n_; ++i)
+      if (squared_error(cam, i) < tau2_) idx->push_back(i);
+  }
+
+  bool all_inliers(const CameraPoseFocal& cam, const std::array<int, 4>& sample) const {
+    for (int i : sample)
+      if (!(squared_error(cam, i) < tau2_)) return false;
+    return true;
   }
 
   bool focal_ok(double f) const { return f >= min_focal_ && f <= max_focal_ && f > 0.0; }
 
-  // Repeated robust refinement on the current inliers; keeps each round only
-  // if the MSAC score improves.
-  void optimize(int rounds, int iterations, RobustLoss loss, CameraPoseFocal* cam, double* best_score,
-                int* best_inliers) {
-    RefineOptions ro;
-    ro.loss = loss;
-    ro.loss_scale = tau_;
-    ro.max_iterations = iterations;
-    ro.focal_prior = prior_;
-    ro.focal_prior_sigma = options_.focal_prior_sigma;
-    ro.prior_residual_scale = prior_residual_scale_;
+  void set_prior(double prior, double sigma, double residual_scale) {
+    refine_.focal_prior = prior;
+    refine_.focal_prior_sigma = sigma;
+    refine_.prior_residual_scale = residual_scale;
+  }
+
+  // Rounds of (collect inliers, LM with `loss` on them); a round is kept only
+  // if it lowers the MSAC score, else the loop stops.
+  void optimize(int rounds, int iterations, double tolerance, RobustLoss loss,
+                CameraPoseFocal* cam, double* best_score, int* best_inliers) {
+    refine_.loss = loss;
+    refine_.loss_scale = tau_;
+    refine_.max_iterations = iterations;
+    refine_.function_tolerance = tolerance;
+    previous_.clear();
     for (int r = 0; r < rounds; ++r) {
       collect_inliers(*cam, &inliers_);
       if (static_cast<int>(inliers_.size()) < kMinRefineInliers) return;
+      // Same set as the last round: LM would restart at its own optimum.
+      if (inliers_ == previous_) return;
+      previous_.swap(inliers_);
+      const std::vector<int>& set = previous_;
       CameraPoseFocal trial = *cam;
-      if (!refine_pose_focal(x_, X_, &inliers_, ro, &trial)) return;
+      if (!refine_pose_focal(x_, X_, &set, refine_, &trial)) return;
       if (!is_finite(trial) || !focal_ok(trial.focal)) return;
       int inl = 0;
       const double s = score(trial, std::numeric_limits<double>::infinity(), &inl);
@@ -153,19 +157,13 @@ class Estimator {
     }
   }
 
-  void set_prior(double prior, double residual_scale) {
-    prior_ = prior;
-    prior_residual_scale_ = residual_scale;
-  }
-
  private:
   const std::vector<Eigen::Vector2d>& x_;
   const std::vector<Eigen::Vector3d>& X_;
-  const RansacOptions& options_;
   const int n_;
   const double tau_, tau2_, min_focal_, max_focal_;
-  double prior_ = 0.0, prior_residual_scale_ = 1.0;
-  std::vector<int> inliers_;
+  RefineOptions refine_;
+  std::vector<int> inliers_, previous_;
 };
 
 // Samples needed so that an all-inlier 4-sample is drawn with `confidence`.
@@ -214,10 +212,11 @@ bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
     Xn[i] = (X[i] - c) * inv_d;
   }
 
-  Estimator est(xn, Xn, options, options.max_error * inv_s, options.min_focal * inv_s,
+  Estimator est(xn, Xn, options.max_error * inv_s, options.min_focal * inv_s,
                 options.max_focal * inv_s);
-  // The prior cost is defined in pixel units; residuals shrink by 1/s here.
-  if (options.focal_prior > 0.0) est.set_prior(options.focal_prior * inv_s, inv_s);
+  // The prior term is defined against pixel residuals, which shrink by 1/s here.
+  if (options.focal_prior > 0.0)
+    est.set_prior(options.focal_prior * inv_s, options.focal_prior_sigma, inv_s);
 
   std::mt19937_64 rng(options.seed);
   P35POptions so;
@@ -233,10 +232,21 @@ bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
   CameraPoseFocal best;
   double best_score = std::numeric_limits<double>::infinity();
   int best_inliers = 0;
+  bool best_refined = false;
   int required = options.max_iterations;
   int hypotheses = 0;
   int iter = 0;
-  const int mode = half_mode();
+  // Solve with the image axis of larger spread (X for landscape images): per
+  // all-inlier sample at 1 px noise, solving with the long axis gives a usable
+  // hypothesis ~10 % more often than the short one. Trying both halves on every
+  // sample raises that hit rate by ~8 points for twice the solver time, and on
+  // synthetic scenes did not change the final success rate: not worth it.
+  double spread_x = 0.0, spread_y = 0.0;
+  for (const auto& p : xn) {
+    spread_x += p.x() * p.x();
+    spread_y += p.y() * p.y();
+  }
+  so.half = spread_y > spread_x ? HalfCoordinate::Y : HalfCoordinate::X;
   for (; iter < options.max_iterations; ++iter) {
     if (iter >= options.min_iterations && iter >= required) break;
     for (int k = 0; k < 4; ++k) {
@@ -251,24 +261,27 @@ bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
       xs[k] = xn[idx];
       Xs[k] = Xn[idx];
     }
-    const int num_halves = mode == 1 ? 2 : 1;
-    for (int h = 0; h < num_halves; ++h) {
-      so.half = (mode == 1 ? h == 1 : mode == 2 && (iter & 1)) ? HalfCoordinate::Y
-                                                              : HalfCoordinate::X;
-      solve_p35p(xs, Xs, so, &solutions);
-      for (const CameraPoseFocal& sol : solutions) {
-        if (!is_finite(sol) || !est.focal_ok(sol.focal)) continue;
-        ++hypotheses;
-        int inl = 0;
-        const double sc = est.score(sol, best_score, &inl);
-        if (!(sc < best_score)) continue;
-        best = sol;
-        best_score = sc;
-        best_inliers = inl;
-        if (options.local_optimization && inl >= lo_min_inliers)
-          est.optimize(kLoRounds, kLoIterations, dev_loss("P35P_LO_LOSS"), &best, &best_score, &best_inliers);
-        required = required_iterations(best_inliers, n, options);
+    // A sample made only of inliers of the locally optimised best model would
+    // at best reproduce it (LO already fit those points): count it as an
+    // iteration but skip the solver, which dominates the run time.
+    if (best_refined && est.all_inliers(best, sample)) continue;
+    solve_p35p(xs, Xs, so, &solutions);
+    for (const CameraPoseFocal& sol : solutions) {
+      if (!is_finite(sol) || !est.focal_ok(sol.focal)) continue;
+      ++hypotheses;
+      int inl = 0;
+      const double sc = est.score(sol, best_score, &inl);
+      if (!(sc < best_score)) continue;
+      best = sol;
+      best_score = sc;
+      best_inliers = inl;
+      best_refined = false;
+      if (options.local_optimization && inl >= lo_min_inliers) {
+        est.optimize(kLoRounds, kLoIterations, kLoTolerance, RobustLoss::kCauchy, &best,
+                     &best_score, &best_inliers);
+        best_refined = true;
       }
+      required = required_iterations(best_inliers, n, options);
     }
   }
   estimate->num_iterations = iter;
@@ -276,7 +289,8 @@ bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
   if (best_inliers < options.min_num_inliers || best_inliers < 4) return false;
 
   if (options.final_refinement)
-    est.optimize(kFinalRounds, kFinalIterations, dev_loss("P35P_FINAL_LOSS"), &best, &best_score, &best_inliers);
+    est.optimize(kFinalRounds, kFinalIterations, kFinalTolerance, RobustLoss::kHuber, &best,
+                 &best_score, &best_inliers);
   std::vector<int> inl;
   est.collect_inliers(best, &inl);
   if (static_cast<int>(inl.size()) < options.min_num_inliers || is_collinear_or_point(Xn, &inl))

@@ -20,7 +20,7 @@ struct Loss {
   double inv_c2;  // 1 / scale squared
 
   explicit Loss(const RefineOptions& o)
-      : type(o.loss), c2(o.loss_scale * o.loss_scale), inv_c2(1.0 / (o.loss_scale * o.loss_scale)) {}
+      : type(o.loss), c2(o.loss_scale * o.loss_scale), inv_c2(1.0 / c2) {}
 
   // rho(s) and its derivative w = rho'(s) for s = |r|^2 (IRLS weight).
   double rho(double s) const {
@@ -58,7 +58,9 @@ class Problem {
                                   (options.focal_prior_sigma * options.focal_prior)
                             : 0.0) {}
 
-  int size() const { return indices_ ? static_cast<int>(indices_->size()) : static_cast<int>(x_.size()); }
+  int size() const {
+    return static_cast<int>(indices_ ? indices_->size() : x_.size());
+  }
   int index(int k) const { return indices_ ? (*indices_)[k] : k; }
 
   double prior_residual(double f) const { return prior_k_ * (f - options_.focal_prior); }
@@ -181,6 +183,12 @@ bool refine_pose_focal(const std::vector<Eigen::Vector2d>& x,
     const Eigen::Matrix<double, 7, 1> step =
         -A.selfadjointView<Eigen::Upper>().ldlt().solve(g);
     if (!step.allFinite()) break;
+    // Decrease the Gauss-Newton model predicts (cost = sum rho, gradient 2 g,
+    // Hessian ~ 2 H); when even that is negligible we are at the optimum, and
+    // trying steps would only inflate lambda on rounding noise.
+    const double predicted =
+        -(2.0 * g.dot(step) + step.dot(H.selfadjointView<Eigen::Upper>() * step));
+    if (!(predicted > options.function_tolerance * cost)) break;
     const CameraPoseFocal trial = apply_step(cam, step);
     const double trial_cost = problem.cost(trial);
     if (std::isfinite(trial_cost) && trial_cost < cost) {

@@ -17,7 +17,8 @@ struct RefineOptions {
   RobustLoss loss = RobustLoss::kCauchy;
   double loss_scale = 1.0;  // residual norm where the loss turns robust (image units)
   int max_iterations = 10;  // LM iterations (accepted or rejected steps)
-  // Stop when the relative cost decrease or the relative step falls below these.
+  // Stop when the relative cost decrease (actual, or predicted by the
+  // Gauss-Newton model) or the relative step falls below these.
   double function_tolerance = 1e-10;
   double step_tolerance = 1e-10;
   // Focal prior ((f - prior) / (sigma * prior))^2, disabled when prior <= 0.

@@ -1,12 +1,17 @@
 // P3.5P minimal solver (Wu, CVPR 2015), following the outline of Table 2.
+//
+// The four sextic minors fill the generated 20x30 elimination template; its
+// reduction yields the Groebner basis quartics, whose action-matrix
+// eigenproblem (multiplication by qx) is solved as the equivalent monic
+// degree-10 polynomial det M(qx) (generated) by Sturm bisection. Each real
+// root is polished by Newton on the quadruple constraints before the camera
+// is recovered.
 #include "p35p/p35p.h"
 
 #include <algorithm>
 #include <cmath>
-#include <complex>
 
-#include <Eigen/Dense>
-#include <Eigen/Eigenvalues>
+#include <Eigen/Geometry>
 
 #include "solvers/p35p_template.generated.h"
 
@@ -24,9 +29,6 @@ const char* to_string(P35PStatus status) {
 
 namespace {
 
-using Matrix10 = Eigen::Matrix<double, 10, 10>;
-using Matrix20 = Eigen::Matrix<double, 20, 20>;
-
 // A P3.5P instance in the solver's working frame: x-half convention,
 // normalised image and world coordinates, possibly rotated world.
 struct Problem {
@@ -41,44 +43,342 @@ struct Candidate {
   double focal;
 };
 
-// Below this ratio of singular values of the row-normalised D, the
-// parametrisation is (close to) degenerate: some solution has a rotation
-// quaternion [0, *, *, 0], i.e. qx, qy at infinity (Sec. 4.4).
-constexpr double kDegenerateRatio = 1e-3;
-// Below this ratio, rank(D) <= 1: no auxiliary rotation helps (Sec. 4.4).
-constexpr double kRankOneRatio = 1e-10;
+using Template = Eigen::Matrix<double, 20, 30, Eigen::RowMajor>;
+
+// D (rows scaled to unit length) with no 3-row subset of volume above this
+// is (close to) rank 2: some solution has a rotation quaternion [0, *, *, 0],
+// i.e. qx, qy at infinity, and the frame must be rotated (Sec. 4.4).
+constexpr double kDegenerateVolume = 1e-3;
+// No 2-row subset of area above this: rank(D) <= 1, unsolvable (Sec. 4.4).
+constexpr double kRankOneArea = 1e-10;
+// Normalised world points closer than this (or collinear to this level)
+// leave the pose undetermined.
+constexpr double kWorldDegenerate = 1e-10;
 // Relative pivot size below which the template is treated as rank deficient.
 constexpr double kPivotRatio = 1e-13;
-// Eigenvalues with |imag| below this (relative) are taken as real roots: a
-// pair of nearly equal real roots can come out as a complex pair.
-constexpr double kImagTolerance = 1e-6;
+// Newton iterations on each root (one is usually enough) and the relative
+// step below which it has converged.
+constexpr int kPolishIterations = 3;
+constexpr double kPolishConverged = 1e-9;
+// Largest error of the 7 used coordinates (normalised image units, ~1e-12
+// for converged roots) for a candidate to count as a solution.
+constexpr double kConsistency = 1e-9;
 // Working-frame focal lengths below this are the trivial (f = 0) solutions of
 // coplanar points (Sec. 3.3); image coordinates are normalised to O(1).
-constexpr double kMinFocal = 1e-8;
+constexpr double kMinFocal = 1e-6;
 
-// Singular value ratios sigma_3 / sigma_1 and sigma_2 / sigma_1 of D with its
-// rows scaled to unit length.
-void degeneracy_ratios(const Problem& p, double* ratio3, double* ratio2) {
+// --- degeneracy (Sec. 4.4) ------------------------------------------------------
+
+// Largest volume of 3 and area of 2 unit-scaled rows of D: 0 when rank(D) is
+// below 3 resp. 2, up to 1 for orthogonal rows.
+void degeneracy_measures(const Problem& p, double* volume, double* area) {
   double d[4][3];
   generated::compute_degeneracy_matrix(p.x, p.y, p.X, d);
-  Eigen::Matrix<double, 4, 3> D;
+  Eigen::Vector3d rows[4];
+  double max_norm = 0.0;
   for (int r = 0; r < 4; ++r) {
-    const Eigen::Vector3d row(d[r][0], d[r][1], d[r][2]);
+    rows[r] = Eigen::Vector3d(d[r][0], d[r][1], d[r][2]);
+    max_norm = std::max(max_norm, rows[r].norm());
+  }
+  for (Eigen::Vector3d& row : rows) {
     const double n = row.norm();
-    D.row(r) = n > 0.0 ? Eigen::RowVector3d(row.transpose() / n) : Eigen::RowVector3d::Zero();
+    // Rows that vanish up to rounding stay zero rather than become noise.
+    row = n > 1e-12 * max_norm ? Eigen::Vector3d(row / n) : Eigen::Vector3d::Zero();
   }
-  Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> es;
-  es.computeDirect(D.transpose() * D, Eigen::EigenvaluesOnly);
-  const Eigen::Vector3d ev = es.eigenvalues().cwiseMax(0.0);  // ascending
-  if (!(ev(2) > 0.0)) {
-    *ratio3 = *ratio2 = 0.0;
-    return;
+  *volume = *area = 0.0;
+  for (int a = 0; a < 4; ++a) {
+    for (int b = a + 1; b < 4; ++b) {
+      const Eigen::Vector3d cross = rows[a].cross(rows[b]);
+      *area = std::max(*area, cross.norm());
+      for (int c = b + 1; c < 4; ++c) *volume = std::max(*volume, std::abs(cross.dot(rows[c])));
+    }
   }
-  *ratio3 = std::sqrt(ev(0) / ev(2));
-  *ratio2 = std::sqrt(ev(1) / ev(2));
 }
 
-// F(qx, qy), 4x3, from the structured row parameters.
+// Coincident or collinear (normalised) world points.
+bool world_points_degenerate(const Eigen::Vector3d Xn[4]) {
+  double max_area = 0.0;
+  for (int a = 0; a < 4; ++a) {
+    for (int b = a + 1; b < 4; ++b) {
+      if (!((Xn[a] - Xn[b]).norm() > kWorldDegenerate)) return true;
+      for (int c = b + 1; c < 4; ++c) {
+        max_area = std::max(max_area, (Xn[b] - Xn[a]).cross(Xn[c] - Xn[a]).norm());
+      }
+    }
+  }
+  return !(max_area > kWorldDegenerate);
+}
+
+// --- elimination template -------------------------------------------------------
+
+// Eliminates the 15 columns of degree >= 5 (partial pivoting); the bottom 5
+// rows are then the quartics on columns 15..29, brought to G-J form on the
+// quartic columns. red = the first 4 quartics' basis coefficients.
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
+// Most of the solver's time; AVX2/FMA when the CPU has it (runtime dispatch).
+__attribute__((target_clones("arch=x86-64-v3", "default")))
+#endif
+bool reduce_template(Template& T, double red[4][10]) {
+  constexpr int kCols = 30;
+  double* row[20];  // row permutation instead of copying rows
+  for (int r = 0; r < 20; ++r) row[r] = T.data() + r * kCols;
+  double max_pivot = 0.0;
+  for (int k = 0; k < 20; ++k) {
+    int p = k;
+    double best = std::abs(row[k][k]);
+    for (int r = k + 1; r < 20; ++r) {
+      const double v = std::abs(row[r][k]);
+      if (v > best) {
+        best = v;
+        p = r;
+      }
+    }
+    max_pivot = std::max(max_pivot, best);
+    if (!(best > kPivotRatio * max_pivot)) return false;
+    std::swap(row[k], row[p]);
+    const double* __restrict pivot_row = row[k];
+    const double inv = 1.0 / pivot_row[k];
+    // High-degree columns: rows below only; quartic columns: all 5 quartic rows.
+    for (int r = (k < 15 ? k + 1 : 15); r < 20; ++r) {
+      if (r == k) continue;
+      double* __restrict target = row[r];
+      const double f = target[k] * inv;
+      for (int c = k + 1; c < kCols; ++c) target[c] -= f * pivot_row[c];
+    }
+  }
+  for (int q = 0; q < 4; ++q) {
+    const double inv = 1.0 / row[15 + q][15 + q];
+    for (int j = 0; j < 10; ++j) red[q][j] = row[15 + q][20 + j] * inv;
+  }
+  return true;
+}
+
+// --- real roots of the degree-10 polynomial -----------------------------------------
+
+double horner(const double* c, int degree, double x) {
+  double v = c[degree];
+  for (int i = degree - 1; i >= 0; --i) v = v * x + c[i];
+  return v;
+}
+
+// Sturm sequence s_0 = p, s_1 = p', s_{k+1} = -(s_{k-1} mod s_k), each
+// scaled to a unit leading coefficient. Stored as the quotients of
+// s_{k-1} = Q_k s_k - n_k s_{k+1}, so that evaluating the whole sequence
+// costs a few flops per member.
+class SturmChain {
+ public:
+  // c: coefficients ascending, c[10] = 1.
+  explicit SturmChain(const double c[11]) {
+    double prev[11], cur[11];
+    for (int i = 0; i <= 10; ++i) prev[i] = c[i];
+    for (int i = 0; i < 10; ++i) cur[i] = (i + 1) * c[i + 1] / 10.0;
+    int dp = 10, dc = 9;
+    length_ = 2;
+    while (true) {
+      // prev = Q cur + rem.
+      double rem[11];
+      for (int i = 0; i <= dp; ++i) rem[i] = prev[i];
+      double* q = quotient_[length_ - 1];
+      qdeg_[length_ - 1] = dp - dc;
+      for (int d = dp; d >= dc; --d) {
+        const double f = rem[d] / cur[dc];
+        q[d - dc] = f;
+        for (int i = 0; i <= dc; ++i) rem[d - dc + i] -= f * cur[i];
+      }
+      int dr = dc - 1;
+      double scale = 0.0;
+      for (int i = 0; i <= dp; ++i) scale = std::max(scale, std::abs(prev[i]));
+      // Leading coefficients that are zero up to rounding are dropped.
+      while (dr >= 0 && std::abs(rem[dr]) <= 1e-14 * scale) --dr;
+      if (dr < 0) break;  // cur is the gcd: a multiple root; the chain ends at cur
+      const double lead = std::abs(rem[dr]);
+      scale_[length_ - 1] = lead;
+      for (int i = 0; i <= dc; ++i) prev[i] = cur[i];
+      for (int i = 0; i <= dr; ++i) cur[i] = -rem[i] / lead;
+      dp = dc;
+      dc = dr;
+      ++length_;
+      if (dc == 0) break;
+    }
+    // The last two members, evaluated directly.
+    for (int i = 0; i <= dp; ++i) last_[0][i] = prev[i];
+    for (int i = 0; i <= dc; ++i) last_[1][i] = cur[i];
+    last_deg_[0] = dp;
+    last_deg_[1] = dc;
+  }
+
+  // Number of sign changes of the sequence at x.
+  int sign_changes(double x) const {
+    double next = horner(last_[1], last_deg_[1], x);      // s_{m}
+    double value = horner(last_[0], last_deg_[0], x);     // s_{m-1}
+    int changes = 0;
+    double last_nonzero = next;
+    auto visit = [&](double v) {
+      if (v == 0.0) return;
+      if (last_nonzero != 0.0 && (v > 0.0) != (last_nonzero > 0.0)) ++changes;
+      last_nonzero = v;
+    };
+    visit(value);
+    for (int k = length_ - 2; k >= 1; --k) {
+      const double q = qdeg_[k] == 1 ? quotient_[k][0] + quotient_[k][1] * x
+                                     : horner(quotient_[k], qdeg_[k], x);
+      const double prev = q * value - scale_[k] * next;
+      next = value;
+      value = prev;
+      visit(value);
+    }
+    return changes;
+  }
+
+ private:
+  double quotient_[11][11];
+  int qdeg_[11];
+  double scale_[11];
+  double last_[2][11];
+  int last_deg_[2];
+  int length_;
+};
+
+// Root of p in (a, b) where fa = p(a), fb = p(b) have opposite signs:
+// Newton steps from the regula falsi point, falling back to bisection when
+// they leave the bracket. Moderate accuracy suffices: each root is polished
+// on the original equations afterwards.
+double refine_root(const double c[11], double a, double b, double fa, double fb) {
+  const bool fa_positive = fa > 0.0;
+  double x = a - fa * (b - a) / (fb - fa);
+  if (!(x > a && x < b)) x = 0.5 * (a + b);
+  for (int iter = 0; iter < 40; ++iter) {
+    double f = c[10], df = 0.0;
+    for (int i = 9; i >= 0; --i) {
+      df = df * x + f;
+      f = f * x + c[i];
+    }
+    if (f == 0.0) return x;
+    if ((f > 0.0) == fa_positive) {
+      a = x;
+    } else {
+      b = x;
+    }
+    double next = x - f / df;
+    if (!(next > a && next < b)) next = 0.5 * (a + b);
+    const double tol = 1e-12 * std::max(1.0, std::abs(next));
+    if (std::abs(next - x) <= tol || b - a <= tol) return next;
+    x = next;
+  }
+  return x;
+}
+
+// Distinct real roots of the monic degree-10 polynomial c; returns their number.
+int real_roots(const double c[11], double roots[10]) {
+  // Fujiwara's bound |root| <= 2 max_k |c_{10-k}|^(1/k), to a power of 2.
+  double bound = 1.0;
+  for (int doublings = 0; doublings < 1100; ++doublings) {
+    bool ok = true;
+    double power = 1.0;
+    for (int k = 1; k <= 10 && ok; ++k) {
+      power *= 0.5 * bound;
+      ok = std::abs(c[10 - k]) * (k == 10 ? 0.5 : 1.0) <= power;
+    }
+    if (ok) break;
+    bound *= 2.0;
+  }
+  if (!std::isfinite(bound)) return 0;
+  const SturmChain chain(c);
+  struct Interval {
+    double a, b;
+    int va, vb;
+  };
+  Interval stack[64];
+  int top = 0, found = 0;
+  stack[top++] = {-bound, bound, chain.sign_changes(-bound), chain.sign_changes(bound)};
+  for (int evaluations = 0; top > 0 && found < 10 && evaluations < 300;) {
+    const Interval iv = stack[--top];
+    const int count = iv.va - iv.vb;
+    if (count <= 0) continue;
+    if (count == 1) {
+      const double fa = horner(c, 10, iv.a), fb = horner(c, 10, iv.b);
+      if (fa != 0.0 && fb != 0.0 && (fa > 0.0) != (fb > 0.0)) {
+        roots[found++] = refine_root(c, iv.a, iv.b, fa, fb);
+        continue;
+      }
+    }
+    const double mid = 0.5 * (iv.a + iv.b);
+    if (iv.b - iv.a <= 1e-12 * std::max(1.0, std::abs(mid))) {
+      roots[found++] = mid;  // a tight cluster or a multiple root
+      continue;
+    }
+    const int vm = chain.sign_changes(mid);
+    ++evaluations;
+    if (top + 2 > 64) break;
+    stack[top++] = {iv.a, mid, iv.va, vm};
+    stack[top++] = {mid, iv.b, vm, iv.vb};
+  }
+  return found;
+}
+
+// --- per-root recovery -------------------------------------------------------------
+
+// Solves A z = b (4x4) by Gaussian elimination with partial pivoting.
+bool solve4(Eigen::Matrix4d A, Eigen::Vector4d b, Eigen::Vector4d* z) {
+  for (int k = 0; k < 4; ++k) {
+    int p = k;
+    for (int r = k + 1; r < 4; ++r) {
+      if (std::abs(A(r, k)) > std::abs(A(p, k))) p = r;
+    }
+    if (!(A(p, k) != 0.0)) return false;
+    if (p != k) {
+      A.row(k).swap(A.row(p));
+      std::swap(b(k), b(p));
+    }
+    for (int r = k + 1; r < 4; ++r) {
+      const double f = A(r, k) / A(k, k);
+      A.row(r).tail(3 - k) -= f * A.row(k).tail(3 - k);
+      b(r) -= f * b(k);
+    }
+  }
+  for (int k = 3; k >= 0; --k) {
+    double v = b(k);
+    for (int c = k + 1; c < 4; ++c) v -= A(k, c) * (*z)(c);
+    (*z)(k) = v / A(k, k);
+  }
+  return z->allFinite();
+}
+
+// Null vector of a rank-3 4x4 matrix: the largest of the generalised cross
+// products (cofactor vectors) of its four row triples.
+Eigen::Vector4d null_vector4(const Eigen::Matrix4d& A) {
+  // 2x2 minors m[p][q] of row pair kPairs[3 + p] (rows (1,2), (1,3), (2,3))
+  // on column pair kPairs[q].
+  constexpr int kPairs[6][2] = {{0, 1}, {0, 2}, {0, 3}, {1, 2}, {1, 3}, {2, 3}};
+  double m[3][6];
+  for (int p = 0; p < 3; ++p) {
+    const int r0 = kPairs[3 + p][0], r1 = kPairs[3 + p][1];
+    for (int q = 0; q < 6; ++q) {
+      const int c0 = kPairs[q][0], c1 = kPairs[q][1];
+      m[p][q] = A(r0, c0) * A(r1, c1) - A(r0, c1) * A(r1, c0);
+    }
+  }
+  // Cofactors of the triple (row a, rows of m[p]): n_j = (-1)^j det(columns
+  // other than j), each expanded along row a.
+  auto cross3 = [&](int a, int p) {
+    const double* mm = m[p];
+    Eigen::Vector4d n;
+    n(0) = A(a, 1) * mm[5] - A(a, 2) * mm[4] + A(a, 3) * mm[3];
+    n(1) = -(A(a, 0) * mm[5] - A(a, 2) * mm[2] + A(a, 3) * mm[1]);
+    n(2) = A(a, 0) * mm[4] - A(a, 1) * mm[2] + A(a, 3) * mm[0];
+    n(3) = -(A(a, 0) * mm[3] - A(a, 1) * mm[1] + A(a, 2) * mm[0]);
+    return n;
+  };
+  // Triples {0,1,2}, {0,1,3}, {0,2,3}, {1,2,3} as (first row, pair of the others).
+  const Eigen::Vector4d candidates[4] = {cross3(0, 0), cross3(0, 1), cross3(0, 2), cross3(1, 2)};
+  int best = 0;
+  for (int k = 1; k < 4; ++k) {
+    if (candidates[k].squaredNorm() > candidates[best].squaredNorm()) best = k;
+  }
+  return candidates[best];
+}
+
+// F(qx, qy) (4x3) from the structured row parameters.
 Eigen::Matrix<double, 4, 3> evaluate_f(const double fp[4][generated::kRowParams], double qx,
                                        double qy) {
   const double d = qx * qx - qy * qy, m = qx * qy, c = 1.0 - qx * qx - qy * qy;
@@ -93,7 +393,7 @@ Eigen::Matrix<double, 4, 3> evaluate_f(const double fp[4][generated::kRowParams]
 }
 
 // Null vector of a rank-2 4x3 matrix: the largest cross product of two rows.
-Eigen::Vector3d null_vector(const Eigen::Matrix<double, 4, 3>& F) {
+Eigen::Vector3d null_vector43(const Eigen::Matrix<double, 4, 3>& F) {
   Eigen::Vector3d best = Eigen::Vector3d::Zero();
   double best_norm = -1.0;
   for (int a = 0; a < 4; ++a) {
@@ -109,78 +409,111 @@ Eigen::Vector3d null_vector(const Eigen::Matrix<double, 4, 3>& F) {
   return best;
 }
 
-// Pose and focal from (qx, qy): [fc, fs, 1] spans the null space of F
-// (Sec. 4.3), then t by least squares on the 7 image coordinate constraints.
-bool recover_camera(const Problem& p, const double fp[4][generated::kRowParams], double qx,
-                    double qy, Candidate* out) {
-  const Eigen::Vector3d n = null_vector(evaluate_f(fp, qx, qy));
-  if (!(std::abs(n(2)) > 0.0)) return false;
-  const double fc = n(0) / n(2), fs = n(1) / n(2);
+// Residual and Jacobian of the quadruple constraints F(qx, qy) [fc, fs, 1]^T
+// as a square system in z = (fc, fs, qx, qy).
+void quadruple_residual(const double fp[4][generated::kRowParams], const Eigen::Vector4d& z,
+                        Eigen::Vector4d* r, Eigen::Matrix4d* J) {
+  const double fc = z(0), fs = z(1), x = z(2), y = z(3);
+  const double d = x * x - y * y, m = x * y, c = 1.0 - x * x - y * y;
+  for (int k = 0; k < 4; ++k) {
+    const double* p = fp[k];
+    const double f0 = p[0] + p[1] * x + p[2] * y + p[3] * d + p[4] * m;
+    const double f1 = p[5] + p[6] * x + p[7] * y + p[8] * d + p[9] * m;
+    (*r)(k) = f0 * fc + f1 * fs + p[10] * x + p[11] * y + p[12] * c;
+    (*J)(k, 0) = f0;
+    (*J)(k, 1) = f1;
+    (*J)(k, 2) = (p[1] + 2 * p[3] * x + p[4] * y) * fc + (p[6] + 2 * p[8] * x + p[9] * y) * fs +
+                 p[10] - 2 * p[12] * x;
+    (*J)(k, 3) = (p[2] - 2 * p[3] * y + p[4] * x) * fc + (p[7] - 2 * p[8] * y + p[9] * x) * fs +
+                 p[11] - 2 * p[12] * y;
+  }
+}
+
+// Newton on the quadruple constraints: sharpens a root found through the
+// univariate polynomial, whose coefficients limit accuracy when roots cluster.
+// A step that increases the residual is not taken.
+void polish(const double fp[4][generated::kRowParams], Eigen::Vector4d* z) {
+  Eigen::Vector4d r, step;
+  Eigen::Matrix4d J;
+  quadruple_residual(fp, *z, &r, &J);
+  double norm = r.squaredNorm();
+  for (int it = 0; it < kPolishIterations && norm > 0.0; ++it) {
+    if (!solve4(J, r, &step)) return;
+    const Eigen::Vector4d next = *z - step;
+    const bool converged = step.squaredNorm() <=
+                           kPolishConverged * kPolishConverged * (1.0 + next.squaredNorm());
+    Eigen::Vector4d r_next;
+    Eigen::Matrix4d J_next;
+    if (converged) {
+      *z = next;  // the next step would be far below rounding
+      return;
+    }
+    quadruple_residual(fp, next, &r_next, &J_next);
+    const double norm_next = r_next.squaredNorm();
+    if (!(norm_next < norm)) return;
+    *z = next;
+    r = r_next;
+    J = J_next;
+    norm = norm_next;
+  }
+}
+
+// Pose and focal from (fc, fs, qx, qy) (Eq. 8-11), then t by least squares on
+// the 7 image coordinate constraints.
+bool recover_camera(const Problem& p, const Eigen::Vector4d& z, Candidate* out) {
+  const double fc = z(0), fs = z(1), qx = z(2), qy = z(3);
   const double focal = std::hypot(fc, fs);
   if (!(focal > kMinFocal) || !std::isfinite(focal)) return false;
-
-  const double s = 1.0 + qx * qx + qy * qy;
+  // R = R(z, theta) R_rho, R_rho from the quaternion [1, qx, qy, 0] / norm.
+  const double s = 1.0 / (1.0 + qx * qx + qy * qy);
   Eigen::Matrix3d R_rho;
   R_rho << 1 + qx * qx - qy * qy, 2 * qx * qy, 2 * qy,
            2 * qx * qy, 1 - qx * qx + qy * qy, -2 * qx,
            -2 * qy, 2 * qx, 1 - qx * qx - qy * qy;
-  R_rho /= s;
   const double c = fc / focal, sn = fs / focal;
-  Eigen::Matrix3d R_theta;
-  R_theta << c, -sn, 0, sn, c, 0, 0, 0, 1;
-  const Eigen::Matrix3d R = R_theta * R_rho;
+  Eigen::Matrix3d R;
+  R.row(0) = s * (c * R_rho.row(0) - sn * R_rho.row(1));
+  R.row(1) = s * (sn * R_rho.row(0) + c * R_rho.row(1));
+  R.row(2) = s * R_rho.row(2);
 
-  // focal * (R X + t)_x = x (R X + t)_z, and likewise for y: linear in t.
-  Eigen::Matrix3d AtA = Eigen::Matrix3d::Zero();
-  Eigen::Vector3d Atb = Eigen::Vector3d::Zero();
-  auto add = [&](const Eigen::Vector3d& a, double b) {
-    AtA.noalias() += a * a.transpose();
-    Atb += a * b;
-  };
+  // f (RX + t)_x = x (RX + t)_z for x_1..x_4 and likewise y_1..y_3: rows
+  // [f, 0, -x_i] and [0, f, -y_i]; the normal equations solved in closed form.
+  Eigen::Vector3d RX[4];
+  double sx = 0, sy = 0, sxx = 0, b0 = 0, b1 = 0, b2 = 0;
   for (int i = 0; i < 4; ++i) {
-    const Eigen::Vector3d RX = R * Eigen::Vector3d(p.X[i][0], p.X[i][1], p.X[i][2]);
-    add(Eigen::Vector3d(focal, 0.0, -p.x[i]), p.x[i] * RX(2) - focal * RX(0));
-    if (i < 3) add(Eigen::Vector3d(0.0, focal, -p.y[i]), p.y[i] * RX(2) - focal * RX(1));
+    RX[i] = R * Eigen::Vector3d(p.X[i][0], p.X[i][1], p.X[i][2]);
+    const double ex = p.x[i] * RX[i](2) - focal * RX[i](0);
+    sx += p.x[i];
+    sxx += p.x[i] * p.x[i];
+    b0 += focal * ex;
+    b2 -= p.x[i] * ex;
+    if (i < 3) {
+      const double ey = p.y[i] * RX[i](2) - focal * RX[i](1);
+      sy += p.y[i];
+      sxx += p.y[i] * p.y[i];
+      b1 += focal * ey;
+      b2 -= p.y[i] * ey;
+    }
   }
-  const Eigen::Vector3d t = AtA.ldlt().solve(Atb);
+  // [[4f^2, 0, -f sx], [0, 3f^2, -f sy], [-f sx, -f sy, sxx]] t = b.
+  const double schur = sxx - sx * sx / 4.0 - sy * sy / 3.0;
+  if (!(std::abs(schur) > 0.0)) return false;
+  Eigen::Vector3d t;
+  t(2) = (b2 + sx * b0 / (4.0 * focal) + sy * b1 / (3.0 * focal)) / schur;
+  t(0) = (b0 + focal * sx * t(2)) / (4.0 * focal * focal);
+  t(1) = (b1 + focal * sy * t(2)) / (3.0 * focal * focal);
   if (!t.allFinite()) return false;
+  // A root that did not converge to a solution of the 7 constraints is no
+  // solution at all, whatever the filter says.
+  for (int i = 0; i < 4; ++i) {
+    const Eigen::Vector3d q = RX[i] + t;
+    if (!(std::abs(focal * q(0) / q(2) - p.x[i]) < kConsistency)) return false;
+    if (i < 3 && !(std::abs(focal * q(1) / q(2) - p.y[i]) < kConsistency)) return false;
+  }
   out->R = R;
   out->t = t;
   out->focal = focal;
   return true;
-}
-
-// Gauss-Newton step on the four minors (overdetermined in qx, qy): sharpens
-// roots read from the eigen decomposition.
-void polish_root(const double minors[4][28], double* qx, double* qy) {
-  double pw_x[7], pw_y[7];
-  pw_x[0] = pw_y[0] = 1.0;
-  for (int e = 1; e < 7; ++e) {
-    pw_x[e] = pw_x[e - 1] * *qx;
-    pw_y[e] = pw_y[e - 1] * *qy;
-  }
-  Eigen::Matrix<double, 4, 2> J = Eigen::Matrix<double, 4, 2>::Zero();
-  Eigen::Vector4d r = Eigen::Vector4d::Zero();
-  for (int d = 0, idx = 0; d <= 6; ++d) {
-    for (int b = 0; b <= d; ++b, ++idx) {
-      const int a = d - b;
-      const double v = pw_x[a] * pw_y[b];
-      const double dx = a > 0 ? a * pw_x[a - 1] * pw_y[b] : 0.0;
-      const double dy = b > 0 ? b * pw_x[a] * pw_y[b - 1] : 0.0;
-      for (int k = 0; k < 4; ++k) {
-        r(k) += minors[k][idx] * v;
-        J(k, 0) += minors[k][idx] * dx;
-        J(k, 1) += minors[k][idx] * dy;
-      }
-    }
-  }
-  const Eigen::Matrix2d JtJ = J.transpose() * J;
-  const double det = JtJ.determinant();
-  if (!(std::abs(det) > 1e-300)) return;
-  const Eigen::Vector2d step = JtJ.inverse() * (J.transpose() * r);
-  if (!step.allFinite()) return;
-  *qx -= step(0);
-  *qy -= step(1);
 }
 
 enum class AttemptResult { kSolved, kRankDeficient };
@@ -196,40 +529,43 @@ AttemptResult solve_working_frame(const Problem& p, Sink&& sink) {
     double scale = 0.0;
     for (double c : m) scale = std::max(scale, std::abs(c));
     if (!(scale > 0.0) || !std::isfinite(scale)) return AttemptResult::kRankDeficient;
-    for (double& c : m) c /= scale;
+    const double inv = 1.0 / scale;
+    for (double& c : m) c *= inv;
   }
 
-  Eigen::Matrix<double, 20, 30> T;
+  Template T;
   generated::fill_template(minors, T);
-  const Eigen::PartialPivLU<Matrix20> lu(T.leftCols<20>());
-  const auto diag = lu.matrixLU().diagonal().cwiseAbs();
-  if (!(diag.minCoeff() > kPivotRatio * diag.maxCoeff())) return AttemptResult::kRankDeficient;
-  const Eigen::Matrix<double, 20, 10> Y = lu.solve(T.rightCols<10>());
-  Matrix10 A;
-  generated::fill_action_matrix(Y, A);
-  if (!A.allFinite()) return AttemptResult::kRankDeficient;
+  double red[4][10];
+  if (!reduce_template(T, red)) return AttemptResult::kRankDeficient;
+  double M[4][4][5];
+  generated::fill_pencil(red, M);
+  double charpoly[11];
+  generated::pencil_determinant(M, charpoly);
+  for (double c : charpoly) {
+    if (!std::isfinite(c)) return AttemptResult::kRankDeficient;
+  }
 
-  const Eigen::EigenSolver<Matrix10> es(A, true);
-  if (es.info() != Eigen::Success) return AttemptResult::kRankDeficient;
-  const auto& values = es.eigenvalues();
-  const auto& vectors = es.eigenvectors();
-  for (int i = 0; i < 10; ++i) {
-    const std::complex<double> lambda = values(i);
-    if (std::abs(lambda.imag()) > kImagTolerance * (1.0 + std::abs(lambda.real()))) continue;
-    // Complex pairs from nearly double real roots: the positive-imaginary one
-    // stands for both; polishing may still separate them.
-    if (lambda.imag() < 0.0) continue;
-    std::complex<double> num = 0.0;
-    double den = 0.0;
-    for (const auto& pr : generated::kQyPairs) {
-      num += vectors(pr[0], i) * std::conj(vectors(pr[1], i));
-      den += std::norm(vectors(pr[1], i));
+  double roots[10];
+  const int num_roots = real_roots(charpoly, roots);
+  for (int i = 0; i < num_roots; ++i) {
+    const double qx = roots[i];
+    Eigen::Matrix4d Mq;
+    for (int r = 0; r < 4; ++r) {
+      for (int b = 0; b < 4; ++b) Mq(r, b) = horner(M[r][b], generated::kPencilDegree[b], qx);
     }
+    // u = [1, qy, qy^2, qy^3] up to scale: qy by least squares on the ratios.
+    const Eigen::Vector4d u = null_vector4(Mq);
+    const double den = u.head<3>().squaredNorm();
     if (!(den > 0.0)) continue;
-    double qx = lambda.real(), qy = (num / den).real();
-    polish_root(minors, &qx, &qy);
+    const double qy = u.tail<3>().dot(u.head<3>()) / den;
+    // [fc, fs, 1] spans the null space of F(qx, qy) (Sec. 4.3).
+    const Eigen::Vector3d n = null_vector43(evaluate_f(fp, qx, qy));
+    if (!(std::abs(n(2)) > 0.0)) continue;
+    Eigen::Vector4d z(n(0) / n(2), n(1) / n(2), qx, qy);
+    if (!z.allFinite() || !(std::hypot(z(0), z(1)) > kMinFocal)) continue;
+    polish(fp, &z);
     Candidate c;
-    if (recover_camera(p, fp, qx, qy, &c)) sink(c);
+    if (recover_camera(p, z, &c)) sink(c);
   }
   return AttemptResult::kSolved;
 }
@@ -287,42 +623,64 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
     base.y[i] = (half_y ? x[i](0) : x[i](1)) / image_scale;
     Xn[i] = Z * (X[i] - centroid) / world_scale;
   }
+  if (world_points_degenerate(Xn)) {
+    *status = P35PStatus::kDegenerate;
+    return 0;
+  }
 
-  // Auxiliary world rotations (Sec. 4.4), tried in turn when D says the
-  // current frame is degenerate or the template turns out rank deficient.
+  // Auxiliary world rotations (Sec. 4.4): the first frame whose D is not
+  // (nearly) rank 2 is solved; the next is tried if its template turns out
+  // rank deficient. When every frame is nearly degenerate, the best is used.
   static const Eigen::Matrix3d kAux[] = {
       Eigen::Matrix3d::Identity(),
       axis_rotation(0, M_PI / 2),
       axis_rotation(1, M_PI / 2),
       axis_rotation(2, 0.7) * axis_rotation(0, 1.1),
   };
-  bool any_rank_two = false;
-  for (const Eigen::Matrix3d& aux : kAux) {
-    Problem p = base;
-    for (int i = 0; i < 4; ++i) {
-      const Eigen::Vector3d Xr = aux * Xn[i];
-      for (int c = 0; c < 3; ++c) p.X[i][c] = Xr(c);
+  constexpr int kNumAux = 4;
+  Problem frames[kNumAux];
+  double volume[kNumAux];
+  bool tried[kNumAux] = {false, false, false, false};
+  int evaluated = 0;
+  for (int attempt = 0; attempt < kNumAux; ++attempt) {
+    // Next frame: the first non-degenerate one not yet tried, else the best.
+    int pick = -1;
+    for (int f = 0; f < kNumAux && pick < 0; ++f) {
+      if (tried[f]) continue;
+      if (f >= evaluated) {
+        frames[f] = base;
+        for (int i = 0; i < 4; ++i) {
+          const Eigen::Vector3d Xr = kAux[f] * Xn[i];
+          for (int c = 0; c < 3; ++c) frames[f].X[i][c] = Xr(c);
+        }
+        double area;
+        degeneracy_measures(frames[f], &volume[f], &area);
+        evaluated = f + 1;
+        if (f == 0 && !(area > kRankOneArea)) {
+          *status = P35PStatus::kDegenerate;  // rank(D) <= 1 in any frame
+          return 0;
+        }
+      }
+      if (volume[f] >= kDegenerateVolume) pick = f;
     }
-    double ratio3, ratio2;
-    degeneracy_ratios(p, &ratio3, &ratio2);
-    if (ratio2 < kRankOneRatio) {
-      if (&aux == &kAux[0]) break;  // rank(D) <= 1 does not depend on the frame
-      continue;
+    if (pick < 0) {
+      for (int f = 0; f < kNumAux; ++f) {
+        if (!tried[f] && (pick < 0 || volume[f] > volume[pick])) pick = f;
+      }
     }
-    any_rank_two = true;
-    if (ratio3 < kDegenerateRatio) continue;
+    tried[pick] = true;
 
     // Working frame -> input frame: R = S R' aux Z, t = world_scale S t' - R c.
-    const Eigen::Matrix3d to_input = aux * Z;
-    const AttemptResult result = solve_working_frame(p, [&](const Candidate& c) {
+    const Eigen::Matrix3d to_input = kAux[pick] * Z;
+    const int fcoord = half_y ? 0 : 1;
+    const AttemptResult result = solve_working_frame(frames[pick], [&](const Candidate& c) {
       CameraPoseFocal cam;
       cam.R = S * c.R * to_input;
       cam.t = world_scale * (S * c.t) - cam.R * centroid;
       cam.focal = c.focal * image_scale;
-      // Filtering coordinate of the 4th point, in the input frame.
-      const Eigen::Vector3d Y4 = cam.R * X[3] + cam.t;
-      const int fcoord = half_y ? 0 : 1;
-      cam.residual = std::abs(cam.focal * Y4(fcoord) / Y4(2) - x[3](fcoord));
+      // The filtering coordinate of the 4th point, in the input frame.
+      const Eigen::Vector3d p4 = cam.R * X[3] + cam.t;
+      cam.residual = std::abs(cam.focal * p4(fcoord) / p4(2) - x[3](fcoord));
       if (!cam.R.allFinite() || !cam.t.allFinite() || !std::isfinite(cam.focal) ||
           !std::isfinite(cam.residual)) {
         return;
@@ -340,7 +698,7 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
       return static_cast<int>(solutions->size());
     }
   }
-  *status = any_rank_two ? P35PStatus::kTemplateFailed : P35PStatus::kDegenerate;
+  *status = P35PStatus::kTemplateFailed;
   return 0;
 }
 

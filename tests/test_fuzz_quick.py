@@ -1,0 +1,19 @@
+"""The short version of the native fuzz driver: no crash, hang, NaN or invalid output."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "fuzz_native.py"
+
+
+def test_fuzz_native_quick() -> None:
+    result = subprocess.run(
+        [sys.executable, str(SCRIPT), "--quick", "--quiet", "--seed", "0"],
+        capture_output=True, text=True, timeout=300,
+    )
+    # On failure the driver's table, failure examples and replay commands are the message.
+    assert result.returncode == 0, result.stdout[-6000:] + result.stderr[-3000:]
+    assert '"crash": 0' in result.stdout
