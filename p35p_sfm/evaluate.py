@@ -297,21 +297,56 @@ def _read_strecha_camera(file: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return K, u @ vt, C, int(width), int(height)
 
 
+def point_cloud_errors(model: pycolmap.Reconstruction, evaluation: Evaluation, reference: np.ndarray) -> dict[str, float]:
+    """Accuracy / completeness / Chamfer distance of the model's points, mapped into the
+    ground-truth frame by ``evaluation.sim3``, against ``reference`` points (N, 3), in
+    ground-truth units."""
+    from p35p_sfm.export import point_cloud_distance, reconstruction_points
+
+    if evaluation.sim3 is None:
+        raise PipelineError("cannot compare point clouds: fewer than 3 registered images to align the model with")
+    xyz, _ = reconstruction_points(model)
+    if len(xyz) == 0:
+        raise PipelineError("the model has no 3D points to compare")
+    sim3 = evaluation.sim3
+    aligned = sim3.scale * xyz @ sim3.rotation.matrix().T + np.asarray(sim3.translation)
+    return point_cloud_distance(aligned, reference)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command line: ``evaluate MODEL_DIR --ground-truth PATH [--json OUT]``."""
-    parser = argparse.ArgumentParser(prog="p35p-sfm evaluate", description=__doc__.splitlines()[0])
+    """Command line: ``evaluate MODEL_DIR --ground-truth PATH [--reference-points PLY] [--json OUT]``."""
+    parser = argparse.ArgumentParser(prog="p35p-sfm evaluate", description="Evaluate a model against ground truth.")
     parser.add_argument("model_dir", type=Path, help="COLMAP model directory (e.g. OUT/sparse/0)")
     parser.add_argument(
         "--ground-truth", type=Path, required=True, help="COLMAP model or Strecha gt_dense_cameras/ directory"
     )
+    parser.add_argument(
+        "--reference-points", type=Path, metavar="PLY",
+        help="reference point cloud in the ground-truth frame: adds accuracy / completeness / Chamfer",
+    )
+    parser.add_argument("--picture", type=Path, metavar="PNG", help="draw camera centres and focal errors here")
     parser.add_argument("--json", type=Path, metavar="OUT", help="also write the evaluation as JSON")
     args = parser.parse_args(argv)
 
     def run() -> None:
-        evaluation = evaluate_model(load_model(args.model_dir), load_ground_truth(args.ground_truth))
+        model = load_model(args.model_dir)
+        evaluation = evaluate_model(model, load_ground_truth(args.ground_truth))
         print(evaluation.format_table())
+        report = evaluation.to_json()
+        if args.reference_points is not None:
+            from p35p_sfm.export import read_points
+
+            distances = point_cloud_errors(model, evaluation, read_points(args.reference_points))
+            print("point cloud (ground-truth units): " + ", ".join(f"{k} {v:.4g}" for k, v in distances.items()))
+            report["point_cloud"] = distances
+        if args.picture is not None:
+            if evaluation.sim3 is None:
+                raise PipelineError("cannot draw the picture: fewer than 3 registered images to align")
+            from p35p_sfm.plots import plot_evaluation
+
+            print(f"picture: {plot_evaluation(model, load_ground_truth(args.ground_truth), evaluation.sim3, args.picture)}")
         if args.json is not None:
-            write_json_atomic(args.json, evaluation.to_json())
+            write_json_atomic(args.json, report)
 
     return run_cli(run)
 

@@ -308,8 +308,9 @@ class RegistrationResult:
     num_correspondences: int = 0
     num_inliers: int = 0
     focal_length: float = math.nan
-    points2D: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
-    inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    points2D: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (N, 2) pixels of the 2D-3D matches
+    points3D: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (N, 3) their 3D points, as matched
+    inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (N,)
 
 
 def _notify_registered(session: MappingSession, result: RegistrationResult) -> None:
@@ -499,7 +500,7 @@ def register_image(
         return result
     points2D = session.keypoints(image_id)[point2D_idxs]
     points3D = np.array([rec.points3D[int(i)].xyz for i in point3D_ids])
-    result.points2D = points2D
+    result.points2D, result.points3D = points2D, points3D
     min_inliers = max(config.abs_pose_min_num_inliers, config.abs_pose_min_inlier_ratio * len(point2D_idxs))
 
     saved_params = np.array(camera.params)

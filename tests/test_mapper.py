@@ -11,7 +11,14 @@ import pytest
 
 from p35p_sfm.evaluate import evaluate_model
 from p35p_sfm.events import BundleAdjusted, ImageRegistered, ModelFinished, PointsFiltered
-from p35p_sfm.mapper import MapperConfig, MappingSession, adjust_local_bundle, register_image, run_mapper
+from p35p_sfm.mapper import (
+    MapperConfig,
+    MappingSession,
+    adjust_local_bundle,
+    calibrate_initial_pair,
+    register_image,
+    run_mapper,
+)
 from p35p_sfm.synthetic import synthesize_scene_database
 
 pycolmap.logging.minloglevel = 2
@@ -105,10 +112,29 @@ def test_trusted_exif_focal_uses_the_calibrated_estimator(tmp_path: Path) -> Non
     assert estimators == {"initial-pair": 2, "p3p": 4}
     assert evaluate_model(models[0], truth).num_registered == 6
 
-    events.clear()
-    run_mapper(database, None, MapperConfig(exif_focal="ignore"), [events.append])
-    estimators = Counter(e.estimator for e in events if isinstance(e, ImageRegistered))
-    assert estimators == {"initial-pair": 2, "p35p": 4}
+    for mode in ("soft", "ignore"):
+        events.clear()
+        models = run_mapper(database, None, MapperConfig(exif_focal=mode), [events.append])
+        estimators = Counter(e.estimator for e in events if isinstance(e, ImageRegistered))
+        assert estimators == {"initial-pair": 2, "p35p": 4}
+        assert evaluate_model(models[0], truth).summary()["focal_error_max"] < 0.01
+
+
+def test_initial_pair_focal_lengths_come_from_a_third_view(scene) -> None:
+    """Two views leave the focal lengths open; the search along the F-family, judged by more views, finds them."""
+    database, truth = scene
+    with pycolmap.Database.open(database) as db:
+        cache = pycolmap.DatabaseCache.create(db, pycolmap.DatabaseCacheOptions())
+    session = MappingSession(cache, MapperConfig())
+    session.begin_model(pycolmap.Reconstruction())
+    (image_id1, image_id2), _ = session.mapper.find_initial_image_pair(session.mapper_options, -1, -1)
+    focal1, focal2, cam2_from_cam1 = calibrate_initial_pair(session, image_id1, image_id2)
+    for image_id, focal in ((image_id1, focal1), (image_id2, focal2)):
+        assert focal == pytest.approx(truth.cameras[truth.images[image_id].camera_id].focal_length, rel=0.05)
+    true_relative = truth.images[image_id2].cam_from_world() * truth.images[image_id1].cam_from_world().inverse()
+    angle = np.degrees((cam2_from_cam1.rotation * true_relative.rotation.inverse()).angle())
+    assert angle < 1.0
+    session.end_model(discard=True)
 
 
 def test_register_and_adjust_an_image_into_an_existing_model(scene, mapped) -> None:

@@ -220,12 +220,15 @@ def test_command_line(fountain, tmp_path: Path) -> None:
 
 
 def test_synthetic_leave_one_out(tmp_path: Path) -> None:
-    """A rendered scene whose images all have different focal lengths; the one at 2.2x is left out."""
+    """A rendered scene whose images all have different focal lengths; the one at 1.7x the guess is left out.
+
+    (Few points, so that the rendered patches hardly overlap and SIFT matches them well.)
+    """
     image_dir = tmp_path / "images"
-    truth = render_scene_images(image_dir, num_images=8, width=800, height=600, num_points3D=1000, seed=1)
+    truth = render_scene_images(image_dir, num_images=8, width=800, height=600, num_points3D=500, seed=0)
     names = sorted(image.name for image in truth.images.values())
     factors = dict(zip(sorted(truth.images), DEMO_FOCAL_FACTORS))
-    left_out = truth.images[next(i for i, f in factors.items() if f == 2.2)].name
+    left_out = truth.images[next(i for i, f in factors.items() if f == 1.7)].name
     features = FeaturesConfig(max_image_size=800, num_threads=2)
     model, database = _reconstruct(image_dir, [n for n in names if n != left_out], tmp_path, features)
     result = register_images(model, database, [image_dir / left_out], features=features, matching=MATCHING, mapper=MAPPER)

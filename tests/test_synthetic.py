@@ -75,6 +75,17 @@ def test_groups_share_no_matches(tmp_path: Path) -> None:
         assert database.exists_two_view_geometry(image_ids[3], image_ids[5])
 
 
+def test_planar_scene_lies_exactly_on_a_plane_seen_from_one_side(tmp_path: Path) -> None:
+    truth = synthesize_scene_database(tmp_path / "plane.db", num_images=5, planar=True, seed=2)
+    xyz = np.array([p.xyz for p in truth.points3D.values()])
+    assert np.abs(xyz[:, 2]).max() == 0.0
+    assert np.ptp(xyz[:, 0]) > 1.0 and np.ptp(xyz[:, 1]) > 1.0
+    assert _reprojection_errors(truth).max() < 1e-6
+    for image in truth.images.values():
+        assert image.projection_center()[2] > 0  # all above the plane
+        assert image.num_points3D > 300
+
+
 def test_rendered_images_match_the_ground_truth(tmp_path: Path) -> None:
     truth = render_scene_images(
         tmp_path / "images", num_images=3, width=320, height=240, focal_factors=[0.6, 1.0, 2.5], num_points3D=80

@@ -1,0 +1,102 @@
+"""The p35p-sfm command end to end: demo, reconstruct errors, evaluate, view."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from p35p_sfm.cli import main
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("demo")
+    assert main(["demo", str(out), "--num-images", "6", "--rerun", str(out / "run.rrd"),
+                 "--set", "features.num_threads=2"]) == 0
+    return out
+
+
+def test_demo_reconstructs_and_evaluates(demo_dir: Path) -> None:
+    summary = json.loads((demo_dir / "summary.json").read_text())
+    assert summary["num_registered"] == summary["num_images"] == 6
+    assert set(summary["timings"]) >= {"features", "matching", "mapping"}
+    evaluation = json.loads((demo_dir / "evaluation.json").read_text())
+    assert evaluation["num_registered"] == 6
+    assert evaluation["focal_error_median"] < 0.01
+    assert evaluation["rotation_error_deg_median"] < 0.5
+    model_dir = demo_dir / "sparse" / "0"
+    for name in ("cameras.bin", "images.bin", "points3D.bin", "points.ply"):
+        assert (model_dir / name).stat().st_size > 0
+    assert (demo_dir / "evaluation.png").stat().st_size > 10_000
+    assert (demo_dir / "run.rrd").stat().st_size > 10_000
+    # No temporary leftovers of the atomic writes.
+    assert not [p for p in demo_dir.rglob(".*") if p.name.endswith((".tmp", ".old")) or ".tmp" in p.name]
+
+
+def test_rerun_is_idempotent_and_reuses_database(demo_dir: Path, tmp_path: Path) -> None:
+    before = (demo_dir / "database.db").stat().st_mtime_ns
+    out = demo_dir  # the same output directory: features and matches are reused
+    assert main(["reconstruct", str(demo_dir / "images"), str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["num_registered"] == 6
+    assert summary["timings"]["features"] < 5.0  # nothing re-extracted
+    assert (demo_dir / "database.db").stat().st_mtime_ns >= before
+
+
+def test_evaluate_with_reference_points_and_json(demo_dir: Path, tmp_path: Path, capsys) -> None:
+    from p35p_sfm.export import reconstruction_points
+
+    import open3d as o3d
+
+    xyz, _ = reconstruction_points(pycolmap.Reconstruction(demo_dir / "ground_truth"))
+    reference = tmp_path / "reference.ply"
+    o3d.io.write_point_cloud(str(reference), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz)))
+    report = tmp_path / "eval.json"
+    assert main(["evaluate", str(demo_dir / "sparse" / "0"), "--ground-truth", str(demo_dir / "ground_truth"),
+                 "--reference-points", str(reference), "--json", str(report)]) == 0
+    data = json.loads(report.read_text())
+    extent = np.linalg.norm(xyz.max(axis=0) - xyz.min(axis=0))
+    assert data["point_cloud"]["accuracy_median"] < 0.01 * extent
+    assert data["point_cloud"]["completeness_median"] < 0.01 * extent
+    assert "chamfer" in capsys.readouterr().out
+
+
+def test_view_writes_a_recording(demo_dir: Path, tmp_path: Path) -> None:
+    rrd = tmp_path / "model.rrd"
+    assert main(["view", str(demo_dir / "sparse" / "0"), "--rrd", str(rrd), "--images", str(demo_dir / "images")]) == 0
+    assert rrd.stat().st_size > 1000
+
+
+def test_empty_folder_fails_cleanly(tmp_path: Path, capsys) -> None:
+    images = tmp_path / "empty"
+    images.mkdir()
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(images), str(out)]) == 1
+    assert str(images) in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_folder_of_non_images_fails_cleanly(tmp_path: Path, capsys) -> None:
+    images = tmp_path / "notes"
+    images.mkdir()
+    (images / "a.txt").write_text("not an image")
+    (images / "b.jpg").write_bytes(b"")
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(images), str(out)]) == 1
+    assert "no usable images" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_bad_config_is_reported_before_any_work(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(tmp_path), str(out), "--set", "mapper.no_such_key=1"]) == 1
+    assert "mapper.no_such_key" in capsys.readouterr().err
+    config = tmp_path / "bad.toml"
+    config.write_text("[features]\nmax_image_size = 'big'\n")
+    assert main(["reconstruct", str(tmp_path), str(out), "--config", str(config)]) == 1
+    assert "features.max_image_size" in capsys.readouterr().err
+    assert not out.exists()
