@@ -3,8 +3,8 @@
 The heart is Wu's P3.5P minimal solver (CVPR 2015) in a native core, with a
 LO-RANSAC pose + focal estimator around it; the pipeline builds on pycolmap.
 
-The geometry API is re-exported here lazily, so that pipeline modules which
-do not need the native core import without it.
+The public API is re-exported here lazily, so that importing one pipeline
+module does not import every other one (nor the native core).
 """
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ from typing import Any
 
 __version__ = "0.1.0"
 
-_GEOMETRY_EXPORTS = (
+# Public name -> the module defining it.
+_EXPORTS = {name: ".geometry" for name in (
     "P35PBatchSolutions",
     "P35PSolution",
     "PoseFocalEstimate",
@@ -24,14 +25,15 @@ _GEOMETRY_EXPORTS = (
     "focal_bounds_from_field_of_view",
     "solve_p35p",
     "solve_p35p_batch",
-)
+)}
+_EXPORTS.update({"register_images": ".register", "run_mapper": ".mapper", "reconstruct": ".reconstruct"})
 
-__all__ = list(_GEOMETRY_EXPORTS)
+__all__ = sorted(_EXPORTS)
 
 
 def __getattr__(name: str) -> Any:
-    if name in _GEOMETRY_EXPORTS:
-        return getattr(importlib.import_module(".geometry", __name__), name)
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name], __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

@@ -99,10 +99,10 @@ def _reconstruct_command(args: argparse.Namespace) -> None:
 
 
 def _register_command(args: argparse.Namespace) -> None:
-    from .register import run
+    from .register import expand_images, run
 
     config = _with_shortcuts(args)
-    observers = _observers(config, None, len(args.images))
+    observers = _observers(config, None, len(expand_images(args.images)))
     try:
         run(args, config, observers)
     finally:

@@ -23,6 +23,7 @@ from p35p_sfm.export import ExportConfig
 from p35p_sfm.features import FeaturesConfig
 from p35p_sfm.mapper import MapperConfig
 from p35p_sfm.matching import MatchingConfig
+from p35p_sfm.register import RegisterConfig
 from p35p_sfm.viz.rerun_recorder import RerunConfig
 
 __all__ = ["Config", "ConfigError", "add_config_arguments", "config_from_args", "load_config", "sections"]
@@ -35,6 +36,7 @@ class Config:
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     mapper: MapperConfig = field(default_factory=MapperConfig)
+    register: RegisterConfig = field(default_factory=RegisterConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
     rerun: RerunConfig = field(default_factory=RerunConfig)
 

@@ -242,6 +242,9 @@ def load_model(path: Path) -> pycolmap.Reconstruction:
         submodels = sorted(p.name for p in path.iterdir() if _has_cameras(p))
         hint = f"; it holds the models {', '.join(submodels)}: pass one of them" if submodels else ""
         raise PipelineError(f"{path} is not a COLMAP model (no cameras.bin or cameras.txt){hint}")
+    missing = _missing_model_files(path)
+    if missing:
+        raise PipelineError(f"incomplete COLMAP model in {path}: {' and '.join(missing)} missing")
     try:
         model = pycolmap.Reconstruction(path)
     except (ValueError, RuntimeError) as error:
@@ -260,6 +263,26 @@ def load_model(path: Path) -> pycolmap.Reconstruction:
 
 def _has_cameras(path: Path) -> bool:
     return (path / "cameras.bin").is_file() or (path / "cameras.txt").is_file()
+
+
+def _missing_model_files(path: Path) -> list[str]:
+    """The files a binary or text model in ``path`` lacks ([] when one of the two is complete).
+
+    A model needs cameras, images and points3D in one format; rigs and frames (COLMAP ≥ 3.12)
+    are optional, but one without the other does not read.
+    """
+    reports = []
+    for ext in (".bin", ".txt"):
+        if not (path / f"cameras{ext}").is_file():
+            continue
+        missing = [f"{name}{ext}" for name in ("images", "points3D") if not (path / f"{name}{ext}").is_file()]
+        rig_files = [(path / f"{name}{ext}").is_file() for name in ("rigs", "frames")]
+        if any(rig_files) and not all(rig_files):
+            missing.append(f"{'frames' if rig_files[0] else 'rigs'}{ext}")
+        if not missing:
+            return []
+        reports.append(missing)
+    return reports[0] if reports else []
 
 
 def _read_strecha(files: list[Path]) -> pycolmap.Reconstruction:

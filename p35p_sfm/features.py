@@ -75,7 +75,7 @@ def extract_features(
     image_dir, database_path = Path(image_dir), Path(database_path)
     if not image_dir.is_dir():
         raise PipelineError(f"image folder not found: {image_dir}")
-    candidates = sorted(image_names) if image_names is not None else _list_files(image_dir, database_path)
+    candidates = sorted(image_names) if image_names is not None else list_images(image_dir, database_path)
     if not candidates:
         raise PipelineError(f"no images found in {image_dir}")
 
@@ -131,6 +131,8 @@ def _import_and_extract(
     # Chunks of a few images per thread keep every core busy and give the progress callback
     # something to report; each call only costs a database open.
     chunk = 4 * (config.num_threads if config.num_threads > 0 else os.cpu_count() or 1)
+    if progress is not None:
+        progress(0, len(names))
     for start in range(0, len(names), chunk):
         pycolmap.extract_features(
             database_path,
@@ -145,8 +147,11 @@ def _import_and_extract(
             progress(min(start + chunk, len(names)), len(names))
 
 
-def _list_files(image_dir: Path, database_path: Path) -> list[str]:
-    """Relative POSIX paths of the non-hidden files below ``image_dir``, sorted."""
+def list_images(image_dir: Path, database_path: Path) -> list[str]:
+    """Relative POSIX paths of the non-hidden files below ``image_dir``, sorted: the candidate images.
+
+    The database at ``database_path`` (and its SQLite side files) is left out if it lies there.
+    """
     database_path = database_path.resolve()
     names = []
     for path in image_dir.rglob("*"):

@@ -8,7 +8,10 @@ adjuster. What we replace is registration: an image whose focal length is not
 trusted is registered by :func:`p35p_sfm.geometry.estimate_pose_focal`
 (LO-RANSAC around Wu's P3.5P, which, unlike P4Pf, also works on planar
 scenes); an image with a trusted focal goes through pycolmap's calibrated
-absolute pose estimator.
+absolute pose estimator. The initial pair's untrusted focal lengths are
+found before it is triangulated (:func:`calibrate_initial_pair`): a structure
+built on the default guess would be too distorted for the next images to
+register into it.
 
 Registering frames from outside ``IncrementalMapper.register_next_image``
 leaves the mapper's private per-camera/per-rig counters behind, so the
@@ -930,7 +933,8 @@ def calibrate_initial_pair(
     matches = session.correspondence_graph.extract_matches_between_images(image_id1, image_id2)
     x1 = _centred_keypoints(session, image_id1)[matches[:, 0]]
     x2 = _centred_keypoints(session, image_id2)[matches[:, 1]]
-    ransac = pycolmap.RANSACOptions(max_error=config.init_max_error, random_seed=config.seed)
+    # Capped: the homography of a non-planar pair finds few inliers and would use every trial.
+    ransac = pycolmap.RANSACOptions(max_error=config.init_max_error, random_seed=config.seed, max_num_trials=2000)
     fundamental = pycolmap.estimate_fundamental_matrix(x1, x2, ransac)
     if fundamental is None or fundamental["num_inliers"] < config.abs_pose_min_num_inliers:
         return None

@@ -6,8 +6,10 @@ Steps: features → matching → mapper → outputs. Output layout of ``OUT_DIR`
     sparse/<k>/              COLMAP binary model k (largest first) and its points.ply
     summary.json             images registered, per-image focal and inliers, timings per stage
 
-Every model, point cloud and report is written under a temporary name and
-renamed into place, so an interrupted run leaves the previous output intact.
+Every model, point cloud and report is written under a temporary name, and ``sparse/``
+and ``summary.json`` are renamed into place together, so an interrupted run leaves the
+previous output intact (and a later run tidies up after one that was killed). The database
+is SQLite, safe to kill; the next run with it goes on from the work it holds.
 """
 
 from __future__ import annotations
@@ -24,8 +26,8 @@ import pycolmap
 from .config import Config
 from .errors import PipelineError
 from .events import Event, ImageRegistered, Observer
-from .features import Progress, extract_features
-from .io import atomic_path, write_json_atomic
+from .features import Progress, extract_features, list_images
+from .io import atomic_outputs, json_text, recover_interrupted
 from .mapper import run_mapper
 from .matching import match_features
 
@@ -65,6 +67,7 @@ class ReconstructionSummary:
     num_images: int
     models: list[dict[str, Any]] = field(default_factory=list)
     unregistered: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)  # files in the folder without features (see the log)
     timings: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -100,18 +103,23 @@ def _model_report(model: pycolmap.Reconstruction, log: RegistrationLog) -> dict[
 
 def write_models(models: Sequence[pycolmap.Reconstruction], sparse_dir: Path, config: Config) -> None:
     """Write ``models`` as ``sparse_dir/<k>/`` with a coloured points.ply each, replacing the old set atomically."""
-    with atomic_path(sparse_dir, directory=True) as tmp:
-        for k, model in enumerate(models):
-            model_dir = tmp / str(k)
-            model_dir.mkdir()
-            model.write(model_dir)
-            if config.export.write_ply:
-                from .export import write_point_cloud
+    with atomic_outputs() as outputs:
+        _write_model_set(models, outputs.path(sparse_dir, directory=True), config)
 
-                try:
-                    write_point_cloud(model, model_dir / "points.ply", config=config.export)
-                except PipelineError as error:  # open3d unavailable: the model itself still counts
-                    logger.warning("no points.ply for model %d: %s", k, error)
+
+def _write_model_set(models: Sequence[pycolmap.Reconstruction], directory: Path, config: Config) -> None:
+    """``directory/<k>/``: model k and its points.ply."""
+    for k, model in enumerate(models):
+        model_dir = directory / str(k)
+        model_dir.mkdir()
+        model.write(model_dir)
+        if config.export.write_ply:
+            from .export import write_point_cloud
+
+            try:
+                write_point_cloud(model, model_dir / "points.ply", config=config.export)
+            except PipelineError as error:  # open3d unavailable: the model itself still counts
+                logger.warning("no points.ply for model %d: %s", k, error)
 
 
 def reconstruct(
@@ -142,13 +150,17 @@ def reconstruct(
     created = not output_dir.exists()
     output_dir.mkdir(parents=True, exist_ok=True)
     database_path = Path(database_path) if database_path else output_dir / "database.db"
+    for target in (output_dir / "sparse", output_dir / "summary.json"):
+        recover_interrupted(target)  # a previous run killed while writing
     timings: dict[str, float] = {}
     try:
         start = time.perf_counter()
         names = extract_features(image_dir, database_path, config.features, progress=progress)
         timings["features"] = time.perf_counter() - start
     except BaseException:
-        if created:  # nothing of value was made: leave no half-made output directory behind
+        # Leave no half-made output directory behind, unless it holds features worth reusing
+        # (an interrupted first run goes on from them next time).
+        if created and not _has_features(database_path, output_dir):
             shutil.rmtree(output_dir, ignore_errors=True)
         raise
     if len(names) < 2:
@@ -168,9 +180,6 @@ def reconstruct(
         )
 
     start = time.perf_counter()
-    write_models(models, output_dir / "sparse", config)
-    timings["writing"] = time.perf_counter() - start
-
     registered = {models[k].images[i].name for k in range(len(models)) for i in models[k].reg_image_ids()}
     summary = ReconstructionSummary(
         image_dir=str(image_dir),
@@ -178,10 +187,29 @@ def reconstruct(
         num_images=len(names),
         models=[_model_report(m, log) for m in models],
         unregistered=sorted(set(names) - registered),
+        skipped=sorted(set(list_images(image_dir, database_path)) - set(names)),
         timings=timings,
     )
-    write_json_atomic(output_dir / "summary.json", summary.to_json())
+    # The models and their summary replace the previous ones together.
+    with atomic_outputs() as outputs:
+        _write_model_set(models, outputs.path(output_dir / "sparse", directory=True), config)
+        timings["writing"] = time.perf_counter() - start
+        outputs.path(output_dir / "summary.json").write_text(json_text(summary.to_json()))
     return summary
+
+
+def _has_features(database_path: Path, output_dir: Path) -> bool:
+    """Whether ``database_path`` lies in ``output_dir`` and holds features of some image."""
+    try:
+        if not database_path.is_file() or output_dir.resolve() not in database_path.resolve().parents:
+            return False
+        with pycolmap.Database.open(database_path) as db:
+            return any(
+                db.exists_keypoints(image.image_id) and db.num_keypoints_for_image(image.image_id) > 0
+                for image in db.read_all_images()
+            )
+    except Exception:  # unreadable: nothing to keep
+        return False
 
 
 def format_summary(summary: ReconstructionSummary) -> str:
@@ -203,6 +231,8 @@ def format_summary(summary: ReconstructionSummary) -> str:
             )
     if summary.unregistered:
         lines.append(f"not registered: {', '.join(summary.unregistered)}")
+    if summary.skipped:
+        lines.append(f"skipped (unreadable, too small or without features): {', '.join(summary.skipped)}")
     lines.append("time: " + ", ".join(f"{stage} {seconds:.1f} s" for stage, seconds in summary.timings.items()))
     lines.append(f"output: {summary.output_dir}")
     return "\n".join(lines)

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import math
 import shutil
 import sys
 import tempfile
@@ -56,7 +55,17 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["RegisterConfig", "ImageResult", "RegisterResult", "register_images", "write_outputs", "main"]
+__all__ = [
+    "RegisterConfig",
+    "ImageResult",
+    "RegisterResult",
+    "register_images",
+    "write_outputs",
+    "expand_images",
+    "add_arguments",
+    "run",
+    "main",
+]
 
 
 @dataclass(frozen=True)
@@ -429,13 +438,19 @@ def _retrieve_candidates(
                 if query in candidates and other in model and len(candidates[query]) < config.retrieval_num_images:
                     if other not in candidates[query]:
                         candidates[query].append(other)
+    for query, found in candidates.items():
+        logger.info("image %d: %d candidates by retrieval (ids %s)", query, len(found), found)
     return candidates
 
 
 def _match_pairs(working: Path, pairs: Sequence[tuple[str, str]], matching: MatchingConfig, scratch_dir: Path) -> None:
     """Match and verify the given image pairs (by name) on the CPU."""
+    # pycolmap reads the pair list as whitespace-separated names.
+    unusable = sorted({name for pair in pairs for name in pair if any(c.isspace() for c in name)})
+    if unusable:
+        logger.warning("image names with spaces cannot be matched: %s", ", ".join(unusable))
     pairs_path = scratch_dir / "pairs.txt"
-    pairs_path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    pairs_path.write_text("".join(f"{a} {b}\n" for a, b in pairs if a not in unusable and b not in unusable))
     options = pycolmap.FeatureMatchingOptions()
     options.num_threads = matching.num_threads
     options.use_gpu = False
@@ -566,7 +581,7 @@ def register_images(
         elif not path.is_file():
             result.reason = "file not found"
         else:
-            todo.append((path, result))
+            todo.append(result)
 
     if not todo:
         notify(observers, ModelFinished(rec, 0))
@@ -579,17 +594,17 @@ def register_images(
         timings["model_features"] = time.perf_counter() - start
 
         start = time.perf_counter()
-        new_ids = _import_new_images([path for path, _ in todo], working, features)
-        for _, result in todo:
+        new_ids = _import_new_images([Path(result.path) for result in todo], working, features)
+        for result in todo:
             result.image_id = new_ids.get(result.name)
             if result.image_id is None:
                 result.reason = "no features (unreadable, too small or blank image)"
-        todo = [(path, result) for path, result in todo if result.image_id is not None]
+        todo = [result for result in todo if result.image_id is not None]
         timings["features"] = time.perf_counter() - start
 
         if todo:
             start = time.perf_counter()
-            query_ids = [result.image_id for _, result in todo]
+            query_ids = [result.image_id for result in todo]
             if len(model_ids) > config.retrieval_min_images:
                 candidates = _retrieve_candidates(
                     working, sorted(model_ids), query_ids, config, matching.num_threads, scratch
@@ -598,7 +613,7 @@ def register_images(
             else:
                 candidates = {i: sorted(model_ids) for i in query_ids}
             start = time.perf_counter()
-            name_of = {i: rec.images[i].name for i in model_ids} | {r.image_id: r.name for _, r in todo}
+            name_of = {i: rec.images[i].name for i in model_ids} | {r.image_id: r.name for r in todo}
             pairs = [(name_of[q], name_of[c]) for q in query_ids for c in candidates[q]]
             _match_pairs(working, pairs, matching, scratch)
             timings["matching"] = time.perf_counter() - start
@@ -618,14 +633,14 @@ def register_images(
 def _register_all(
     rec: pycolmap.Reconstruction,
     working: Path,
-    todo: list[tuple[Path, ImageResult]],
+    todo: list[ImageResult],
     model_ids: set[int],
     config: RegisterConfig,
     mapper: MapperConfig,
     observers: Sequence[Observer],
 ) -> None:
     """Register the matched new images into ``rec``, retrying failed ones while others join."""
-    names = {rec.images[i].name for i in rec.reg_image_ids()} | {result.name for _, result in todo}
+    names = {rec.images[i].name for i in rec.reg_image_ids()} | {result.name for result in todo}
     with pycolmap.Database.open(working) as db:
         cache = pycolmap.DatabaseCache.create(
             db, pycolmap.DatabaseCacheOptions(min_num_matches=mapper.min_num_matches, image_names=names, load_all_images=True)
@@ -633,27 +648,23 @@ def _register_all(
     session = MappingSession(cache, mapper, observers)
     session.begin_model(rec)
     graph = session.correspondence_graph
-    pending = []
-    for path, result in todo:
-        image_id = result.image_id
+    for result in todo:
         result.num_matched_images = sum(
-            graph.num_matches_between_images(image_id, other) > 0 for other in model_ids
+            graph.num_matches_between_images(result.image_id, other) > 0 for other in model_ids
         )
         if result.num_matched_images == 0:
             result.reason = "no verified matches with the model's images"
-        else:
-            pending.append((path, result))
+    pending = [result for result in todo if result.num_matched_images > 0]
     # Images that fail may succeed once others have added their points: retry while any joins.
-    progress = True
-    while pending and progress:
-        progress = False
-        for path, result in list(pending):
+    while pending:
+        for result in pending:
             _register_one(session, result.image_id, config, result)
-            if result.registered:
-                pending.remove((path, result))
-                progress = True
+        still = [result for result in pending if not result.registered]
+        if len(still) == len(pending):
+            break
+        pending = still
     session.end_model(discard=False)
-    for _, result in todo:
+    for result in todo:
         if not result.registered:
             continue
         image = rec.images[result.image_id]
@@ -677,7 +688,7 @@ def write_outputs(result: RegisterResult, output_dir: Path) -> None:
     write_json_atomic(output_dir / "register.json", result.to_json())
 
 
-def _expand_images(paths: Sequence[Path]) -> list[Path]:
+def expand_images(paths: Sequence[Path]) -> list[Path]:
     """The files given, with a folder standing for its (non-hidden) files."""
     files: list[Path] = []
     for path in paths:
@@ -713,7 +724,7 @@ def run(args: argparse.Namespace, config: Config, observers: Sequence[Observer] 
     result = register_images(
         load_model(model_dir),
         args.database,
-        _expand_images(args.images),
+        expand_images(args.images),
         model_image_dir=args.model_images,
         config=config.register,
         features=config.features,

@@ -63,7 +63,9 @@ def _draw_focal_factors(
     return factors
 
 
-def _project(camera: pycolmap.Camera, cam_from_world: pycolmap.Rigid3d, xyz: np.ndarray):
+def _project(
+    camera: pycolmap.Camera, cam_from_world: pycolmap.Rigid3d, xyz: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixel positions and depths of world points ``xyz`` (N, 3)."""
     in_cam = xyz @ cam_from_world.rotation.matrix().T + cam_from_world.translation
     depth = in_cam[:, 2]

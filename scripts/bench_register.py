@@ -6,9 +6,12 @@ scenes; the exact ground truth for the planar one), then k registered by
 :func:`p35p_sfm.register.register_images`. On the very 2D-3D correspondences the registration
 found, our estimator (:func:`p35p_sfm.geometry.estimate_pose_focal`) and stock pycolmap
 (``estimate_and_refine_absolute_pose`` with ``estimate_focal_length=True``, P4Pf) are run
-again, each with the same inlier threshold. Reported per estimator: success (a pose with
-enough inliers), rotation and camera-centre error against ground truth (in the model's frame
+again, each with the same inlier threshold and trial cap. Reported per estimator: success (a
+pose the mapper's rule accepts: at least 30 inliers and 25 % of the correspondences), rotation and camera-centre error against ground truth (in the model's frame
 mapped onto the ground truth's by the Sim3 fitted on the model without k), focal error, time.
+Stock is run twice: refining pose and focal (the camera model ours estimates) and also the
+radial distortion ("stock+k", as the stock incremental mapper does). "register" is the whole
+pipeline for that image (features, matching, P3.5P, triangulation, local bundle adjustment).
 
     scripts/bench_register.py --out bench-output [--scenes fountain lund planar] [--max-image-size 400]
 
@@ -18,8 +21,6 @@ Prints a table and writes ``OUT/bench_register.json``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import logging
 import math
 import os
@@ -37,7 +38,7 @@ from p35p_sfm.geometry import RansacOptions, estimate_pose_focal
 from p35p_sfm.io import write_json_atomic
 from p35p_sfm.mapper import MapperConfig, run_mapper
 from p35p_sfm.matching import MatchingConfig, match_features
-from p35p_sfm.register import ImageResult, RegisterConfig, register_images
+from p35p_sfm.register import ImageResult, register_images
 
 logger = logging.getLogger("bench_register")
 
@@ -190,28 +191,30 @@ def run_estimators(
     seconds = time.perf_counter() - start
     out["ours"] = {"seconds": seconds, "estimate": None if ours is None else (ours.cam_from_world, ours.focal_length, ours.num_inliers)}
 
-    camera = pycolmap.Camera.create_from_model_name(0, "SIMPLE_RADIAL", 1.2 * size, width, height)
     estimation = pycolmap.AbsolutePoseEstimationOptions()
     estimation.estimate_focal_length = True
     estimation.ransac.max_error = mapper.abs_pose_max_error
     estimation.ransac.confidence = mapper.ransac_confidence
     estimation.ransac.max_num_trials = mapper.ransac_max_iterations
     estimation.ransac.random_seed = 0
-    # As the stock incremental mapper registers an image of unknown focal.
-    refinement = pycolmap.AbsolutePoseRefinementOptions()
-    refinement.refine_focal_length = True
-    refinement.refine_extra_params = True
-    start = time.perf_counter()
-    answer = (
-        pycolmap.estimate_and_refine_absolute_pose(result.points2D, result.points3D, camera, estimation, refinement)
-        if len(result.points2D) >= 4
-        else None
-    )
-    seconds = time.perf_counter() - start
-    out["stock"] = {
-        "seconds": seconds,
-        "estimate": None if answer is None else (answer["cam_from_world"], camera.mean_focal_length(), answer["num_inliers"]),
-    }
+    # "stock": pose + focal, the camera model ours estimates; "stock+k": also the radial
+    # distortion, as the stock incremental mapper refines an image of unknown focal.
+    for method, refine_distortion in (("stock", False), ("stock+k", True)):
+        camera = pycolmap.Camera.create_from_model_name(0, "SIMPLE_RADIAL", 1.2 * size, width, height)
+        refinement = pycolmap.AbsolutePoseRefinementOptions()
+        refinement.refine_focal_length = True
+        refinement.refine_extra_params = refine_distortion
+        start = time.perf_counter()
+        answer = (
+            pycolmap.estimate_and_refine_absolute_pose(result.points2D, result.points3D, camera, estimation, refinement)
+            if len(result.points2D) >= 4
+            else None
+        )
+        seconds = time.perf_counter() - start
+        out[method] = {
+            "seconds": seconds,
+            "estimate": None if answer is None else (answer["cam_from_world"], camera.mean_focal_length(), answer["num_inliers"]),
+        }
     return out
 
 
@@ -335,7 +338,7 @@ def planar(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
 # --------------------------------------------------------------------------- report
 
 
-METHODS = ("register", "ours", "stock")
+METHODS = ("register", "ours", "stock", "stock+k")
 
 
 def _format_cell(row: dict[str, Any]) -> str:
@@ -344,23 +347,23 @@ def _format_cell(row: dict[str, Any]) -> str:
         return f"{'fail':>6} {'':>7} {'':>8} {'':>7}"
     mark = "" if row["success"] else "!"
     return (
-        f"{str(row['num_inliers']) + mark:>6} {row['rotation_error_deg']:7.3f} {row['centre_error']:8.4f} "
-        f"{100 * row['focal_error']:6.2f}%"
+        f"{str(row['num_inliers']) + mark:>6} {row['rotation_error_deg']:7.3f} {row['centre_error']:8.4g} "
+        f"{100 * row['focal_error']:6.3g}%"
     )
 
 
 def _format_row(row: dict[str, Any]) -> str:
     cells = "  ".join(_format_cell(row[m]) for m in METHODS)
-    times = " ".join(f"{1000 * row[m]['seconds']:7.1f}" for m in ("ours", "stock"))
+    times = " ".join(f"{1000 * row[m]['seconds']:6.1f}" for m in METHODS[1:])
     return f"{row['scene']:<9} {row['name']:<14} {row['num_correspondences']:>5}  {cells}  {times}"
 
 
 def _header() -> str:
     cell = f"{'inl':>6} {'rot°':>7} {'centre':>8} {'focal':>7}"
+    titles = ("register (pipeline)", "ours (same corr.)", "stock P4Pf (same corr.)", "stock P4Pf + k (same)")
     return (
-        f"{'':<9} {'':<14} {'':>5}  {'register (pipeline)':<31}  {'ours (same corr.)':<31}  "
-        f"{'stock P4Pf (same corr.)':<31}  {'ms ours / stock':>15}\n"
-        f"{'scene':<9} {'image':<14} {'corr':>5}  {cell}  {cell}  {cell}"
+        f"{'':<9} {'':<14} {'':>5}  " + "  ".join(f"{t:<31}" for t in titles) + "  ms: ours / stock / +k\n"
+        f"{'scene':<9} {'image':<14} {'corr':>5}  " + "  ".join([cell] * len(titles))
     )
 
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Fuzz the native P3.5P solver and LO-RANSAC estimator with random and adversarial input.
 
-    scripts/fuzz_native.py                        # >= 10^6 solver problems, ~2600 estimator calls
+    scripts/fuzz_native.py                        # 10^6 solver problems, 2600 estimator calls
     scripts/fuzz_native.py --quick                # the CI version (seconds)
     scripts/fuzz_native.py --seed 3 --replay solver:41 [--problem 17]   # re-run one batch here
 
@@ -14,8 +14,17 @@ and a new worker carries on with the next batch.
 Solver batches go through ``solve_p35p_batch`` four times (filter on/off x half x/y);
 problems with NaN/inf go one by one through ``solve_p35p`` and must raise ValueError.
 The estimator is called through the native layer (``_core``) so that its raw rotation,
-not pycolmap's re-normalised one, is checked. Prints a table and JSON; exits 1 on any
-crash, hang, NaN/inf or otherwise invalid output, or unexpected exception.
+not pycolmap's re-normalised one, is checked; a model whose inliers hold fewer than 4
+distinct or only collinear world points counts as degenerate. Prints JSON and a table;
+exits 1 on any crash, hang, NaN/inf or otherwise invalid output, or unexpected exception.
+
+Under AddressSanitizer + UBSan, with ``_core`` built with -DP35P_SANITIZE=ON and placed in
+a copy of the package on PYTHONPATH (the interpreter itself is not instrumented):
+
+    LD_PRELOAD="$(g++ -print-file-name=libasan.so) $(g++ -print-file-name=libubsan.so)" \
+    ASAN_OPTIONS=detect_leaks=0:abort_on_error=1 PYTHONPATH=/path/to/copy scripts/fuzz_native.py
+
+A sanitizer report ends the worker and is counted (crash or worker_error) with its text.
 """
 
 from __future__ import annotations
@@ -50,7 +59,7 @@ FAILURES = (
     "bad_rotation", "bad_focal", "bad_index", "filter_violation", "inlier_violation", "degenerate_model",
 )
 NOT_APPLICABLE = {"solver": {"inlier_violation", "degenerate_model"}, "estimator": {"bad_index", "filter_violation"}}
-MAX_EXAMPLES = 3  # failure examples kept per (family, failure)
+MAX_EXAMPLES = 3  # failure examples kept per batch and failure kind
 
 
 def log_uniform(rng: np.random.Generator, lo: float, hi: float, size=None) -> np.ndarray:
@@ -260,11 +269,12 @@ def random_options(rng, focal_scale: float = 1000.0) -> RansacOptions:
     )
 
 
-def problem_case(rng, scene: str, n: int | None = None) -> EstimatorCase:
+def problem_case(rng, scene: str, n: int | None = None, outlier_ratio: float | None = None) -> EstimatorCase:
+    outlier_ratio = float(rng.uniform(0, 0.9)) if outlier_ratio is None else outlier_ratio
     p = make_pose_focal_problem(
-        rng, n or num_points(rng), outlier_ratio=float(rng.uniform(0, 0.9)), noise_px=float(rng.uniform(0, 1.5)),
+        rng, n or num_points(rng), outlier_ratio=outlier_ratio, noise_px=float(rng.uniform(0, 1.5)),
         scene=scene, plane_noise=float(10.0 ** rng.uniform(-9, -1)),
-        fov_deg=(1.0, 170.0), max_tilt_deg=float(rng.uniform(0, 80)),
+        fov_deg=(1.0, 170.0), tilt_deg=tuple(np.sort(rng.uniform(0, 80, size=2))),
     )
     max_error = float(log_uniform(rng, 0.05, 50)) if rng.random() < 0.5 else 4.0
     return EstimatorCase(p.points2D, p.points3D, p.principal_point, max_error, random_options(rng, p.focal))
@@ -294,7 +304,11 @@ def e_magnitudes(rng):
 
 
 def e_minimal(rng):
-    return problem_case(rng, str(rng.choice(["general", "planar"])), n=int(rng.integers(4, 8)))
+    """4-7 clean matches: the smallest inputs accepted, down to min_num_inliers = 4."""
+    n = int(rng.integers(4, 8))
+    c = problem_case(rng, str(rng.choice(["general", "planar"])), n=n, outlier_ratio=0.0)
+    c.options.min_num_inliers = int(rng.integers(4, n + 1))
+    return c
 
 
 def e_garbage(rng):
@@ -305,11 +319,18 @@ def e_garbage(rng):
 
 
 def e_near_collinear(rng):
+    """Points on a line up to 1e-15..1e-2 (relative; the estimator's threshold is 1e-5), seen
+    by a real camera, far from or near the world origin."""
     c = problem_case(rng, "general")
+    p = make_pose_focal_problem(rng, 2)
     n = len(c.points3D)
-    direction = rng.normal(size=3)
-    X = c.points3D[0] + np.outer(rng.uniform(-5, 5, n), direction)
-    c.points3D = X + rng.normal(size=X.shape) * 10.0 ** rng.uniform(-15, -2)
+    X_cam = np.array([0.0, 0.0, 6.0]) + np.outer(rng.uniform(-1, 1, n), rng.normal(size=3))
+    X_cam += rng.normal(size=X_cam.shape) * 10.0 ** rng.uniform(-15, -2)
+    with np.errstate(all="ignore"):
+        c.points2D = p.focal * X_cam[:, :2] / X_cam[:, 2:3] + p.principal_point
+    c.points2D += rng.normal(size=c.points2D.shape) * rng.uniform(0, 1)
+    c.points3D = (X_cam - p.t) @ p.R + rng.normal(size=3) * 10.0 ** rng.uniform(0, 8)
+    c.principal_point = p.principal_point
     return c
 
 
@@ -403,7 +424,7 @@ class BatchResult:
             self.examples.append({"failure": what, "family": self.family, "replay": replay, **detail})
 
     def exception(self, error: BaseException, expected: bool) -> None:
-        message = re.sub(r"\d+", "N", str(error).splitlines()[0] if str(error) else "")[:70]
+        message = re.sub(r"\b\d+\b", "N", str(error).splitlines()[0] if str(error) else "")[:70]
         self.exceptions[f"{'expected' if expected else 'UNEXPECTED'} {type(error).__name__}: {message}"] += 1
 
     def to_json(self) -> dict:
@@ -654,6 +675,8 @@ def summarize(plan: Plan, results: list[dict], seconds: float) -> dict:
         examples.extend(r["examples"])
     totals = {k: sum((Counter({c: v for c, v in fam.items() if c != "max_ms"}) for fam in table[k].values()),
                      Counter()) for k in table}
+    for k in table:
+        totals[k]["max_ms"] = max(fam.get("max_ms", 0) for fam in table[k].values())
     return {
         "seed": plan.seed,
         "seconds": round(seconds, 1),
@@ -719,13 +742,14 @@ def main() -> int:
     parser.add_argument("--estimator-calls", type=int, help="estimator calls (default 2600, quick 78)")
     parser.add_argument("--solver-batch", type=int, help="problems per solver batch")
     parser.add_argument("--estimator-batch", type=int, help="calls per estimator batch")
-    parser.add_argument("--batch-timeout", type=float, default=300.0, help="seconds before a batch counts as hung")
+    parser.add_argument("--batch-timeout", type=float, help="seconds before a batch counts as hung (300, quick 60)")
     parser.add_argument("--replay", metavar="KIND:BATCH", help="run one batch in this process")
     parser.add_argument("--problem", type=int, help="with --replay: only this problem / call of the batch")
     parser.add_argument("--json", metavar="PATH", help="also write the summary here")
     parser.add_argument("--quiet", action="store_true")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    args.batch_timeout = args.batch_timeout or (60.0 if args.quick else 300.0)
 
     solver_batch = args.solver_batch or (1000 if args.quick else 2000)
     estimator_batch = args.estimator_batch or (6 if args.quick else 5)

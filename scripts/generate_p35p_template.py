@@ -10,9 +10,13 @@ Derivation (paper Sec. 4):
     constraints {(x1,y1),x2,y3}, {(x1,y1),x3,y2}, {(x2,y2),x4,y3},
     {(x3,y3),x4,y2} (Eq. 17) are linear in (fc, fs, 1): F(qx,qy) [fc,fs,1]^T = 0;
   * the four 3x3 minors of F are sextics in (qx, qy); multiplied by
-    {qx^2, qx*qy, qx, qy, 1} they give 20 polynomials;
-  * on an exact (rational) instance the script checks which monomials the
-    template needs and picks its 30 columns, then emits the code.
+    {qx^2, qx*qy, qx, qy, 1} they give the paper's 20x30 template. Their top
+    forms are all proportional to (qx^2 + qy^2)^3, so one minor and three
+    quintic combinations give a smaller, equivalent 17x27 template;
+  * on an exact (rational) instance the script checks these facts and which
+    monomials the template needs, picks its columns, then emits the code;
+  * the Groebner basis quartics turn the action-matrix eigenproblem into a
+    4x4 polynomial pencil in qx whose determinant (degree 10) is emitted too.
 
 Usage: generate_p35p_template.py [--output PATH] [--check]
 """
@@ -34,7 +38,7 @@ fc, fs = sp.symbols("fc fs")
 
 # Quadruple constraints {(x_i, y_i), x_j, y_k} as (i, j, k), 0-based (paper Sec. 4.1).
 QUADS = [(0, 1, 2), (0, 2, 1), (1, 3, 2), (2, 3, 1)]
-# Multipliers of each minor in the template (paper Sec. 4.3).
+# Multipliers of the quintics in the template (those of the minors in Sec. 4.3).
 MULTIPLIERS = [(2, 0), (1, 1), (1, 0), (0, 1), (0, 0)]
 
 # Data symbols, printed as the C++ array accesses of the generated functions.
@@ -104,6 +108,9 @@ def derive_f_params() -> list[list[sp.Expr]]:
             rebuilt = sum(v * b for v, b in zip(vals, basis))
             assert sp.expand(rebuilt - entry) == 0, "unexpected structure of F"
             params.extend(vals)
+        # The linear parts of the fc and fs columns are related (R1, R2 are
+        # the first two rows of the same rotation): exploited by minor2.
+        assert sp.expand(params[6] - params[2]) == 0 and sp.expand(params[7] + params[1]) == 0
         rows.append(params)
     return rows
 
@@ -139,8 +146,12 @@ def coeff_array(expr: sp.Expr, degree: int) -> list[sp.Expr]:
 
 def derive_minor2():
     """2x2 minor of columns (fc, fs) of rows a, b: a quartic (15 coefficients)."""
-    a = [sp.Symbol(f"a[{n}]") for n in range(ROW_PARAMS)]
-    b = [sp.Symbol(f"b[{n}]") for n in range(ROW_PARAMS)]
+    def row_symbols(name):
+        r = [sp.Symbol(f"{name}[{n}]") for n in range(ROW_PARAMS)]
+        r[6], r[7] = r[2], -r[1]  # see derive_f_params
+        return r
+
+    a, b = row_symbols("a"), row_symbols("b")
     ea, eb = row_entries(a), row_entries(b)
     return coeff_array(ea[0] * eb[1] - ea[1] * eb[0], 4)
 
@@ -230,42 +241,87 @@ def rank_qq(rows) -> int:
     return DomainMatrix.from_list_sympy(len(rows), len(rows[0]), rows).convert_to(sp.QQ).rank()
 
 
-def template_structure(minors):
-    """Columns of the elimination template and the rows of its quartic part."""
-    full_rows = []  # 20 x 45 over monomials(8)
-    all_monos = monomials(8)
-    for k in range(4):
-        for (ma, mb) in MULTIPLIERS:
-            row = [sp.Integer(0)] * len(all_monos)
-            for n, (ea, eb) in enumerate(monomials(6)):
-                row[mono_index(ea + ma, eb + mb)] = minors[k][n]
-            full_rows.append(row)
-    used = sorted({all_monos[c] for r in full_rows for c, v in enumerate(r) if v != 0},
-                  key=grevlex_key, reverse=True)
-    col = {m: mono_index(*m) for m in used}
-    assert len(used) == 44 and rank_qq([[r[col[m]] for m in used] for r in full_rows]) == 20
+TOP = mono_index(6, 0)  # coefficient c_k of the minors' top form c_k (qx^2 + qy^2)^3
+NUM_QUINTIC = len(monomials(5))
+BASE_MULTIPLIERS = [(1, 0), (0, 0)]
+QUARTICS = [(4, 0), (3, 1), (2, 2), (1, 3), (0, 4)]
 
-    # Monomials of degree >= 5 are eliminated; their block has rank 15, so the
-    # row space holds 5 quartics. Take 15 of those columns forming a basis of
-    # the block's column space (greedy, GRevLex-descending): the left null
-    # space of these 15 also annihilates the other 14, which can be dropped.
+
+def reduced_generators(minors, base):
+    """The base minor and N_k = M_k - (c_k / c_base) M_base (k != base), whose
+    top forms cancel: degree <= 5."""
+    circle3 = sp.Poly(sp.expand((qx**2 + qy**2) ** 3), qx, qy)
+    for m in minors:
+        for (ea, eb) in monomials(6)[TOP:]:
+            assert m[mono_index(ea, eb)] == m[TOP] * circle3.coeff_monomial(qx**ea * qy**eb)
+    out = []
+    for k in range(4):
+        if k == base:
+            continue
+        n = [minors[k][i] - minors[k][TOP] / minors[base][TOP] * minors[base][i] for i in range(28)]
+        assert all(v == 0 for v in n[NUM_QUINTIC:])
+        out.append(n[:NUM_QUINTIC])
+    return minors[base], out
+
+
+def template_rows(minors, base):
+    """Rows over monomials(7): M_base * BASE_MULTIPLIERS, then N_j * MULTIPLIERS."""
+    all_monos = monomials(7)
+    base_minor, quintics = reduced_generators(minors, base)
+    rows = []
+
+    def add(poly, monos, mult):
+        row = [sp.Integer(0)] * len(all_monos)
+        for n, (ea, eb) in enumerate(monos):
+            row[mono_index(ea + mult[0], eb + mult[1])] = poly[n]
+        rows.append(row)
+
+    for mult in BASE_MULTIPLIERS:
+        add(base_minor, monomials(6), mult)
+    for q in quintics:
+        for mult in MULTIPLIERS:
+            add(q, monomials(5), mult)
+    return rows
+
+
+def template_structure(minors):
+    """Columns of the elimination template.
+
+    The minors' top forms are all proportional to (qx^2 + qy^2)^3, so
+    subtracting multiples of one (the base) leaves three quintics N_j. The
+    template is M_base * {qx, 1} and N_j * {qx^2, qx qy, qx, qy, 1}: 17 rows,
+    whose row space holds the 5 quartics of the Groebner basis (the paper's
+    20-row template of the 4 minors works too, but is larger)."""
+    all_monos = monomials(7)
+    rows = template_rows(minors, 0)
+    used = sorted({all_monos[c] for r in rows for c, v in enumerate(r) if v != 0},
+                  key=grevlex_key, reverse=True)
     high = [m for m in used if sum(m) >= 5]
-    assert rank_qq([[r[col[m]] for m in high] for r in full_rows]) == 15
-    chosen: list[tuple[int, int]] = []
-    for m in high:
-        trial = chosen + [m]
-        if rank_qq([[r[col[t]] for t in trial] for r in full_rows]) == len(trial):
-            chosen = trial
-    assert len(chosen) == 15
-    quartics = [(4, 0), (3, 1), (2, 2), (1, 3), (0, 4)]
+    quartics = QUARTICS
     basis = sorted([m for m in used if sum(m) <= 3], key=grevlex_key, reverse=True)
     assert len(basis) == 10
-    columns = chosen + quartics + basis
-    # The 20x20 block [chosen | quartics] must be invertible: then the quartic
-    # rows of its G-J form are the Groebner basis elements with leading terms
-    # qx^4 ... qy^4 and the standard monomials are all monomials of degree <= 3.
-    assert rank_qq([[r[col[m]] for m in chosen + quartics] for r in full_rows]) == 20
-    return columns, basis, quartics
+
+    def rank(rows, monos):
+        return rank_qq([[r[mono_index(*m)] for m in monos] for r in rows])
+
+    # Columns of degree >= 5 are eliminated: take a basis of their column
+    # space (greedy, GRevLex-descending); the left null space of these also
+    # annihilates the other columns of degree >= 5, which are dropped.
+    chosen: list[tuple[int, int]] = []
+    for m in high:
+        if rank(rows, chosen + [m]) == len(chosen) + 1:
+            chosen.append(m)
+    assert len(chosen) == len(rows) - len(quartics)
+    # For any choice of base: the dropped columns are dependent, and the block
+    # [chosen | quartics] is invertible, so the quartic rows of its G-J form
+    # are the Groebner basis elements with leading terms qx^4 ... qy^4 and the
+    # standard monomials are all monomials of degree <= 3.
+    for base in range(4):
+        rows_b = template_rows(minors, base)
+        assert rank(rows_b, used) == len(rows_b)
+        assert rank(rows_b, high) == rank(rows_b, chosen) == len(chosen)
+        assert rank(rows_b, chosen + quartics) == len(rows_b)
+    return chosen + quartics + basis, basis, quartics, len(rows)
 
 
 # --- C++ emission -----------------------------------------------------------------
@@ -296,7 +352,7 @@ def generate() -> str:
     d_rows = derive_degeneracy_rows()
     minor2 = derive_minor2()
     minor3 = derive_minor3()
-    columns, basis, quartics = template_structure(exact_minors(f_params))
+    columns, basis, quartics, n_rows = template_structure(exact_minors(f_params))
     col_of = {m: c for c, m in enumerate(columns)}
 
     out: list[str] = []
@@ -305,7 +361,8 @@ def generate() -> str:
     w("//")
     w("// Elimination template of the P3.5P solver (Wu, CVPR 2015, Sec. 4): the")
     w("// quadruple constraints F(qx,qy) [fc, fs, 1]^T = 0, the four 3x3 minors of F")
-    w("// (sextics in qx, qy) and the 20x30 template they fill.")
+    w("// (sextics in qx, qy), the elimination template they fill and the degree-10")
+    w("// polynomial of its action matrix.")
     w("//")
     w("// Polynomial coefficient arrays are graded: qx^a qy^b sits at index")
     w("// d(d+1)/2 + b with d = a + b (1, qx, qy, qx^2, qx*qy, qy^2, ...).")
@@ -367,38 +424,62 @@ def generate() -> str:
           f"m2[{m[0]}], m2[{m[1]}], m2[{m[2]}], minors[{drop}]);")
     w("}")
     w("")
-    w("// Template columns (GRevLex-descending within each group): 15 eliminated")
+    n_elim = len(columns) - len(quartics) - len(basis)
+    w(f"constexpr int kTemplateRows = {n_rows};")
+    w(f"constexpr int kTemplateCols = {len(columns)};")
+    w(f"constexpr int kEliminated = {n_elim};  // columns of degree >= 5")
+    w("// Template columns (GRevLex-descending within each group): the eliminated")
     w("// monomials of degree >= 5, the 5 quartics, the 10 standard monomials.")
-    w("// The other 14 monomials of degree >= 5 lie in the span of the first 15")
+    w("// The other monomials of degree <= 7 lie in the span of the eliminated")
     w("// columns and are dropped.")
-    w("constexpr int kTemplateColumns[30][2] = {")
-    for n in range(0, 30, 6):
+    w(f"constexpr int kTemplateColumns[{len(columns)}][2] = {{")
+    for n in range(0, len(columns), 6):
         w("    " + " ".join("{%d, %d}," % m for m in columns[n:n + 6]))
     w("};")
-    w("// Standard monomials = template columns 20..29, the action-matrix basis.")
+    w("// Standard monomials = the last 10 template columns, the action-matrix basis.")
     w("constexpr int kBasis[10][2] = {" + ", ".join("{%d, %d}" % m for m in basis) + "};")
-    qy_pairs = [(i, basis.index((a, b - 1))) for i, (a, b) in enumerate(basis) if b > 0]
-    w("// {i, j} with kBasis[i] = qy * kBasis[j]: qy = b_i / b_j on an eigenvector.")
-    w(f"constexpr int kQyPairs[{len(qy_pairs)}][2] = {{" + ", ".join("{%d, %d}" % p for p in qy_pairs) + "};")
-    w(f"constexpr int kBasisOne = {basis.index((0, 0))};")
     w("")
-    w("// Row 5k + s of the template is minor k times multiplier s of")
-    w("// {" + ", ".join(mono_str(m) for m in MULTIPLIERS) + "}; entries outside the 30 columns are dropped.")
-    w("inline void fill_template(const double minors[4][28],\n"
-      "                          Eigen::Matrix<double, 20, 30, Eigen::RowMajor>& T) {")
+    w("// The minors' top forms are c_k (qx^2 + qy^2)^3, c_k = minors[k][kTopIndex].")
+    w(f"constexpr int kTopIndex = {TOP};")
+    w("// quintics[j] = minor k - (c_k / c_base) minor base for the k != base in")
+    w("// increasing order: their degree-6 parts cancel, leaving degree <= 5.")
+    w("inline void reduce_minors(const double minors[4][28], int base,")
+    w(f"                          double quintics[3][{NUM_QUINTIC}]) {{")
+    w("  const double* mb = minors[base];")
+    w("  for (int k = 0, j = 0; k < 4; ++k) {")
+    w("    if (k == base) continue;")
+    w("    const double r = minors[k][kTopIndex] / mb[kTopIndex];")
+    w(f"    for (int i = 0; i < {NUM_QUINTIC}; ++i) quintics[j][i] = minors[k][i] - r * mb[i];")
+    w("    ++j;")
+    w("  }")
+    w("}")
+    w("")
+    w("// Rows: the base minor times {" + ", ".join(mono_str(m) for m in BASE_MULTIPLIERS) +
+      "}, then quintic j times")
+    w("// {" + ", ".join(mono_str(m) for m in MULTIPLIERS) + "} (row 2 + 5j + s); entries in dropped columns are")
+    w("// left out.")
+    w("// Rows padded to an even length (the padding stays zero) for vectorised row")
+    w("// operations.")
+    w("constexpr int kTemplateStride = kTemplateCols + kTemplateCols % 2;")
+    w("using TemplateMatrix = Eigen::Matrix<double, kTemplateRows, kTemplateStride, Eigen::RowMajor>;")
+    w(f"inline void fill_template(const double base[28], const double quintics[3][{NUM_QUINTIC}],")
+    w("                          TemplateMatrix& T) {")
     w("  T.setZero();")
-    w("  for (int k = 0; k < 4; ++k) {")
-    w("    const double* m = minors[k];")
-    mono6 = monomials(6)
-    for s, (ma, mb) in enumerate(MULTIPLIERS):
+    for s_idx, (ma, mb) in enumerate(BASE_MULTIPLIERS):
+        for n, (ea, eb) in enumerate(monomials(6)):
+            c = col_of.get((ea + ma, eb + mb))
+            if c is not None:
+                w(f"  T({s_idx}, {c}) = base[{n}];")
+    w("  for (int j = 0; j < 3; ++j) {")
+    w("    const double* q = quintics[j];")
+    for s_idx, (ma, mb) in enumerate(MULTIPLIERS):
         parts = []
-        for n, (ea, eb) in enumerate(mono6):
+        for n, (ea, eb) in enumerate(monomials(5)):
             c = col_of.get((ea + ma, eb + mb))
             if c is not None:
                 parts.append((c, n))
-        parts.sort()
-        for c, n in parts:
-            w(f"    T(5 * k + {s}, {c}) = m[{n}];")
+        for c, n in sorted(parts):
+            w(f"    T({len(BASE_MULTIPLIERS)} + 5 * j + {s_idx}, {c}) = q[{n}];")
     w("  }")
     w("}")
     w("")
@@ -409,8 +490,8 @@ def generate() -> str:
     # det M(qx) (monic, degree 10) is that matrix's characteristic polynomial.
     w("// Pencil M(qx) (u = [1, qy, qy^2, qy^3]^T, M(qx) u = 0) from the reduced")
     w("// quartics: row r is Q5[r] + sum_j red[r][j] kBasis[j], Q5 = qx^4, qx^3 qy,")
-    w("// qx^2 qy^2, qx qy^3 (red = rows 15..18 of the template's G-J form,")
-    w("// columns 20..29). Entry (r, b) is a polynomial in qx, ascending.")
+    w("// qx^2 qy^2, qx qy^3 (red = the first 4 quartic rows of the template's G-J")
+    w("// form on the basis columns). Entry (r, b) is a polynomial in qx, ascending.")
     w("constexpr int kPencilDegree[4] = {" + ", ".join(str(d) for d in PENCIL_DEGREES) + "};")
     w("inline void fill_pencil(const double red[4][10], double M[4][4][5]) {")
     w("  for (int r = 0; r < 4; ++r)")

@@ -246,7 +246,7 @@ def test_planar_scene_registers_with_the_right_focal(tmp_path: Path) -> None:
     """Exactly planar 3D points, no database (features extracted for the model images).
 
     Stock pycolmap (P4Pf, then refinement) is run on the same correspondences and printed
-    beside ours; with the mapper's acceptance rule it is not asserted on.
+    beside ours (``!`` marks a pose the mapper's inlier rule would reject); it is not asserted on.
     """
     image_dir = tmp_path / "images"
     truth = bench.planar_scene(image_dir, num_images=6, width=800, height=600, grid=16)

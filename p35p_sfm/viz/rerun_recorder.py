@@ -552,12 +552,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     def body() -> None:
-        if not args.model_dir.is_dir():
-            raise PipelineError(f"no model directory {args.model_dir}")
-        try:
-            reconstruction = pycolmap.Reconstruction(args.model_dir)
-        except Exception as error:  # pycolmap raises plain RuntimeError/ValueError
-            raise PipelineError(f"cannot read COLMAP model {args.model_dir}: {error}") from error
+        from p35p_sfm.evaluate import load_model  # the reader naming missing files, with corruption checks
+
+        reconstruction = load_model(args.model_dir)
+        if args.images is not None:
+            if not args.images.is_dir():
+                raise PipelineError(f"image folder not found: {args.images}")
+            names = [reconstruction.images[i].name for i in reconstruction.reg_image_ids()]
+            missing = sorted(name for name in names if not (args.images / name).is_file())
+            if missing:
+                logger.warning(
+                    "%d of %d model images are not in %s (e.g. %s): their cameras are shown without a picture",
+                    len(missing), len(names), args.images, missing[0],
+                )
         config = RerunConfig(
             max_points=args.max_points, image_max_size=args.image_max_size, spawn=args.spawn
         )

@@ -1,7 +1,8 @@
 // P3.5P minimal solver (Wu, CVPR 2015), following the outline of Table 2.
 //
-// The four sextic minors fill the generated 20x30 elimination template; its
-// reduction yields the Groebner basis quartics, whose action-matrix
+// The four sextic minors fill the generated elimination template (a reduced
+// form of the paper's 20x30 one); its reduction yields the Groebner basis
+// quartics, whose action-matrix
 // eigenproblem (multiplication by qx) is solved as the equivalent monic
 // degree-10 polynomial det M(qx) (generated) by Sturm bisection. Each real
 // root is polished by Newton on the quadruple constraints before the camera
@@ -43,7 +44,9 @@ struct Candidate {
   double focal;
 };
 
-using Template = Eigen::Matrix<double, 20, 30, Eigen::RowMajor>;
+using generated::kEliminated;
+using generated::kTemplateCols;
+using generated::kTemplateRows;
 
 // D (rows scaled to unit length) with no 3-row subset of volume above this
 // is (close to) rank 2: some solution has a rotation quaternion [0, *, *, 0],
@@ -63,6 +66,8 @@ constexpr double kPolishConverged = 1e-9;
 // Largest error of the 7 used coordinates (normalised image units, ~1e-12
 // for converged roots) for a candidate to count as a solution.
 constexpr double kConsistency = 1e-9;
+// Below this error a root is accepted without polishing.
+constexpr double kAccurate = 1e-12;
 // Working-frame focal lengths below this are the trivial (f = 0) solutions of
 // coplanar points (Sec. 3.3); image coordinates are normalised to O(1).
 constexpr double kMinFocal = 1e-6;
@@ -111,22 +116,24 @@ bool world_points_degenerate(const Eigen::Vector3d Xn[4]) {
 
 // --- elimination template -------------------------------------------------------
 
-// Eliminates the 15 columns of degree >= 5 (partial pivoting); the bottom 5
-// rows are then the quartics on columns 15..29, brought to G-J form on the
-// quartic columns. red = the first 4 quartics' basis coefficients.
-#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
-// Most of the solver's time; AVX2/FMA when the CPU has it (runtime dispatch).
+// Eliminates the columns of degree >= 5 (partial pivoting); the bottom 5
+// rows are then the quartics, brought to G-J form on the quartic columns.
+// red = the first 4 quartics' basis coefficients.
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+// Most of the arithmetic of a solve: AVX2/FMA where the CPU has it (chosen
+// at load time), baseline x86-64 otherwise.
 __attribute__((target_clones("arch=x86-64-v3", "default")))
 #endif
-bool reduce_template(Template& T, double red[4][10]) {
-  constexpr int kCols = 30;
-  double* row[20];  // row permutation instead of copying rows
-  for (int r = 0; r < 20; ++r) row[r] = T.data() + r * kCols;
+bool reduce_template(generated::TemplateMatrix& T, double red[4][10]) {
+  constexpr int kQuartic = kEliminated;        // first quartic row / column
+  constexpr int kBasis = kTemplateCols - 10;   // first basis column
+  double* row[kTemplateRows];  // row permutation instead of copying rows
+  for (int r = 0; r < kTemplateRows; ++r) row[r] = T.data() + r * generated::kTemplateStride;
   double max_pivot = 0.0;
-  for (int k = 0; k < 20; ++k) {
+  for (int k = 0; k < kTemplateRows; ++k) {
     int p = k;
     double best = std::abs(row[k][k]);
-    for (int r = k + 1; r < 20; ++r) {
+    for (int r = k + 1; r < kTemplateRows; ++r) {
       const double v = std::abs(row[r][k]);
       if (v > best) {
         best = v;
@@ -138,17 +145,19 @@ bool reduce_template(Template& T, double red[4][10]) {
     std::swap(row[k], row[p]);
     const double* __restrict pivot_row = row[k];
     const double inv = 1.0 / pivot_row[k];
-    // High-degree columns: rows below only; quartic columns: all 5 quartic rows.
-    for (int r = (k < 15 ? k + 1 : 15); r < 20; ++r) {
+    // High-degree columns: rows below only; quartic columns: all quartic rows.
+    for (int r = (k < kQuartic ? k + 1 : kQuartic); r < kTemplateRows; ++r) {
       if (r == k) continue;
       double* __restrict target = row[r];
       const double f = target[k] * inv;
-      for (int c = k + 1; c < kCols; ++c) target[c] -= f * pivot_row[c];
+      // Whole rows: a fixed trip count vectorises cleanly; the columns left of
+      // k are never read again.
+      for (int c = 0; c < generated::kTemplateStride; ++c) target[c] -= f * pivot_row[c];
     }
   }
   for (int q = 0; q < 4; ++q) {
-    const double inv = 1.0 / row[15 + q][15 + q];
-    for (int j = 0; j < 10; ++j) red[q][j] = row[15 + q][20 + j] * inv;
+    const double inv = 1.0 / row[kQuartic + q][kQuartic + q];
+    for (int j = 0; j < 10; ++j) red[q][j] = row[kQuartic + q][kBasis + j] * inv;
   }
   return true;
 }
@@ -158,6 +167,13 @@ bool reduce_template(Template& T, double red[4][10]) {
 double horner(const double* c, int degree, double x) {
   double v = c[degree];
   for (int i = degree - 1; i >= 0; --i) v = v * x + c[i];
+  return v;
+}
+
+template <int kDegree>
+double horner_fixed(const double* c, double x) {
+  double v = c[kDegree];
+  for (int i = kDegree - 1; i >= 0; --i) v = v * x + c[i];
   return v;
 }
 
@@ -205,27 +221,23 @@ class SturmChain {
     for (int i = 0; i <= dc; ++i) last_[1][i] = cur[i];
     last_deg_[0] = dp;
     last_deg_[1] = dc;
+    all_linear_ = true;
+    for (int k = 1; k <= length_ - 2; ++k) all_linear_ = all_linear_ && qdeg_[k] == 1;
   }
 
-  // Number of sign changes of the sequence at x.
+  // Number of sign changes of the sequence at x. An exact zero counts as
+  // positive, which only matters on a measure-zero set of points.
   int sign_changes(double x) const {
-    double next = horner(last_[1], last_deg_[1], x);      // s_{m}
-    double value = horner(last_[0], last_deg_[0], x);     // s_{m-1}
-    int changes = 0;
-    double last_nonzero = next;
-    auto visit = [&](double v) {
-      if (v == 0.0) return;
-      if (last_nonzero != 0.0 && (v > 0.0) != (last_nonzero > 0.0)) ++changes;
-      last_nonzero = v;
-    };
-    visit(value);
+    double next = horner(last_[1], last_deg_[1], x);   // s_m
+    double value = horner(last_[0], last_deg_[0], x);  // s_{m-1}
+    int changes = std::signbit(next) != std::signbit(value);
     for (int k = length_ - 2; k >= 1; --k) {
-      const double q = qdeg_[k] == 1 ? quotient_[k][0] + quotient_[k][1] * x
-                                     : horner(quotient_[k], qdeg_[k], x);
+      const double q = all_linear_ ? quotient_[k][0] + quotient_[k][1] * x
+                                   : horner(quotient_[k], qdeg_[k], x);
       const double prev = q * value - scale_[k] * next;
+      changes += std::signbit(prev) != std::signbit(value);
       next = value;
       value = prev;
-      visit(value);
     }
     return changes;
   }
@@ -237,29 +249,35 @@ class SturmChain {
   double last_[2][11];
   int last_deg_[2];
   int length_;
+  bool all_linear_;  // the generic case: every degree drops by one
 };
 
-// Root of p in (a, b) where fa = p(a), fb = p(b) have opposite signs:
-// Newton steps from the regula falsi point, falling back to bisection when
-// they leave the bracket. Moderate accuracy suffices: each root is polished
-// on the original equations afterwards.
-double refine_root(const double c[11], double a, double b, double fa, double fb) {
-  const bool fa_positive = fa > 0.0;
-  double x = a - fa * (b - a) / (fb - fa);
-  if (!(x > a && x < b)) x = 0.5 * (a + b);
+// Root of p in (a, b) where fa = p(a) and p(b) have opposite signs:
+// Laguerre steps (cubic convergence, and unlike Newton fast from far away),
+// safer steps where one would leave the bracket. Moderate accuracy
+// suffices: inaccurate roots are polished afterwards.
+double refine_root(const double c[11], double a, double b, double fa) {
+  constexpr double n = 10.0;
+  double x = 0.5 * (a + b);
   for (int iter = 0; iter < 40; ++iter) {
-    double f = c[10], df = 0.0;
+    double f = c[10], df = 0.0, d2f = 0.0;
     for (int i = 9; i >= 0; --i) {
+      d2f = d2f * x + df;
       df = df * x + f;
       f = f * x + c[i];
     }
     if (f == 0.0) return x;
-    if ((f > 0.0) == fa_positive) {
+    if ((f > 0.0) == (fa > 0.0)) {
       a = x;
     } else {
       b = x;
     }
-    double next = x - f / df;
+    const double G = df / f;
+    const double H = G * G - 2.0 * d2f / f;  // d2f accumulates p''/2
+    const double root = std::sqrt(std::max(0.0, (n - 1.0) * (n * H - G * G)));
+    const double denom = G >= 0.0 ? G + root : G - root;
+    double next = x - n / denom;
+    // Out of the bracket (aiming at another root): bisection.
     if (!(next > a && next < b)) next = 0.5 * (a + b);
     const double tol = 1e-12 * std::max(1.0, std::abs(next));
     if (std::abs(next - x) <= tol || b - a <= tol) return next;
@@ -298,7 +316,7 @@ int real_roots(const double c[11], double roots[10]) {
     if (count == 1) {
       const double fa = horner(c, 10, iv.a), fb = horner(c, 10, iv.b);
       if (fa != 0.0 && fb != 0.0 && (fa > 0.0) != (fb > 0.0)) {
-        roots[found++] = refine_root(c, iv.a, iv.b, fa, fb);
+        roots[found++] = refine_root(c, iv.a, iv.b, fa);
         continue;
       }
     }
@@ -460,9 +478,11 @@ void polish(const double fp[4][generated::kRowParams], Eigen::Vector4d* z) {
 
 // Pose and focal from (fc, fs, qx, qy) (Eq. 8-11), then t by least squares on
 // the 7 image coordinate constraints.
-bool recover_camera(const Problem& p, const Eigen::Vector4d& z, Candidate* out) {
+// tolerance: largest error allowed on the 7 used coordinates.
+bool recover_camera(const Problem& p, const Eigen::Vector4d& z, double tolerance,
+                    Candidate* out) {
   const double fc = z(0), fs = z(1), qx = z(2), qy = z(3);
-  const double focal = std::hypot(fc, fs);
+  const double focal = std::sqrt(fc * fc + fs * fs);  // normalised: no overflow
   if (!(focal > kMinFocal) || !std::isfinite(focal)) return false;
   // R = R(z, theta) R_rho, R_rho from the quaternion [1, qx, qy, 0] / norm.
   const double s = 1.0 / (1.0 + qx * qx + qy * qy);
@@ -507,8 +527,8 @@ bool recover_camera(const Problem& p, const Eigen::Vector4d& z, Candidate* out) 
   // solution at all, whatever the filter says.
   for (int i = 0; i < 4; ++i) {
     const Eigen::Vector3d q = RX[i] + t;
-    if (!(std::abs(focal * q(0) / q(2) - p.x[i]) < kConsistency)) return false;
-    if (i < 3 && !(std::abs(focal * q(1) / q(2) - p.y[i]) < kConsistency)) return false;
+    if (!(std::abs(focal * q(0) / q(2) - p.x[i]) < tolerance)) return false;
+    if (i < 3 && !(std::abs(focal * q(1) / q(2) - p.y[i]) < tolerance)) return false;
   }
   out->R = R;
   out->t = t;
@@ -518,6 +538,16 @@ bool recover_camera(const Problem& p, const Eigen::Vector4d& z, Candidate* out) 
 
 enum class AttemptResult { kSolved, kRankDeficient };
 
+// Divides the coefficients by their largest magnitude; false if all vanish.
+bool scale_to_unit(double* c, int n) {
+  double scale = 0.0;
+  for (int i = 0; i < n; ++i) scale = std::max(scale, std::abs(c[i]));
+  if (!(scale > 0.0) || !std::isfinite(scale)) return false;
+  const double inv = 1.0 / scale;
+  for (int i = 0; i < n; ++i) c[i] *= inv;
+  return true;
+}
+
 // Steps 2-5 of Table 2 on one working-frame problem.
 template <class Sink>
 AttemptResult solve_working_frame(const Problem& p, Sink&& sink) {
@@ -525,16 +555,24 @@ AttemptResult solve_working_frame(const Problem& p, Sink&& sink) {
   generated::compute_f_params(p.x, p.y, p.X, fp);
   double minors[4][28];
   generated::compute_minors(fp, minors);
-  for (auto& m : minors) {
-    double scale = 0.0;
-    for (double c : m) scale = std::max(scale, std::abs(c));
-    if (!(scale > 0.0) || !std::isfinite(scale)) return AttemptResult::kRankDeficient;
-    const double inv = 1.0 / scale;
-    for (double& c : m) c *= inv;
+  // Unit-scaled minors; the one with the largest top coefficient is the base
+  // whose multiples cancel the others' top forms.
+  int base = 0;
+  for (int k = 0; k < 4; ++k) {
+    if (!scale_to_unit(minors[k], 28)) return AttemptResult::kRankDeficient;
+    if (std::abs(minors[k][generated::kTopIndex]) > std::abs(minors[base][generated::kTopIndex])) {
+      base = k;
+    }
+  }
+  if (!(std::abs(minors[base][generated::kTopIndex]) > 0.0)) return AttemptResult::kRankDeficient;
+  double quintics[3][21];
+  generated::reduce_minors(minors, base, quintics);
+  for (auto& q : quintics) {
+    if (!scale_to_unit(q, 21)) return AttemptResult::kRankDeficient;
   }
 
-  Template T;
-  generated::fill_template(minors, T);
+  generated::TemplateMatrix T;
+  generated::fill_template(minors[base], quintics, T);
   double red[4][10];
   if (!reduce_template(T, red)) return AttemptResult::kRankDeficient;
   double M[4][4][5];
@@ -551,7 +589,10 @@ AttemptResult solve_working_frame(const Problem& p, Sink&& sink) {
     const double qx = roots[i];
     Eigen::Matrix4d Mq;
     for (int r = 0; r < 4; ++r) {
-      for (int b = 0; b < 4; ++b) Mq(r, b) = horner(M[r][b], generated::kPencilDegree[b], qx);
+      Mq(r, 0) = horner_fixed<generated::kPencilDegree[0]>(M[r][0], qx);
+      Mq(r, 1) = horner_fixed<generated::kPencilDegree[1]>(M[r][1], qx);
+      Mq(r, 2) = horner_fixed<generated::kPencilDegree[2]>(M[r][2], qx);
+      Mq(r, 3) = horner_fixed<generated::kPencilDegree[3]>(M[r][3], qx);
     }
     // u = [1, qy, qy^2, qy^3] up to scale: qy by least squares on the ratios.
     const Eigen::Vector4d u = null_vector4(Mq);
@@ -562,10 +603,15 @@ AttemptResult solve_working_frame(const Problem& p, Sink&& sink) {
     const Eigen::Vector3d n = null_vector43(evaluate_f(fp, qx, qy));
     if (!(std::abs(n(2)) > 0.0)) continue;
     Eigen::Vector4d z(n(0) / n(2), n(1) / n(2), qx, qy);
-    if (!z.allFinite() || !(std::hypot(z(0), z(1)) > kMinFocal)) continue;
-    polish(fp, &z);
+    if (!z.allFinite() || !(z(0) * z(0) + z(1) * z(1) > kMinFocal * kMinFocal)) continue;
+    // Most roots are accurate already; the others are polished.
     Candidate c;
-    if (recover_camera(p, z, &c)) sink(c);
+    if (recover_camera(p, z, kAccurate, &c)) {
+      sink(c);
+      continue;
+    }
+    polish(fp, &z);
+    if (recover_camera(p, z, kConsistency, &c)) sink(c);
   }
   return AttemptResult::kSolved;
 }
@@ -631,11 +677,14 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
   // Auxiliary world rotations (Sec. 4.4): the first frame whose D is not
   // (nearly) rank 2 is solved; the next is tried if its template turns out
   // rank deficient. When every frame is nearly degenerate, the best is used.
+  // Generic angles rather than the paper's 90 degrees about x: axis-aligned
+  // rotations keep the symmetry of axis-aligned scenes (e.g. a plane z = c,
+  // whose two mirrored solutions then share qx, a double root).
   static const Eigen::Matrix3d kAux[] = {
       Eigen::Matrix3d::Identity(),
-      axis_rotation(0, M_PI / 2),
-      axis_rotation(1, M_PI / 2),
       axis_rotation(2, 0.7) * axis_rotation(0, 1.1),
+      axis_rotation(1, -0.9) * axis_rotation(0, -0.6),
+      axis_rotation(0, M_PI / 2),
   };
   constexpr int kNumAux = 4;
   Problem frames[kNumAux];

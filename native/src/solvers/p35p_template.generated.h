@@ -2,7 +2,8 @@
 //
 // Elimination template of the P3.5P solver (Wu, CVPR 2015, Sec. 4): the
 // quadruple constraints F(qx,qy) [fc, fs, 1]^T = 0, the four 3x3 minors of F
-// (sextics in qx, qy) and the 20x30 template they fill.
+// (sextics in qx, qy), the elimination template they fill and the degree-10
+// polynomial of its action matrix.
 //
 // Polynomial coefficient arrays are graded: qx^a qy^b sits at index
 // d(d+1)/2 + b with d = a + b (1, qx, qy, qx^2, qx*qy, qy^2, ...).
@@ -244,27 +245,31 @@ inline void compute_degeneracy_matrix(const double x[4], const double y[4],
 
 // 2x2 minor F(a,0) F(b,1) - F(a,1) F(b,0) of rows with parameters a, b (quartic).
 inline void minor2(const double* a, const double* b, double m[15]) {
-  const double t0 = a[0]*b[8] + a[3]*b[5] - a[5]*b[3] - a[8]*b[0];
-  const double t1 = a[1]*b[8] + a[3]*b[6] - a[6]*b[3] - a[8]*b[1];
-  const double t2 = a[2]*b[8] + a[3]*b[7] - a[7]*b[3] - a[8]*b[2];
-  const double t3 = a[3]*b[8];
-  const double t4 = -a[8]*b[3] + t3;
-  const double t5 = a[3]*b[9] + a[4]*b[8] - a[8]*b[4] - a[9]*b[3];
+  const double t0 = a[2]*b[1];
+  const double t1 = a[0]*b[8] + a[3]*b[5] - a[5]*b[3] - a[8]*b[0];
+  const double t2 = a[1]*b[8];
+  const double t3 = a[3]*b[2];
+  const double t4 = a[2]*b[3];
+  const double t5 = a[8]*b[1];
+  const double t6 = a[1]*b[3] + a[2]*b[8] - a[3]*b[1] - a[8]*b[2];
+  const double t7 = a[3]*b[8];
+  const double t8 = -a[8]*b[3] + t7;
+  const double t9 = a[3]*b[9] + a[4]*b[8] - a[8]*b[4] - a[9]*b[3];
   m[0] = a[0]*b[5] - a[5]*b[0];
-  m[1] = a[0]*b[6] + a[1]*b[5] - a[5]*b[1] - a[6]*b[0];
-  m[2] = a[0]*b[7] + a[2]*b[5] - a[5]*b[2] - a[7]*b[0];
-  m[3] = a[1]*b[6] - a[6]*b[1] + t0;
-  m[4] = a[0]*b[9] + a[1]*b[7] + a[2]*b[6] + a[4]*b[5] - a[5]*b[4] - a[6]*b[2] - a[7]*b[1] - a[9]*b[0];
-  m[5] = a[2]*b[7] - a[7]*b[2] - t0;
-  m[6] = t1;
-  m[7] = a[1]*b[9] + a[4]*b[6] - a[6]*b[4] - a[9]*b[1] + t2;
-  m[8] = a[2]*b[9] + a[4]*b[7] - a[7]*b[4] - a[9]*b[2] - t1;
-  m[9] = -t2;
-  m[10] = t4;
-  m[11] = t5;
-  m[12] = a[4]*b[9] + 2*a[8]*b[3] - a[9]*b[4] - 2*t3;
-  m[13] = -t5;
-  m[14] = t4;
+  m[1] = a[0]*b[2] + a[1]*b[5] - a[2]*b[0] - a[5]*b[1];
+  m[2] = -a[0]*b[1] + a[1]*b[0] + a[2]*b[5] - a[5]*b[2];
+  m[3] = a[1]*b[2] - t0 + t1;
+  m[4] = a[0]*b[9] + a[4]*b[5] - a[5]*b[4] - a[9]*b[0];
+  m[5] = a[1]*b[2] - t0 - t1;
+  m[6] = t2 + t3 - t4 - t5;
+  m[7] = a[1]*b[9] - a[2]*b[4] + a[4]*b[2] - a[9]*b[1] + t6;
+  m[8] = a[1]*b[4] + a[2]*b[9] - a[4]*b[1] - a[9]*b[2] - t2 - t3 + t4 + t5;
+  m[9] = -t6;
+  m[10] = t8;
+  m[11] = t9;
+  m[12] = a[4]*b[9] + 2*a[8]*b[3] - a[9]*b[4] - 2*t7;
+  m[13] = -t9;
+  m[14] = t8;
 }
 
 // 3x3 minor of rows (r0, r1, r2) by expansion along the constant column:
@@ -362,142 +367,191 @@ inline void compute_minors(const double p[4][kRowParams], double minors[4][28]) 
   minor3(p[0] + 10, p[1] + 10, p[2] + 10, m2[3], m2[1], m2[0], minors[3]);
 }
 
-// Template columns (GRevLex-descending within each group): 15 eliminated
+constexpr int kTemplateRows = 17;
+constexpr int kTemplateCols = 27;
+constexpr int kEliminated = 12;  // columns of degree >= 5
+// Template columns (GRevLex-descending within each group): the eliminated
 // monomials of degree >= 5, the 5 quartics, the 10 standard monomials.
-// The other 14 monomials of degree >= 5 lie in the span of the first 15
+// The other monomials of degree <= 7 lie in the span of the eliminated
 // columns and are dropped.
-constexpr int kTemplateColumns[30][2] = {
-    {8, 0}, {7, 1}, {7, 0}, {6, 1}, {5, 2}, {4, 3},
-    {6, 0}, {5, 1}, {4, 2}, {3, 3}, {2, 4}, {5, 0},
-    {4, 1}, {3, 2}, {2, 3}, {4, 0}, {3, 1}, {2, 2},
-    {1, 3}, {0, 4}, {3, 0}, {2, 1}, {1, 2}, {0, 3},
-    {2, 0}, {1, 1}, {0, 2}, {1, 0}, {0, 1}, {0, 0},
+constexpr int kTemplateColumns[27][2] = {
+    {7, 0}, {6, 1}, {5, 2}, {6, 0}, {5, 1}, {4, 2},
+    {3, 3}, {2, 4}, {5, 0}, {4, 1}, {3, 2}, {2, 3},
+    {4, 0}, {3, 1}, {2, 2}, {1, 3}, {0, 4}, {3, 0},
+    {2, 1}, {1, 2}, {0, 3}, {2, 0}, {1, 1}, {0, 2},
+    {1, 0}, {0, 1}, {0, 0},
 };
-// Standard monomials = template columns 20..29, the action-matrix basis.
+// Standard monomials = the last 10 template columns, the action-matrix basis.
 constexpr int kBasis[10][2] = {{3, 0}, {2, 1}, {1, 2}, {0, 3}, {2, 0}, {1, 1}, {0, 2}, {1, 0}, {0, 1}, {0, 0}};
-// {i, j} with kBasis[i] = qy * kBasis[j]: qy = b_i / b_j on an eigenvector.
-constexpr int kQyPairs[6][2] = {{1, 4}, {2, 5}, {3, 6}, {5, 7}, {6, 8}, {8, 9}};
-constexpr int kBasisOne = 9;
 
-// Row 5k + s of the template is minor k times multiplier s of
-// {qx^2, qx*qy, qx, qy, 1}; entries outside the 30 columns are dropped.
-inline void fill_template(const double minors[4][28],
-                          Eigen::Matrix<double, 20, 30, Eigen::RowMajor>& T) {
+// The minors' top forms are c_k (qx^2 + qy^2)^3, c_k = minors[k][kTopIndex].
+constexpr int kTopIndex = 21;
+// quintics[j] = minor k - (c_k / c_base) minor base for the k != base in
+// increasing order: their degree-6 parts cancel, leaving degree <= 5.
+inline void reduce_minors(const double minors[4][28], int base,
+                          double quintics[3][21]) {
+  const double* mb = minors[base];
+  for (int k = 0, j = 0; k < 4; ++k) {
+    if (k == base) continue;
+    const double r = minors[k][kTopIndex] / mb[kTopIndex];
+    for (int i = 0; i < 21; ++i) quintics[j][i] = minors[k][i] - r * mb[i];
+    ++j;
+  }
+}
+
+// Rows: the base minor times {qx, 1}, then quintic j times
+// {qx^2, qx*qy, qx, qy, 1} (row 2 + 5j + s); entries in dropped columns are
+// left out.
+// Rows padded to an even length (the padding stays zero) for vectorised row
+// operations.
+constexpr int kTemplateStride = kTemplateCols + kTemplateCols % 2;
+using TemplateMatrix = Eigen::Matrix<double, kTemplateRows, kTemplateStride, Eigen::RowMajor>;
+inline void fill_template(const double base[28], const double quintics[3][21],
+                          TemplateMatrix& T) {
   T.setZero();
-  for (int k = 0; k < 4; ++k) {
-    const double* m = minors[k];
-    T(5 * k + 0, 0) = m[21];
-    T(5 * k + 0, 1) = m[22];
-    T(5 * k + 0, 2) = m[15];
-    T(5 * k + 0, 3) = m[16];
-    T(5 * k + 0, 4) = m[17];
-    T(5 * k + 0, 5) = m[18];
-    T(5 * k + 0, 6) = m[10];
-    T(5 * k + 0, 7) = m[11];
-    T(5 * k + 0, 8) = m[12];
-    T(5 * k + 0, 9) = m[13];
-    T(5 * k + 0, 10) = m[14];
-    T(5 * k + 0, 11) = m[6];
-    T(5 * k + 0, 12) = m[7];
-    T(5 * k + 0, 13) = m[8];
-    T(5 * k + 0, 14) = m[9];
-    T(5 * k + 0, 15) = m[3];
-    T(5 * k + 0, 16) = m[4];
-    T(5 * k + 0, 17) = m[5];
-    T(5 * k + 0, 20) = m[1];
-    T(5 * k + 0, 21) = m[2];
-    T(5 * k + 0, 24) = m[0];
-    T(5 * k + 1, 1) = m[21];
-    T(5 * k + 1, 3) = m[15];
-    T(5 * k + 1, 4) = m[16];
-    T(5 * k + 1, 5) = m[17];
-    T(5 * k + 1, 7) = m[10];
-    T(5 * k + 1, 8) = m[11];
-    T(5 * k + 1, 9) = m[12];
-    T(5 * k + 1, 10) = m[13];
-    T(5 * k + 1, 12) = m[6];
-    T(5 * k + 1, 13) = m[7];
-    T(5 * k + 1, 14) = m[8];
-    T(5 * k + 1, 16) = m[3];
-    T(5 * k + 1, 17) = m[4];
-    T(5 * k + 1, 18) = m[5];
-    T(5 * k + 1, 21) = m[1];
-    T(5 * k + 1, 22) = m[2];
-    T(5 * k + 1, 25) = m[0];
-    T(5 * k + 2, 2) = m[21];
-    T(5 * k + 2, 3) = m[22];
-    T(5 * k + 2, 4) = m[23];
-    T(5 * k + 2, 5) = m[24];
-    T(5 * k + 2, 6) = m[15];
-    T(5 * k + 2, 7) = m[16];
-    T(5 * k + 2, 8) = m[17];
-    T(5 * k + 2, 9) = m[18];
-    T(5 * k + 2, 10) = m[19];
-    T(5 * k + 2, 11) = m[10];
-    T(5 * k + 2, 12) = m[11];
-    T(5 * k + 2, 13) = m[12];
-    T(5 * k + 2, 14) = m[13];
-    T(5 * k + 2, 15) = m[6];
-    T(5 * k + 2, 16) = m[7];
-    T(5 * k + 2, 17) = m[8];
-    T(5 * k + 2, 18) = m[9];
-    T(5 * k + 2, 20) = m[3];
-    T(5 * k + 2, 21) = m[4];
-    T(5 * k + 2, 22) = m[5];
-    T(5 * k + 2, 24) = m[1];
-    T(5 * k + 2, 25) = m[2];
-    T(5 * k + 2, 27) = m[0];
-    T(5 * k + 3, 3) = m[21];
-    T(5 * k + 3, 4) = m[22];
-    T(5 * k + 3, 5) = m[23];
-    T(5 * k + 3, 7) = m[15];
-    T(5 * k + 3, 8) = m[16];
-    T(5 * k + 3, 9) = m[17];
-    T(5 * k + 3, 10) = m[18];
-    T(5 * k + 3, 12) = m[10];
-    T(5 * k + 3, 13) = m[11];
-    T(5 * k + 3, 14) = m[12];
-    T(5 * k + 3, 16) = m[6];
-    T(5 * k + 3, 17) = m[7];
-    T(5 * k + 3, 18) = m[8];
-    T(5 * k + 3, 19) = m[9];
-    T(5 * k + 3, 21) = m[3];
-    T(5 * k + 3, 22) = m[4];
-    T(5 * k + 3, 23) = m[5];
-    T(5 * k + 3, 25) = m[1];
-    T(5 * k + 3, 26) = m[2];
-    T(5 * k + 3, 28) = m[0];
-    T(5 * k + 4, 6) = m[21];
-    T(5 * k + 4, 7) = m[22];
-    T(5 * k + 4, 8) = m[23];
-    T(5 * k + 4, 9) = m[24];
-    T(5 * k + 4, 10) = m[25];
-    T(5 * k + 4, 11) = m[15];
-    T(5 * k + 4, 12) = m[16];
-    T(5 * k + 4, 13) = m[17];
-    T(5 * k + 4, 14) = m[18];
-    T(5 * k + 4, 15) = m[10];
-    T(5 * k + 4, 16) = m[11];
-    T(5 * k + 4, 17) = m[12];
-    T(5 * k + 4, 18) = m[13];
-    T(5 * k + 4, 19) = m[14];
-    T(5 * k + 4, 20) = m[6];
-    T(5 * k + 4, 21) = m[7];
-    T(5 * k + 4, 22) = m[8];
-    T(5 * k + 4, 23) = m[9];
-    T(5 * k + 4, 24) = m[3];
-    T(5 * k + 4, 25) = m[4];
-    T(5 * k + 4, 26) = m[5];
-    T(5 * k + 4, 27) = m[1];
-    T(5 * k + 4, 28) = m[2];
-    T(5 * k + 4, 29) = m[0];
+  T(0, 24) = base[0];
+  T(0, 21) = base[1];
+  T(0, 22) = base[2];
+  T(0, 17) = base[3];
+  T(0, 18) = base[4];
+  T(0, 19) = base[5];
+  T(0, 12) = base[6];
+  T(0, 13) = base[7];
+  T(0, 14) = base[8];
+  T(0, 15) = base[9];
+  T(0, 8) = base[10];
+  T(0, 9) = base[11];
+  T(0, 10) = base[12];
+  T(0, 11) = base[13];
+  T(0, 3) = base[15];
+  T(0, 4) = base[16];
+  T(0, 5) = base[17];
+  T(0, 6) = base[18];
+  T(0, 7) = base[19];
+  T(0, 0) = base[21];
+  T(0, 1) = base[22];
+  T(0, 2) = base[23];
+  T(1, 26) = base[0];
+  T(1, 24) = base[1];
+  T(1, 25) = base[2];
+  T(1, 21) = base[3];
+  T(1, 22) = base[4];
+  T(1, 23) = base[5];
+  T(1, 17) = base[6];
+  T(1, 18) = base[7];
+  T(1, 19) = base[8];
+  T(1, 20) = base[9];
+  T(1, 12) = base[10];
+  T(1, 13) = base[11];
+  T(1, 14) = base[12];
+  T(1, 15) = base[13];
+  T(1, 16) = base[14];
+  T(1, 8) = base[15];
+  T(1, 9) = base[16];
+  T(1, 10) = base[17];
+  T(1, 11) = base[18];
+  T(1, 3) = base[21];
+  T(1, 4) = base[22];
+  T(1, 5) = base[23];
+  T(1, 6) = base[24];
+  T(1, 7) = base[25];
+  for (int j = 0; j < 3; ++j) {
+    const double* q = quintics[j];
+    T(2 + 5 * j + 0, 0) = q[15];
+    T(2 + 5 * j + 0, 1) = q[16];
+    T(2 + 5 * j + 0, 2) = q[17];
+    T(2 + 5 * j + 0, 3) = q[10];
+    T(2 + 5 * j + 0, 4) = q[11];
+    T(2 + 5 * j + 0, 5) = q[12];
+    T(2 + 5 * j + 0, 6) = q[13];
+    T(2 + 5 * j + 0, 7) = q[14];
+    T(2 + 5 * j + 0, 8) = q[6];
+    T(2 + 5 * j + 0, 9) = q[7];
+    T(2 + 5 * j + 0, 10) = q[8];
+    T(2 + 5 * j + 0, 11) = q[9];
+    T(2 + 5 * j + 0, 12) = q[3];
+    T(2 + 5 * j + 0, 13) = q[4];
+    T(2 + 5 * j + 0, 14) = q[5];
+    T(2 + 5 * j + 0, 17) = q[1];
+    T(2 + 5 * j + 0, 18) = q[2];
+    T(2 + 5 * j + 0, 21) = q[0];
+    T(2 + 5 * j + 1, 1) = q[15];
+    T(2 + 5 * j + 1, 2) = q[16];
+    T(2 + 5 * j + 1, 4) = q[10];
+    T(2 + 5 * j + 1, 5) = q[11];
+    T(2 + 5 * j + 1, 6) = q[12];
+    T(2 + 5 * j + 1, 7) = q[13];
+    T(2 + 5 * j + 1, 9) = q[6];
+    T(2 + 5 * j + 1, 10) = q[7];
+    T(2 + 5 * j + 1, 11) = q[8];
+    T(2 + 5 * j + 1, 13) = q[3];
+    T(2 + 5 * j + 1, 14) = q[4];
+    T(2 + 5 * j + 1, 15) = q[5];
+    T(2 + 5 * j + 1, 18) = q[1];
+    T(2 + 5 * j + 1, 19) = q[2];
+    T(2 + 5 * j + 1, 22) = q[0];
+    T(2 + 5 * j + 2, 3) = q[15];
+    T(2 + 5 * j + 2, 4) = q[16];
+    T(2 + 5 * j + 2, 5) = q[17];
+    T(2 + 5 * j + 2, 6) = q[18];
+    T(2 + 5 * j + 2, 7) = q[19];
+    T(2 + 5 * j + 2, 8) = q[10];
+    T(2 + 5 * j + 2, 9) = q[11];
+    T(2 + 5 * j + 2, 10) = q[12];
+    T(2 + 5 * j + 2, 11) = q[13];
+    T(2 + 5 * j + 2, 12) = q[6];
+    T(2 + 5 * j + 2, 13) = q[7];
+    T(2 + 5 * j + 2, 14) = q[8];
+    T(2 + 5 * j + 2, 15) = q[9];
+    T(2 + 5 * j + 2, 17) = q[3];
+    T(2 + 5 * j + 2, 18) = q[4];
+    T(2 + 5 * j + 2, 19) = q[5];
+    T(2 + 5 * j + 2, 21) = q[1];
+    T(2 + 5 * j + 2, 22) = q[2];
+    T(2 + 5 * j + 2, 24) = q[0];
+    T(2 + 5 * j + 3, 4) = q[15];
+    T(2 + 5 * j + 3, 5) = q[16];
+    T(2 + 5 * j + 3, 6) = q[17];
+    T(2 + 5 * j + 3, 7) = q[18];
+    T(2 + 5 * j + 3, 9) = q[10];
+    T(2 + 5 * j + 3, 10) = q[11];
+    T(2 + 5 * j + 3, 11) = q[12];
+    T(2 + 5 * j + 3, 13) = q[6];
+    T(2 + 5 * j + 3, 14) = q[7];
+    T(2 + 5 * j + 3, 15) = q[8];
+    T(2 + 5 * j + 3, 16) = q[9];
+    T(2 + 5 * j + 3, 18) = q[3];
+    T(2 + 5 * j + 3, 19) = q[4];
+    T(2 + 5 * j + 3, 20) = q[5];
+    T(2 + 5 * j + 3, 22) = q[1];
+    T(2 + 5 * j + 3, 23) = q[2];
+    T(2 + 5 * j + 3, 25) = q[0];
+    T(2 + 5 * j + 4, 8) = q[15];
+    T(2 + 5 * j + 4, 9) = q[16];
+    T(2 + 5 * j + 4, 10) = q[17];
+    T(2 + 5 * j + 4, 11) = q[18];
+    T(2 + 5 * j + 4, 12) = q[10];
+    T(2 + 5 * j + 4, 13) = q[11];
+    T(2 + 5 * j + 4, 14) = q[12];
+    T(2 + 5 * j + 4, 15) = q[13];
+    T(2 + 5 * j + 4, 16) = q[14];
+    T(2 + 5 * j + 4, 17) = q[6];
+    T(2 + 5 * j + 4, 18) = q[7];
+    T(2 + 5 * j + 4, 19) = q[8];
+    T(2 + 5 * j + 4, 20) = q[9];
+    T(2 + 5 * j + 4, 21) = q[3];
+    T(2 + 5 * j + 4, 22) = q[4];
+    T(2 + 5 * j + 4, 23) = q[5];
+    T(2 + 5 * j + 4, 24) = q[1];
+    T(2 + 5 * j + 4, 25) = q[2];
+    T(2 + 5 * j + 4, 26) = q[0];
   }
 }
 
 // Pencil M(qx) (u = [1, qy, qy^2, qy^3]^T, M(qx) u = 0) from the reduced
 // quartics: row r is Q5[r] + sum_j red[r][j] kBasis[j], Q5 = qx^4, qx^3 qy,
-// qx^2 qy^2, qx qy^3 (red = rows 15..18 of the template's G-J form,
-// columns 20..29). Entry (r, b) is a polynomial in qx, ascending.
+// qx^2 qy^2, qx qy^3 (red = the first 4 quartic rows of the template's G-J
+// form on the basis columns). Entry (r, b) is a polynomial in qx, ascending.
 constexpr int kPencilDegree[4] = {4, 3, 2, 1};
 inline void fill_pencil(const double red[4][10], double M[4][4][5]) {
   for (int r = 0; r < 4; ++r)

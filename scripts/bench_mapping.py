@@ -1,0 +1,307 @@
+#!/usr/bin/env python3
+"""Mapping benchmark: our mapper against stock ``pycolmap.incremental_mapping``.
+
+Both mappers run on copies of the same database (SIFT on the CPU at ``--max-image-size``,
+exhaustive matching, one camera per image), so only the mapping stage differs. Scenes
+(from ``../shared/datasets`` or ``$P35P_DATA``):
+
+- ``fountain``: fountain-P11, no EXIF, Strecha ground truth (metres).
+- ``fountain-cropped``: the same with every odd-numbered image (5 of 11) centre-cropped to
+  half size. The focal length in pixels is unchanged, so the default guess 1.2·max(w, h) is
+  0.67× the truth for the crops and 1.34× for the full images: off by 2× between the two.
+  Ground truth: same focal, principal point moved with the crop.
+- ``lund-door``: lund-door with its EXIF focal lengths as priors; reference = the COLMAP
+  text model in ``colmap_ground_truth/`` (a reconstruction; centre errors in its units).
+- ``lund-door-noexif``: the same with the EXIF focal ignored (``use_exif_focal=false``).
+
+For each scene and mapper: images registered (largest model, and in all models), number of
+models, relative rotation / camera-centre / focal errors against ground truth (median and
+max, largest model, ``p35p_sfm.evaluate.evaluate_model``), mapping-stage wall and CPU time
+(process CPU time, all threads), and the ratio ours / stock. Neither mapper extracts point
+colours; stock's time includes writing its models (it always does, a few ms here).
+
+    scripts/bench_mapping.py [--max-image-size 1600] [--out DIR] [--repeats N] [--scenes ...]
+
+Prints a table and writes ``DIR/bench_mapping_<size>.json`` (DIR: ``--out``, default
+``build/bench_mapping``). Databases are kept in ``DIR/<size>/<scene>/database.db`` and reused
+by later runs (delete DIR to start afresh); so are the two models, ``ours_model`` and
+``stock_model``, for inspection. With ``--repeats N`` each mapper runs N times (alternating)
+and every figure is the median over the runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import shutil
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import cv2
+import pycolmap
+
+from p35p_sfm.events import Observer
+from p35p_sfm.evaluate import evaluate_model, load_ground_truth
+from p35p_sfm.features import FeaturesConfig, extract_features
+from p35p_sfm.io import write_json_atomic
+from p35p_sfm.mapper import MapperConfig, run_mapper
+from p35p_sfm.matching import MatchingConfig, match_features
+
+logger = logging.getLogger("bench_mapping")
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = ("fountain", "fountain-cropped", "lund-door", "lund-door-noexif")
+
+
+def data_root() -> Path:
+    return Path(os.environ.get("P35P_DATA", ROOT.parent / "shared" / "datasets"))
+
+
+# --------------------------------------------------------------------------- cropped variant
+
+
+def is_cropped(name: str) -> bool:
+    """The images of the cropped variant that are cropped: the odd-numbered ones (0001, 0003, ...)."""
+    return int(Path(name).stem) % 2 == 1
+
+
+def crop_window(width: int, height: int) -> tuple[int, int, int, int]:
+    """(x0, y0, w, h) of the centred half-size crop of a ``width``×``height`` image."""
+    return width // 4, height // 4, width // 2, height // 2
+
+
+def write_cropped_images(source: Path, target: Path, crop: Callable[[str], bool] = is_cropped) -> list[str]:
+    """Copy the images in ``source`` to ``target``, centre-cropping those ``crop`` selects.
+
+    Crops are written as JPEG at quality 95; the other images are copied byte for byte.
+    Returns the names of the cropped images.
+    """
+    target.mkdir(parents=True, exist_ok=True)
+    cropped = []
+    for path in sorted(source.glob("*.jpg")):
+        if not crop(path.name):
+            shutil.copyfile(path, target / path.name)
+            continue
+        picture = cv2.imread(str(path))
+        x0, y0, w, h = crop_window(picture.shape[1], picture.shape[0])
+        if not cv2.imwrite(str(target / path.name), picture[y0 : y0 + h, x0 : x0 + w], [cv2.IMWRITE_JPEG_QUALITY, 95]):
+            raise RuntimeError(f"cannot write {target / path.name}")
+        cropped.append(path.name)
+    return cropped
+
+
+def crop_ground_truth(truth: pycolmap.Reconstruction, names: Sequence[str]) -> pycolmap.Reconstruction:
+    """Ground truth of the cropped variant: same poses and focal, half the size, principal point shifted."""
+    truth = pycolmap.Reconstruction(truth)
+    for name in names:
+        camera = truth.cameras[truth.find_image_with_name(name).camera_id]
+        x0, y0, w, h = crop_window(camera.width, camera.height)
+        fx, fy, cx, cy = camera.params  # PINHOLE, as load_ground_truth makes Strecha cameras
+        camera.width, camera.height = w, h
+        camera.params = [fx, fy, cx - x0, cy - y0]
+    return truth
+
+
+# --------------------------------------------------------------------------- running both mappers
+
+
+def build_database(
+    image_dir: Path, database: Path, max_image_size: int, num_threads: int, *, use_exif_focal: bool = True
+) -> dict[str, float]:
+    """Features + exhaustive matching into ``database`` (reused when done already); seconds per step."""
+    features = FeaturesConfig(max_image_size=max_image_size, num_threads=num_threads, use_exif_focal=use_exif_focal)
+    start = time.perf_counter()
+    extract_features(image_dir, database, features)
+    middle = time.perf_counter()
+    match_features(database, MatchingConfig(method="exhaustive", num_threads=num_threads))
+    return {"features_s": middle - start, "matching_s": time.perf_counter() - middle}
+
+
+def run_ours(
+    database: Path, num_threads: int, seed: int = 0, observers: Sequence[Observer] = ()
+) -> tuple[list[pycolmap.Reconstruction], float, float]:
+    """Our mapper on ``database``: models (largest first), wall and CPU seconds."""
+    config = MapperConfig(num_threads=num_threads, extract_colors=False, seed=seed)
+    wall, cpu = time.perf_counter(), time.process_time()
+    models = run_mapper(database, None, config, observers)
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    return sorted(models, key=lambda m: -m.num_reg_images()), wall, cpu
+
+
+def run_stock(
+    database: Path, image_dir: Path, output: Path, num_threads: int, seed: int = 0
+) -> tuple[list[pycolmap.Reconstruction], float, float]:
+    """``pycolmap.incremental_mapping`` on ``database``: models (largest first), wall and CPU seconds."""
+    shutil.rmtree(output, ignore_errors=True)
+    output.mkdir(parents=True)
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = num_threads
+    options.random_seed = seed
+    options.extract_colors = False
+    wall, cpu = time.perf_counter(), time.process_time()
+    models = pycolmap.incremental_mapping(database, image_dir, output, options)
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    return sorted(models.values(), key=lambda m: -m.num_reg_images()), wall, cpu
+
+
+def measure(models: Sequence[pycolmap.Reconstruction], truth: pycolmap.Reconstruction) -> dict[str, Any]:
+    """Registered counts and the errors of the largest model against ``truth``."""
+    row: dict[str, Any] = {
+        "num_models": len(models),
+        "num_ground_truth": sum(image.has_pose for image in truth.images.values()),
+        "num_registered": 0,
+        "num_registered_all_models": sum(m.num_reg_images() for m in models),
+    }
+    if not models:
+        return row
+    evaluation = evaluate_model(models[0], truth)
+    row["num_registered"] = evaluation.num_registered
+    row |= evaluation.summary()
+    row["num_points3D"] = models[0].num_points3D()
+    row["mean_reprojection_error"] = float(models[0].compute_mean_reprojection_error())
+    row["focal_lengths"] = {r.name: r.focal_length for r in evaluation.images}
+    return row
+
+
+def bench_scene(
+    image_dir: Path, truth: pycolmap.Reconstruction, work: Path, args: argparse.Namespace, *, use_exif_focal: bool = True
+) -> dict[str, Any]:
+    """Database once, then ``args.repeats`` alternating runs of both mappers on copies of it.
+
+    Each run is measured; the summary of a mapper is the median over its runs of every figure
+    (the fewest images registered for the counts). With several threads neither mapper is
+    bit-for-bit repeatable (Ceres sums in parallel), so the errors vary a little too.
+    """
+    work.mkdir(parents=True, exist_ok=True)
+    database = work / "database.db"
+    steps = build_database(image_dir, database, args.max_image_size, args.num_threads, use_exif_focal=use_exif_focal)
+    for method in ("ours", "stock"):
+        shutil.copyfile(database, work / f"{method}.db")
+    runs: dict[str, list[dict[str, Any]]] = {"ours": [], "stock": []}
+    for repeat in range(args.repeats):
+        order = ("ours", "stock") if repeat % 2 == 0 else ("stock", "ours")
+        for method in order:
+            if method == "ours":
+                models, wall, cpu = run_ours(work / "ours.db", args.num_threads)
+            else:
+                models, wall, cpu = run_stock(work / "stock.db", image_dir, work / "stock_sparse", args.num_threads)
+            runs[method].append(measure(models, truth) | {"wall_s": wall, "cpu_s": cpu})
+            if models:
+                model_dir = work / f"{method}_model"
+                model_dir.mkdir(exist_ok=True)
+                models[0].write(model_dir)
+    row: dict[str, Any] = {"database": {**steps, "max_image_size": args.max_image_size}}
+    for method in ("ours", "stock"):
+        row[method] = summarize(runs[method])
+    row["ratio"] = {key: row["ours"][key] / row["stock"][key] for key in ("wall_s", "cpu_s")}
+    return row
+
+
+def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Median of each figure over ``runs`` (minimum for the counts), with the runs themselves."""
+    summary: dict[str, Any] = {}
+    for key in runs[0]:
+        if key == "focal_lengths":
+            continue
+        values = [run.get(key) for run in runs]
+        if any(v is None for v in values):
+            summary[key] = None
+        elif key.startswith("num_"):
+            summary[key] = min(values)
+        else:
+            summary[key] = statistics.median(values)
+    summary["runs"] = runs
+    return summary
+
+
+# --------------------------------------------------------------------------- output
+
+
+def _pair(row: dict[str, Any], key: str, scale: float, spec: str) -> str:
+    values = [row.get(f"{key}_median"), row.get(f"{key}_max")]
+    return "/".join("-" if v is None else format(scale * v, spec) for v in values)
+
+
+def format_table(report: dict[str, Any]) -> str:
+    header = (
+        f"{'scene':<17} {'mapper':<6} {'reg':>5} {'all':>3} {'mdl':>3}  {'rot ° med/max':>13}  "
+        f"{'centre med/max':>15}  {'focal % med/max':>15}  {'wall s':>6} {'cpu s':>6}"
+    )
+    lines = [
+        f"max_image_size {report['max_image_size']}, {report['num_threads']} threads, pycolmap {report['pycolmap']}, "
+        f"median of {report['repeats']} run(s) per mapper",
+        header,
+        "-" * len(header),
+    ]
+    for scene, row in report["scenes"].items():
+        for method in ("ours", "stock"):
+            r = row[method]
+            lines.append(
+                f"{scene:<17} {method:<6} {r['num_registered']:>2}/{r['num_ground_truth']:<2} "
+                f"{r['num_registered_all_models']:>3} {r['num_models']:>3}  "
+                f"{_pair(r, 'rotation_error_deg', 1, '.3f'):>13}  "
+                f"{_pair(r, 'center_error', 1000, '.1f'):>15}  "
+                f"{_pair(r, 'focal_error', 100, '.2f'):>15}  "
+                f"{r['wall_s']:>6.2f} {r['cpu_s']:>6.2f}"
+            )
+        lines.append(f"{'':<17} {'ours/stock':<{len(header) - 32}} {row['ratio']['wall_s']:>6.2f} {row['ratio']['cpu_s']:>6.2f}")
+    lines.append(
+        "reg: ground-truth images in the largest model; all: images registered in all models; mdl: models.\n"
+        "centre: 1e-3 ground-truth units (mm for fountain-P11; the lund-door reference has an arbitrary scale).\n"
+        "Errors are those of the largest model; wall/cpu: mapping stage only (process CPU time, all threads)."
+    )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--max-image-size", type=int, default=1600, help="longest side SIFT sees (default 1600)")
+    parser.add_argument("--out", type=Path, default=ROOT / "build" / "bench_mapping",
+                        help="working and output folder (default build/bench_mapping)")
+    parser.add_argument("--num-threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=1, help="mapping runs per mapper; times are medians")
+    parser.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES))
+    parser.add_argument("-v", "--verbose", action="store_true")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
+    pycolmap.logging.minloglevel = 2
+
+    data = data_root()
+    fountain, lund = data / "fountain-P11", data / "lund-door"
+    work = args.out / str(args.max_image_size)
+    report: dict[str, Any] = {
+        "max_image_size": args.max_image_size, "num_threads": args.num_threads, "repeats": args.repeats,
+        "pycolmap": pycolmap.__version__, "data": str(data), "scenes": {},
+    }
+    for scene in args.scenes:
+        folder = fountain if scene.startswith("fountain") else lund
+        if not (folder / "images").is_dir():
+            print(f"{scene}: not found at {folder} (set P35P_DATA); skipped", file=sys.stderr)
+            continue
+        print(f"{scene} ...", file=sys.stderr, flush=True)
+        if scene == "fountain":
+            row = bench_scene(folder / "images", load_ground_truth(folder), work / scene, args)
+        elif scene == "fountain-cropped":
+            images = work / scene / "images"
+            cropped = write_cropped_images(folder / "images", images)
+            truth = crop_ground_truth(load_ground_truth(folder), cropped)
+            row = bench_scene(images, truth, work / scene, args)
+            row["cropped_images"] = cropped
+        else:
+            truth = load_ground_truth(folder / "colmap_ground_truth")
+            row = bench_scene(folder / "images", truth, work / scene, args, use_exif_focal=scene == "lund-door")
+        report["scenes"][scene] = row
+        print("\n".join(format_table({**report, "scenes": {scene: row}}).splitlines()[3:6]), file=sys.stderr, flush=True)
+    print(format_table(report))
+    path = args.out / f"bench_mapping_{args.max_image_size}.json"
+    write_json_atomic(path, report)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
