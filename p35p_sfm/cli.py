@@ -75,8 +75,13 @@ def _observers(config: Config, image_dir: Path | None, num_images: int) -> list:
     return observers
 
 
-def _close(observers: list) -> None:
+def _close(observers: list, error: BaseException | None = None) -> None:
+    """Finish the observers; after an ``error`` (or Ctrl-C) a recorder discards its file, so
+    that a failed or interrupted run does not replace the recording of an earlier one."""
     for observer in observers:
+        if error is not None and hasattr(observer, "__exit__"):
+            observer.__exit__(type(error), error, error.__traceback__)
+            continue
         close = getattr(observer, "close", None)
         if close is not None:
             close()
@@ -93,8 +98,10 @@ def _reconstruct_command(args: argparse.Namespace) -> None:
             args.image_dir, args.output_dir, config, database_path=args.database,
             observers=observers, progress=_feature_progress(),
         )
-    finally:
-        _close(observers)
+    except BaseException as error:
+        _close(observers, error)
+        raise
+    _close(observers)
     print(format_summary(summary))
 
 
@@ -105,27 +112,31 @@ def _register_command(args: argparse.Namespace) -> None:
     observers = _observers(config, None, len(expand_images(args.images)))
     try:
         run(args, config, observers)
-    finally:
-        _close(observers)
+    except BaseException as error:
+        _close(observers, error)
+        raise
+    _close(observers)
 
 
 def _demo_command(args: argparse.Namespace) -> None:
     from .evaluate import evaluate_model, load_model
-    from .io import atomic_path, write_json_atomic
+    from .io import atomic_outputs, write_json_atomic
     from .reconstruct import format_summary, reconstruct
     from .synthetic import render_scene_images
 
     config = _with_shortcuts(args)
     out = Path(args.output_dir)
     image_dir = out / "images"
-    truth = render_scene_images(image_dir, num_images=args.num_images, seed=args.seed)
-    with atomic_path(out / "ground_truth", directory=True) as tmp:
-        truth.write(tmp)
+    with atomic_outputs() as outputs:
+        truth = render_scene_images(outputs.path(image_dir, directory=True), num_images=args.num_images, seed=args.seed)
+        truth.write(outputs.path(out / "ground_truth", directory=True))
     observers = _observers(config, image_dir, args.num_images)
     try:
         summary = reconstruct(image_dir, out, config, observers=observers, progress=_feature_progress())
-    finally:
-        _close(observers)
+    except BaseException as error:
+        _close(observers, error)
+        raise
+    _close(observers)
     print(format_summary(summary))
     model = load_model(out / "sparse" / "0")
     evaluation = evaluate_model(model, truth)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -174,6 +175,26 @@ def evaluate_model(model: pycolmap.Reconstruction, ground_truth: pycolmap.Recons
         )
     unmatched = sum(image.name not in truth for image in model.images.values())
     return Evaluation(rows, pair_errors[np.triu_indices(len(registered), 1)], sim3, unmatched)
+
+
+def pose_errors(
+    cam_from_world: pycolmap.Rigid3d, truth: pycolmap.Image, truth_from_model: pycolmap.Sim3d
+) -> tuple[float, float]:
+    """Rotation error (degrees) and camera-centre error (ground-truth units) of one model pose.
+
+    ``cam_from_world`` is in the model's frame, mapped onto the ground truth's by
+    ``truth_from_model`` (e.g. :attr:`Evaluation.sim3` of the model before the image joined,
+    so the image cannot pull the alignment). Unlike the per-image rows of
+    :func:`evaluate_model` (median relative rotation error over the pairs with the image),
+    the rotation error here is absolute, through the given Sim3.
+    """
+    matrix = truth_from_model.matrix()
+    scaled_rotation = matrix[:, :3]
+    rotation_in_truth = cam_from_world.rotation.matrix() @ (scaled_rotation / truth_from_model.scale).T
+    centre_in_truth = scaled_rotation @ (-cam_from_world.rotation.matrix().T @ cam_from_world.translation) + matrix[:, 3]
+    delta = rotation_in_truth @ truth.cam_from_world().rotation.matrix().T
+    angle = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(delta) - 1) / 2))))
+    return angle, float(np.linalg.norm(centre_in_truth - truth.projection_center()))
 
 
 def _pair_rotation_errors(model: list[pycolmap.Image], truth: list[pycolmap.Image]) -> np.ndarray:

@@ -12,13 +12,17 @@ new camera. Two products:
   the mapper has to find each focal length itself.
 - :func:`render_scene_images`: textured PNG images of such a scene, for the
   end-to-end demo (features and matching run on the pictures).
+- :func:`render_planar_lattice_images`: textured PNG images of points on a
+  jittered lattice on one tilted plane, laid out so the rendered patches hardly
+  overlap (the planar registration test and benchmark).
 
-Both return the ground-truth :class:`pycolmap.Reconstruction`.
+All return the ground-truth :class:`pycolmap.Reconstruction`.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 from typing import Sequence
 
@@ -378,4 +382,85 @@ def render_scene_images(
     )
     pycolmap.synthesize_images(pycolmap.SyntheticImageOptions(), rec, image_dir)
     logger.info("rendered %d synthetic images into %s", num_images, image_dir)
+    return rec
+
+
+def render_planar_lattice_images(
+    directory: Path,
+    *,
+    num_images: int = 8,
+    focal_factors: Sequence[float] = (1.0, 0.6, 1.5, 2.5, 0.8, 1.2, 2.0, 3.0),
+    tilt_deg: float = 35.0,
+    grid: int = 20,
+    width: int = 1024,
+    height: int = 768,
+    seed: int = 0,
+) -> pycolmap.Reconstruction:
+    """Render a scene whose 3D points lie exactly on one tilted plane; return its ground truth.
+
+    The points sit on a jittered ``grid`` x ``grid`` lattice in a square of side 2 on the
+    plane through the origin whose normal is tilted by ``tilt_deg`` from the z axis, so
+    that the rendered patches (pycolmap's ``synthesize_images``, one PNG per image in
+    ``directory``, named ``planar_00.png``, ``planar_01.png``, ...) hardly overlap. Image k
+    (id and camera id k + 1) has its own SIMPLE_RADIAL camera (no distortion) of focal
+    ``focal_factors[k % len] * 1.2 * max(width, height)``, looks at the origin from a
+    direction 10°–30° from the plane normal and stands at the distance where the square
+    fills about 80 % of the frame. Its keypoints are exactly the projections of the points
+    more than 20 px inside the frame; every point seen by two or more images has a track.
+
+    How it differs from ``render_scene_images(planar=True)``: that one flattens pycolmap's
+    ``synthesize_dataset`` scene (random points moved onto z = 0, cameras 10°–50° from the
+    normal, each dollied to fill 85 % of the frame, with distractor keypoints); this one
+    builds the scene itself, with a lattice rather than random points (no two patches on
+    top of each other, so SIFT matches nearly every point), a narrower cone of views, a
+    distance set by the focal alone and no distractors.
+    """
+    rng = np.random.default_rng(seed)
+    tilt = math.radians(tilt_deg)
+    normal = np.array([0.0, math.sin(tilt), math.cos(tilt)])
+    e1 = np.array([1.0, 0.0, 0.0])
+    e2 = np.cross(normal, e1)
+    lattice = (np.arange(grid) + 0.5) / grid * 2 - 1
+    u, v = np.meshgrid(lattice, lattice)
+    uv = np.stack([u.ravel(), v.ravel()], axis=1) + rng.uniform(-0.3, 0.3, (grid * grid, 2)) / grid
+    xyz = uv[:, :1] * e1 + uv[:, 1:] * e2
+
+    rec = pycolmap.Reconstruction()
+    observations: dict[int, list[tuple[int, int]]] = {}
+    for k in range(num_images):
+        image_id = camera_id = k + 1
+        focal = focal_factors[k % len(focal_factors)] * DEFAULT_PRIOR_FACTOR * max(width, height)
+        camera = pycolmap.Camera.create_from_model_name(camera_id, "SIMPLE_RADIAL", focal, width, height)
+        rec.add_camera_with_trivial_rig(camera)
+        # Viewing direction: the plane normal turned by up to 30° about a random axis.
+        angle = math.radians(rng.uniform(10, 30))
+        axis = np.cross(normal, rng.normal(size=3))
+        axis /= np.linalg.norm(axis)
+        direction = pycolmap.Rotation3d(axis * angle).matrix() @ normal  # from the origin to the camera
+        distance = 1.0 * focal / (0.8 * min(width, height) / 2) * 1.1
+        centre = direction * distance
+        forward = -direction
+        right = np.cross(forward, rng.normal(size=3) * 0.1 + np.array([0.0, 1.0, 0.0]))
+        right /= np.linalg.norm(right)
+        down = np.cross(forward, right)
+        rotation = np.stack([right, down, forward])  # rows: camera axes in world coordinates
+        cam_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), -rotation @ centre)
+        in_cam = xyz @ rotation.T + cam_from_world.translation
+        projected = focal * in_cam[:, :2] / in_cam[:, 2:] + np.array([width / 2, height / 2])
+        inside = np.flatnonzero(
+            (in_cam[:, 2] > 0) & np.all((projected >= 20) & (projected < np.array([width, height]) - 20), axis=1)
+        )
+        image = pycolmap.Image(
+            name=f"planar_{k:02d}.png", keypoints=projected[inside], camera_id=camera_id, image_id=image_id
+        )
+        rec.add_image_with_trivial_frame(image, cam_from_world)
+        for point2D_idx, point_index in enumerate(inside):
+            observations.setdefault(int(point_index), []).append((image_id, point2D_idx))
+    for point_index, elements in observations.items():
+        if len(elements) >= 2:
+            track = pycolmap.Track([pycolmap.TrackElement(i, j) for i, j in elements])
+            rec.add_point3D(xyz[point_index], track)
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    pycolmap.synthesize_images(pycolmap.SyntheticImageOptions(), rec, directory)
     return rec

@@ -34,98 +34,18 @@ import pycolmap
 
 from p35p_sfm.evaluate import evaluate_model, load_ground_truth
 from p35p_sfm.features import FeaturesConfig, extract_features
-from p35p_sfm.geometry import RansacOptions, estimate_pose_focal
 from p35p_sfm.io import write_json_atomic
 from p35p_sfm.mapper import MapperConfig, run_mapper
 from p35p_sfm.matching import MatchingConfig, match_features
-from p35p_sfm.register import ImageResult, register_images
+from p35p_sfm.register import ImageResult, measure_registration, model_without, register_images
+from p35p_sfm.synthetic import render_planar_lattice_images
 
 logger = logging.getLogger("bench_register")
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-# --------------------------------------------------------------------------- the planar scene
-
-
-def planar_scene(
-    directory: Path,
-    *,
-    num_images: int = 8,
-    focal_factors: Sequence[float] = (1.0, 0.6, 1.5, 2.5, 0.8, 1.2, 2.0, 3.0),
-    tilt_deg: float = 35.0,
-    grid: int = 20,
-    width: int = 1024,
-    height: int = 768,
-    seed: int = 0,
-) -> pycolmap.Reconstruction:
-    """Render a scene whose 3D points lie exactly on one tilted plane; return its ground truth.
-
-    The points sit on a jittered ``grid`` x ``grid`` lattice in a square of side 2 on the
-    plane through the origin whose normal is tilted by ``tilt_deg`` from the z axis, so
-    that the rendered patches (pycolmap's ``synthesize_images``, one PNG per image in
-    ``directory``) hardly overlap. Image k has its own SIMPLE_RADIAL camera (no distortion)
-    of focal ``focal_factors[k % len] * 1.2 * max(width, height)``, looks at the origin from
-    a direction within 30° of the plane normal and stands at the distance where the square
-    fills about 80 % of the frame. Every point seen by two or more images has a track.
-    """
-    rng = np.random.default_rng(seed)
-    tilt = math.radians(tilt_deg)
-    normal = np.array([0.0, math.sin(tilt), math.cos(tilt)])
-    e1 = np.array([1.0, 0.0, 0.0])
-    e2 = np.cross(normal, e1)
-    lattice = (np.arange(grid) + 0.5) / grid * 2 - 1
-    u, v = np.meshgrid(lattice, lattice)
-    uv = np.stack([u.ravel(), v.ravel()], axis=1) + rng.uniform(-0.3, 0.3, (grid * grid, 2)) / grid
-    xyz = uv[:, :1] * e1 + uv[:, 1:] * e2
-
-    rec = pycolmap.Reconstruction()
-    observations: dict[int, list[tuple[int, int]]] = {}
-    for k in range(num_images):
-        image_id = camera_id = k + 1
-        focal = focal_factors[k % len(focal_factors)] * 1.2 * max(width, height)
-        camera = pycolmap.Camera.create_from_model_name(camera_id, "SIMPLE_RADIAL", focal, width, height)
-        rec.add_camera_with_trivial_rig(camera)
-        # Viewing direction: the plane normal turned by up to 30° about a random axis.
-        angle = math.radians(rng.uniform(10, 30))
-        axis = np.cross(normal, rng.normal(size=3))
-        axis /= np.linalg.norm(axis)
-        direction = pycolmap.Rotation3d(axis * angle).matrix() @ normal  # from the origin to the camera
-        distance = 1.0 * focal / (0.8 * min(width, height) / 2) * 1.1
-        centre = direction * distance
-        forward = -direction
-        right = np.cross(forward, rng.normal(size=3) * 0.1 + np.array([0.0, 1.0, 0.0]))
-        right /= np.linalg.norm(right)
-        down = np.cross(forward, right)
-        rotation = np.stack([right, down, forward])  # rows: camera axes in world coordinates
-        cam_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), -rotation @ centre)
-        in_cam = xyz @ rotation.T + cam_from_world.translation
-        projected = focal * in_cam[:, :2] / in_cam[:, 2:] + np.array([width / 2, height / 2])
-        inside = np.flatnonzero(
-            (in_cam[:, 2] > 0) & np.all((projected >= 20) & (projected < np.array([width, height]) - 20), axis=1)
-        )
-        image = pycolmap.Image(
-            name=f"planar_{k:02d}.png", keypoints=projected[inside], camera_id=camera_id, image_id=image_id
-        )
-        rec.add_image_with_trivial_frame(image, cam_from_world)
-        for point2D_idx, point_index in enumerate(inside):
-            observations.setdefault(int(point_index), []).append((image_id, point2D_idx))
-    for point_index, elements in observations.items():
-        if len(elements) >= 2:
-            track = pycolmap.Track([pycolmap.TrackElement(i, j) for i, j in elements])
-            rec.add_point3D(xyz[point_index], track)
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    pycolmap.synthesize_images(pycolmap.SyntheticImageOptions(), rec, directory)
-    return rec
-
-
-def model_without(truth: pycolmap.Reconstruction, name: str) -> pycolmap.Reconstruction:
-    """A copy of ``truth`` in which image ``name`` is not registered (its observations removed)."""
-    model = pycolmap.Reconstruction(truth)
-    image = model.find_image_with_name(name)
-    model.deregister_frame(image.frame_id)
-    return model
+# --------------------------------------------------------------------------- scenes
 
 
 def database_without(source: Path, name: str, target: Path) -> None:
@@ -155,110 +75,9 @@ def database_without(source: Path, name: str, target: Path) -> None:
                 dst.write_two_view_geometry(id1, id2, geometry)
 
 
-# --------------------------------------------------------------------------- measuring
-
-
-def pose_errors(
-    cam_from_world: pycolmap.Rigid3d, truth: pycolmap.Image, truth_from_model: pycolmap.Sim3d
-) -> tuple[float, float]:
-    """Rotation error (degrees) and camera-centre error (ground-truth units) of a model pose."""
-    matrix = truth_from_model.matrix()
-    scaled_rotation = matrix[:, :3]
-    rotation_in_truth = cam_from_world.rotation.matrix() @ (scaled_rotation / truth_from_model.scale).T
-    centre_in_truth = scaled_rotation @ (-cam_from_world.rotation.matrix().T @ cam_from_world.translation) + matrix[:, 3]
-    delta = rotation_in_truth @ truth.cam_from_world().rotation.matrix().T
-    angle = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(delta) - 1) / 2))))
-    return angle, float(np.linalg.norm(centre_in_truth - truth.projection_center()))
-
-
-def run_estimators(
-    result: ImageResult, width: int, height: int, mapper: MapperConfig
-) -> dict[str, dict[str, Any]]:
-    """Ours and stock pycolmap on the correspondences ``result`` holds, same threshold and trial cap."""
-    size = max(width, height)
-    centre = (width / 2.0, height / 2.0)
-    out: dict[str, dict[str, Any]] = {}
-
-    options = RansacOptions(
-        confidence=mapper.ransac_confidence,
-        max_iterations=mapper.ransac_max_iterations,
-        min_num_inliers=mapper.abs_pose_min_num_inliers,
-        min_focal=mapper.min_focal_ratio * size,
-        max_focal=mapper.max_focal_ratio * size,
-    )
-    start = time.perf_counter()
-    ours = estimate_pose_focal(result.points2D, result.points3D, centre, max_error=mapper.abs_pose_max_error, options=options)
-    seconds = time.perf_counter() - start
-    out["ours"] = {"seconds": seconds, "estimate": None if ours is None else (ours.cam_from_world, ours.focal_length, ours.num_inliers)}
-
-    estimation = pycolmap.AbsolutePoseEstimationOptions()
-    estimation.estimate_focal_length = True
-    estimation.ransac.max_error = mapper.abs_pose_max_error
-    estimation.ransac.confidence = mapper.ransac_confidence
-    estimation.ransac.max_num_trials = mapper.ransac_max_iterations
-    estimation.ransac.random_seed = 0
-    # "stock": pose + focal, the camera model ours estimates; "stock+k": also the radial
-    # distortion, as the stock incremental mapper refines an image of unknown focal.
-    for method, refine_distortion in (("stock", False), ("stock+k", True)):
-        camera = pycolmap.Camera.create_from_model_name(0, "SIMPLE_RADIAL", 1.2 * size, width, height)
-        refinement = pycolmap.AbsolutePoseRefinementOptions()
-        refinement.refine_focal_length = True
-        refinement.refine_extra_params = refine_distortion
-        start = time.perf_counter()
-        answer = (
-            pycolmap.estimate_and_refine_absolute_pose(result.points2D, result.points3D, camera, estimation, refinement)
-            if len(result.points2D) >= 4
-            else None
-        )
-        seconds = time.perf_counter() - start
-        out[method] = {
-            "seconds": seconds,
-            "estimate": None if answer is None else (answer["cam_from_world"], camera.mean_focal_length(), answer["num_inliers"]),
-        }
-    return out
-
-
-def measure(
-    result: ImageResult,
-    output_model: pycolmap.Reconstruction,
-    truth: pycolmap.Reconstruction,
-    truth_from_model: pycolmap.Sim3d,
-    mapper: MapperConfig,
-) -> dict[str, Any]:
-    """One row per method: the registration pipeline, and ours / stock on its correspondences."""
-    truth_image = truth.find_image_with_name(result.name)
-    truth_focal = truth.cameras[truth_image.camera_id].mean_focal_length()
-    width, height = truth.cameras[truth_image.camera_id].width, truth.cameras[truth_image.camera_id].height
-    rows: dict[str, Any] = {"name": result.name, "num_correspondences": result.num_correspondences}
-
-    # Success is the mapper's acceptance rule: enough inliers, and a large enough share of them.
-    min_inliers = max(mapper.abs_pose_min_num_inliers, mapper.abs_pose_min_inlier_ratio * result.num_correspondences)
-
-    def row(pose: pycolmap.Rigid3d | None, focal: float | None, inliers: int, seconds: float) -> dict[str, Any]:
-        if pose is None:
-            return {"success": False, "num_inliers": 0, "seconds": seconds}
-        rotation, centre = pose_errors(pose, truth_image, truth_from_model)
-        return {
-            "success": inliers >= min_inliers, "num_inliers": inliers, "seconds": seconds,
-            "rotation_error_deg": rotation, "centre_error": centre, "focal_error": abs(focal - truth_focal) / truth_focal,
-        }
-
-    if result.registered:
-        image = output_model.images[result.image_id]
-        rows["register"] = row(image.cam_from_world(), result.focal_length, result.num_inliers, math.nan)
-    else:
-        rows["register"] = {"success": False, "reason": result.reason, "num_inliers": result.num_inliers}
+def _report_failure(result: ImageResult) -> None:
+    if not result.registered:
         print(f"{result.name}: not registered: {result.reason}")
-    for method, outcome in run_estimators(result, width, height, mapper).items():
-        estimate = outcome["estimate"]
-        if estimate is None:
-            rows[method] = row(None, None, 0, outcome["seconds"])
-        else:
-            rows[method] = row(estimate[0], estimate[1], estimate[2], outcome["seconds"])
-    return rows
-
-
-# --------------------------------------------------------------------------- scenes
 
 
 def _data_root() -> Path:
@@ -291,7 +110,8 @@ def real_scene(
             model, database, [image_dir / name_k], features=features, matching=matching, mapper=mapper
         )
         seconds = time.perf_counter() - start
-        measured = measure(result.images[0], result.reconstruction, truth, own.sim3, mapper)
+        measured = measure_registration(result.images[0], result.reconstruction, truth, own.sim3, mapper)
+        _report_failure(result.images[0])
         measured["register"]["seconds"] = seconds
         measured |= {
             "scene": name, "model_num_images": model.num_reg_images(),
@@ -312,7 +132,7 @@ def planar(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
     matching = MatchingConfig(num_threads=args.num_threads)
     mapper = MapperConfig(num_threads=args.num_threads)
     image_dir = work / "images"
-    truth = planar_scene(image_dir)
+    truth = render_planar_lattice_images(image_dir)
     kept = work / "database.db"
     kept.unlink(missing_ok=True)
     rows = []
@@ -327,7 +147,8 @@ def planar(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
             model_image_dir=image_dir, features=features, matching=matching, mapper=mapper, database_out=kept,
         )
         seconds = time.perf_counter() - start
-        measured = measure(result.images[0], result.reconstruction, truth, pycolmap.Sim3d(), mapper)
+        measured = measure_registration(result.images[0], result.reconstruction, truth, pycolmap.Sim3d(), mapper)
+        _report_failure(result.images[0])
         measured["register"]["seconds"] = seconds
         measured |= {"scene": "planar", "model_num_images": model.num_reg_images(), "model_centre_error_median": 0.0}
         rows.append(measured)

@@ -491,6 +491,9 @@ def run_solver_batch(res: BatchResult, rng: np.random.Generator, size: int, only
             res.fail("accepted_nonfinite", config="batch")
         except ValueError as error:
             res.exception(error, expected=True)
+        except Exception as error:  # noqa: BLE001 - any other kind is what we count
+            res.exception(error, expected=False)
+            res.fail("unexpected_exception", config="batch", error=repr(error))
         for k in np.flatnonzero(~finite):
             for filt, half in SOLVER_CONFIGS:
                 res.counts["solves"] += 1
@@ -549,7 +552,8 @@ def check_estimate(res: BatchResult, case: EstimatorCase, call: int, out) -> Non
     # std ratio of 1e-6 is well inside the estimator's own collinearity threshold of 1e-5).
     distinct = np.unique(case.points3D[mask], axis=0)
     with np.errstate(all="ignore"):
-        spread = np.linalg.svd(distinct - distinct.mean(axis=0), compute_uv=False) if len(distinct) > 1 else [0.0]
+        centred = distinct - distinct.mean(axis=0)
+    spread = np.linalg.svd(centred, compute_uv=False) if np.all(np.isfinite(centred)) else [math.inf] * 3
     if len(distinct) < 4 or not spread[1] > 1e-6 * spread[0]:
         res.fail("degenerate_model", distinct_points=len(distinct), spread=[float(v) for v in spread],
                  focal=focal, num_inliers=num_inliers, **detail)
@@ -600,30 +604,34 @@ def run_batch(plan: Plan, kind: str, batch: int, only: int | None = None) -> Bat
 # --- driver: workers in subprocesses ------------------------------------------------------
 
 
-def worker(plan: Plan) -> None:
-    """Runs the "kind batch" tasks read from stdin, reporting each on stdout."""
+def all_tasks(plan: Plan) -> list[tuple[str, int]]:
+    return [("solver", b) for b in range(plan.solver_batches)] + [
+        ("estimator", b) for b in range(plan.estimator_batches)]
+
+
+def worker(plan: Plan, first_task: int) -> None:
+    """Runs the plan's tasks from ``first_task`` on, reporting each on stdout."""
     faulthandler.enable()  # a segfault leaves a Python traceback on stderr
-    for line in sys.stdin:
-        kind, batch = line.split()
+    for kind, batch in all_tasks(plan)[first_task:]:
         print(f"begin {kind} {batch}", flush=True)
-        res = run_batch(plan, kind, int(batch))
+        res = run_batch(plan, kind, batch)
         print(f"end {json.dumps(res.to_json())}", flush=True)
 
 
 def drive(plan: Plan, args: argparse.Namespace) -> dict:
-    tasks = [("solver", b) for b in range(plan.solver_batches)] + [
-        ("estimator", b) for b in range(plan.estimator_batches)]
+    """Runs every task in workers, restarting after the task a worker died or stalled on."""
+    tasks = all_tasks(plan)
     results: list[dict] = []
     started = time.perf_counter()
-    while tasks:
+    while len(results) < len(tasks):
         results_before = len(results)
-        command = [sys.executable, os.path.abspath(__file__), "--worker", "--seed", str(plan.seed),
-                   "--solver-batch", str(plan.solver_batch), "--estimator-batch", str(plan.estimator_batch)]
+        command = [sys.executable, os.path.abspath(__file__), "--worker", str(len(results)), "--seed", str(plan.seed),
+                   "--solver-batch", str(plan.solver_batch), "--estimator-batch", str(plan.estimator_batch),
+                   "--cases", str(plan.solver_batches * plan.solver_batch),
+                   "--estimator-calls", str(plan.estimator_batches * plan.estimator_batch)]
         with tempfile.TemporaryFile() as stderr:
-            proc = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr, text=True)
-            proc.stdin.write("".join(f"{k} {b}\n" for k, b in tasks))
-            proc.stdin.close()
-            current, hung = None, False
+            proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=stderr, bufsize=0)
+            current, hung, pending = None, False, b""
             with selectors.DefaultSelector() as selector:
                 selector.register(proc.stdout, selectors.EVENT_READ)
                 while True:
@@ -631,17 +639,21 @@ def drive(plan: Plan, args: argparse.Namespace) -> dict:
                         hung = True
                         proc.kill()
                         break
-                    line = proc.stdout.readline()
-                    if not line:
+                    # Unbuffered reads: a line must not wait in a buffer the selector cannot see.
+                    chunk = os.read(proc.stdout.fileno(), 1 << 16)
+                    if not chunk:
                         break
-                    if line.startswith("begin "):
-                        current = tuple(line.split()[1:])
-                    elif line.startswith("end "):
-                        results.append(json.loads(line[4:]))
-                        tasks.pop(0)
-                        current = None
-                        if not args.quiet and len(results) % 20 == 0:
-                            print(f"  {len(results)} batches, {time.perf_counter() - started:.0f} s", file=sys.stderr)
+                    *lines, pending = (pending + chunk).split(b"\n")
+                    for line in lines:
+                        if line.startswith(b"begin "):
+                            current = line.decode().split()[1:]
+                        elif line.startswith(b"end "):
+                            results.append(json.loads(line[4:]))
+                            current = None
+                            if not args.quiet and len(results) % 20 == 0:
+                                print(f"  {len(results)}/{len(tasks)} batches, {time.perf_counter() - started:.0f} s",
+                                      file=sys.stderr)
+            proc.stdout.close()
             returncode = proc.wait()
             if current is None and returncode == 0 and not hung:
                 continue
@@ -657,7 +669,6 @@ def drive(plan: Plan, args: argparse.Namespace) -> dict:
         res = BatchResult(plan, kind, batch)
         res.fail(what, returncode=returncode, stderr_tail=tail)
         results.append(res.to_json())
-        tasks.pop(0)
     return summarize(plan, results, time.perf_counter() - started)
 
 
@@ -747,7 +758,7 @@ def main() -> int:
     parser.add_argument("--problem", type=int, help="with --replay: only this problem / call of the batch")
     parser.add_argument("--json", metavar="PATH", help="also write the summary here")
     parser.add_argument("--quiet", action="store_true")
-    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--worker", type=int, metavar="FIRST_TASK", help=argparse.SUPPRESS)
     args = parser.parse_args()
     args.batch_timeout = args.batch_timeout or (60.0 if args.quick else 300.0)
 
@@ -756,8 +767,8 @@ def main() -> int:
     cases = args.cases or (solver_batch * len(SOLVER_FAMILIES) if args.quick else 10**6)
     calls = args.estimator_calls or estimator_batch * len(ESTIMATOR_FAMILIES) * (1 if args.quick else 40)
     plan = Plan(args.seed, solver_batch, estimator_batch, -(-cases // solver_batch), -(-calls // estimator_batch))
-    if args.worker:
-        worker(plan)
+    if args.worker is not None:
+        worker(plan, args.worker)
         return 0
     if args.replay:
         return replay(plan, args.replay, args.problem)

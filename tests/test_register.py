@@ -8,7 +8,6 @@ scene, retrieval of candidates, and the input model left byte-identical.
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 import os
 from pathlib import Path
@@ -19,15 +18,14 @@ import numpy as np
 import pycolmap
 import pytest
 
-from p35p_sfm.config import Config
 from p35p_sfm.errors import PipelineError
-from p35p_sfm.evaluate import evaluate_model, load_ground_truth, load_model
+from p35p_sfm.evaluate import evaluate_model, load_ground_truth, load_model, pose_errors
 from p35p_sfm.events import BundleAdjusted, ImageRegistered, ModelFinished
 from p35p_sfm.features import FeaturesConfig, extract_features
 from p35p_sfm.mapper import MapperConfig, run_mapper
 from p35p_sfm.matching import MatchingConfig, match_features
-from p35p_sfm.register import RegisterConfig, register_images, write_outputs
-from p35p_sfm.synthetic import DEMO_FOCAL_FACTORS, render_scene_images
+from p35p_sfm.register import RegisterConfig, measure_registration, model_without, register_images, write_outputs
+from p35p_sfm.synthetic import DEMO_FOCAL_FACTORS, render_planar_lattice_images, render_scene_images
 
 pycolmap.logging.minloglevel = 2
 
@@ -40,17 +38,6 @@ LEFT_OUT = "0005.jpg"
 FEATURES = FeaturesConfig(max_image_size=400, num_threads=2)
 MATCHING = MatchingConfig(num_threads=2)
 MAPPER = MapperConfig(num_threads=2)
-
-
-def _load_bench():
-    """scripts/bench_register.py: the planar scene and the measuring helpers live there."""
-    spec = importlib.util.spec_from_file_location("bench_register", ROOT / "scripts" / "bench_register.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-bench = _load_bench()
 
 
 def _reconstruct(image_dir: Path, names: list[str], work: Path, features: FeaturesConfig) -> tuple[pycolmap.Reconstruction, Path]:
@@ -75,7 +62,7 @@ def _errors(model: pycolmap.Reconstruction, result, truth: pycolmap.Reconstructi
     sim3 = evaluate_model(model, truth).sim3
     image = result.reconstruction.images[row.image_id]
     truth_image = truth.find_image_with_name(name)
-    rotation, centre = bench.pose_errors(image.cam_from_world(), truth_image, sim3)
+    rotation, centre = pose_errors(image.cam_from_world(), truth_image, sim3)
     truth_focal = truth.cameras[truth_image.camera_id].mean_focal_length()
     return rotation, centre, abs(row.focal_length - truth_focal) / truth_focal
 
@@ -201,7 +188,6 @@ def test_retrieval_picks_the_candidates_of_a_large_model(fountain, tmp_path: Pat
     assert focal < 0.01
 
 
-@pytest.mark.skipif(not hasattr(Config(), "register"), reason="Config has no [register] section yet")
 def test_command_line(fountain, tmp_path: Path) -> None:
     from p35p_sfm.cli import main
 
@@ -249,7 +235,7 @@ def test_planar_scene_registers_with_the_right_focal(tmp_path: Path) -> None:
     beside ours (``!`` marks a pose the mapper's inlier rule would reject); it is not asserted on.
     """
     image_dir = tmp_path / "images"
-    truth = bench.planar_scene(image_dir, num_images=6, width=800, height=600, grid=16)
+    truth = render_planar_lattice_images(image_dir, num_images=6, width=800, height=600, grid=16)
     new = ["planar_01.png", "planar_03.png"]  # focal 0.6x and 2.5x the default guess
     model = pycolmap.Reconstruction(truth)
     for name in new:
@@ -260,10 +246,16 @@ def test_planar_scene_registers_with_the_right_focal(tmp_path: Path) -> None:
         matching=MATCHING, mapper=MAPPER,
     )
     print(result.format_table())
-    print(bench._header())
     for row in result.images:
-        measured = bench.measure(row, result.reconstruction, truth, pycolmap.Sim3d(), MAPPER)
-        print(bench._format_row({**measured, "scene": "planar"}))
+        measured = measure_registration(row, result.reconstruction, truth, pycolmap.Sim3d(), MAPPER)
+        for method in ("register", "ours", "stock", "stock+k"):
+            cell = measured[method]
+            if "rotation_error_deg" not in cell:
+                print(f"{row.name} {method:<8} fail")
+                continue
+            print(f"{row.name} {method:<8} {cell['num_inliers']}{'' if cell['success'] else '!'}/"
+                  f"{measured['num_correspondences']} inliers, rotation {cell['rotation_error_deg']:.3f}°, "
+                  f"centre {cell['centre_error']:.4g}, focal {100 * cell['focal_error']:.3g} %")
         assert row.registered, row.reason
         assert measured["register"]["focal_error"] < 0.01
         assert measured["register"]["rotation_error_deg"] < 0.2
@@ -278,9 +270,9 @@ def test_settings_and_inputs_are_checked(tmp_path: Path) -> None:
         RegisterConfig(retrieval_num_images=0)
     with pytest.raises(ValueError, match="association_max_error"):
         RegisterConfig(association_max_error=0)
-    truth = bench.planar_scene(tmp_path / "images", num_images=3, width=320, height=240, grid=6)
+    truth = render_planar_lattice_images(tmp_path / "images", num_images=3, width=320, height=240, grid=6)
     image = tmp_path / "images" / "planar_02.png"
-    model = bench.model_without(truth, image.name)
+    model = model_without(truth, image.name)
     with pytest.raises(PipelineError, match="no images"):
         register_images(model, None, [], model_image_dir=tmp_path / "images")
     with pytest.raises(PipelineError, match="several new images"):

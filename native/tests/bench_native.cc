@@ -55,7 +55,9 @@ std::vector<Sample> make_samples(int count, bool coplanar, std::uint64_t seed) {
   return out;
 }
 
-// Time per solve_p35p call over `repeats` passes through the samples.
+// Time per solve_p35p call, per pass through the samples: the median and the
+// fastest of `repeats` passes (the latter is the figure least disturbed by
+// other load on a shared machine).
 void bench_solve_p35p(const char* name, bool coplanar, bool filter, int count, int repeats) {
   const std::vector<Sample> samples = make_samples(count, coplanar, coplanar ? 2 : 1);
   p35p::P35POptions options;
@@ -63,19 +65,21 @@ void bench_solve_p35p(const char* name, bool coplanar, bool filter, int count, i
   std::vector<p35p::CameraPoseFocal> solutions;
   solutions.reserve(10);
   long total_solutions = 0;
-  const auto start = std::chrono::steady_clock::now();
+  std::vector<double> pass_ns;
   for (int r = 0; r < repeats; ++r) {
+    const auto start = std::chrono::steady_clock::now();
     for (const Sample& s : samples) {
       total_solutions += p35p::solve_p35p(s.x, s.X, options, &solutions);
     }
+    const auto stop = std::chrono::steady_clock::now();
+    pass_ns.push_back(std::chrono::duration<double, std::nano>(stop - start).count() / count);
   }
-  const auto stop = std::chrono::steady_clock::now();
-  const double calls = static_cast<double>(count) * repeats;
-  const double ns = std::chrono::duration<double, std::nano>(stop - start).count() / calls;
-  std::printf("solve_p35p %-9s %-10s: %8.0f ns/solve, %.3f solutions/solve\n", name,
-              filter ? "filtered" : "unfiltered", ns, total_solutions / calls);
+  std::sort(pass_ns.begin(), pass_ns.end());
+  std::printf("solve_p35p %-9s %-10s: %6.0f ns/solve median, %6.0f fastest pass, "
+              "%.3f solutions/solve\n",
+              name, filter ? "filtered" : "unfiltered", pass_ns[pass_ns.size() / 2], pass_ns[0],
+              total_solutions / (static_cast<double>(count) * repeats));
 }
-
 
 // ---- Estimator (LO-RANSAC around P3.5P) ------------------------------------
 // Median time per estimate_pose_focal on N = 100 matches, 30 % outliers,
@@ -126,8 +130,8 @@ void bench_estimator(bool quick) {
 
 int main(int argc, char** argv) {
   const bool quick = argc > 1 && std::strcmp(argv[1], "--quick") == 0;
-  const int count = quick ? 200 : 2000;
-  const int repeats = quick ? 1 : 20;
+  const int count = quick ? 200 : 1000;
+  const int repeats = quick ? 3 : 40;
   for (bool filter : {true, false}) {
     bench_solve_p35p("general", false, filter, count, repeats);
     bench_solve_p35p("coplanar", true, filter, count, repeats);

@@ -1,6 +1,7 @@
 // Tests of the P3.5P solver on synthetic data as in the paper (Sec. 5.2):
 // camera-frame points in [-2,2]x[-2,2]x[4,8], f in [200, 2000], a random
 // similarity to the world. Prints the figures; exits non-zero on failure.
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <limits>
@@ -103,8 +104,8 @@ struct Stats {
   double success_unfiltered = 0, success_filtered = 0;
   double mean_unfiltered = 0, mean_filtered = 0;
   double mean_outlier_filtered = 0, mean_outlier_unfiltered = 0;
-  double max_used_error = 0;  // over filtered solutions
-  double frac_unfiltered_exact = 0;  // unfiltered solutions with used error < 1e-6 px
+  double max_used_error = 0;             // over filtered solutions
+  double max_used_error_unfiltered = 0;  // over all solutions
   int not_ok = 0;
   bool finite = true;
 };
@@ -117,7 +118,6 @@ Stats run_stats(bool coplanar, HalfCoordinate half, int runs, std::uint64_t seed
   filtered.half = unfiltered.half = half;
   unfiltered.filter = false;
   Stats st;
-  long n_unf = 0, n_exact = 0;
   std::vector<CameraPoseFocal> sols;
   for (int r = 0; r < runs; ++r) {
     Instance inst = make_instance(rng, coplanar);
@@ -128,8 +128,8 @@ Stats run_stats(bool coplanar, HalfCoordinate half, int runs, std::uint64_t seed
     st.mean_unfiltered += sols.size();
     if (best_focal_error(sols, inst.focal) < 1e-8) st.success_unfiltered += 1;
     for (const auto& s : sols) {
-      ++n_unf;
-      if (used_coordinate_error(inst, s, half) < 1e-6) ++n_exact;
+      st.max_used_error_unfiltered =
+          std::max(st.max_used_error_unfiltered, used_coordinate_error(inst, s, half));
     }
     p35p::solve_p35p(inst.x, inst.X, filtered, &sols, &status);
     st.finite = st.finite && all_finite(sols);
@@ -153,7 +153,6 @@ Stats run_stats(bool coplanar, HalfCoordinate half, int runs, std::uint64_t seed
   st.mean_filtered /= runs;
   st.mean_outlier_filtered /= runs;
   st.mean_outlier_unfiltered /= runs;
-  st.frac_unfiltered_exact = n_unf ? static_cast<double>(n_exact) / n_unf : 1.0;
   return st;
 }
 
@@ -167,18 +166,46 @@ void test_synthetic(bool coplanar, HalfCoordinate half, int runs, std::uint64_t 
               st.mean_filtered);
   std::printf("  with a 100 px outlier: %.3f unfiltered, %.3f filtered\n",
               st.mean_outlier_unfiltered, st.mean_outlier_filtered);
-  std::printf("  max used-coordinate error of filtered solutions: %.3g px\n",
-              st.max_used_error);
-  std::printf("  unfiltered solutions with used-coordinate error < 1e-6 px: %.3f%%\n",
-              100 * st.frac_unfiltered_exact);
+  std::printf("  max error of the 7 used coordinates: %.3g px filtered, %.3g px unfiltered\n",
+              st.max_used_error, st.max_used_error_unfiltered);
   std::printf("  status not ok: %d\n", st.not_ok);
   check(st.success_unfiltered >= 0.995, "delta < 1e-8 in >= 99.5% of runs (unfiltered)");
   check(st.success_filtered >= 0.995, "delta < 1e-8 in >= 99.5% of runs (filtered)");
   check(st.mean_unfiltered <= 10.0, "mean unfiltered solutions <= 10");
   check(st.mean_filtered <= 1.3, "mean filtered solutions <= 1.3");
   check(st.mean_outlier_filtered <= 0.2, "mean filtered solutions with an outlier <= 0.2");
-  check(st.max_used_error < 1e-6, "filtered solutions reproject the 7 used coordinates < 1e-6 px");
+  check(st.max_used_error < 1e-6 && st.max_used_error_unfiltered < 1e-6,
+        "every solution reprojects the 7 used coordinates to < 1e-6 px");
   check(st.finite, "no NaN/inf in any output");
+}
+
+// Image noise, paper Fig. 3 setting (f = 200 px, all real solutions, i.e.
+// unfiltered: with f = 200 px the filter tolerance is 2 px): the median
+// relative focal error must grow gracefully with the noise.
+void test_noise() {
+  std::printf("noisy images (f = 200 px, general points, unfiltered):\n");
+  std::mt19937_64 rng(5);
+  double previous = 0.0;
+  for (double sigma : {0.1, 0.5, 1.0, 2.0}) {
+    std::normal_distribution<double> noise(0.0, sigma);
+    std::vector<double> errors;
+    std::vector<CameraPoseFocal> sols;
+    P35POptions opt;
+    opt.filter = false;
+    for (int r = 0; r < 500; ++r) {
+      Instance inst = make_instance(rng, false);
+      const double scale = 200.0 / inst.focal;
+      inst.focal = 200.0;
+      for (auto& p : inst.x) p = scale * p + Eigen::Vector2d(noise(rng), noise(rng));
+      p35p::solve_p35p(inst.x, inst.X, opt, &sols);
+      errors.push_back(best_focal_error(sols, inst.focal));
+    }
+    std::sort(errors.begin(), errors.end());
+    const double median = errors[errors.size() / 2];
+    std::printf("  sigma %.1f px: median delta %.4f\n", sigma, median);
+    check(median < 0.1 * sigma && median >= previous, "median focal error grows gracefully");
+    previous = median;
+  }
 }
 
 // The paper's degenerate case (Sec. 4.4): all world points share one z.
@@ -285,6 +312,7 @@ int main() {
   test_synthetic(true, HalfCoordinate::X, kRuns, 2);
   test_synthetic(false, HalfCoordinate::Y, kRuns, 3);
   test_synthetic(true, HalfCoordinate::Y, kRuns, 4);
+  test_noise();
   test_common_world_z();
   test_degenerate_inputs();
   std::printf(g_failures ? "%d check(s) FAILED\n" : "all checks passed\n", g_failures);

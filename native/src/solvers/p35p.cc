@@ -59,6 +59,9 @@ constexpr double kRankOneArea = 1e-10;
 constexpr double kWorldDegenerate = 1e-10;
 // Relative pivot size below which the template is treated as rank deficient.
 constexpr double kPivotRatio = 1e-13;
+// Relative Laguerre step below which a root of the degree-10 polynomial is
+// taken as converged.
+constexpr double kRootStep = 1e-6;
 // Newton iterations on each root (one is usually enough) and the relative
 // step below which it has converged.
 constexpr int kPolishIterations = 3;
@@ -187,7 +190,7 @@ class SturmChain {
   explicit SturmChain(const double c[11]) {
     double prev[11], cur[11];
     for (int i = 0; i <= 10; ++i) prev[i] = c[i];
-    for (int i = 0; i < 10; ++i) cur[i] = (i + 1) * c[i + 1] / 10.0;
+    for (int i = 0; i < 10; ++i) cur[i] = (i + 1) * c[i + 1] * 0.1;  // monic p' / 10
     int dp = 10, dc = 9;
     length_ = 2;
     while (true) {
@@ -197,7 +200,7 @@ class SturmChain {
       double* q = quotient_[length_ - 1];
       qdeg_[length_ - 1] = dp - dc;
       for (int d = dp; d >= dc; --d) {
-        const double f = rem[d] / cur[dc];
+        const double f = rem[d] * cur[dc];  // cur[dc] = +-1
         q[d - dc] = f;
         for (int i = 0; i <= dc; ++i) rem[d - dc + i] -= f * cur[i];
       }
@@ -210,7 +213,8 @@ class SturmChain {
       const double lead = std::abs(rem[dr]);
       scale_[length_ - 1] = lead;
       for (int i = 0; i <= dc; ++i) prev[i] = cur[i];
-      for (int i = 0; i <= dr; ++i) cur[i] = -rem[i] / lead;
+      const double inv = -1.0 / lead;
+      for (int i = 0; i <= dr; ++i) cur[i] = rem[i] * inv;
       dp = dc;
       dc = dr;
       ++length_;
@@ -272,15 +276,18 @@ double refine_root(const double c[11], double a, double b, double fa) {
     } else {
       b = x;
     }
-    const double G = df / f;
-    const double H = G * G - 2.0 * d2f / f;  // d2f accumulates p''/2
+    const double inv_f = 1.0 / f;
+    const double G = df * inv_f;
+    const double H = G * G - 2.0 * d2f * inv_f;  // d2f accumulates p''/2
     const double root = std::sqrt(std::max(0.0, (n - 1.0) * (n * H - G * G)));
     const double denom = G >= 0.0 ? G + root : G - root;
     double next = x - n / denom;
     // Out of the bracket (aiming at another root): bisection.
     if (!(next > a && next < b)) next = 0.5 * (a + b);
-    const double tol = 1e-12 * std::max(1.0, std::abs(next));
-    if (std::abs(next - x) <= tol || b - a <= tol) return next;
+    // Convergence is cubic: after a step this small the error is far below
+    // the polishing threshold (and slowly converging clusters get polished).
+    const double scale = std::max(1.0, std::abs(next));
+    if (std::abs(next - x) <= kRootStep * scale || b - a <= 1e-12 * scale) return next;
     x = next;
   }
   return x;
@@ -688,11 +695,13 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
   };
   constexpr int kNumAux = 4;
   Problem frames[kNumAux];
-  double volume[kNumAux];
+  double volume[kNumAux];  // < 0: rank(D) <= 1 in that frame, unusable
   bool tried[kNumAux] = {false, false, false, false};
+  bool any_usable = false;
   int evaluated = 0;
   for (int attempt = 0; attempt < kNumAux; ++attempt) {
-    // Next frame: the first non-degenerate one not yet tried, else the best.
+    // Next frame: the first untried one whose D has rank 3, else the best
+    // untried one (frames are set up and measured only when needed).
     int pick = -1;
     for (int f = 0; f < kNumAux && pick < 0; ++f) {
       if (tried[f]) continue;
@@ -704,19 +713,18 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
         }
         double area;
         degeneracy_measures(frames[f], &volume[f], &area);
+        if (!(area > kRankOneArea)) volume[f] = -1.0;
+        any_usable = any_usable || volume[f] >= 0.0;
         evaluated = f + 1;
-        if (f == 0 && !(area > kRankOneArea)) {
-          *status = P35PStatus::kDegenerate;  // rank(D) <= 1 in any frame
-          return 0;
-        }
       }
       if (volume[f] >= kDegenerateVolume) pick = f;
     }
     if (pick < 0) {
       for (int f = 0; f < kNumAux; ++f) {
-        if (!tried[f] && (pick < 0 || volume[f] > volume[pick])) pick = f;
+        if (!tried[f] && volume[f] >= 0.0 && (pick < 0 || volume[f] > volume[pick])) pick = f;
       }
     }
+    if (pick < 0) break;
     tried[pick] = true;
 
     // Working frame -> input frame: R = S R' aux Z, t = world_scale S t' - R c.
@@ -747,7 +755,8 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
       return static_cast<int>(solutions->size());
     }
   }
-  *status = P35PStatus::kTemplateFailed;
+  // rank(D) <= 1 in every frame: unsolvable (Sec. 4.4).
+  *status = any_usable ? P35PStatus::kTemplateFailed : P35PStatus::kDegenerate;
   return 0;
 }
 
