@@ -60,6 +60,7 @@ FAILURES = (
 )
 NOT_APPLICABLE = {"solver": {"inlier_violation", "degenerate_model"}, "estimator": {"bad_index", "filter_violation"}}
 MAX_EXAMPLES = 3  # failure examples kept per batch and failure kind
+PRINTED_EXAMPLES = 10
 
 
 def log_uniform(rng: np.random.Generator, lo: float, hi: float, size=None) -> np.ndarray:
@@ -722,8 +723,10 @@ def print_report(summary: dict) -> None:
     print("\nexceptions:")
     for what, count in summary["exceptions"].items():
         print(f"  {count:>9}  {what}")
-    for e in summary["examples"]:
+    for e in summary["examples"][:PRINTED_EXAMPLES]:
         print(f"\nFAILURE {json.dumps(e)[:2000]}")
+    if len(summary["examples"]) > PRINTED_EXAMPLES:
+        print(f"\n... {len(summary['examples']) - PRINTED_EXAMPLES} more failure examples in the --json file")
     print(f"\nseed {summary['seed']}, {summary['seconds']} s; failures: {summary['failures']}")
 
 
@@ -749,8 +752,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quick", action="store_true", help="one batch per family, small batches (CI)")
-    parser.add_argument("--cases", type=int, help="solver problems (default 10^6, quick 15000)")
-    parser.add_argument("--estimator-calls", type=int, help="estimator calls (default 2600, quick 78)")
+    parser.add_argument("--cases", type=int, help="solver problems (default 10^6, quick 30000)")
+    parser.add_argument("--estimator-calls", type=int, help="estimator calls (default 2600, quick 104)")
     parser.add_argument("--solver-batch", type=int, help="problems per solver batch")
     parser.add_argument("--estimator-batch", type=int, help="calls per estimator batch")
     parser.add_argument("--batch-timeout", type=float, help="seconds before a batch counts as hung (300, quick 60)")
@@ -762,8 +765,8 @@ def main() -> int:
     args = parser.parse_args()
     args.batch_timeout = args.batch_timeout or (60.0 if args.quick else 300.0)
 
-    solver_batch = args.solver_batch or (1000 if args.quick else 2000)
-    estimator_batch = args.estimator_batch or (6 if args.quick else 5)
+    solver_batch = args.solver_batch or 2000
+    estimator_batch = args.estimator_batch or (8 if args.quick else 5)
     cases = args.cases or (solver_batch * len(SOLVER_FAMILIES) if args.quick else 10**6)
     calls = args.estimator_calls or estimator_batch * len(ESTIMATOR_FAMILIES) * (1 if args.quick else 40)
     plan = Plan(args.seed, solver_batch, estimator_batch, -(-cases // solver_batch), -(-calls // estimator_batch))

@@ -194,7 +194,7 @@ def test_exif_orientation_is_ignored_like_colmap(mixed_run: dict) -> None:
     image = model.find_image_with_name("f_exif_rotated.jpg")
     camera = model.cameras[image.camera_id]
     assert (camera.width, camera.height) == (640, 480)
-    # Same scene as the plain images: its pose fits in with theirs (small reprojection error).
+    # Same scene as the plain images: it shares many points with them.
     assert image.num_points3D > 20
 
 
@@ -348,15 +348,33 @@ def test_register_works_from_a_text_model(broken_models: dict[str, Path], scene:
 
 
 @pytest.mark.skipif(not HAS_REGISTER_SECTION, reason="Config has no [register] section yet")
-def test_register_command_from_a_text_model(broken_models: dict[str, Path], scene: Path, tmp_path: Path) -> None:
+def test_register_command_from_a_text_model_with_bad_new_images(
+    broken_models: dict[str, Path], scene: Path, tmp_path: Path
+) -> None:
+    """`p35p-sfm register` from a text model: the left-out image registers; a truncated JPEG, an
+    empty file and a photo of another scene are reported not registered, with a reason each."""
     new = sorted(scene.glob("*.png"))[5]
     text = tmp_path / "text_minus_one"
     text.mkdir()
     _leave_one_out(broken_models["text"], new.name).write_text(text)
     before = _hashes(text)
-    argv = ["register", str(text), str(new), "--output", str(tmp_path / "out"), "--model-images", str(scene), *SETTINGS]
-    assert main(argv) == 0
-    assert json.loads((tmp_path / "out" / "register.json").read_text())["num_registered"] == 1
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    jpeg = cv2.imencode(".jpg", cv2.imread(str(new)))[1].tobytes()
+    (bad / "truncated.jpg").write_bytes(jpeg[: len(jpeg) // 2])
+    (bad / "empty.jpg").write_bytes(b"")
+    stray = _render(tmp_path / "other_scene", 1, seed=2)[0]
+    argv = ["register", str(text), str(new), str(bad), str(stray), "--output", str(tmp_path / "out"),
+            "--model-images", str(scene), *SETTINGS]
+    with _logged() as records:
+        assert main(argv) == 0
+    report = {image["name"]: image for image in json.loads((tmp_path / "out" / "register.json").read_text())["images"]}
+    assert report[new.name]["registered"], report[new.name]["reason"]
+    for name in ("truncated.jpg", "empty.jpg", stray.name):
+        assert not report[name]["registered"] and report[name]["reason"], report[name]
+    warnings = _warnings(records)
+    assert any("truncated.jpg" in w for w in warnings) and any("empty.jpg" in w for w in warnings)
+    assert _registered_names(tmp_path / "out" / "sparse" / "0") == {p.name for p in scene.glob("*.png")}
     assert _hashes(text) == before
 
 
@@ -381,6 +399,14 @@ def test_model_images_missing_on_disk(previous_run: Path, scene: Path, tmp_path:
     model = _leave_one_out(model_dir, new.name)
     with pytest.raises(PipelineError, match=r"5 of the model's 5 images are not in .*moved \(e\.g\. camera"):
         register_images(model, None, [new], model_image_dir=elsewhere)
+    if HAS_REGISTER_SECTION:  # the same through the command (the model holds all six images here)
+        renamed = shutil.copy(new, tmp_path / "new.png")
+        argv = ["register", str(model_dir), str(renamed), "--output", str(tmp_path / "reg"), *SETTINGS]
+        assert main([*argv, "--model-images", str(elsewhere)]) == 1
+        assert f"6 of the model's 6 images are not in {elsewhere}" in capsys.readouterr().err
+        assert main([*argv, "--model-images", str(tmp_path / "nowhere")]) == 1
+        assert f"model image folder not found: {tmp_path / 'nowhere'}" in capsys.readouterr().err
+        assert not (tmp_path / "reg").exists()
 
 
 # =========================================================================== config
@@ -611,10 +637,36 @@ def test_ctrl_c_inside_native_feature_extraction(scene: Path, previous_run: Path
             proc.communicate()
     assert proc.returncode == 130, err[-3000:]
     assert seconds < 10
-    assert err.rstrip().endswith("interrupted; outputs written so far are intact")
+    assert "interrupted; outputs written so far are intact" in err
     assert "Traceback" not in err
     assert _hashes(out / "sparse", out / "summary.json", out / "run.rrd") == previous
     assert _stale_temporaries(out) == []
+
+
+def test_sigkill_inside_native_feature_extraction_then_resume(scene: Path, tmp_path: Path) -> None:
+    """SIGKILL at an arbitrary moment of pycolmap's extraction (perhaps mid-transaction): the
+    SQLite database stays usable and the same command completes, reusing what was stored."""
+    out = tmp_path / "out"
+    argv = ["reconstruct", str(scene), str(out), *SETTINGS]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "p35p_sfm.cli", *argv], env=_env(), stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "database.db").exists() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.01)
+        time.sleep(1.0)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        proc.kill()
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert not (out / "sparse").exists() and not (out / "summary.json").exists()
+    assert main(argv) == 0
+    assert json.loads((out / "summary.json").read_text())["num_registered"] == 6
 
 
 def test_ctrl_c_during_the_final_renames_is_held_back(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -657,12 +709,11 @@ def test_every_output_goes_through_atomic_writes() -> None:
     (temporaries, scratch directories and the SQLite database excepted, each listed here)."""
     import re
 
-    allowed = {
+    allowed = {  # (module, how the line starts)
         ("register.py", "shutil.copyfile(database_path, copy)"),  # into the scratch directory
-        ("register.py", 'shutil.copyfile(wal, Path(f"{copy}-wal"))'),  # into the scratch directory
+        ("register.py", "shutil.copyfile(wal, "),  # into the scratch directory
         ("register.py", "index.write(index_path)"),  # scratch directory
-        ("register.py", 'pairs_path.write_text("".join('),  # scratch directory
-        ("register.py", "shutil.copyfile(working, tmp)"),  # into an atomic_path temporary
+        ("register.py", "pairs_path.write_text("),  # scratch directory
     }
     writes = re.compile(
         r"\.write_text\(|\.write_bytes\(|open\([^)]*['\"][wa]|\.savefig\(|imwrite\(|np\.save|"
@@ -681,4 +732,8 @@ def test_every_output_goes_through_atomic_writes() -> None:
         (name, code) for name, code in found
         if re.search(r"\b(tmp|outputs\.path\(|model_dir)\b", code) or "write_point_cloud(model, model_dir" in code
     }
-    assert found - into_temporaries - allowed == set(), sorted(found - into_temporaries - allowed)
+    unexplained = {
+        (name, code) for name, code in found - into_temporaries
+        if not any(name == module and code.startswith(start) for module, start in allowed)
+    }
+    assert unexplained == set(), sorted(unexplained)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -16,4 +17,6 @@ def test_fuzz_native_quick() -> None:
     )
     # On failure the driver's table, failure examples and replay commands are the message.
     assert result.returncode == 0, result.stdout[-6000:] + result.stderr[-3000:]
-    assert '"crash": 0' in result.stdout
+    summary = json.loads(next(line[5:] for line in result.stdout.splitlines() if line.startswith("JSON ")))
+    assert summary["totals"]["solver"]["inputs"] >= 30000
+    assert summary["totals"]["estimator"]["inputs"] >= 100

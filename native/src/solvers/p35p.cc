@@ -1,16 +1,18 @@
 // P3.5P minimal solver (Wu, CVPR 2015), following the outline of Table 2.
 //
-// The four sextic minors fill the generated elimination template (a reduced
-// form of the paper's 20x30 one); its reduction yields the Groebner basis
-// quartics, whose action-matrix
-// eigenproblem (multiplication by qx) is solved as the equivalent monic
-// degree-10 polynomial det M(qx) (generated) by Sturm bisection. Each real
-// root is polished by Newton on the quadruple constraints before the camera
-// is recovered.
+// The four sextic minors fill the generated elimination template (an
+// equivalent, smaller form of the paper's 20x30 one); its reduction yields
+// the Groebner basis quartics. The eigenproblem of their action matrix
+// (multiplication by qx) is solved as the equivalent monic degree-10
+// polynomial det M(qx) (generated): real roots by Sturm bisection and
+// Laguerre steps, qy from the null vector of M(qx). Roots not accurate enough
+// are polished by Newton on the quadruple constraints before the camera is
+// accepted.
 #include "p35p/p35p.h"
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 
 #include <Eigen/Geometry>
 
@@ -54,16 +56,16 @@ using generated::kTemplateRows;
 constexpr double kDegenerateVolume = 1e-3;
 // No 2-row subset of area above this: rank(D) <= 1, unsolvable (Sec. 4.4).
 constexpr double kRankOneArea = 1e-10;
-// Normalised world points closer than this (or collinear to this level)
-// leave the pose undetermined.
-constexpr double kWorldDegenerate = 1e-10;
+// Normalised world points closer than this (or collinear to this level),
+// plus their rounding error, leave the pose undetermined.
+constexpr double kWorldDegenerate = 1e-8;
 // Relative pivot size below which the template is treated as rank deficient.
 constexpr double kPivotRatio = 1e-13;
 // Relative Laguerre step below which a root of the degree-10 polynomial is
 // taken as converged.
 constexpr double kRootStep = 1e-6;
-// Newton iterations on each root (one is usually enough) and the relative
-// step below which it has converged.
+// Newton iterations when polishing a root, and the relative step below which
+// it has converged.
 constexpr int kPolishIterations = 3;
 constexpr double kPolishConverged = 1e-9;
 // Largest error of the 7 used coordinates (normalised image units, ~1e-12
@@ -103,18 +105,18 @@ void degeneracy_measures(const Problem& p, double* volume, double* area) {
   }
 }
 
-// Coincident or collinear (normalised) world points.
-bool world_points_degenerate(const Eigen::Vector3d Xn[4]) {
+// Coincident or collinear (normalised) world points, up to tolerance.
+bool world_points_degenerate(const Eigen::Vector3d Xn[4], double tolerance) {
   double max_area = 0.0;
   for (int a = 0; a < 4; ++a) {
     for (int b = a + 1; b < 4; ++b) {
-      if (!((Xn[a] - Xn[b]).norm() > kWorldDegenerate)) return true;
+      if (!((Xn[a] - Xn[b]).norm() > tolerance)) return true;
       for (int c = b + 1; c < 4; ++c) {
         max_area = std::max(max_area, (Xn[b] - Xn[a]).cross(Xn[c] - Xn[a]).norm());
       }
     }
   }
-  return !(max_area > kWorldDegenerate);
+  return !(max_area > tolerance);
 }
 
 // --- elimination template -------------------------------------------------------
@@ -258,8 +260,8 @@ class SturmChain {
 
 // Root of p in (a, b) where fa = p(a) and p(b) have opposite signs:
 // Laguerre steps (cubic convergence, and unlike Newton fast from far away),
-// safer steps where one would leave the bracket. Moderate accuracy
-// suffices: inaccurate roots are polished afterwards.
+// bisection where one would leave the bracket. Moderate accuracy suffices:
+// inaccurate roots are polished afterwards.
 double refine_root(const double c[11], double a, double b, double fa) {
   constexpr double n = 10.0;
   double x = 0.5 * (a + b);
@@ -465,14 +467,12 @@ void polish(const double fp[4][generated::kRowParams], Eigen::Vector4d* z) {
   for (int it = 0; it < kPolishIterations && norm > 0.0; ++it) {
     if (!solve4(J, r, &step)) return;
     const Eigen::Vector4d next = *z - step;
-    const bool converged = step.squaredNorm() <=
-                           kPolishConverged * kPolishConverged * (1.0 + next.squaredNorm());
-    Eigen::Vector4d r_next;
-    Eigen::Matrix4d J_next;
-    if (converged) {
-      *z = next;  // the next step would be far below rounding
+    if (step.squaredNorm() <= kPolishConverged * kPolishConverged * (1.0 + next.squaredNorm())) {
+      *z = next;  // quadratic convergence: the next step would be below rounding
       return;
     }
+    Eigen::Vector4d r_next;
+    Eigen::Matrix4d J_next;
     quadruple_residual(fp, next, &r_next, &J_next);
     const double norm_next = r_next.squaredNorm();
     if (!(norm_next < norm)) return;
@@ -560,22 +560,22 @@ template <class Sink>
 AttemptResult solve_working_frame(const Problem& p, Sink&& sink) {
   double fp[4][generated::kRowParams];
   generated::compute_f_params(p.x, p.y, p.X, fp);
-  double minors[4][28];
+  double minors[4][generated::kSexticSize];
   generated::compute_minors(fp, minors);
   // Unit-scaled minors; the one with the largest top coefficient is the base
   // whose multiples cancel the others' top forms.
   int base = 0;
   for (int k = 0; k < 4; ++k) {
-    if (!scale_to_unit(minors[k], 28)) return AttemptResult::kRankDeficient;
+    if (!scale_to_unit(minors[k], generated::kSexticSize)) return AttemptResult::kRankDeficient;
     if (std::abs(minors[k][generated::kTopIndex]) > std::abs(minors[base][generated::kTopIndex])) {
       base = k;
     }
   }
   if (!(std::abs(minors[base][generated::kTopIndex]) > 0.0)) return AttemptResult::kRankDeficient;
-  double quintics[3][21];
+  double quintics[3][generated::kQuinticSize];
   generated::reduce_minors(minors, base, quintics);
   for (auto& q : quintics) {
-    if (!scale_to_unit(q, 21)) return AttemptResult::kRankDeficient;
+    if (!scale_to_unit(q, generated::kQuinticSize)) return AttemptResult::kRankDeficient;
   }
 
   generated::TemplateMatrix T;
@@ -676,7 +676,13 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
     base.y[i] = (half_y ? x[i](0) : x[i](1)) / image_scale;
     Xn[i] = Z * (X[i] - centroid) / world_scale;
   }
-  if (world_points_degenerate(Xn)) {
+  // Centring points far from the origin loses digits: the tolerance grows
+  // with the rounding error of the normalised coordinates.
+  double max_abs = 0.0;
+  for (int i = 0; i < 4; ++i) max_abs = std::max(max_abs, X[i].cwiseAbs().maxCoeff());
+  const double tolerance =
+      kWorldDegenerate + 64.0 * std::numeric_limits<double>::epsilon() * max_abs / world_scale;
+  if (world_points_degenerate(Xn, tolerance)) {
     *status = P35PStatus::kDegenerate;
     return 0;
   }

@@ -386,15 +386,17 @@ constexpr int kBasis[10][2] = {{3, 0}, {2, 1}, {1, 2}, {0, 3}, {2, 0}, {1, 1}, {
 
 // The minors' top forms are c_k (qx^2 + qy^2)^3, c_k = minors[k][kTopIndex].
 constexpr int kTopIndex = 21;
+constexpr int kSexticSize = 28;   // coefficients of a minor
+constexpr int kQuinticSize = 21;  // coefficients of degree <= 5
 // quintics[j] = minor k - (c_k / c_base) minor base for the k != base in
 // increasing order: their degree-6 parts cancel, leaving degree <= 5.
-inline void reduce_minors(const double minors[4][28], int base,
-                          double quintics[3][21]) {
+inline void reduce_minors(const double minors[4][kSexticSize], int base,
+                          double quintics[3][kQuinticSize]) {
   const double* mb = minors[base];
   for (int k = 0, j = 0; k < 4; ++k) {
     if (k == base) continue;
     const double r = minors[k][kTopIndex] / mb[kTopIndex];
-    for (int i = 0; i < 21; ++i) quintics[j][i] = minors[k][i] - r * mb[i];
+    for (int i = 0; i < kQuinticSize; ++i) quintics[j][i] = minors[k][i] - r * mb[i];
     ++j;
   }
 }
@@ -406,7 +408,8 @@ inline void reduce_minors(const double minors[4][28], int base,
 // operations.
 constexpr int kTemplateStride = kTemplateCols + kTemplateCols % 2;
 using TemplateMatrix = Eigen::Matrix<double, kTemplateRows, kTemplateStride, Eigen::RowMajor>;
-inline void fill_template(const double base[28], const double quintics[3][21],
+inline void fill_template(const double base[kSexticSize],
+                          const double quintics[3][kQuinticSize],
                           TemplateMatrix& T) {
   T.setZero();
   T(0, 24) = base[0];
