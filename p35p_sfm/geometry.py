@@ -34,6 +34,8 @@ __all__ = [
 
 def _as_float64(values: object, name: str) -> np.ndarray:
     """Contiguous float64 view/copy of ``values``; ValueError naming ``name`` otherwise."""
+    if np.iscomplexobj(values):
+        raise ValueError(f"{name} must be real, got complex values")
     try:
         return np.ascontiguousarray(values, dtype=np.float64)
     except (TypeError, ValueError) as error:
@@ -123,7 +125,7 @@ def solve_p35p(
     """
     cx, cy = _principal_point(principal_point)
     rows, _status = _core.solve_p35p(
-        _as_float64(points2D, "points2D"), _as_float64(points3D, "points3D"), cx, cy, filter, epsilon, half
+        _as_float64(points2D, "points2D"), _as_float64(points3D, "points3D"), cx, cy, bool(filter), float(epsilon), half
     )
     return [P35PSolution(row) for row in rows]
 
@@ -155,7 +157,7 @@ def solve_p35p_batch(
     """
     cx, cy = _principal_point(principal_point)
     rows, index = _core.solve_p35p_batch(
-        _as_float64(points2D, "points2D"), _as_float64(points3D, "points3D"), cx, cy, filter, epsilon, half
+        _as_float64(points2D, "points2D"), _as_float64(points3D, "points3D"), cx, cy, bool(filter), float(epsilon), half
     )
     return P35PBatchSolutions(rows[:, :9].reshape(-1, 3, 3), rows[:, 9:12], rows[:, 12], rows[:, 13], index)
 
@@ -205,7 +207,9 @@ class RansacOptions:
         native = _core.RansacOptions()
         native.max_error = float(max_error)
         for f in fields(self):
-            setattr(native, f.name, getattr(self, f.name))
+            # Plain Python scalars: the native struct rejects numpy ones (np.True_, np.int64).
+            kind = {"bool": bool, "int": int}.get(f.type, float)
+            setattr(native, f.name, kind(getattr(self, f.name)))
         return native
 
 

@@ -36,6 +36,8 @@ import numpy as np
 import pycolmap
 import pytest
 
+import p35p_sfm
+
 from p35p_sfm.cli import main
 from p35p_sfm.config import Config
 from p35p_sfm.errors import PipelineError
@@ -498,13 +500,19 @@ sys.exit(main(sys.argv[1:]))
 '''
 
 
+# Subprocesses import the p35p_sfm this test imported (installed, or the source tree with
+# its built core), and start there: `python -m` puts the working directory first on sys.path.
+PACKAGE_PARENT = Path(p35p_sfm.__file__).resolve().parents[1]
+
+
 def _env() -> dict[str, str]:
-    return {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    return {**os.environ, "PYTHONPATH": str(PACKAGE_PARENT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 
 
 def _run_cli(argv: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "p35p_sfm.cli", *argv], env=_env(), capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-m", "p35p_sfm.cli", *argv], env=_env(), capture_output=True, text=True, timeout=timeout,
+        cwd=PACKAGE_PARENT,
     )
 
 
@@ -516,7 +524,8 @@ def _interrupt_at(stage: str, signum: int, argv: list[str], work: Path) -> subpr
     marker.unlink(missing_ok=True)
     env = {**_env(), "P35P_TEST_PAUSE_AT": stage, "P35P_TEST_MARKER": str(marker)}
     proc = subprocess.Popen(
-        [sys.executable, str(driver), *argv], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        [sys.executable, str(driver), *argv], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        cwd=PACKAGE_PARENT,
     )
     try:
         deadline = time.monotonic() + 120
@@ -618,7 +627,8 @@ def test_ctrl_c_inside_native_feature_extraction(scene: Path, previous_run: Path
     previous = _hashes(out / "sparse", out / "summary.json", out / "run.rrd")
     argv = ["reconstruct", str(scene), str(out), *SETTINGS, "--rerun", str(out / "run.rrd")]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "p35p_sfm.cli", *argv], env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        [sys.executable, "-m", "p35p_sfm.cli", *argv], env=_env(), cwd=PACKAGE_PARENT, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
     )
     try:
@@ -649,7 +659,7 @@ def test_sigkill_inside_native_feature_extraction_then_resume(scene: Path, tmp_p
     out = tmp_path / "out"
     argv = ["reconstruct", str(scene), str(out), *SETTINGS]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "p35p_sfm.cli", *argv], env=_env(), stdout=subprocess.DEVNULL,
+        [sys.executable, "-m", "p35p_sfm.cli", *argv], env=_env(), cwd=PACKAGE_PARENT, stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
     try:

@@ -4,6 +4,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <random>
 #include <vector>
@@ -129,6 +130,14 @@ void bench_estimator(bool quick) {
 }  // namespace
 
 int main(int argc, char** argv) {
+  // --solves N: only the filtered solver benchmarks, one pass over N samples
+  // each (for instruction counts under callgrind).
+  if (argc > 2 && std::strcmp(argv[1], "--solves") == 0) {
+    const int n = std::max(1, std::atoi(argv[2]));
+    bench_solve_p35p("general", false, true, n, 1);
+    bench_solve_p35p("coplanar", true, true, n, 1);
+    return 0;
+  }
   const bool quick = argc > 1 && std::strcmp(argv[1], "--quick") == 0;
   const int count = quick ? 200 : 1000;
   const int repeats = quick ? 3 : 40;

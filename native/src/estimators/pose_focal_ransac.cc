@@ -32,6 +32,14 @@ constexpr int kMinRefineInliers = 6;
 // 3D point sets whose second covariance eigenvalue is below this fraction of
 // the first are treated as collinear (std ratio 1e-5): pose is unobservable.
 constexpr double kCollinearEigenRatio = 1e-10;
+// Coordinates are only known to their rounding error, u * |X| per coordinate:
+// far from the origin an exactly collinear set (or a repeated point) has an
+// off-line spread of that order, which no ratio to the on-line spread detects.
+// Spreads and distances below this many rounding units are treated as zero.
+constexpr double kRoundingUnits = 100.0;
+// Points closer than this (relative to the RMS scene extent, or the rounding
+// floor if larger) count as the same point.
+constexpr double kSamePointTolerance = 1e-9;
 
 // Unbiased index in [0, n) from the raw 64-bit stream, so the sequence is the
 // same on every standard library (std::uniform_int_distribution is not).
@@ -46,21 +54,52 @@ std::size_t uniform_index(std::mt19937_64& rng, std::size_t n) {
   return static_cast<std::size_t>(r % range);
 }
 
-bool is_collinear_or_point(const std::vector<Eigen::Vector3d>& X, const std::vector<int>* idx) {
+// True when the (selected) points leave pose + focal unobservable: fewer than
+// 4 distinct points (3 fix only 6 of the 7 unknowns), or all on a line (or one
+// point). `noise` is the absolute uncertainty of the coordinates (their rounding
+// error); spreads and point distances below kRoundingUnits * noise count as zero.
+bool is_degenerate_point_set(const std::vector<Eigen::Vector3d>& X, const std::vector<int>* idx,
+                             double noise) {
   const std::size_t n = idx ? idx->size() : X.size();
-  if (n < 3) return true;
+  if (n < 4) return true;
+  const auto at = [&](std::size_t k) -> const Eigen::Vector3d& { return X[idx ? (*idx)[k] : k]; };
   Eigen::Vector3d mean = Eigen::Vector3d::Zero();
-  for (std::size_t k = 0; k < n; ++k) mean += X[idx ? (*idx)[k] : k];
+  for (std::size_t k = 0; k < n; ++k) mean += at(k);
   mean /= static_cast<double>(n);
   Eigen::Matrix3d C = Eigen::Matrix3d::Zero();
   for (std::size_t k = 0; k < n; ++k) {
-    const Eigen::Vector3d d = X[idx ? (*idx)[k] : k] - mean;
+    const Eigen::Vector3d d = at(k) - mean;
     C.noalias() += d * d.transpose();
   }
+  C /= static_cast<double>(n);
+  // The iterative solver: its eigenvalues are accurate to eps * |C| absolutely.
+  // computeDirect (closed-form cubic) loses half the digits on the near-double
+  // zero eigenvalue of a collinear set (errors ~ sqrt(eps) * |C|, i.e. a
+  // "spread" ratio of ~1e-9 from a perfect line).
   Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig;
-  eig.computeDirect(C, Eigen::EigenvaluesOnly);
-  const Eigen::Vector3d ev = eig.eigenvalues();  // ascending
-  return !(ev[2] > 0.0) || !(ev[1] > kCollinearEigenRatio * ev[2]);
+  eig.compute(C, Eigen::EigenvaluesOnly);
+  const Eigen::Vector3d ev = eig.eigenvalues();  // ascending: variances along the axes
+  const double floor = kRoundingUnits * noise;
+  if (!(ev[2] > 0.0) || !(ev[1] > kCollinearEigenRatio * ev[2]) || !(ev[1] > floor * floor))
+    return true;
+  // At least 4 distinct points: greedy representatives, stop at the 4th.
+  const double tol = std::max(kSamePointTolerance * std::sqrt(ev[0] + ev[1] + ev[2]), floor);
+  const double tol2 = tol * tol;
+  std::array<Eigen::Vector3d, 4> rep;
+  int num_rep = 0;
+  for (std::size_t k = 0; k < n && num_rep < 4; ++k) {
+    bool same = false;
+    for (int r = 0; r < num_rep && !same; ++r) same = (at(k) - rep[r]).squaredNorm() <= tol2;
+    if (!same) rep[num_rep++] = at(k);
+  }
+  return num_rep < 4;
+}
+
+// Rounding error of the coordinates of X (absolute, same units).
+double rounding_noise(const std::vector<Eigen::Vector3d>& X) {
+  double m = 0.0;
+  for (const auto& P : X) m = std::max(m, P.cwiseAbs().maxCoeff());
+  return std::numeric_limits<double>::epsilon() * m;
 }
 
 bool is_finite(const CameraPoseFocal& cam) {
@@ -202,7 +241,9 @@ bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
   if (!(s > 0.0) || !std::isfinite(s) || !(d > 1e-12 * std::max(1.0, c.norm())) ||
       !std::isfinite(d))
     return false;
-  if (is_collinear_or_point(X, nullptr)) return false;
+  // The normalised points carry the rounding error of the input, scaled by 1/d.
+  const double noise = rounding_noise(X);
+  if (is_degenerate_point_set(X, nullptr, noise)) return false;
 
   std::vector<Eigen::Vector2d> xn(n);
   std::vector<Eigen::Vector3d> Xn(n);
@@ -293,7 +334,8 @@ bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
                  &best_score, &best_inliers);
   std::vector<int> inl;
   est.collect_inliers(best, &inl);
-  if (static_cast<int>(inl.size()) < options.min_num_inliers || is_collinear_or_point(Xn, &inl))
+  if (static_cast<int>(inl.size()) < options.min_num_inliers ||
+      is_degenerate_point_set(Xn, &inl, noise / d))
     return false;
 
   CameraPoseFocal out;

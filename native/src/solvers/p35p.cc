@@ -12,6 +12,8 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
+#include <cstring>
 #include <limits>
 
 #include <Eigen/Geometry>
@@ -124,6 +126,23 @@ bool world_points_degenerate(const Eigen::Vector3d Xn[4], double tolerance) {
 // Eliminates the columns of degree >= 5 (partial pivoting); the bottom 5
 // rows are then the quartics, brought to G-J form on the quartic columns.
 // red = the first 4 quartics' basis coefficients.
+// row[r] -= (row[r][k] / pivot) * pivot_row on columns >= kFirstColumn, for
+// the rows r >= first other than k. Rows whose entry in column k is zero
+// (the template is sparse at first) are skipped.
+template <int kFirstColumn>
+inline __attribute__((always_inline)) void eliminate_rows(double** row, int k, int first,
+                                                          const double* __restrict pivot_row,
+                                                          double inv) {
+  static_assert(generated::kTemplateStride % 4 == 0, "row length: whole vectors");
+  for (int r = first; r < kTemplateRows; ++r) {
+    if (r == k) continue;
+    double* __restrict target = row[r];
+    if (target[k] == 0.0) continue;
+    const double f = target[k] * inv;
+    for (int c = kFirstColumn; c < generated::kTemplateStride; ++c) target[c] -= f * pivot_row[c];
+  }
+}
+
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
 // Most of the arithmetic of a solve: AVX2/FMA where the CPU has it (chosen
 // at load time), baseline x86-64 otherwise.
@@ -151,13 +170,16 @@ bool reduce_template(generated::TemplateMatrix& T, double red[4][10]) {
     const double* __restrict pivot_row = row[k];
     const double inv = 1.0 / pivot_row[k];
     // High-degree columns: rows below only; quartic columns: all quartic rows.
-    for (int r = (k < kQuartic ? k + 1 : kQuartic); r < kTemplateRows; ++r) {
-      if (r == k) continue;
-      double* __restrict target = row[r];
-      const double f = target[k] * inv;
-      // Whole rows: a fixed trip count vectorises cleanly; the columns left of
-      // k are never read again.
-      for (int c = 0; c < generated::kTemplateStride; ++c) target[c] -= f * pivot_row[c];
+    // Columns left of k are zero in the pivot row (and never read again), so
+    // the update starts at k rounded down to a multiple of 4: a compile-time
+    // trip count that vectorises cleanly.
+    const int first = k < kQuartic ? k + 1 : kQuartic;
+    switch (k >> 2) {
+      case 0: eliminate_rows<0>(row, k, first, pivot_row, inv); break;
+      case 1: eliminate_rows<4>(row, k, first, pivot_row, inv); break;
+      case 2: eliminate_rows<8>(row, k, first, pivot_row, inv); break;
+      case 3: eliminate_rows<12>(row, k, first, pivot_row, inv); break;
+      default: eliminate_rows<16>(row, k, first, pivot_row, inv); break;
     }
   }
   for (int q = 0; q < 4; ++q) {
@@ -233,7 +255,8 @@ class SturmChain {
 
   // Number of sign changes of the sequence at x. An exact zero counts as
   // positive, which only matters on a measure-zero set of points.
-  int sign_changes(double x) const {
+  // *p0 = s_0(x) = p(x).
+  int sign_changes(double x, double* p0) const {
     double next = horner(last_[1], last_deg_[1], x);   // s_m
     double value = horner(last_[0], last_deg_[0], x);  // s_{m-1}
     int changes = std::signbit(next) != std::signbit(value);
@@ -245,6 +268,7 @@ class SturmChain {
       next = value;
       value = prev;
     }
+    *p0 = value;
     return changes;
   }
 
@@ -256,6 +280,87 @@ class SturmChain {
   int last_deg_[2];
   int length_;
   bool all_linear_;  // the generic case: every degree drops by one
+};
+
+// The Sturm chain of the generic case, where every remainder's degree drops by
+// exactly one: s_{k-1} = (a_k + b_k x) s_k - n_k s_{k+1} (k = 1..9), s_9
+// linear, s_10 constant, members scaled to leading coefficients +-1 (s_0 = p,
+// s_1 = p' / 10). Fixed sizes throughout: construction and evaluation unroll.
+// build() returns false (use SturmChain) when a leading coefficient vanishes
+// up to rounding, i.e. the degree drops by more (a multiple root, say).
+class GenericSturmChain {
+ public:
+  bool build(const double c[11]) {
+    double prev[11], cur[10];
+    for (int i = 0; i <= 10; ++i) prev[i] = c[i];
+    for (int i = 0; i < 10; ++i) cur[i] = (i + 1) * c[i + 1] * 0.1;  // monic p' / 10
+    bool lead_negative[11] = {false, false};
+    return step<1>(prev, cur, lead_negative);
+  }
+
+  // Sign changes of the sequence at x; *p0 = p(x). An exact zero counts as
+  // positive, which only matters on a measure-zero set of points.
+  int sign_changes(double x, double* p0) const {
+    double next = s10_;
+    double value = s9_[0] + s9_[1] * x;
+    int changes = std::signbit(next) != std::signbit(value);
+    for (int k = 9; k >= 1; --k) {
+      const double prev = (a_[k] + b_[k] * x) * value - n_[k] * next;
+      changes += std::signbit(prev) != std::signbit(value);
+      next = value;
+      value = prev;
+    }
+    *p0 = value;
+    return changes;
+  }
+
+  // Sign changes at -inf and +inf (from the leading coefficients).
+  int changes_at_minus_inf() const { return v_minus_inf_; }
+  int changes_at_plus_inf() const { return v_plus_inf_; }
+
+ private:
+  // prev = s_{K-1} (degree 11 - K), cur = s_K (degree 10 - K).
+  template <int K>
+  bool step(const double* prev, const double* cur, bool* lead_negative) {
+    constexpr int dp = 11 - K, dc = 10 - K;
+    if constexpr (K == 10) {
+      s9_[0] = prev[0];
+      s9_[1] = prev[1];
+      s10_ = cur[0];
+      v_plus_inf_ = v_minus_inf_ = 0;
+      for (int k = 0; k < 10; ++k) {
+        // s_k has degree 10 - k: at -inf its sign flips for odd degrees.
+        v_plus_inf_ += lead_negative[k] != lead_negative[k + 1];
+        v_minus_inf_ += (lead_negative[k] != ((10 - k) % 2 == 1)) !=
+                        (lead_negative[k + 1] != ((9 - k) % 2 == 1));
+      }
+      return true;
+    } else {
+      // prev = (q0 + q1 x) cur + rem, cur[dc] = +-1.
+      const double q1 = prev[dp] * cur[dc];
+      const double q0 = (prev[dp - 1] - q1 * cur[dc - 1]) * cur[dc];
+      double rem[dc];
+      rem[0] = prev[0] - q0 * cur[0];
+      for (int i = 1; i < dc; ++i) rem[i] = prev[i] - q1 * cur[i - 1] - q0 * cur[i];
+      double scale = 0.0;
+      for (int i = 0; i <= dp; ++i) scale = std::max(scale, std::abs(prev[i]));
+      const double lead = std::abs(rem[dc - 1]);
+      // Same test as SturmChain: a leading coefficient zero up to rounding.
+      if (!(lead > 1e-14 * scale)) return false;
+      a_[K] = q0;
+      b_[K] = q1;
+      n_[K] = lead;
+      double next[dc];
+      const double inv = -1.0 / lead;
+      for (int i = 0; i < dc; ++i) next[i] = rem[i] * inv;
+      lead_negative[K + 1] = next[dc - 1] < 0.0;
+      return step<K + 1>(cur, next, lead_negative);
+    }
+  }
+
+  double a_[10], b_[10], n_[10];
+  double s9_[2], s10_;
+  int v_minus_inf_, v_plus_inf_;
 };
 
 // Root of p in (a, b) where fa = p(a) and p(b) have opposite signs:
@@ -295,52 +400,74 @@ double refine_root(const double c[11], double a, double b, double fa) {
   return x;
 }
 
-// Distinct real roots of the monic degree-10 polynomial c; returns their number.
-int real_roots(const double c[11], double roots[10]) {
-  // Fujiwara's bound |root| <= 2 max_k |c_{10-k}|^(1/k), to a power of 2.
-  double bound = 1.0;
-  for (int doublings = 0; doublings < 1100; ++doublings) {
-    bool ok = true;
-    double power = 1.0;
-    for (int k = 1; k <= 10 && ok; ++k) {
-      power *= 0.5 * bound;
-      ok = std::abs(c[10 - k]) * (k == 10 ? 0.5 : 1.0) <= power;
-    }
-    if (ok) break;
-    bound *= 2.0;
-  }
-  if (!std::isfinite(bound)) return 0;
-  const SturmChain chain(c);
+// |v| < 2^exponent_bound(v) for finite v (v = 0: a very negative number).
+inline int exponent_bound(double v) {
+  std::uint64_t bits;
+  std::memcpy(&bits, &v, sizeof bits);
+  return static_cast<int>((bits >> 52) & 0x7ff) - 1022;
+}
+
+// Sturm bisection on (lo, hi), which holds every real root, given the sign
+// changes and the values of p there (only their signs matter), then Laguerre
+// on each isolated root.
+template <class Chain>
+int isolate_roots(const double c[11], const Chain& chain, double lo, double hi, int v_lo,
+                  int v_hi, double p_lo, double p_hi, double roots[10]) {
   struct Interval {
     double a, b;
+    double pa, pb;  // p(a), p(b)
     int va, vb;
   };
   Interval stack[64];
   int top = 0, found = 0;
-  stack[top++] = {-bound, bound, chain.sign_changes(-bound), chain.sign_changes(bound)};
+  stack[top++] = {lo, hi, p_lo, p_hi, v_lo, v_hi};
   for (int evaluations = 0; top > 0 && found < 10 && evaluations < 300;) {
     const Interval iv = stack[--top];
     const int count = iv.va - iv.vb;
     if (count <= 0) continue;
-    if (count == 1) {
-      const double fa = horner(c, 10, iv.a), fb = horner(c, 10, iv.b);
-      if (fa != 0.0 && fb != 0.0 && (fa > 0.0) != (fb > 0.0)) {
-        roots[found++] = refine_root(c, iv.a, iv.b, fa);
-        continue;
-      }
+    if (count == 1 && iv.pa != 0.0 && iv.pb != 0.0 && (iv.pa > 0.0) != (iv.pb > 0.0)) {
+      roots[found++] = refine_root(c, iv.a, iv.b, iv.pa);
+      continue;
     }
     const double mid = 0.5 * (iv.a + iv.b);
     if (iv.b - iv.a <= 1e-12 * std::max(1.0, std::abs(mid))) {
       roots[found++] = mid;  // a tight cluster or a multiple root
       continue;
     }
-    const int vm = chain.sign_changes(mid);
+    double pm;
+    const int vm = chain.sign_changes(mid, &pm);
     ++evaluations;
     if (top + 2 > 64) break;
-    stack[top++] = {iv.a, mid, iv.va, vm};
-    stack[top++] = {mid, iv.b, vm, iv.vb};
+    stack[top++] = {iv.a, mid, iv.pa, pm, iv.va, vm};
+    stack[top++] = {mid, iv.b, pm, iv.pb, vm, iv.vb};
   }
   return found;
+}
+
+// Distinct real roots of the monic degree-10 polynomial c; returns their number.
+int real_roots(const double c[11], double roots[10]) {
+  // Fujiwara's bound |root| < 2 max_k |c_{10-k}|^(1/k) (|c_0 / 2| for k = 10),
+  // rounded up to a power of 2 through the exponents of the coefficients.
+  int e = -30;
+  for (int k = 1; k <= 10; ++k) {
+    const int ek = exponent_bound(c[10 - k]) - (k == 10 ? 1 : 0);
+    const int ceil_div = ek >= 0 ? (ek + k - 1) / k : -((-ek) / k);
+    e = std::max(e, ceil_div);
+  }
+  if (e > 1000) return 0;
+  const double bound = std::ldexp(1.0, e + 1);
+  GenericSturmChain generic;
+  if (generic.build(c)) {
+    // No root outside (-bound, bound): the counts at -+bound are those at
+    // -+infinity, and the monic even-degree p is positive there.
+    return isolate_roots(c, generic, -bound, bound, generic.changes_at_minus_inf(),
+                         generic.changes_at_plus_inf(), 1.0, 1.0, roots);
+  }
+  const SturmChain chain(c);
+  double p_lo, p_hi;
+  const int v_lo = chain.sign_changes(-bound, &p_lo);
+  const int v_hi = chain.sign_changes(bound, &p_hi);
+  return isolate_roots(c, chain, -bound, bound, v_lo, v_hi, p_lo, p_hi, roots);
 }
 
 // --- per-root recovery -------------------------------------------------------------
