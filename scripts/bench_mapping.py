@@ -9,7 +9,8 @@ exhaustive matching, one camera per image), so only the mapping stage differs. S
 - ``fountain-cropped``: the same with every odd-numbered image (5 of 11) centre-cropped to
   half size. The focal length in pixels is unchanged, so the default guess 1.2·max(w, h) is
   0.67× the truth for the crops and 1.34× for the full images: off by 2× between the two.
-  Ground truth: same focal, principal point moved with the crop.
+  Ground truth: same focal, principal point moved with the crop (both made by
+  ``p35p_sfm.datasets``).
 - ``lund-door``: lund-door with its EXIF focal lengths as priors; reference = the COLMAP
   text model in ``colmap_ground_truth/`` (a reconstruction; centre errors in its units).
 - ``lund-door-noexif``: the same with the EXIF focal ignored (``use_exif_focal=false``).
@@ -33,17 +34,16 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import shutil
 import statistics
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
-import cv2
 import pycolmap
 
+from p35p_sfm.datasets import FOUNTAIN, LUND_DOOR, crop_ground_truth, data_root, find_scene, write_cropped_images
 from p35p_sfm.events import Observer
 from p35p_sfm.evaluate import evaluate_model, load_ground_truth
 from p35p_sfm.features import FeaturesConfig, extract_features
@@ -51,59 +51,8 @@ from p35p_sfm.io import write_json_atomic
 from p35p_sfm.mapper import MapperConfig, run_mapper
 from p35p_sfm.matching import MatchingConfig, match_features
 
-logger = logging.getLogger("bench_mapping")
-
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ("fountain", "fountain-cropped", "lund-door", "lund-door-noexif")
-
-
-def data_root() -> Path:
-    return Path(os.environ.get("P35P_DATA", ROOT.parent / "shared" / "datasets"))
-
-
-# --------------------------------------------------------------------------- cropped variant
-
-
-def is_cropped(name: str) -> bool:
-    """The images of the cropped variant that are cropped: the odd-numbered ones (0001, 0003, ...)."""
-    return int(Path(name).stem) % 2 == 1
-
-
-def crop_window(width: int, height: int) -> tuple[int, int, int, int]:
-    """(x0, y0, w, h) of the centred half-size crop of a ``width``×``height`` image."""
-    return width // 4, height // 4, width // 2, height // 2
-
-
-def write_cropped_images(source: Path, target: Path, crop: Callable[[str], bool] = is_cropped) -> list[str]:
-    """Copy the images in ``source`` to ``target``, centre-cropping those ``crop`` selects.
-
-    Crops are written as JPEG at quality 95; the other images are copied byte for byte.
-    Returns the names of the cropped images.
-    """
-    target.mkdir(parents=True, exist_ok=True)
-    cropped = []
-    for path in sorted(source.glob("*.jpg")):
-        if not crop(path.name):
-            shutil.copyfile(path, target / path.name)
-            continue
-        picture = cv2.imread(str(path))
-        x0, y0, w, h = crop_window(picture.shape[1], picture.shape[0])
-        if not cv2.imwrite(str(target / path.name), picture[y0 : y0 + h, x0 : x0 + w], [cv2.IMWRITE_JPEG_QUALITY, 95]):
-            raise RuntimeError(f"cannot write {target / path.name}")
-        cropped.append(path.name)
-    return cropped
-
-
-def crop_ground_truth(truth: pycolmap.Reconstruction, names: Sequence[str]) -> pycolmap.Reconstruction:
-    """Ground truth of the cropped variant: same poses and focal, half the size, principal point shifted."""
-    truth = pycolmap.Reconstruction(truth)
-    for name in names:
-        camera = truth.cameras[truth.find_image_with_name(name).camera_id]
-        x0, y0, w, h = crop_window(camera.width, camera.height)
-        fx, fy, cx, cy = camera.params  # PINHOLE, as load_ground_truth makes Strecha cameras
-        camera.width, camera.height = w, h
-        camera.params = [fx, fy, cx - x0, cy - y0]
-    return truth
 
 
 # --------------------------------------------------------------------------- running both mappers
@@ -178,6 +127,7 @@ def bench_scene(
     """
     work.mkdir(parents=True, exist_ok=True)
     database = work / "database.db"
+    reused = database.is_file()  # then features and matching are found done, and their times mean nothing
     steps = build_database(image_dir, database, args.max_image_size, args.num_threads, use_exif_focal=use_exif_focal)
     for method in ("ours", "stock"):
         shutil.copyfile(database, work / f"{method}.db")
@@ -194,7 +144,7 @@ def bench_scene(
                 model_dir = work / f"{method}_model"
                 model_dir.mkdir(exist_ok=True)
                 models[0].write(model_dir)
-    row: dict[str, Any] = {"database": {**steps, "max_image_size": args.max_image_size}}
+    row: dict[str, Any] = {"database": {**steps, "max_image_size": args.max_image_size, "reused": reused}}
     for method in ("ours", "stock"):
         row[method] = summarize(runs[method])
     row["ratio"] = {key: row["ours"][key] / row["stock"][key] for key in ("wall_s", "cpu_s")}
@@ -271,16 +221,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     pycolmap.logging.minloglevel = 2
 
     data = data_root()
-    fountain, lund = data / "fountain-P11", data / "lund-door"
     work = args.out / str(args.max_image_size)
     report: dict[str, Any] = {
         "max_image_size": args.max_image_size, "num_threads": args.num_threads, "repeats": args.repeats,
         "pycolmap": pycolmap.__version__, "data": str(data), "scenes": {},
     }
     for scene in args.scenes:
-        folder = fountain if scene.startswith("fountain") else lund
-        if not (folder / "images").is_dir():
-            print(f"{scene}: not found at {folder} (set P35P_DATA); skipped", file=sys.stderr)
+        name = FOUNTAIN if scene.startswith("fountain") else LUND_DOOR
+        folder = find_scene(name, root=data)
+        if folder is None:
+            print(f"{scene}: not found at {data / name} (set P35P_DATA); skipped", file=sys.stderr)
             continue
         print(f"{scene} ...", file=sys.stderr, flush=True)
         if scene == "fountain":
@@ -296,6 +246,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             row = bench_scene(folder / "images", truth, work / scene, args, use_exif_focal=scene == "lund-door")
         report["scenes"][scene] = row
         print("\n".join(format_table({**report, "scenes": {scene: row}}).splitlines()[3:6]), file=sys.stderr, flush=True)
+    if not report["scenes"]:
+        print(f"no scene found in {data} (set P35P_DATA to the datasets folder)", file=sys.stderr)
+        return 1
     print(format_table(report))
     path = args.out / f"bench_mapping_{args.max_image_size}.json"
     write_json_atomic(path, report)

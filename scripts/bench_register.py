@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -32,6 +31,7 @@ from typing import Any, Sequence
 import numpy as np
 import pycolmap
 
+from p35p_sfm.datasets import FOUNTAIN, LUND_DOOR, data_root, find_scene
 from p35p_sfm.evaluate import evaluate_model, load_ground_truth
 from p35p_sfm.features import FeaturesConfig, extract_features
 from p35p_sfm.io import write_json_atomic
@@ -41,8 +41,6 @@ from p35p_sfm.register import ImageResult, measure_registration, model_without, 
 from p35p_sfm.synthetic import render_planar_lattice_images
 
 logger = logging.getLogger("bench_register")
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 # --------------------------------------------------------------------------- scenes
@@ -78,10 +76,6 @@ def database_without(source: Path, name: str, target: Path) -> None:
 def _report_failure(result: ImageResult) -> None:
     if not result.registered:
         print(f"{result.name}: not registered: {result.reason}")
-
-
-def _data_root() -> Path:
-    return Path(os.environ.get("P35P_DATA", ROOT.parent / "shared" / "datasets"))
 
 
 def real_scene(
@@ -240,7 +234,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
     pycolmap.logging.minloglevel = 2
 
-    data = _data_root()
+    data = data_root()
     print(_header(), flush=True)
     rows: list[dict[str, Any]] = []
     for scene in args.scenes:
@@ -248,9 +242,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if scene == "planar":
             rows += planar(work, args)
             continue
-        folder = data / ("fountain-P11" if scene == "fountain" else "lund-door")
-        if not folder.is_dir():
-            print(f"{scene}: not found at {folder} (set P35P_DATA); skipped")
+        name = FOUNTAIN if scene == "fountain" else LUND_DOOR
+        folder = find_scene(name, require=(), root=data)
+        if folder is None:
+            print(f"{scene}: not found at {data / name} (set P35P_DATA); skipped")
             continue
         truth = load_ground_truth(folder if scene == "fountain" else folder / "colmap_ground_truth")
         rows += real_scene(scene, folder / "images", truth, work, args)

@@ -368,6 +368,8 @@ def generate() -> str:
     w("// d(d+1)/2 + b with d = a + b (1, qx, qy, qx^2, qx*qy, qy^2, ...).")
     w("#pragma once")
     w("")
+    w("#include <cstring>")
+    w("")
     w("#include <Eigen/Core>")
     w("")
     w("namespace p35p {")
@@ -467,7 +469,8 @@ def generate() -> str:
     w("inline void fill_template(const double base[kSexticSize],")
     w("                          const double quintics[3][kQuinticSize],")
     w("                          TemplateMatrix& T) {")
-    w("  T.setZero();")
+    w("  // memset: vectorised by the C library (T.setZero() compiles to a scalar loop).")
+    w("  std::memset(T.data(), 0, sizeof(double) * kTemplateRows * kTemplateStride);")
     for s_idx, (ma, mb) in enumerate(BASE_MULTIPLIERS):
         for n, (ea, eb) in enumerate(monomials(6)):
             c = col_of.get((ea + ma, eb + mb))

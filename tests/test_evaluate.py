@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -13,23 +12,20 @@ import pytest
 from p35p_sfm.errors import PipelineError
 from p35p_sfm.evaluate import evaluate_model, load_ground_truth, load_model, main
 
-DATA = Path(os.environ.get("P35P_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "datasets"))
-FOUNTAIN_GT = DATA / "fountain-P11" / "gt_dense_cameras"
-LUND_GT = DATA / "lund-door" / "colmap_ground_truth"
-
-
-def need(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"dataset not found: looked for {path} (set P35P_DATA to the datasets folder)")
-    return path
-
-
 @pytest.fixture(scope="module")
-def fountain() -> pycolmap.Reconstruction:
-    return load_ground_truth(need(FOUNTAIN_GT))
+def fountain(fountain_dir: Path) -> pycolmap.Reconstruction:
+    return load_ground_truth(fountain_dir / "gt_dense_cameras")
 
 
-def test_strecha_cameras_are_read_as_written(fountain: pycolmap.Reconstruction) -> None:
+@pytest.fixture
+def lund_truth(lund_door_dir: Path) -> pycolmap.Reconstruction:
+    gt = lund_door_dir / "colmap_ground_truth"
+    if not gt.is_dir():
+        pytest.skip(f"lund-door ground truth not found: looked for {gt} (set P35P_DATA to the datasets folder)")
+    return load_ground_truth(gt)
+
+
+def test_strecha_cameras_are_read_as_written(fountain: pycolmap.Reconstruction, fountain_dir: Path) -> None:
     assert fountain.num_images() == 11
     image = fountain.find_image_with_name("0000.jpg")
     # Centre and K from 0000.jpg.camera.
@@ -38,7 +34,7 @@ def test_strecha_cameras_are_read_as_written(fountain: pycolmap.Reconstruction) 
     np.testing.assert_allclose(image.camera.params, [2759.48, 2764.16, 1520.69, 1006.81])
     assert (image.camera.width, image.camera.height) == (3072, 2048)
     # The scene directory is accepted as well as gt_dense_cameras/ itself.
-    assert load_ground_truth(FOUNTAIN_GT.parent).num_images() == 11
+    assert load_ground_truth(fountain_dir).num_images() == 11
 
 
 def test_ground_truth_against_itself_has_no_error(fountain: pycolmap.Reconstruction) -> None:
@@ -84,8 +80,8 @@ def test_one_misplaced_camera_does_not_spoil_the_fit(fountain: pycolmap.Reconstr
     assert max(row.center_error for row in rows.values()) < 1e-9
 
 
-def test_lund_door_text_model_loads_and_evaluates() -> None:
-    truth = load_ground_truth(need(LUND_GT))
+def test_lund_door_text_model_loads_and_evaluates(lund_truth: pycolmap.Reconstruction) -> None:
+    truth = lund_truth
     assert truth.num_images() == 12
     assert truth.cameras[1].model == pycolmap.CameraModelId.SIMPLE_RADIAL
     evaluation = evaluate_model(truth, truth)
@@ -94,19 +90,22 @@ def test_lund_door_text_model_loads_and_evaluates() -> None:
     assert evaluation.summary()["rotation_error_deg_max"] < 1e-5
 
 
-def test_cli_prints_table_and_writes_json(fountain: pycolmap.Reconstruction, tmp_path: Path, capsys) -> None:
+def test_cli_prints_table_and_writes_json(
+    fountain: pycolmap.Reconstruction, fountain_dir: Path, tmp_path: Path, capsys
+) -> None:
+    gt = fountain_dir / "gt_dense_cameras"
     model_dir = tmp_path / "sparse" / "0"
     model_dir.mkdir(parents=True)
     fountain.write(model_dir)
     out = tmp_path / "eval.json"
-    assert main([str(model_dir), "--ground-truth", str(FOUNTAIN_GT), "--json", str(out)]) == 0
+    assert main([str(model_dir), "--ground-truth", str(gt), "--json", str(out)]) == 0
     assert "registered: 11/11" in capsys.readouterr().out
     report = json.loads(out.read_text())
     assert report["num_registered"] == 11 and len(report["images"]) == 11
     assert report["ground_truth_from_model"]["scale"] == pytest.approx(1)
 
     # The parent of several models is not a model: the message names them.
-    assert main([str(model_dir.parent), "--ground-truth", str(FOUNTAIN_GT)]) == 1
+    assert main([str(model_dir.parent), "--ground-truth", str(gt)]) == 1
     assert "pass one of them" in capsys.readouterr().err
 
 
@@ -134,8 +133,8 @@ def test_missing_and_corrupt_ground_truth_are_clear_errors(tmp_path: Path) -> No
         load_model(text)
 
 
-def test_truncated_binary_model_is_rejected(tmp_path: Path) -> None:
-    truth = load_ground_truth(need(LUND_GT))
+def test_truncated_binary_model_is_rejected(tmp_path: Path, lund_truth: pycolmap.Reconstruction) -> None:
+    truth = lund_truth
     truth.write_binary(tmp_path)
     cameras = tmp_path / "cameras.bin"
     cameras.write_bytes(cameras.read_bytes()[:10])  # pycolmap reads this as a 1×1 camera of zeros

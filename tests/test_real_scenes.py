@@ -9,14 +9,15 @@ difference measured is the mapping. Two scenes:
 - the same with its odd-numbered images centre-cropped to half size: their focal length in
   pixels is unchanged, so their prior is 0.67× the truth, off by 2× from the full images'.
 
-The scene definitions, the cropping and the mapper runs are those of
-``scripts/bench_mapping.py``, so the test and the benchmark measure the same thing.
+The scenes and the cropping come from ``p35p_sfm.datasets``, and the database and both mapper
+runs are set up as in ``scripts/bench_mapping.py``, so the test and the benchmark measure the
+same thing.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import shutil
+import time
 from collections import Counter
 from pathlib import Path
 from types import SimpleNamespace
@@ -25,26 +26,18 @@ import cv2
 import pycolmap
 import pytest
 
+from p35p_sfm.datasets import crop_ground_truth, write_cropped_images
 from p35p_sfm.evaluate import Evaluation, evaluate_model, load_ground_truth
 from p35p_sfm.events import ImageRegistered
+from p35p_sfm.features import FeaturesConfig, extract_features
+from p35p_sfm.mapper import MapperConfig, run_mapper
+from p35p_sfm.matching import MatchingConfig, match_features
 
 pycolmap.logging.minloglevel = 2
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parents[1]
-SIZE = 400  # longest side SIFT sees: about 0.7 s per image on this machine
+SIZE = 400  # longest side SIFT sees: the whole file then takes 10–20 s on 2 cores
 THREADS = 2
-
-
-def _load_bench():
-    spec = importlib.util.spec_from_file_location("bench_mapping", ROOT / "scripts" / "bench_mapping.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-bench = _load_bench()
-FOUNTAIN = bench.data_root() / "fountain-P11"
 
 
 def _line(name: str, evaluation: Evaluation) -> str:
@@ -58,14 +51,31 @@ def _line(name: str, evaluation: Evaluation) -> str:
 
 
 def _map_both(label: str, image_dir: Path, truth: pycolmap.Reconstruction, work: Path) -> SimpleNamespace:
-    """One database for ``image_dir``, then ours and stock on copies of it, both evaluated."""
+    """One database for ``image_dir``, then ours and stock on copies of it, both evaluated.
+
+    Features and exhaustive matching, then each mapper with seed 0 and no point colours; the
+    models are sorted largest first.
+    """
     database = work / "database.db"
-    bench.build_database(image_dir, database, SIZE, THREADS)
+    extract_features(image_dir, database, FeaturesConfig(max_image_size=SIZE, num_threads=THREADS))
+    match_features(database, MatchingConfig(method="exhaustive", num_threads=THREADS))
     shutil.copyfile(database, work / "ours.db")
     shutil.copyfile(database, work / "stock.db")
     events: list = []
-    ours, ours_wall, _ = bench.run_ours(work / "ours.db", THREADS, observers=[events.append])
-    stock, stock_wall, _ = bench.run_stock(work / "stock.db", image_dir, work / "stock_sparse", THREADS)
+    start = time.perf_counter()
+    models = run_mapper(work / "ours.db", None, MapperConfig(num_threads=THREADS, extract_colors=False, seed=0),
+                        [events.append])
+    ours_wall = time.perf_counter() - start
+    ours = sorted(models, key=lambda m: -m.num_reg_images())
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = THREADS
+    options.random_seed = 0
+    options.extract_colors = False
+    (work / "stock_sparse").mkdir()
+    start = time.perf_counter()
+    models = pycolmap.incremental_mapping(work / "stock.db", image_dir, work / "stock_sparse", options)
+    stock_wall = time.perf_counter() - start
+    stock = sorted(models.values(), key=lambda m: -m.num_reg_images())
     assert ours, "our mapper built no model"
     assert stock, "stock pycolmap built no model"
     result = SimpleNamespace(
@@ -81,26 +91,18 @@ def _map_both(label: str, image_dir: Path, truth: pycolmap.Reconstruction, work:
 
 
 @pytest.fixture(scope="module")
-def fountain_images() -> Path:
-    images = FOUNTAIN / "images"
-    if not images.is_dir() or not (FOUNTAIN / "gt_dense_cameras").is_dir():
-        pytest.skip(f"fountain-P11 not found: looked for {images} and {FOUNTAIN / 'gt_dense_cameras'} "
-                    "(set P35P_DATA to the datasets folder)")
-    return images
+def fountain(fountain_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
+    return _map_both("fountain-P11", fountain_dir / "images", load_ground_truth(fountain_dir),
+                     tmp_path_factory.mktemp("fountain"))
 
 
 @pytest.fixture(scope="module")
-def fountain(fountain_images: Path, tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
-    return _map_both("fountain-P11", fountain_images, load_ground_truth(FOUNTAIN), tmp_path_factory.mktemp("fountain"))
-
-
-@pytest.fixture(scope="module")
-def cropped(fountain_images: Path, tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
+def cropped(fountain_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
     work = tmp_path_factory.mktemp("fountain-cropped")
-    names = bench.write_cropped_images(fountain_images, work / "images")
+    names = write_cropped_images(fountain_dir / "images", work / "images")
     assert len(names) == 5
-    uncropped = load_ground_truth(FOUNTAIN)
-    truth = bench.crop_ground_truth(uncropped, names)
+    uncropped = load_ground_truth(fountain_dir)
+    truth = crop_ground_truth(uncropped, names)
     # The crops' ground truth: half the size, the same focal, the principal point moved with the crop.
     # (Keep the Reconstruction alive while using one of its cameras: `image.camera` is a reference.)
     picture = cv2.imread(str(work / "images" / names[0]))

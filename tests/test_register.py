@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -29,10 +28,6 @@ from p35p_sfm.synthetic import DEMO_FOCAL_FACTORS, render_planar_lattice_images,
 
 pycolmap.logging.minloglevel = 2
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = Path(os.environ.get("P35P_DATA", ROOT.parent / "shared" / "datasets"))
-FOUNTAIN = DATA / "fountain-P11"
-LUND = DATA / "lund-door"
 LEFT_OUT = "0005.jpg"
 
 FEATURES = FeaturesConfig(max_image_size=400, num_threads=2)
@@ -71,19 +66,17 @@ def _errors(model: pycolmap.Reconstruction, result, truth: pycolmap.Reconstructi
 
 
 @pytest.fixture(scope="module")
-def fountain(tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
+def fountain(fountain_dir: Path, lund_door_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
     """Model of fountain-P11 without 0005 (400 px); 0005, its centre crop and a lund-door image registered."""
-    if not (FOUNTAIN / "images").is_dir() or not (LUND / "images").is_dir():
-        pytest.skip(f"fountain-P11 and lund-door not found in {DATA} (set P35P_DATA)")
     work = tmp_path_factory.mktemp("fountain")
-    names = sorted(p.name for p in (FOUNTAIN / "images").glob("*.jpg") if p.name != LEFT_OUT)
-    model, database = _reconstruct(FOUNTAIN / "images", names, work, FEATURES)
+    names = sorted(p.name for p in (fountain_dir / "images").glob("*.jpg") if p.name != LEFT_OUT)
+    model, database = _reconstruct(fountain_dir / "images", names, work, FEATURES)
     model_dir = work / "model"
     model_dir.mkdir()
     model.write(model_dir)
 
     # Centre crop at half size: same focal in pixels, principal point still near the centre.
-    picture = cv2.imread(str(FOUNTAIN / "images" / LEFT_OUT))
+    picture = cv2.imread(str(fountain_dir / "images" / LEFT_OUT))
     height, width = picture.shape[:2]
     crop = work / "new" / "0005_crop.jpg"
     crop.parent.mkdir()
@@ -95,14 +88,14 @@ def fountain(tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
     events: list = []
     out = work / "out"
     result = register_images(
-        loaded, database, [FOUNTAIN / "images" / LEFT_OUT, crop, LUND / "images" / "DSC_0001.JPG"],
+        loaded, database, [fountain_dir / "images" / LEFT_OUT, crop, lund_door_dir / "images" / "DSC_0001.JPG"],
         features=FEATURES, matching=MATCHING, mapper=MAPPER, database_out=out / "database.db",
         observers=[events.append],
     )
     write_outputs(result, out)
     print(result.format_table())
     return SimpleNamespace(
-        model=model, model_dir=model_dir, database=database, loaded=loaded, truth=load_ground_truth(FOUNTAIN),
+        model=model, model_dir=model_dir, database=database, loaded=loaded, truth=load_ground_truth(fountain_dir),
         result=result, events=events, out=out, before=before, after=_hashes(model_dir, database), crop=crop,
     )
 
@@ -173,11 +166,11 @@ def test_outputs_and_events(fountain) -> None:
     assert isinstance(fountain.events[-1], ModelFinished)
 
 
-def test_retrieval_picks_the_candidates_of_a_large_model(fountain, tmp_path: Path) -> None:
+def test_retrieval_picks_the_candidates_of_a_large_model(fountain, fountain_dir: Path, tmp_path: Path) -> None:
     # Lowering the threshold makes the 10-image model "large".
     config = RegisterConfig(retrieval_min_images=5, retrieval_num_images=4)
     result = register_images(
-        fountain.loaded, fountain.database, [FOUNTAIN / "images" / LEFT_OUT], config=config,
+        fountain.loaded, fountain.database, [fountain_dir / "images" / LEFT_OUT], config=config,
         features=FEATURES, matching=MATCHING, mapper=MAPPER,
     )
     row = result.images[0]
@@ -188,12 +181,12 @@ def test_retrieval_picks_the_candidates_of_a_large_model(fountain, tmp_path: Pat
     assert focal < 0.01
 
 
-def test_command_line(fountain, tmp_path: Path) -> None:
+def test_command_line(fountain, fountain_dir: Path, tmp_path: Path) -> None:
     from p35p_sfm.cli import main
 
     out = tmp_path / "cli"
     overrides = ["features.max_image_size=400", "features.num_threads=2", "matching.num_threads=2"]
-    argv = ["register", str(fountain.model_dir), str(FOUNTAIN / "images" / LEFT_OUT), "--output", str(out),
+    argv = ["register", str(fountain.model_dir), str(fountain_dir / "images" / LEFT_OUT), "--output", str(out),
             "--database", str(fountain.database), *[a for o in overrides for a in ("--set", o)]]
     assert main(argv) == 0
     assert load_model(out / "sparse" / "0").num_reg_images() == 11

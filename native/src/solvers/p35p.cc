@@ -66,6 +66,8 @@ constexpr double kPivotRatio = 1e-13;
 // Relative Laguerre step below which a root of the degree-10 polynomial is
 // taken as converged.
 constexpr double kRootStep = 1e-6;
+// After a Laguerre step below this (relative), one Newton step finishes.
+constexpr double kNewtonSwitch = 1e-3;
 // Newton iterations when polishing a root, and the relative step below which
 // it has converged.
 constexpr int kPolishIterations = 3;
@@ -75,6 +77,11 @@ constexpr double kPolishConverged = 1e-9;
 constexpr double kConsistency = 1e-9;
 // Below this error a root is accepted without polishing.
 constexpr double kAccurate = 1e-12;
+// With the filter on, a root whose camera already fits the 7 used coordinates
+// to this level but misses the filtering coordinate by twice the threshold is
+// dropped without polishing: polishing moves the camera by about the error of
+// the 7 coordinates, far less than the margin.
+constexpr double kPrefilterConsistency = 1e-5;
 // Working-frame focal lengths below this are the trivial (f = 0) solutions of
 // coplanar points (Sec. 3.3); image coordinates are normalised to O(1).
 constexpr double kMinFocal = 1e-6;
@@ -143,11 +150,6 @@ inline __attribute__((always_inline)) void eliminate_rows(double** row, int k, i
   }
 }
 
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
-// Most of the arithmetic of a solve: AVX2/FMA where the CPU has it (chosen
-// at load time), baseline x86-64 otherwise.
-__attribute__((target_clones("arch=x86-64-v3", "default")))
-#endif
 bool reduce_template(generated::TemplateMatrix& T, double red[4][10]) {
   constexpr int kQuartic = kEliminated;        // first quartic row / column
   constexpr int kBasis = kTemplateCols - 10;   // first basis column
@@ -394,7 +396,19 @@ double refine_root(const double c[11], double a, double b, double fa) {
     // Convergence is cubic: after a step this small the error is far below
     // the polishing threshold (and slowly converging clusters get polished).
     const double scale = std::max(1.0, std::abs(next));
-    if (std::abs(next - x) <= kRootStep * scale || b - a <= 1e-12 * scale) return next;
+    const double step = std::abs(next - x);
+    if (step <= kRootStep * scale || b - a <= 1e-12 * scale) return next;
+    if (step <= kNewtonSwitch * scale) {
+      // The error of next is about step^3: one Newton step (cheaper than a
+      // Laguerre one: no p'', no square root) squares it.
+      double g = c[10], dg = 0.0;
+      for (int i = 9; i >= 0; --i) {
+        dg = dg * next + g;
+        g = g * next + c[i];
+      }
+      const double newton = next - g / dg;
+      return newton > a && newton < b ? newton : next;
+    }
     x = next;
   }
   return x;
@@ -500,7 +514,7 @@ bool solve4(Eigen::Matrix4d A, Eigen::Vector4d b, Eigen::Vector4d* z) {
 
 // Null vector of a rank-3 4x4 matrix: the largest of the generalised cross
 // products (cofactor vectors) of its four row triples.
-Eigen::Vector4d null_vector4(const Eigen::Matrix4d& A) {
+Eigen::Vector4d null_vector4_full(const Eigen::Matrix4d& A) {
   // 2x2 minors m[p][q] of row pair kPairs[3 + p] (rows (1,2), (1,3), (2,3))
   // on column pair kPairs[q].
   constexpr int kPairs[6][2] = {{0, 1}, {0, 2}, {0, 3}, {1, 2}, {1, 3}, {2, 3}};
@@ -530,6 +544,43 @@ Eigen::Vector4d null_vector4(const Eigen::Matrix4d& A) {
     if (candidates[k].squaredNorm() > candidates[best].squaredNorm()) best = k;
   }
   return candidates[best];
+}
+
+// Null vector of a rank-3 4x4 matrix. Usually the cofactor vectors of the
+// triples {0,2,3} and {1,2,3} (sharing the minors of rows 2, 3) suffice: the
+// larger is taken when it is well conditioned, i.e. rows 2, 3 and the third
+// row are far from dependent (sines of their angles above 0.1); otherwise all
+// four triples are compared.
+Eigen::Vector4d null_vector4(const Eigen::Matrix4d& A) {
+  // 2x2 minors of rows 2, 3 on the column pairs (0,1), (0,2), (0,3), (1,2), (1,3), (2,3).
+  double m[6];
+  m[0] = A(2, 0) * A(3, 1) - A(2, 1) * A(3, 0);
+  m[1] = A(2, 0) * A(3, 2) - A(2, 2) * A(3, 0);
+  m[2] = A(2, 0) * A(3, 3) - A(2, 3) * A(3, 0);
+  m[3] = A(2, 1) * A(3, 2) - A(2, 2) * A(3, 1);
+  m[4] = A(2, 1) * A(3, 3) - A(2, 3) * A(3, 1);
+  m[5] = A(2, 2) * A(3, 3) - A(2, 3) * A(3, 2);
+  auto cross3 = [&](int a) {
+    Eigen::Vector4d n;
+    n(0) = A(a, 1) * m[5] - A(a, 2) * m[4] + A(a, 3) * m[3];
+    n(1) = -(A(a, 0) * m[5] - A(a, 2) * m[2] + A(a, 3) * m[1]);
+    n(2) = A(a, 0) * m[4] - A(a, 1) * m[2] + A(a, 3) * m[0];
+    n(3) = -(A(a, 0) * m[3] - A(a, 1) * m[1] + A(a, 2) * m[0]);
+    return n;
+  };
+  const Eigen::Vector4d n0 = cross3(0), n1 = cross3(1);
+  const double s0 = n0.squaredNorm(), s1 = n1.squaredNorm();
+  const int a = s1 > s0 ? 1 : 0;
+  const double best = std::max(s0, s1);
+  // |r2 ^ r3|^2 = sum of the squared 2x2 minors (Lagrange's identity).
+  double area2 = 0.0;
+  for (double v : m) area2 += v * v;
+  constexpr double kSin2 = 1e-2;
+  if (area2 >= kSin2 * A.row(2).squaredNorm() * A.row(3).squaredNorm() &&
+      best >= kSin2 * A.row(a).squaredNorm() * area2 && best > 0.0) {
+    return a == 1 ? n1 : n0;
+  }
+  return null_vector4_full(A);
 }
 
 // F(qx, qy) (4x3) from the structured row parameters.
@@ -610,11 +661,18 @@ void polish(const double fp[4][generated::kRowParams], Eigen::Vector4d* z) {
   }
 }
 
+// How well a working-frame camera fits: the largest error of the 7 used
+// coordinates (NaN if undefined), the error of the filtering coordinate y_4
+// and whether all 4 points are in front (all in normalised image units).
+struct Fit {
+  double used_error;
+  double filter_error;
+  bool in_front;
+};
+
 // Pose and focal from (fc, fs, qx, qy) (Eq. 8-11), then t by least squares on
-// the 7 image coordinate constraints.
-// tolerance: largest error allowed on the 7 used coordinates.
-bool recover_camera(const Problem& p, const Eigen::Vector4d& z, double tolerance,
-                    Candidate* out) {
+// the 7 image coordinate constraints. False if the camera is not finite.
+bool recover_camera(const Problem& p, const Eigen::Vector4d& z, Candidate* out, Fit* fit) {
   const double fc = z(0), fs = z(1), qx = z(2), qy = z(3);
   const double focal = std::sqrt(fc * fc + fs * fs);  // normalised: no overflow
   if (!(focal > kMinFocal) || !std::isfinite(focal)) return false;
@@ -658,12 +716,24 @@ bool recover_camera(const Problem& p, const Eigen::Vector4d& z, double tolerance
   t(1) = (b1 + focal * sy * t(2)) / (3.0 * focal * focal);
   if (!t.allFinite()) return false;
   // A root that did not converge to a solution of the 7 constraints is no
-  // solution at all, whatever the filter says.
+  // solution at all, whatever the filter says (NaN errors stay NaN).
+  double used = 0.0;
+  bool in_front = true;
   for (int i = 0; i < 4; ++i) {
     const Eigen::Vector3d q = RX[i] + t;
-    if (!(std::abs(focal * q(0) / q(2) - p.x[i]) < tolerance)) return false;
-    if (i < 3 && !(std::abs(focal * q(1) / q(2) - p.y[i]) < tolerance)) return false;
+    const double iz = focal / q(2);
+    const double ex = std::abs(q(0) * iz - p.x[i]);
+    const double ey = std::abs(q(1) * iz - p.y[i]);
+    if (!(ex <= used)) used = ex;
+    if (i < 3) {
+      if (!(ey <= used)) used = ey;
+    } else {
+      fit->filter_error = ey;
+    }
+    in_front = in_front && q(2) > 0.0;
   }
+  fit->used_error = used;
+  fit->in_front = in_front;
   out->R = R;
   out->t = t;
   out->focal = focal;
@@ -673,18 +743,30 @@ bool recover_camera(const Problem& p, const Eigen::Vector4d& z, double tolerance
 enum class AttemptResult { kSolved, kRankDeficient };
 
 // Divides the coefficients by their largest magnitude; false if all vanish.
-bool scale_to_unit(double* c, int n) {
-  double scale = 0.0;
-  for (int i = 0; i < n; ++i) scale = std::max(scale, std::abs(c[i]));
-  if (!(scale > 0.0) || !std::isfinite(scale)) return false;
-  const double inv = 1.0 / scale;
-  for (int i = 0; i < n; ++i) c[i] *= inv;
+template <int kSize>
+bool scale_to_unit(double* c) {
+  Eigen::Map<Eigen::Matrix<double, kSize, 1>> v(c);
+  // NaN-propagating (maxCoeff would skip NaNs): a NaN makes the sum NaN.
+  const double scale = v.cwiseAbs().maxCoeff();
+  if (!(scale > 0.0) || !std::isfinite(scale) || !std::isfinite(v.sum())) return false;
+  v *= 1.0 / scale;
   return true;
 }
 
 // Steps 2-5 of Table 2 on one working-frame problem.
-template <class Sink>
-AttemptResult solve_working_frame(const Problem& p, Sink&& sink) {
+// filter, epsilon: the P3.5P filter (options.filter, options.epsilon).
+// Writes the candidates (at most 10) to out[0, *count).
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+// All the arithmetic of a solve, inlined (flatten): AVX2/FMA where the CPU
+// has it (chosen at load time), baseline x86-64 otherwise.
+__attribute__((target_clones("arch=x86-64-v3", "default"), flatten))
+#endif
+AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon,
+                                  Candidate out[10], int* count) {
+  *count = 0;
+  const auto sink = [&](const Candidate& c) {
+    if (*count < 10) out[(*count)++] = c;
+  };
   double fp[4][generated::kRowParams];
   generated::compute_f_params(p.x, p.y, p.X, fp);
   double minors[4][generated::kSexticSize];
@@ -693,7 +775,7 @@ AttemptResult solve_working_frame(const Problem& p, Sink&& sink) {
   // whose multiples cancel the others' top forms.
   int base = 0;
   for (int k = 0; k < 4; ++k) {
-    if (!scale_to_unit(minors[k], generated::kSexticSize)) return AttemptResult::kRankDeficient;
+    if (!scale_to_unit<generated::kSexticSize>(minors[k])) return AttemptResult::kRankDeficient;
     if (std::abs(minors[k][generated::kTopIndex]) > std::abs(minors[base][generated::kTopIndex])) {
       base = k;
     }
@@ -702,7 +784,7 @@ AttemptResult solve_working_frame(const Problem& p, Sink&& sink) {
   double quintics[3][generated::kQuinticSize];
   generated::reduce_minors(minors, base, quintics);
   for (auto& q : quintics) {
-    if (!scale_to_unit(q, generated::kQuinticSize)) return AttemptResult::kRankDeficient;
+    if (!scale_to_unit<generated::kQuinticSize>(q)) return AttemptResult::kRankDeficient;
   }
 
   generated::TemplateMatrix T;
@@ -738,14 +820,25 @@ AttemptResult solve_working_frame(const Problem& p, Sink&& sink) {
     if (!(std::abs(n(2)) > 0.0)) continue;
     Eigen::Vector4d z(n(0) / n(2), n(1) / n(2), qx, qy);
     if (!z.allFinite() || !(z(0) * z(0) + z(1) * z(1) > kMinFocal * kMinFocal)) continue;
-    // Most roots are accurate already; the others are polished.
+    // Most roots are accurate already; the others are polished, unless the
+    // filter is sure to reject them.
     Candidate c;
-    if (recover_camera(p, z, kAccurate, &c)) {
-      sink(c);
+    Fit fit;
+    if (!recover_camera(p, z, &c, &fit)) continue;
+    if (!(fit.used_error < kAccurate)) {
+      if (filter && fit.used_error < kPrefilterConsistency &&
+          !(fit.filter_error <= 2.0 * epsilon * c.focal)) {
+        continue;
+      }
+      polish(fp, &z);
+      if (!recover_camera(p, z, &c, &fit) || !(fit.used_error < kConsistency)) continue;
+    }
+    // The filter in the working frame (its decision is made again in the input
+    // frame on the survivors; the margin covers the rounding of the transform).
+    if (filter && (!fit.in_front || !(fit.filter_error <= (1.0 + 1e-6) * epsilon * c.focal))) {
       continue;
     }
-    polish(fp, &z);
-    if (recover_camera(p, z, kConsistency, &c)) sink(c);
+    sink(c);
   }
   return AttemptResult::kSolved;
 }
@@ -863,7 +956,12 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
     // Working frame -> input frame: R = S R' aux Z, t = world_scale S t' - R c.
     const Eigen::Matrix3d to_input = kAux[pick] * Z;
     const int fcoord = half_y ? 0 : 1;
-    const AttemptResult result = solve_working_frame(frames[pick], [&](const Candidate& c) {
+    Candidate candidates[10];
+    int num_candidates = 0;
+    const AttemptResult result = solve_working_frame(frames[pick], options.filter, options.epsilon,
+                                                     candidates, &num_candidates);
+    for (int k = 0; k < num_candidates; ++k) {
+      const Candidate& c = candidates[k];
       CameraPoseFocal cam;
       cam.R = S * c.R * to_input;
       cam.t = world_scale * (S * c.t) - cam.R * centroid;
@@ -873,16 +971,16 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
       cam.residual = std::abs(cam.focal * p4(fcoord) / p4(2) - x[3](fcoord));
       if (!cam.R.allFinite() || !cam.t.allFinite() || !std::isfinite(cam.focal) ||
           !std::isfinite(cam.residual)) {
-        return;
+        continue;
       }
       if (options.filter) {
-        if (!(cam.residual <= options.epsilon * cam.focal)) return;
-        for (int i = 0; i < 4; ++i) {
-          if (!((cam.R * X[i] + cam.t)(2) > 0.0)) return;
-        }
+        if (!(cam.residual <= options.epsilon * cam.focal)) continue;
+        bool in_front = true;
+        for (int i = 0; i < 4; ++i) in_front = in_front && (cam.R * X[i] + cam.t)(2) > 0.0;
+        if (!in_front) continue;
       }
       solutions->push_back(cam);
-    });
+    }
     if (result == AttemptResult::kSolved) {
       *status = P35PStatus::kOk;
       return static_cast<int>(solutions->size());

@@ -9,6 +9,8 @@
 // d(d+1)/2 + b with d = a + b (1, qx, qy, qx^2, qx*qy, qy^2, ...).
 #pragma once
 
+#include <cstring>
+
 #include <Eigen/Core>
 
 namespace p35p {
@@ -411,7 +413,8 @@ using TemplateMatrix = Eigen::Matrix<double, kTemplateRows, kTemplateStride, Eig
 inline void fill_template(const double base[kSexticSize],
                           const double quintics[3][kQuinticSize],
                           TemplateMatrix& T) {
-  T.setZero();
+  // memset: vectorised by the C library (T.setZero() compiles to a scalar loop).
+  std::memset(T.data(), 0, sizeof(double) * kTemplateRows * kTemplateStride);
   T(0, 24) = base[0];
   T(0, 21) = base[1];
   T(0, 22) = base[2];
