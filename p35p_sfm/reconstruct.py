@@ -25,6 +25,7 @@ import pycolmap
 
 from .config import Config
 from .errors import PipelineError
+from .export import ExportConfig
 from .events import Event, ImageRegistered, Observer
 from .features import Progress, extract_features, list_images
 from .io import atomic_outputs, json_text, recover_interrupted
@@ -101,23 +102,17 @@ def _model_report(model: pycolmap.Reconstruction, log: RegistrationLog) -> dict[
     }
 
 
-def write_models(models: Sequence[pycolmap.Reconstruction], sparse_dir: Path, config: Config) -> None:
-    """Write ``models`` as ``sparse_dir/<k>/`` with a coloured points.ply each, replacing the old set atomically."""
-    with atomic_outputs() as outputs:
-        _write_model_set(models, outputs.path(sparse_dir, directory=True), config)
-
-
-def _write_model_set(models: Sequence[pycolmap.Reconstruction], directory: Path, config: Config) -> None:
-    """``directory/<k>/``: model k and its points.ply."""
+def write_model_set(models: Sequence[pycolmap.Reconstruction], directory: Path, export: ExportConfig) -> None:
+    """``directory/<k>/``: model k (COLMAP binary) and, if ``export.write_ply``, its coloured points.ply."""
     for k, model in enumerate(models):
         model_dir = directory / str(k)
         model_dir.mkdir()
         model.write(model_dir)
-        if config.export.write_ply:
+        if export.write_ply:
             from .export import write_point_cloud
 
             try:
-                write_point_cloud(model, model_dir / "points.ply", config=config.export)
+                write_point_cloud(model, model_dir / "points.ply", config=export)
             except PipelineError as error:  # open3d unavailable: the model itself still counts
                 logger.warning("no points.ply for model %d: %s", k, error)
 
@@ -192,7 +187,7 @@ def reconstruct(
     )
     # The models and their summary replace the previous ones together.
     with atomic_outputs() as outputs:
-        _write_model_set(models, outputs.path(output_dir / "sparse", directory=True), config)
+        write_model_set(models, outputs.path(output_dir / "sparse", directory=True), config.export)
         timings["writing"] = time.perf_counter() - start
         outputs.path(output_dir / "summary.json").write_text(json_text(summary.to_json()))
     return summary

@@ -40,6 +40,7 @@ import pycolmap
 from .errors import PipelineError, run_cli
 from .evaluate import pose_errors
 from .events import ModelFinished, Observer, notify
+from .export import ExportConfig
 from .features import FeaturesConfig, extract_features
 from .geometry import RansacOptions, estimate_pose_focal
 from .io import atomic_outputs, atomic_path, json_text
@@ -797,11 +798,14 @@ def measure_registration(
     return rows
 
 
-def write_outputs(result: RegisterResult, output_dir: Path) -> None:
-    """Write ``output_dir/sparse/0`` (the new model, binary) and ``output_dir/register.json``, atomically."""
+def write_outputs(result: RegisterResult, output_dir: Path, export: ExportConfig | None = None) -> None:
+    """Write ``output_dir/sparse/0`` (the new model, binary, with its points.ply) and
+    ``output_dir/register.json``, atomically and together."""
+    from .reconstruct import write_model_set
+
     output_dir = Path(output_dir)
     with atomic_outputs() as outputs:  # the model and its report appear together
-        result.reconstruction.write(outputs.path(output_dir / "sparse" / "0", directory=True))
+        write_model_set([result.reconstruction], outputs.path(output_dir / "sparse", directory=True), export or ExportConfig())
         outputs.path(output_dir / "register.json").write_text(json_text(result.to_json()))
 
 
@@ -850,7 +854,7 @@ def run(args: argparse.Namespace, config: Config, observers: Sequence[Observer] 
         database_out=output / "database.db",
         observers=observers,
     )
-    write_outputs(result, output)
+    write_outputs(result, output, config.export)
     print(result.format_table())
     print(f"output: {output}")
     return result
