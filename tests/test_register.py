@@ -150,6 +150,7 @@ def test_outputs_and_events(fountain) -> None:
     written = load_model(fountain.out / "sparse" / "0")
     assert written.num_reg_images() == 12
     assert written.num_points3D() > fountain.model.num_points3D()
+    assert (fountain.out / "sparse" / "0" / "points.ply").stat().st_size > 1000
     report = json.loads((fountain.out / "register.json").read_text())
     assert [image["registered"] for image in report["images"]] == [True, True, False]
     assert report["model"]["num_images_before"] == 10 and report["model"]["num_images_after"] == 12
