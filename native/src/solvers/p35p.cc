@@ -5,9 +5,11 @@
 // the Groebner basis quartics. The eigenproblem of their action matrix
 // (multiplication by qx) is solved as the equivalent monic degree-10
 // polynomial det M(qx) (generated): real roots by Sturm bisection and
-// Laguerre steps, qy from the null vector of M(qx). Roots not accurate enough
-// are polished by Newton on the quadruple constraints before the camera is
-// accepted.
+// Laguerre steps, qy from the null vector of M(qx), (fc, fs) from F(qx, qy)
+// by least squares. Roots not accurate enough are polished by Newton on the
+// quadruple constraints before the camera is accepted (with the filter on,
+// only if they can pass it). The arithmetic of a solve is one flattened
+// function, compiled for AVX2/FMA and baseline x86-64 (chosen at load time).
 #include "p35p/p35p.h"
 
 #include <algorithm>
@@ -130,19 +132,15 @@ bool world_points_degenerate(const Eigen::Vector3d Xn[4], double tolerance) {
 
 // --- elimination template -------------------------------------------------------
 
-// Eliminates the columns of degree >= 5 (partial pivoting); the bottom 5
-// rows are then the quartics, brought to G-J form on the quartic columns.
-// red = the first 4 quartics' basis coefficients.
 // row[r] -= (row[r][k] / pivot) * pivot_row on columns >= kFirstColumn, for
-// the rows r >= first other than k. Rows whose entry in column k is zero
-// (the template is sparse at first) are skipped.
+// the rows r in [begin, end). Rows whose entry in column k is zero (the
+// template is sparse at first) are skipped.
 template <int kFirstColumn>
-inline __attribute__((always_inline)) void eliminate_rows(double** row, int k, int first,
-                                                          const double* __restrict pivot_row,
-                                                          double inv) {
+inline __attribute__((always_inline)) void eliminate_range(double** row, int k, int begin, int end,
+                                                           const double* __restrict pivot_row,
+                                                           double inv) {
   static_assert(generated::kTemplateStride % 4 == 0, "row length: whole vectors");
-  for (int r = first; r < kTemplateRows; ++r) {
-    if (r == k) continue;
+  for (int r = begin; r < end; ++r) {
     double* __restrict target = row[r];
     if (target[k] == 0.0) continue;
     const double f = target[k] * inv;
@@ -150,6 +148,18 @@ inline __attribute__((always_inline)) void eliminate_rows(double** row, int k, i
   }
 }
 
+// The rows r >= first other than k.
+template <int kFirstColumn>
+inline __attribute__((always_inline)) void eliminate_rows(double** row, int k, int first,
+                                                          const double* __restrict pivot_row,
+                                                          double inv) {
+  eliminate_range<kFirstColumn>(row, k, first, k, pivot_row, inv);
+  eliminate_range<kFirstColumn>(row, k, std::max(first, k + 1), kTemplateRows, pivot_row, inv);
+}
+
+// Eliminates the columns of degree >= 5 (partial pivoting); the bottom 5
+// rows are then the quartics, brought to G-J form on the quartic columns.
+// red = the first 4 quartics' basis coefficients.
 bool reduce_template(generated::TemplateMatrix& T, double red[4][10]) {
   constexpr int kQuartic = kEliminated;        // first quartic row / column
   constexpr int kBasis = kTemplateCols - 10;   // first basis column
@@ -385,12 +395,12 @@ double refine_root(const double c[11], double a, double b, double fa) {
     } else {
       b = x;
     }
-    const double inv_f = 1.0 / f;
-    const double G = df * inv_f;
-    const double H = G * G - 2.0 * d2f * inv_f;  // d2f accumulates p''/2
-    const double root = std::sqrt(std::max(0.0, (n - 1.0) * (n * H - G * G)));
-    const double denom = G >= 0.0 ? G + root : G - root;
-    double next = x - n / denom;
+    // Laguerre: x - n / (G +- sqrt((n-1)(nH - G^2))), G = p'/p, H = G^2 - p''/p,
+    // multiplied through by p: one division on the dependent chain, not three.
+    // (Overflow of the products for huge x gives a NaN step: bisection.)
+    const double H = df * df - 2.0 * f * d2f;  // p^2 H; d2f accumulates p''/2
+    const double root = std::sqrt(std::max(0.0, (n - 1.0) * (n * H - df * df)));
+    double next = x - n * f / (df + std::copysign(root, df));
     // Out of the bracket (aiming at another root): bisection.
     if (!(next > a && next < b)) next = 0.5 * (a + b);
     // Convergence is cubic: after a step this small the error is far below
@@ -469,19 +479,32 @@ int real_roots(const double c[11], double roots[10]) {
     e = std::max(e, ceil_div);
   }
   if (e > 1000) return 0;
-  const double bound = std::ldexp(1.0, e + 1);
+  // Kioustelidis' bounds, usually tighter on each side: positive roots are
+  // below 2 max |c_k|^(1/(10-k)) over the negative c_k; negative roots likewise
+  // with p(-x), i.e. c_k (-1)^k.
+  int e_pos = -30, e_neg = -30;
+  for (int k = 0; k < 10; ++k) {
+    const int d = 10 - k;
+    const int ek = exponent_bound(c[k]);
+    const int ceil_div = ek >= 0 ? (ek + d - 1) / d : -((-ek) / d);
+    const bool negative = c[k] < 0.0;
+    if (negative) e_pos = std::max(e_pos, ceil_div);
+    if (negative != (k % 2 == 1)) e_neg = std::max(e_neg, ceil_div);
+  }
+  const double hi = std::ldexp(1.0, std::min(e, e_pos) + 1);
+  const double lo = -std::ldexp(1.0, std::min(e, e_neg) + 1);
   GenericSturmChain generic;
   if (generic.build(c)) {
-    // No root outside (-bound, bound): the counts at -+bound are those at
-    // -+infinity, and the monic even-degree p is positive there.
-    return isolate_roots(c, generic, -bound, bound, generic.changes_at_minus_inf(),
+    // No root outside (lo, hi): the counts there are those at -+infinity,
+    // and the monic even-degree p is positive there.
+    return isolate_roots(c, generic, lo, hi, generic.changes_at_minus_inf(),
                          generic.changes_at_plus_inf(), 1.0, 1.0, roots);
   }
   const SturmChain chain(c);
   double p_lo, p_hi;
-  const int v_lo = chain.sign_changes(-bound, &p_lo);
-  const int v_hi = chain.sign_changes(bound, &p_hi);
-  return isolate_roots(c, chain, -bound, bound, v_lo, v_hi, p_lo, p_hi, roots);
+  const int v_lo = chain.sign_changes(lo, &p_lo);
+  const int v_hi = chain.sign_changes(hi, &p_hi);
+  return isolate_roots(c, chain, lo, hi, v_lo, v_hi, p_lo, p_hi, roots);
 }
 
 // --- per-root recovery -------------------------------------------------------------
@@ -597,23 +620,6 @@ Eigen::Matrix<double, 4, 3> evaluate_f(const double fp[4][generated::kRowParams]
   return F;
 }
 
-// Null vector of a rank-2 4x3 matrix: the largest cross product of two rows.
-Eigen::Vector3d null_vector43(const Eigen::Matrix<double, 4, 3>& F) {
-  Eigen::Vector3d best = Eigen::Vector3d::Zero();
-  double best_norm = -1.0;
-  for (int a = 0; a < 4; ++a) {
-    for (int b = a + 1; b < 4; ++b) {
-      const Eigen::Vector3d n = F.row(a).transpose().cross(F.row(b).transpose());
-      const double nn = n.squaredNorm();
-      if (nn > best_norm) {
-        best_norm = nn;
-        best = n;
-      }
-    }
-  }
-  return best;
-}
-
 // Residual and Jacobian of the quadruple constraints F(qx, qy) [fc, fs, 1]^T
 // as a square system in z = (fc, fs, qx, qy).
 void quadruple_residual(const double fp[4][generated::kRowParams], const Eigen::Vector4d& z,
@@ -717,22 +723,25 @@ bool recover_camera(const Problem& p, const Eigen::Vector4d& z, Candidate* out, 
   if (!t.allFinite()) return false;
   // A root that did not converge to a solution of the 7 constraints is no
   // solution at all, whatever the filter says (NaN errors stay NaN).
-  double used = 0.0;
+  // Branch-free: max (which drops NaNs) plus a sum that keeps them.
+  double used = 0.0, sum = 0.0;
   bool in_front = true;
   for (int i = 0; i < 4; ++i) {
     const Eigen::Vector3d q = RX[i] + t;
     const double iz = focal / q(2);
     const double ex = std::abs(q(0) * iz - p.x[i]);
     const double ey = std::abs(q(1) * iz - p.y[i]);
-    if (!(ex <= used)) used = ex;
+    used = std::max(used, ex);
+    sum += ex;
     if (i < 3) {
-      if (!(ey <= used)) used = ey;
+      used = std::max(used, ey);
+      sum += ey;
     } else {
       fit->filter_error = ey;
     }
-    in_front = in_front && q(2) > 0.0;
+    in_front &= q(2) > 0.0;
   }
-  fit->used_error = used;
+  fit->used_error = std::isfinite(sum) ? used : std::numeric_limits<double>::quiet_NaN();
   fit->in_front = in_front;
   out->R = R;
   out->t = t;
@@ -815,10 +824,17 @@ AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon,
     const double den = u.head<3>().squaredNorm();
     if (!(den > 0.0)) continue;
     const double qy = u.tail<3>().dot(u.head<3>()) / den;
-    // [fc, fs, 1] spans the null space of F(qx, qy) (Sec. 4.3).
-    const Eigen::Vector3d n = null_vector43(evaluate_f(fp, qx, qy));
-    if (!(std::abs(n(2)) > 0.0)) continue;
-    Eigen::Vector4d z(n(0) / n(2), n(1) / n(2), qx, qy);
+    // [fc, fs, 1] spans the null space of F(qx, qy) (Sec. 4.3): least squares
+    // [F0 F1] (fc, fs) = -F2 by the normal equations (the accuracy check and
+    // the polishing below catch the rare ill-conditioned case).
+    const Eigen::Matrix<double, 4, 3> F = evaluate_f(fp, qx, qy);
+    const double a11 = F.col(0).squaredNorm(), a12 = F.col(0).dot(F.col(1)),
+                 a22 = F.col(1).squaredNorm();
+    const double r1 = -F.col(0).dot(F.col(2)), r2 = -F.col(1).dot(F.col(2));
+    const double det = a11 * a22 - a12 * a12;
+    if (!(det > 0.0)) continue;
+    const double inv_det = 1.0 / det;
+    Eigen::Vector4d z((a22 * r1 - a12 * r2) * inv_det, (a11 * r2 - a12 * r1) * inv_det, qx, qy);
     if (!z.allFinite() || !(z(0) * z(0) + z(1) * z(1) > kMinFocal * kMinFocal)) continue;
     // Most roots are accurate already; the others are polished, unless the
     // filter is sure to reject them.
