@@ -32,8 +32,13 @@ __all__ = [
 ]
 
 
+_FLOAT64 = np.dtype(np.float64)
+
+
 def _as_float64(values: object, name: str) -> np.ndarray:
-    """Contiguous float64 view/copy of ``values``; ValueError naming ``name`` otherwise."""
+    """``values`` as a native float64 ndarray (the binding makes it contiguous); ValueError naming ``name``."""
+    if type(values) is np.ndarray and values.dtype is _FLOAT64:  # fast path: once per minimal solve
+        return values
     if np.iscomplexobj(values):
         raise ValueError(f"{name} must be real, got complex values")
     try:
@@ -56,43 +61,13 @@ def _rigid3d(R: np.ndarray, t: np.ndarray) -> pycolmap.Rigid3d:
     return pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
 
 
-class P35PSolution:
-    """One camera from the P3.5P solver: ``cam_from_world`` = (R, t) and a focal length (pixels)."""
-
-    # Views into one solver row [R (9), t (3), focal, residual], made on access: most
-    # callers look at a few fields of a few solutions, so nothing is unpacked up front.
-    __slots__ = ("_row",)
-
-    def __init__(self, row: np.ndarray) -> None:
-        self._row = row
-
-    @property
-    def R(self) -> np.ndarray:
-        """(3, 3) rotation of ``cam_from_world``."""
-        return self._row[:9].reshape(3, 3)
-
-    @property
-    def t(self) -> np.ndarray:
-        """(3,) translation of ``cam_from_world``."""
-        return self._row[9:12]
-
-    @property
-    def focal(self) -> float:
-        """Focal length, pixels."""
-        return float(self._row[12])
-
-    @property
-    def residual(self) -> float:
-        """Error (pixels) of the coordinate not used to solve (the filtering coordinate)."""
-        return float(self._row[13])
-
-    @property
-    def cam_from_world(self) -> pycolmap.Rigid3d:
-        """The pose as a ``pycolmap.Rigid3d``."""
-        return _rigid3d(self.R, self.t)
-
-    def __repr__(self) -> str:
-        return f"P35PSolution(focal={self.focal:.6g}, residual={self.residual:.3g}, t={self.t})"
+# One camera from the P3.5P solver: ``R``, ``t`` (``cam_from_world``), ``focal`` (pixels) and
+# ``residual`` (pixels, the error of the filtering coordinate). A native class, so that one
+# minimal solve from Python costs one call; ``cam_from_world`` is added here.
+P35PSolution = _core.P35PSolution
+P35PSolution.cam_from_world = property(
+    lambda self: _rigid3d(self.R, self.t), doc="The pose as a ``pycolmap.Rigid3d``."
+)
 
 
 def solve_p35p(
@@ -124,10 +99,9 @@ def solve_p35p(
         ValueError: wrong shapes, non-finite values, bad ``half`` / ``epsilon``.
     """
     cx, cy = _principal_point(principal_point)
-    rows, _status = _core.solve_p35p(
+    return _core.solve_p35p(
         _as_float64(points2D, "points2D"), _as_float64(points3D, "points3D"), cx, cy, bool(filter), float(epsilon), half
     )
-    return [P35PSolution(row) for row in rows]
 
 
 class P35PBatchSolutions(NamedTuple):

@@ -1,6 +1,7 @@
 // Thin nanobind layer: validates arrays, calls the native core, returns numpy
 // arrays. Malformed input raises ValueError naming the problem.
 #include <cmath>
+#include <cstdio>
 #include <cstring>
 #include <string>
 #include <vector>
@@ -9,6 +10,7 @@
 #include <nanobind/ndarray.h>
 #include <nanobind/stl/string.h>
 #include <nanobind/stl/tuple.h>
+#include <nanobind/stl/vector.h>
 #include <nanobind/stl/optional.h>
 
 #include "p35p/p35p.h"
@@ -98,8 +100,8 @@ void load_problem(const double* x2, const double* x3, double cx, double cy,
   }
 }
 
-std::tuple<OutArray, std::string> solve_one(const InArray& points2D, const InArray& points3D, double cx,
-                                            double cy, bool filter, double epsilon, const std::string& half) {
+std::vector<p35p::CameraPoseFocal> solve_one(const InArray& points2D, const InArray& points3D, double cx,
+                                             double cy, bool filter, double epsilon, const std::string& half) {
   check_shape(points2D, "points2D", {4, 2});
   check_shape(points3D, "points3D", {4, 3});
   check_finite(points2D, "points2D");
@@ -110,15 +112,17 @@ std::tuple<OutArray, std::string> solve_one(const InArray& points2D, const InArr
   std::array<Eigen::Vector3d, 4> X;
   load_problem(points2D.data(), points3D.data(), cx, cy, &x, &X);
   std::vector<p35p::CameraPoseFocal> solutions;
-  p35p::P35PStatus status;
-  {
-    nb::gil_scoped_release release;
-    p35p::solve_p35p(x, X, options, &solutions, &status);
-  }
-  std::vector<double> rows;
-  append_rows(solutions, &rows);
-  const size_t n = solutions.size();
-  return {to_numpy<double, OutArray>(std::move(rows), {n, kRow}), p35p::to_string(status)};
+  p35p::solve_p35p(x, X, options, &solutions);
+  return solutions;
+}
+
+template <int Rows, int Cols>
+OutArray matrix_to_numpy(const Eigen::Matrix<double, Rows, Cols>& m) {
+  std::vector<double> values;
+  for (int r = 0; r < Rows; ++r)
+    for (int c = 0; c < Cols; ++c) values.push_back(m(r, c));
+  if (Cols == 1) return to_numpy<double, OutArray>(std::move(values), {size_t(Rows)});
+  return to_numpy<double, OutArray>(std::move(values), {size_t(Rows), size_t(Cols)});
 }
 
 std::tuple<OutArray, OutIndex> solve_batch(const InArray& points2D, const InArray& points3D, double cx,
@@ -218,8 +222,23 @@ NB_MODULE(_core, m) {
       .def_rw("focal_prior", &p35p::RansacOptions::focal_prior)
       .def_rw("focal_prior_sigma", &p35p::RansacOptions::focal_prior_sigma);
 
+  // One solution of a minimal problem; made in C++ so a single solve costs one call.
+  nb::class_<p35p::CameraPoseFocal>(m, "P35PSolution")
+      .def_prop_ro("R", [](const p35p::CameraPoseFocal& s) { return matrix_to_numpy<3, 3>(s.R); }, nb::rv_policy::move,
+                   "(3, 3) rotation of cam_from_world.")
+      .def_prop_ro("t", [](const p35p::CameraPoseFocal& s) { return matrix_to_numpy<3, 1>(s.t); }, nb::rv_policy::move,
+                   "(3,) translation of cam_from_world.")
+      .def_ro("focal", &p35p::CameraPoseFocal::focal, "Focal length, pixels.")
+      .def_ro("residual", &p35p::CameraPoseFocal::residual,
+              "Error (pixels) of the coordinate not used to solve (the filtering coordinate).")
+      .def("__repr__", [](const p35p::CameraPoseFocal& s) {
+        char text[96];
+        std::snprintf(text, sizeof text, "P35PSolution(focal=%.6g, residual=%.3g)", s.focal, s.residual);
+        return std::string(text);
+      });
+
   m.def("solve_p35p", &solve_one, "points2D"_a, "points3D"_a, "cx"_a, "cy"_a, "filter"_a, "epsilon"_a,
-        "half"_a, "Solve one P3.5P problem; rows [R(9), t(3), focal, residual] and the solver status.");
+        "half"_a, "Solve one P3.5P problem; the solutions as P35PSolution objects.");
   m.def("solve_p35p_batch", &solve_batch, "points2D"_a, "points3D"_a, "cx"_a, "cy"_a, "filter"_a,
         "epsilon"_a, "half"_a, "Solve N problems in one call; rows and the problem index of each row.");
   m.def("estimate_pose_focal", &estimate, "points2D"_a, "points3D"_a, "cx"_a, "cy"_a, "options"_a,
