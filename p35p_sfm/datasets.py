@@ -33,19 +33,18 @@ DATA_ENV = "P35P_DATA"
 FOUNTAIN = "fountain-P11"
 LUND_DOOR = "lund-door"
 
-_REPO = Path(__file__).resolve().parents[1]
+def data_root(checkout: Path) -> Path:
+    """The datasets folder: ``$P35P_DATA`` if set, else ``../shared/datasets`` beside ``checkout``.
 
-
-def data_root() -> Path:
-    """The datasets folder: ``$P35P_DATA`` if set, else ``../shared/datasets`` relative to the repository.
-
-    (The repository is the folder holding this package; the folder is not checked to exist.)
+    ``checkout`` is the source checkout the caller (a test or benchmark) lives in; it cannot be
+    derived from this module, which is usually installed elsewhere. The folder is not checked
+    to exist.
     """
-    return Path(os.environ.get(DATA_ENV, _REPO.parent / "shared" / "datasets"))
+    return Path(os.environ.get(DATA_ENV, Path(checkout).resolve().parent / "shared" / "datasets"))
 
 
-def find_scene(name: str, *, require: Sequence[str] = ("images",), root: Path | None = None) -> Path | None:
-    """The folder of scene ``name`` in ``root`` (default :func:`data_root`), or None when absent.
+def find_scene(name: str, root: Path, *, require: Sequence[str] = ("images",)) -> Path | None:
+    """The folder of scene ``name`` in the datasets folder ``root``, or None when absent.
 
     Args:
         name: the scene's folder name, e.g. :data:`FOUNTAIN`.
@@ -53,7 +52,7 @@ def find_scene(name: str, *, require: Sequence[str] = ("images",), root: Path | 
             (by default ``images``; empty: the scene folder itself must be one).
         root: the datasets folder.
     """
-    folder = (data_root() if root is None else Path(root)) / name
+    folder = Path(root) / name
     if not folder.is_dir() or not all((folder / entry).is_dir() for entry in require):
         return None
     return folder

@@ -220,7 +220,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
     pycolmap.logging.minloglevel = 2
 
-    data = data_root()
+    data = data_root(Path(__file__).resolve().parents[1])
     work = args.out / str(args.max_image_size)
     report: dict[str, Any] = {
         "max_image_size": args.max_image_size, "num_threads": args.num_threads, "repeats": args.repeats,
@@ -228,7 +228,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     for scene in args.scenes:
         name = FOUNTAIN if scene.startswith("fountain") else LUND_DOOR
-        folder = find_scene(name, root=data)
+        folder = find_scene(name, data)
         if folder is None:
             print(f"{scene}: not found at {data / name} (set P35P_DATA); skipped", file=sys.stderr)
             continue

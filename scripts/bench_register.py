@@ -234,7 +234,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
     pycolmap.logging.minloglevel = 2
 
-    data = data_root()
+    data = data_root(Path(__file__).resolve().parents[1])
     print(_header(), flush=True)
     rows: list[dict[str, Any]] = []
     for scene in args.scenes:
@@ -243,7 +243,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             rows += planar(work, args)
             continue
         name = FOUNTAIN if scene == "fountain" else LUND_DOOR
-        folder = find_scene(name, require=(), root=data)
+        folder = find_scene(name, data, require=())
         if folder is None:
             print(f"{scene}: not found at {data / name} (set P35P_DATA); skipped")
             continue

@@ -15,7 +15,7 @@ _HINT = "(set P35P_DATA to the datasets folder)"
 
 
 def _scene(root: Path, name: str, require: tuple[str, ...]) -> Path:
-    folder = find_scene(name, require=require, root=root)
+    folder = find_scene(name, root, require=require)
     if folder is None:
         looked = " and ".join(str(root / name / entry) for entry in require)
         pytest.skip(f"{name} not found: looked for {looked} {_HINT}")
@@ -25,7 +25,7 @@ def _scene(root: Path, name: str, require: tuple[str, ...]) -> Path:
 @pytest.fixture(scope="session")
 def dataset_root() -> Path:
     """The datasets folder (``$P35P_DATA`` or ``../shared/datasets``)."""
-    root = data_root()
+    root = data_root(Path(__file__).resolve().parents[1])
     if not root.is_dir():
         pytest.skip(f"datasets folder not found: looked for {root} {_HINT}")
     return root
