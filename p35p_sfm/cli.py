@@ -1,15 +1,17 @@
 """The ``p35p-sfm`` command: reconstruct, register, evaluate, view, demo.
 
 Exit codes: 0 success, 1 a problem with the input or settings (the message
-says which), 130 interrupted (Ctrl-C). Outputs are written atomically, so an
-interrupted run leaves earlier results intact.
+says which), 130 interrupted (Ctrl-C), 143 stopped by SIGTERM. Outputs are
+written atomically, so an interrupted run leaves earlier results intact.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -191,8 +193,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where a Ctrl-C would be, so that it stops a run the same clean way."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise _Terminated()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous_sigterm = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
     try:
         if argv and argv[0] in _FORWARDED:
             return _forward(_FORWARDED[argv[0]])(argv[1:])
@@ -201,9 +213,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.command
         ]
         return run_cli(lambda: command(args))
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as stop:
         print("\ninterrupted; outputs written so far are intact", file=sys.stderr)
-        return 130
+        return 128 + signal.SIGTERM if isinstance(stop, _Terminated) else 130
+    finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous_sigterm if previous_sigterm is not None else signal.SIG_DFL)
 
 
 if __name__ == "__main__":

@@ -80,12 +80,12 @@ class AtomicOutputs:
 @contextlib.contextmanager
 def atomic_outputs() -> Iterator[AtomicOutputs]:
     """Outputs that appear together: write each into ``outputs.path(target)``; on success all are
-    renamed onto their targets at once (Ctrl-C waits for the renames), on any exception all
+    renamed onto their targets at once (Ctrl-C and SIGTERM wait for the renames), on any exception all
     temporaries are removed and every target is left untouched."""
     outputs = AtomicOutputs()
     try:
         yield outputs
-        with _sigint_deferred():
+        with _stop_signals_deferred():
             outputs._commit()
     except BaseException:
         outputs._discard()
@@ -137,25 +137,26 @@ def _old_name(target: Path) -> Path:
 
 
 @contextlib.contextmanager
-def _sigint_deferred() -> Iterator[None]:
-    """Hold a Ctrl-C (SIGINT) back until the block is done, then deliver it.
+def _stop_signals_deferred() -> Iterator[None]:
+    """Hold a Ctrl-C (SIGINT) or SIGTERM back until the block is done, then deliver it.
 
-    Python runs signal handlers in the main thread only, so replacing the handler there is
+    Python runs signal handlers in the main thread only, so replacing the handlers there is
     enough, whichever thread the signal arrives on. Elsewhere (other threads) a no-op.
     """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     received: list[int] = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))
-    if previous is None:  # a handler installed outside Python: the default is the nearest
-        previous = signal.SIG_DFL
+    stop_signals = (signal.SIGINT, signal.SIGTERM)
+    previous = {sig: signal.signal(sig, lambda signum, frame: received.append(signum)) for sig in stop_signals}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
-        if received:
-            signal.raise_signal(signal.SIGINT)
+        for sig, handler in previous.items():
+            # None: a handler installed outside Python; the default is the nearest.
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
+        for sig in dict.fromkeys(received):
+            signal.raise_signal(sig)
 
 
 def json_text(data: Any) -> str:

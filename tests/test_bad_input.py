@@ -555,7 +555,9 @@ def _images_with_features(database: Path) -> int:
                    for i in db.read_all_images())
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
+@pytest.mark.parametrize(
+    "signum", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL], ids=["SIGINT", "SIGTERM", "SIGKILL"]
+)
 def test_killed_at_every_stage_previous_output_intact_then_resumes(
     signum: int, scene: Path, previous_run: Path, tmp_path: Path
 ) -> None:
@@ -573,8 +575,9 @@ def test_killed_at_every_stage_previous_output_intact_then_resumes(
     features_before = []
     for stage in ("features", "matching", "mapping", "writing"):
         proc = _interrupt_at(stage, signum, argv, tmp_path)
-        if signum == signal.SIGINT:
-            assert proc.returncode == 130, (stage, proc.stderr[-3000:])
+        if signum != signal.SIGKILL:
+            expected = 128 + signal.SIGTERM if signum == signal.SIGTERM else 130
+            assert proc.returncode == expected, (stage, proc.stderr[-3000:])
             assert "interrupted; outputs written so far are intact" in proc.stderr
             assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
             assert _stale_temporaries(out) == [], stage
