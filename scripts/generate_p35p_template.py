@@ -469,8 +469,13 @@ def generate() -> str:
     w("inline void fill_template(const double base[kSexticSize],")
     w("                          const double quintics[3][kQuinticSize],")
     w("                          TemplateMatrix& T) {")
-    w("  // memset: vectorised by the C library (T.setZero() compiles to a scalar loop).")
-    w("  std::memset(T.data(), 0, sizeof(double) * kTemplateRows * kTemplateStride);")
+    w("  // Whole-vector zero stores, fully unrolled (T.setZero() compiles to a scalar")
+    w("  // loop, memset to rep stos with its start-up cost).")
+    w("  static_assert(kTemplateRows * kTemplateStride % 4 == 0, \"whole vectors\");")
+    w("  typedef double Zero4 __attribute__((vector_size(32), aligned(8), may_alias));")
+    w("  Zero4* zero = reinterpret_cast<Zero4*>(T.data());")
+    w("#pragma GCC unroll 128")
+    w("  for (int i = 0; i < kTemplateRows * kTemplateStride / 4; ++i) zero[i] = Zero4{};")
     for s_idx, (ma, mb) in enumerate(BASE_MULTIPLIERS):
         for n, (ea, eb) in enumerate(monomials(6)):
             c = col_of.get((ea + ma, eb + mb))

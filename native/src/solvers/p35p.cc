@@ -375,20 +375,47 @@ class GenericSturmChain {
   int v_minus_inf_, v_plus_inf_;
 };
 
+// p (degree 10), p' and p''/2 split into even and odd parts: q(x) = E(x^2) +
+// x O(x^2). Evaluating the halves in x^2 halves the length of the dependent
+// multiply-add chains of Horner's scheme (the root refinement is latency
+// bound).
+struct SplitPolynomial {
+  double pe[6], po[5];  // p
+  double de[5], dd[5];  // p'
+  double se[5], so[4];  // p'' / 2
+  explicit SplitPolynomial(const double c[11]) {
+    for (int j = 0; j < 6; ++j) pe[j] = c[2 * j];
+    for (int j = 0; j < 5; ++j) {
+      po[j] = c[2 * j + 1];
+      de[j] = (2 * j + 1) * c[2 * j + 1];
+      dd[j] = (2 * j + 2) * c[2 * j + 2];
+      se[j] = 0.5 * (2 * j + 2) * (2 * j + 1) * c[2 * j + 2];
+    }
+    for (int j = 0; j < 4; ++j) so[j] = 0.5 * (2 * j + 3) * (2 * j + 2) * c[2 * j + 3];
+  }
+  void evaluate(double x, double* f, double* df) const {
+    const double y = x * x;
+    *f = horner_fixed<5>(pe, y) + x * horner_fixed<4>(po, y);
+    *df = horner_fixed<4>(de, y) + x * horner_fixed<4>(dd, y);
+  }
+  void evaluate(double x, double* f, double* df, double* d2f) const {
+    const double y = x * x;
+    *f = horner_fixed<5>(pe, y) + x * horner_fixed<4>(po, y);
+    *df = horner_fixed<4>(de, y) + x * horner_fixed<4>(dd, y);
+    *d2f = horner_fixed<4>(se, y) + x * horner_fixed<3>(so, y);
+  }
+};
+
 // Root of p in (a, b) where fa = p(a) and p(b) have opposite signs:
 // Laguerre steps (cubic convergence, and unlike Newton fast from far away),
 // bisection where one would leave the bracket. Moderate accuracy suffices:
 // inaccurate roots are polished afterwards.
-double refine_root(const double c[11], double a, double b, double fa) {
+double refine_root(const SplitPolynomial& poly, double a, double b, double fa) {
   constexpr double n = 10.0;
   double x = 0.5 * (a + b);
   for (int iter = 0; iter < 40; ++iter) {
-    double f = c[10], df = 0.0, d2f = 0.0;
-    for (int i = 9; i >= 0; --i) {
-      d2f = d2f * x + df;
-      df = df * x + f;
-      f = f * x + c[i];
-    }
+    double f, df, d2f;  // d2f = p''/2
+    poly.evaluate(x, &f, &df, &d2f);
     if (f == 0.0) return x;
     if ((f > 0.0) == (fa > 0.0)) {
       a = x;
@@ -398,7 +425,7 @@ double refine_root(const double c[11], double a, double b, double fa) {
     // Laguerre: x - n / (G +- sqrt((n-1)(nH - G^2))), G = p'/p, H = G^2 - p''/p,
     // multiplied through by p: one division on the dependent chain, not three.
     // (Overflow of the products for huge x gives a NaN step: bisection.)
-    const double H = df * df - 2.0 * f * d2f;  // p^2 H; d2f accumulates p''/2
+    const double H = df * df - 2.0 * f * d2f;  // p^2 H
     const double root = std::sqrt(std::max(0.0, (n - 1.0) * (n * H - df * df)));
     double next = x - n * f / (df + std::copysign(root, df));
     // Out of the bracket (aiming at another root): bisection.
@@ -411,11 +438,8 @@ double refine_root(const double c[11], double a, double b, double fa) {
     if (step <= kNewtonSwitch * scale) {
       // The error of next is about step^3: one Newton step (cheaper than a
       // Laguerre one: no p'', no square root) squares it.
-      double g = c[10], dg = 0.0;
-      for (int i = 9; i >= 0; --i) {
-        dg = dg * next + g;
-        g = g * next + c[i];
-      }
+      double g, dg;
+      poly.evaluate(next, &g, &dg);
       const double newton = next - g / dg;
       return newton > a && newton < b ? newton : next;
     }
@@ -444,13 +468,14 @@ int isolate_roots(const double c[11], const Chain& chain, double lo, double hi, 
   };
   Interval stack[64];
   int top = 0, found = 0;
+  const SplitPolynomial poly(c);
   stack[top++] = {lo, hi, p_lo, p_hi, v_lo, v_hi};
   for (int evaluations = 0; top > 0 && found < 10 && evaluations < 300;) {
     const Interval iv = stack[--top];
     const int count = iv.va - iv.vb;
     if (count <= 0) continue;
     if (count == 1 && iv.pa != 0.0 && iv.pb != 0.0 && (iv.pa > 0.0) != (iv.pb > 0.0)) {
-      roots[found++] = refine_root(c, iv.a, iv.b, iv.pa);
+      roots[found++] = refine_root(poly, iv.a, iv.b, iv.pa);
       continue;
     }
     const double mid = 0.5 * (iv.a + iv.b);
@@ -462,8 +487,9 @@ int isolate_roots(const double c[11], const Chain& chain, double lo, double hi, 
     const int vm = chain.sign_changes(mid, &pm);
     ++evaluations;
     if (top + 2 > 64) break;
-    stack[top++] = {iv.a, mid, iv.pa, pm, iv.va, vm};
-    stack[top++] = {mid, iv.b, pm, iv.pb, vm, iv.vb};
+    // Halves without roots are not pushed.
+    if (iv.va > vm) stack[top++] = {iv.a, mid, iv.pa, pm, iv.va, vm};
+    if (vm > iv.vb) stack[top++] = {mid, iv.b, pm, iv.pb, vm, iv.vb};
   }
   return found;
 }
@@ -688,7 +714,9 @@ bool recover_camera(const Problem& p, const Eigen::Vector4d& z, Candidate* out, 
   R_rho << 1 + qx * qx - qy * qy, 2 * qx * qy, 2 * qy,
            2 * qx * qy, 1 - qx * qx + qy * qy, -2 * qx,
            -2 * qy, 2 * qx, 1 - qx * qx - qy * qy;
-  const double c = fc / focal, sn = fs / focal;
+  // Reciprocals once: divisions are slow and the recovery runs per root.
+  const double inv_focal = 1.0 / focal;
+  const double c = fc * inv_focal, sn = fs * inv_focal;
   Eigen::Matrix3d R;
   R.row(0) = s * (c * R_rho.row(0) - sn * R_rho.row(1));
   R.row(1) = s * (sn * R_rho.row(0) + c * R_rho.row(1));
@@ -717,9 +745,10 @@ bool recover_camera(const Problem& p, const Eigen::Vector4d& z, Candidate* out, 
   const double schur = sxx - sx * sx / 4.0 - sy * sy / 3.0;
   if (!(std::abs(schur) > 0.0)) return false;
   Eigen::Vector3d t;
-  t(2) = (b2 + sx * b0 / (4.0 * focal) + sy * b1 / (3.0 * focal)) / schur;
-  t(0) = (b0 + focal * sx * t(2)) / (4.0 * focal * focal);
-  t(1) = (b1 + focal * sy * t(2)) / (3.0 * focal * focal);
+  t(2) = (b2 + (0.25 * sx * b0 + (1.0 / 3.0) * sy * b1) * inv_focal) / schur;
+  const double inv_focal2 = inv_focal * inv_focal;
+  t(0) = (b0 + focal * sx * t(2)) * (0.25 * inv_focal2);
+  t(1) = (b1 + focal * sy * t(2)) * ((1.0 / 3.0) * inv_focal2);
   if (!t.allFinite()) return false;
   // A root that did not converge to a solution of the 7 constraints is no
   // solution at all, whatever the filter says (NaN errors stay NaN).

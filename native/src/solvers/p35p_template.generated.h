@@ -413,8 +413,13 @@ using TemplateMatrix = Eigen::Matrix<double, kTemplateRows, kTemplateStride, Eig
 inline void fill_template(const double base[kSexticSize],
                           const double quintics[3][kQuinticSize],
                           TemplateMatrix& T) {
-  // memset: vectorised by the C library (T.setZero() compiles to a scalar loop).
-  std::memset(T.data(), 0, sizeof(double) * kTemplateRows * kTemplateStride);
+  // Whole-vector zero stores, fully unrolled (T.setZero() compiles to a scalar
+  // loop, memset to rep stos with its start-up cost).
+  static_assert(kTemplateRows * kTemplateStride % 4 == 0, "whole vectors");
+  typedef double Zero4 __attribute__((vector_size(32), aligned(8), may_alias));
+  Zero4* zero = reinterpret_cast<Zero4*>(T.data());
+#pragma GCC unroll 128
+  for (int i = 0; i < kTemplateRows * kTemplateStride / 4; ++i) zero[i] = Zero4{};
   T(0, 24) = base[0];
   T(0, 21) = base[1];
   T(0, 22) = base[2];
