@@ -79,7 +79,7 @@ def extract_features(
     if not candidates:
         raise PipelineError(f"no images found in {image_dir}")
 
-    counts = _keypoint_counts(database_path) if database_path.exists() else {}
+    counts = keypoint_counts(database_path) if database_path.exists() else {}
     todo = [name for name in candidates if counts.get(name, 0) == 0]
     usable = [name for name in todo if _usable(image_dir / name, config.min_image_size)]
     if not usable and not any(counts.get(name, 0) for name in candidates):
@@ -92,7 +92,7 @@ def extract_features(
     if not config.use_exif_focal:
         _drop_focal_priors(database_path)
 
-    counts = _keypoint_counts(database_path)
+    counts = keypoint_counts(database_path)
     for name in usable:
         if name not in counts:
             logger.warning("skipping %s: pycolmap could not import it (see its log)", name)
@@ -194,7 +194,7 @@ def _usable(path: Path, min_size: int) -> bool:
     return True
 
 
-def _keypoint_counts(database_path: Path) -> dict[str, int]:
+def keypoint_counts(database_path: Path) -> dict[str, int]:
     """Image name → number of keypoints (0 when none were extracted yet) for every image in the database."""
     with pycolmap.Database.open(database_path) as db:
         return {

@@ -16,6 +16,7 @@ from typing import Literal, Sequence
 import pycolmap
 
 from p35p_sfm.errors import PipelineError, run_cli
+from p35p_sfm.features import keypoint_counts
 
 logger = logging.getLogger(__name__)
 
@@ -54,15 +55,12 @@ def match_features(database_path: Path, config: MatchingConfig) -> None:
     database_path = Path(database_path)
     if not database_path.is_file():
         raise PipelineError(f"database not found: {database_path} (extract features first)")
-    with pycolmap.Database.open(database_path) as db:
-        num_with_features = sum(
-            db.exists_keypoints(image.image_id) and db.num_keypoints_for_image(image.image_id) > 0
-            for image in db.read_all_images()
+    num_with_features = sum(count > 0 for count in keypoint_counts(database_path).values())
+    if num_with_features < 2:
+        raise PipelineError(
+            f"{database_path} has {num_with_features} image(s) with features: matching needs two or more"
         )
-        if num_with_features < 2:
-            raise PipelineError(
-                f"{database_path} has {num_with_features} image(s) with features: matching needs two or more"
-            )
+    with pycolmap.Database.open(database_path) as db:
         method = matching_method(config, db.num_images())
         pairing = _pairing_options(config, method)
         generator = (

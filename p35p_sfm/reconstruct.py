@@ -27,7 +27,7 @@ from .config import Config
 from .errors import PipelineError
 from .export import ExportConfig
 from .events import Event, ImageRegistered, Observer
-from .features import Progress, extract_features, list_images
+from .features import Progress, extract_features, keypoint_counts, list_images
 from .io import atomic_outputs, json_text, recover_interrupted
 from .mapper import run_mapper
 from .matching import match_features
@@ -198,11 +198,7 @@ def _has_features(database_path: Path, output_dir: Path) -> bool:
     try:
         if not database_path.is_file() or output_dir.resolve() not in database_path.resolve().parents:
             return False
-        with pycolmap.Database.open(database_path) as db:
-            return any(
-                db.exists_keypoints(image.image_id) and db.num_keypoints_for_image(image.image_id) > 0
-                for image in db.read_all_images()
-            )
+        return any(count > 0 for count in keypoint_counts(database_path).values())
     except Exception:  # unreadable: nothing to keep
         return False
 
