@@ -90,11 +90,15 @@ def _close(observers: list, error: BaseException | None = None) -> None:
 
 
 def _reconstruct_command(args: argparse.Namespace) -> None:
+    from .features import list_images
     from .reconstruct import format_summary, reconstruct
 
     config = _with_shortcuts(args)
-    num_images = sum(1 for p in Path(args.image_dir).rglob("*") if p.is_file()) if Path(args.image_dir).is_dir() else 0
-    observers = _observers(config, Path(args.image_dir), num_images)
+    image_dir = Path(args.image_dir)
+    database = Path(args.database or Path(args.output_dir) / "database.db")
+    # The same candidate list feature extraction starts from: the bar's total.
+    num_images = len(list_images(image_dir, database)) if image_dir.is_dir() else 0
+    observers = _observers(config, image_dir, num_images)
     try:
         summary = reconstruct(
             args.image_dir, args.output_dir, config, database_path=args.database,
