@@ -22,6 +22,12 @@
 
 #include "solvers/p35p_template.generated.h"
 
+#if defined(__GNUC__) && !defined(__clang__)
+// The vector-extension values below never cross an ABI boundary (internal,
+// inlined functions): GCC's note on their calling convention does not apply.
+#pragma GCC diagnostic ignored "-Wpsabi"
+#endif
+
 namespace p35p {
 
 const char* to_string(P35PStatus status) {
@@ -209,11 +215,42 @@ double horner(const double* c, int degree, double x) {
   return v;
 }
 
-template <int kDegree>
-double horner_fixed(const double* c, double x) {
-  double v = c[kDegree];
+template <int kDegree, class T>
+T horner_fixed(const double* c, T x) {
+  T v = c[kDegree] + 0.0 * x;
   for (int i = kDegree - 1; i >= 0; --i) v = v * x + c[i];
   return v;
+}
+
+// kLanes doubles as one value (GCC/Clang vector extension, split into the
+// CPU's vector registers): the root finding evaluates several points at once,
+// branch-free, so that their independent dependent chains overlap.
+constexpr int kLanes = 4;
+typedef double Lanes __attribute__((vector_size(8 * kLanes)));
+typedef std::int64_t LaneMask __attribute__((vector_size(8 * kLanes)));  // -1 / 0 per lane
+typedef std::uint64_t LaneBits __attribute__((vector_size(8 * kLanes)));
+
+inline Lanes select(LaneMask m, Lanes a, Lanes b) {
+  return (Lanes)(((LaneMask)a & m) | ((LaneMask)b & ~m));
+}
+inline Lanes abs(Lanes v) { return (Lanes)((LaneMask)v & std::numeric_limits<std::int64_t>::max()); }
+inline Lanes copysign(Lanes magnitude, Lanes sign) {
+  const LaneMask bit = (LaneMask)sign & std::numeric_limits<std::int64_t>::min();
+  return (Lanes)(((LaneMask)magnitude & std::numeric_limits<std::int64_t>::max()) | bit);
+}
+// 1 where the signs of u and v differ (sign bits: +-0 count by their sign).
+inline LaneMask sign_differs(Lanes u, Lanes v) {
+  return (LaneMask)(((LaneBits)u ^ (LaneBits)v) >> 63);
+}
+inline Lanes sqrt(Lanes v) {
+  Lanes r;
+  for (int l = 0; l < kLanes; ++l) r[l] = std::sqrt(v[l]);
+  return r;
+}
+inline bool all(LaneMask m) {
+  std::int64_t acc = -1;
+  for (int l = 0; l < kLanes; ++l) acc &= m[l];
+  return acc != 0;
 }
 
 // Sturm sequence s_0 = p, s_1 = p', s_{k+1} = -(s_{k-1} mod s_k), each
@@ -284,6 +321,15 @@ class SturmChain {
     return changes;
   }
 
+  // The same at kLanes points (the interface of GenericSturmChain).
+  void sign_changes(Lanes x, LaneMask* changes, Lanes* p0) const {
+    for (int l = 0; l < kLanes; ++l) {
+      double value;
+      (*changes)[l] = sign_changes(x[l], &value);
+      (*p0)[l] = value;
+    }
+  }
+
  private:
   double quotient_[11][11];
   int qdeg_[11];
@@ -310,20 +356,19 @@ class GenericSturmChain {
     return step<1>(prev, cur, lead_negative);
   }
 
-  // Sign changes of the sequence at x; *p0 = p(x). An exact zero counts as
-  // positive, which only matters on a measure-zero set of points.
-  int sign_changes(double x, double* p0) const {
-    double next = s10_;
-    double value = s9_[0] + s9_[1] * x;
-    int changes = std::signbit(next) != std::signbit(value);
+  // Sign changes of the sequence at kLanes points x; p0 = p(x).
+  void sign_changes(Lanes x, LaneMask* changes, Lanes* p0) const {
+    Lanes next = Lanes{} + s10_;
+    Lanes value = s9_[0] + s9_[1] * x;
+    LaneMask count = sign_differs(next, value);
     for (int k = 9; k >= 1; --k) {
-      const double prev = (a_[k] + b_[k] * x) * value - n_[k] * next;
-      changes += std::signbit(prev) != std::signbit(value);
+      const Lanes prev = (a_[k] + b_[k] * x) * value - n_[k] * next;
+      count += sign_differs(prev, value);
       next = value;
       value = prev;
     }
+    *changes = count;
     *p0 = value;
-    return changes;
   }
 
   // Sign changes at -inf and +inf (from the leading coefficients).
@@ -393,59 +438,150 @@ struct SplitPolynomial {
     }
     for (int j = 0; j < 4; ++j) so[j] = 0.5 * (2 * j + 3) * (2 * j + 2) * c[2 * j + 3];
   }
-  void evaluate(double x, double* f, double* df) const {
-    const double y = x * x;
+  template <class T>
+  void evaluate(T x, T* f, T* df) const {
+    const T y = x * x;
     *f = horner_fixed<5>(pe, y) + x * horner_fixed<4>(po, y);
     *df = horner_fixed<4>(de, y) + x * horner_fixed<4>(dd, y);
   }
-  void evaluate(double x, double* f, double* df, double* d2f) const {
-    const double y = x * x;
+  template <class T>
+  void evaluate(T x, T* f, T* df, T* d2f) const {
+    const T y = x * x;
     *f = horner_fixed<5>(pe, y) + x * horner_fixed<4>(po, y);
     *df = horner_fixed<4>(de, y) + x * horner_fixed<4>(dd, y);
     *d2f = horner_fixed<4>(se, y) + x * horner_fixed<3>(so, y);
   }
 };
 
-// Root of p in (a, b) where fa = p(a) and p(b) have opposite signs:
-// Laguerre steps (cubic convergence, and unlike Newton fast from far away),
-// bisection where one would leave the bracket. Moderate accuracy suffices:
-// inaccurate roots are polished afterwards.
-double refine_root(const SplitPolynomial& poly, double a, double b, double fa) {
-  constexpr double n = 10.0;
-  double x = 0.5 * (a + b);
-  for (int iter = 0; iter < 40; ++iter) {
-    double f, df, d2f;  // d2f = p''/2
+// An interval (a, b) holding exactly one root of p, with p(a) and p(b) of
+// opposite signs; fa = p(a).
+struct Bracket {
+  double a, b, fa;
+};
+
+// The roots of p in up to kLanes brackets, refined side by side: Laguerre
+// steps (cubic convergence, and unlike Newton fast from far away), bisection
+// where one would leave the bracket. Each step is one long dependent chain;
+// the lanes make independent chains that the CPU runs in parallel (vector
+// instructions, branch-free). Moderate accuracy suffices: inaccurate roots
+// are polished afterwards.
+void refine_roots(const SplitPolynomial& poly, const Bracket* brackets, int n, double* roots) {
+  constexpr double kDegree = 10.0;
+  Lanes a, b, fa;
+  for (int l = 0; l < kLanes; ++l) {
+    const Bracket& br = brackets[l < n ? l : 0];  // spare lanes repeat a real one
+    a[l] = br.a;
+    b[l] = br.b;
+    fa[l] = br.fa;
+  }
+  Lanes x = 0.5 * (a + b);
+  Lanes step = Lanes{}, scale = Lanes{} + 1.0;  // the last step, relative to scale
+  // A lane is done once its step falls below kNewtonSwitch (relative): then
+  // its error is about step^3 and one Newton step (cheaper than a Laguerre
+  // one: no p'', no square root) squares it. Done lanes are frozen until all
+  // are done.
+  LaneMask done = LaneMask{};
+  for (int iter = 0; iter < 40 && !all(done); ++iter) {
+    Lanes f, df, d2f;  // d2f = p''/2
     poly.evaluate(x, &f, &df, &d2f);
-    if (f == 0.0) return x;
-    if ((f > 0.0) == (fa > 0.0)) {
-      a = x;
-    } else {
-      b = x;
-    }
+    const LaneMask same_side = ~((f > 0.0) ^ (fa > 0.0));
+    const Lanes lo = select(same_side, x, a), hi = select(same_side, b, x);
     // Laguerre: x - n / (G +- sqrt((n-1)(nH - G^2))), G = p'/p, H = G^2 - p''/p,
     // multiplied through by p: one division on the dependent chain, not three.
     // (Overflow of the products for huge x gives a NaN step: bisection.)
-    const double H = df * df - 2.0 * f * d2f;  // p^2 H
-    const double root = std::sqrt(std::max(0.0, (n - 1.0) * (n * H - df * df)));
-    double next = x - n * f / (df + std::copysign(root, df));
+    const Lanes H = df * df - 2.0 * f * d2f;  // p^2 H
+    const Lanes disc = (kDegree - 1.0) * (kDegree * H - df * df);
+    const Lanes root = sqrt(select(disc > 0.0, disc, Lanes{}));
+    Lanes next = x - kDegree * f / (df + copysign(root, df));
     // Out of the bracket (aiming at another root): bisection.
-    if (!(next > a && next < b)) next = 0.5 * (a + b);
-    // Convergence is cubic: after a step this small the error is far below
-    // the polishing threshold (and slowly converging clusters get polished).
-    const double scale = std::max(1.0, std::abs(next));
-    const double step = std::abs(next - x);
-    if (step <= kRootStep * scale || b - a <= 1e-12 * scale) return next;
-    if (step <= kNewtonSwitch * scale) {
-      // The error of next is about step^3: one Newton step (cheaper than a
-      // Laguerre one: no p'', no square root) squares it.
-      double g, dg;
-      poly.evaluate(next, &g, &dg);
-      const double newton = next - g / dg;
-      return newton > a && newton < b ? newton : next;
-    }
-    x = next;
+    next = select((next > lo) & (next < hi), next, 0.5 * (lo + hi));
+    const Lanes next_abs = abs(next);
+    const Lanes next_scale = select(next_abs > 1.0, next_abs, Lanes{} + 1.0);
+    const Lanes next_step = abs(next - x);
+    const LaneMask keep = done | (f == 0.0);
+    a = select(keep, a, lo);
+    b = select(keep, b, hi);
+    step = select(keep, step, next_step);
+    scale = select(keep, scale, next_scale);
+    x = select(keep, x, next);
+    done = keep | (next_step <= kNewtonSwitch * next_scale) | (hi - lo <= 1e-12 * next_scale);
   }
-  return x;
+  // The finishing Newton step, except where converged to rounding already
+  // or squeezed by bisection.
+  Lanes g, dg;
+  poly.evaluate(x, &g, &dg);
+  const Lanes newton = x - g / dg;
+  const LaneMask finish = (step > kRootStep * scale) & (b - a > 1e-12 * scale) & (newton > a) &
+                          (newton < b);
+  x = select(finish, newton, x);
+  for (int l = 0; l < n; ++l) roots[l] = x[l];
+}
+
+// Real roots of p isolated by Sturm sequences on (lo, hi), which holds all of
+// them, given the sign changes and values of p at lo and hi (only the signs
+// matter): brackets of single roots, and midpoints of intervals too tight to
+// split (a cluster or a multiple root), at most 10 in all. Each round
+// evaluates the chain at kLanes points at once, spread over the intervals
+// still holding several roots (or none yet bracketed by a sign change).
+template <class Chain>
+void isolate_roots(const Chain& chain, double lo, double hi, int v_lo, int v_hi,
+                   double p_lo, double p_hi, Bracket brackets[10], int* num_brackets,
+                   double clusters[10], int* num_clusters) {
+  struct Interval {
+    double a, b;
+    double pa, pb;  // p(a), p(b)
+    int va, vb;  // sign changes of the chain at a, b
+  };
+  // Disjoint intervals, each holding a root: at most 10 (the capacity checks
+  // only guard against sign counts spoilt by rounding).
+  Interval pending[10], split[10];
+  int num_pending = 0;
+  *num_brackets = *num_clusters = 0;
+  if (v_lo > v_hi) pending[num_pending++] = {lo, hi, p_lo, p_hi, v_lo, v_hi};
+  for (int round = 0; round < 64 && num_pending > 0; ++round) {
+    int num_split = 0, num_carried = 0;
+    for (int k = 0; k < num_pending; ++k) {
+      const Interval& iv = pending[k];
+      const double mid = 0.5 * (iv.a + iv.b);
+      if (iv.va - iv.vb == 1 && iv.pa != 0.0 && iv.pb != 0.0 && (iv.pa > 0.0) != (iv.pb > 0.0)) {
+        brackets[(*num_brackets)++] = {iv.a, iv.b, iv.pa};
+      } else if (iv.b - iv.a <= 1e-12 * std::max(1.0, std::abs(mid))) {
+        clusters[(*num_clusters)++] = mid;
+      } else if (num_split < kLanes) {
+        split[num_split++] = iv;
+      } else {
+        pending[num_carried++] = iv;  // next round (k >= num_carried: no overlap)
+      }
+    }
+    if (num_split == 0) break;
+    // Interval k gets points[k] evenly spaced points, kLanes in all.
+    int points[kLanes];
+    Lanes x, p;
+    LaneMask v;
+    for (int k = 0; k < num_split; ++k) points[k] = kLanes / num_split + (k < kLanes % num_split);
+    for (int k = 0, l = 0; k < num_split; ++k) {
+      const double width = (split[k].b - split[k].a) / (points[k] + 1);
+      for (int j = 1; j <= points[k]; ++j) x[l++] = split[k].a + j * width;
+    }
+    chain.sign_changes(x, &v, &p);
+    // The pieces holding roots become the pending intervals of the next round.
+    num_pending = num_carried;
+    const int capacity = 10 - *num_brackets - *num_clusters;
+    for (int k = 0, l = 0; k < num_split; ++k) {
+      double a = split[k].a, pa = split[k].pa;
+      int va = split[k].va;
+      for (int j = 0; j <= points[k]; ++j, ++l) {
+        const bool last = j == points[k];
+        const double b = last ? split[k].b : x[l], pb = last ? split[k].pb : p[l];
+        const int vb = last ? split[k].vb : static_cast<int>(v[l]);
+        if (va > vb && num_pending < capacity) pending[num_pending++] = {a, b, pa, pb, va, vb};
+        a = b;
+        pa = pb;
+        va = vb;
+      }
+      --l;  // the last piece ends at split[k].b, not at a point
+    }
+  }
 }
 
 // |v| < 2^exponent_bound(v) for finite v (v = 0: a very negative number).
@@ -453,45 +589,6 @@ inline int exponent_bound(double v) {
   std::uint64_t bits;
   std::memcpy(&bits, &v, sizeof bits);
   return static_cast<int>((bits >> 52) & 0x7ff) - 1022;
-}
-
-// Sturm bisection on (lo, hi), which holds every real root, given the sign
-// changes and the values of p there (only their signs matter), then Laguerre
-// on each isolated root.
-template <class Chain>
-int isolate_roots(const double c[11], const Chain& chain, double lo, double hi, int v_lo,
-                  int v_hi, double p_lo, double p_hi, double roots[10]) {
-  struct Interval {
-    double a, b;
-    double pa, pb;  // p(a), p(b)
-    int va, vb;
-  };
-  Interval stack[64];
-  int top = 0, found = 0;
-  const SplitPolynomial poly(c);
-  stack[top++] = {lo, hi, p_lo, p_hi, v_lo, v_hi};
-  for (int evaluations = 0; top > 0 && found < 10 && evaluations < 300;) {
-    const Interval iv = stack[--top];
-    const int count = iv.va - iv.vb;
-    if (count <= 0) continue;
-    if (count == 1 && iv.pa != 0.0 && iv.pb != 0.0 && (iv.pa > 0.0) != (iv.pb > 0.0)) {
-      roots[found++] = refine_root(poly, iv.a, iv.b, iv.pa);
-      continue;
-    }
-    const double mid = 0.5 * (iv.a + iv.b);
-    if (iv.b - iv.a <= 1e-12 * std::max(1.0, std::abs(mid))) {
-      roots[found++] = mid;  // a tight cluster or a multiple root
-      continue;
-    }
-    double pm;
-    const int vm = chain.sign_changes(mid, &pm);
-    ++evaluations;
-    if (top + 2 > 64) break;
-    // Halves without roots are not pushed.
-    if (iv.va > vm) stack[top++] = {iv.a, mid, iv.pa, pm, iv.va, vm};
-    if (vm > iv.vb) stack[top++] = {mid, iv.b, pm, iv.pb, vm, iv.vb};
-  }
-  return found;
 }
 
 // Distinct real roots of the monic degree-10 polynomial c; returns their number.
@@ -519,18 +616,29 @@ int real_roots(const double c[11], double roots[10]) {
   }
   const double hi = std::ldexp(1.0, std::min(e, e_pos) + 1);
   const double lo = -std::ldexp(1.0, std::min(e, e_neg) + 1);
+  Bracket brackets[10];
+  double clusters[10];
+  int num_brackets, num_clusters;
   GenericSturmChain generic;
   if (generic.build(c)) {
     // No root outside (lo, hi): the counts there are those at -+infinity,
     // and the monic even-degree p is positive there.
-    return isolate_roots(c, generic, lo, hi, generic.changes_at_minus_inf(),
-                         generic.changes_at_plus_inf(), 1.0, 1.0, roots);
+    isolate_roots(generic, lo, hi, generic.changes_at_minus_inf(), generic.changes_at_plus_inf(),
+                  1.0, 1.0, brackets, &num_brackets, clusters, &num_clusters);
+  } else {
+    const SturmChain chain(c);
+    double p_lo, p_hi;
+    const int v_lo = chain.sign_changes(lo, &p_lo);
+    const int v_hi = chain.sign_changes(hi, &p_hi);
+    isolate_roots(chain, lo, hi, v_lo, v_hi, p_lo, p_hi, brackets, &num_brackets, clusters,
+                  &num_clusters);
   }
-  const SturmChain chain(c);
-  double p_lo, p_hi;
-  const int v_lo = chain.sign_changes(lo, &p_lo);
-  const int v_hi = chain.sign_changes(hi, &p_hi);
-  return isolate_roots(c, chain, lo, hi, v_lo, v_hi, p_lo, p_hi, roots);
+  const SplitPolynomial poly(c);
+  for (int k = 0; k < num_brackets; k += kLanes) {
+    refine_roots(poly, brackets + k, std::min(kLanes, num_brackets - k), roots + k);
+  }
+  for (int k = 0; k < num_clusters; ++k) roots[num_brackets + k] = clusters[k];
+  return num_brackets + num_clusters;
 }
 
 // --- per-root recovery -------------------------------------------------------------
