@@ -4,12 +4,14 @@
 // equivalent, smaller form of the paper's 20x30 one); its reduction yields
 // the Groebner basis quartics. The eigenproblem of their action matrix
 // (multiplication by qx) is solved as the equivalent monic degree-10
-// polynomial det M(qx) (generated): real roots by Sturm bisection and
+// polynomial det M(qx) (generated): real roots by Sturm sequences and
 // Laguerre steps, qy from the null vector of M(qx), (fc, fs) from F(qx, qy)
-// by least squares. Roots not accurate enough are polished by Newton on the
-// quadruple constraints before the camera is accepted (with the filter on,
-// only if they can pass it). The arithmetic of a solve is one flattened
-// function, compiled for AVX2/FMA and baseline x86-64 (chosen at load time).
+// by least squares, then the camera. Root finding and the per-root recovery
+// run on several points or roots at once (vector lanes, branch-free). Roots
+// not accurate enough are polished by Newton on the quadruple constraints
+// before the camera is accepted (with the filter on, only if they can pass
+// it). The arithmetic of a solve is one flattened function, compiled for
+// AVX2/FMA and baseline x86-64 (chosen at load time).
 #include "p35p/p35p.h"
 
 #include <algorithm>
@@ -252,6 +254,22 @@ inline bool all(LaneMask m) {
   for (int l = 0; l < kLanes; ++l) acc &= m[l];
   return acc != 0;
 }
+inline Lanes max(Lanes a, Lanes b) { return select(a > b, a, b); }
+
+// The same operations on plain doubles, so that code templated on the value
+// type serves one root (double) or kLanes roots (Lanes) alike.
+inline double select(bool m, double a, double b) { return m ? a : b; }
+inline double abs(double v) { return std::abs(v); }
+inline double sqrt(double v) { return std::sqrt(v); }
+inline double max(double a, double b) { return std::max(a, b); }
+template <class T>
+using MaskOf = decltype(T{} > 0.0);  // bool or LaneMask
+// Finite (not NaN, not +-inf), per lane.
+template <class T>
+MaskOf<T> finite(T v) {
+  return (v - v) == 0.0;
+}
+inline bool lane(LaneMask m, int l) { return m[l] != 0; }
 
 // Sturm sequence s_0 = p, s_1 = p', s_{k+1} = -(s_{k-1} mod s_k), each
 // scaled to a unit leading coefficient. Stored as the quotients of
@@ -669,89 +687,82 @@ bool solve4(Eigen::Matrix4d A, Eigen::Vector4d b, Eigen::Vector4d* z) {
   return z->allFinite();
 }
 
-// Null vector of a rank-3 4x4 matrix: the largest of the generalised cross
-// products (cofactor vectors) of its four row triples.
-Eigen::Vector4d null_vector4_full(const Eigen::Matrix4d& A) {
+// M(qx) (4x4) from the pencil's polynomial entries.
+template <class T>
+void evaluate_pencil(const double M[4][4][5], T qx, T Mq[4][4]) {
+  for (int r = 0; r < 4; ++r) {
+    Mq[r][0] = horner_fixed<generated::kPencilDegree[0]>(M[r][0], qx);
+    Mq[r][1] = horner_fixed<generated::kPencilDegree[1]>(M[r][1], qx);
+    Mq[r][2] = horner_fixed<generated::kPencilDegree[2]>(M[r][2], qx);
+    Mq[r][3] = horner_fixed<generated::kPencilDegree[3]>(M[r][3], qx);
+  }
+}
+
+// Null vector u of a rank-3 4x4 matrix A: the largest of the generalised
+// cross products (cofactor vectors) of its four row triples.
+template <class T>
+void null_vector4(const T A[4][4], T u[4]) {
   // 2x2 minors m[p][q] of row pair kPairs[3 + p] (rows (1,2), (1,3), (2,3))
   // on column pair kPairs[q].
   constexpr int kPairs[6][2] = {{0, 1}, {0, 2}, {0, 3}, {1, 2}, {1, 3}, {2, 3}};
-  double m[3][6];
+  T m[3][6];
   for (int p = 0; p < 3; ++p) {
     const int r0 = kPairs[3 + p][0], r1 = kPairs[3 + p][1];
     for (int q = 0; q < 6; ++q) {
       const int c0 = kPairs[q][0], c1 = kPairs[q][1];
-      m[p][q] = A(r0, c0) * A(r1, c1) - A(r0, c1) * A(r1, c0);
+      m[p][q] = A[r0][c0] * A[r1][c1] - A[r0][c1] * A[r1][c0];
     }
   }
-  // Cofactors of the triple (row a, rows of m[p]): n_j = (-1)^j det(columns
-  // other than j), each expanded along row a.
-  auto cross3 = [&](int a, int p) {
-    const double* mm = m[p];
-    Eigen::Vector4d n;
-    n(0) = A(a, 1) * mm[5] - A(a, 2) * mm[4] + A(a, 3) * mm[3];
-    n(1) = -(A(a, 0) * mm[5] - A(a, 2) * mm[2] + A(a, 3) * mm[1]);
-    n(2) = A(a, 0) * mm[4] - A(a, 1) * mm[2] + A(a, 3) * mm[0];
-    n(3) = -(A(a, 0) * mm[3] - A(a, 1) * mm[1] + A(a, 2) * mm[0]);
-    return n;
-  };
-  // Triples {0,1,2}, {0,1,3}, {0,2,3}, {1,2,3} as (first row, pair of the others).
-  const Eigen::Vector4d candidates[4] = {cross3(0, 0), cross3(0, 1), cross3(0, 2), cross3(1, 2)};
-  int best = 0;
-  for (int k = 1; k < 4; ++k) {
-    if (candidates[k].squaredNorm() > candidates[best].squaredNorm()) best = k;
+  // Triples {0,1,2}, {0,1,3}, {0,2,3}, {1,2,3} as (first row a, pair p of
+  // the others). Cofactors: n_j = (-1)^j det(columns other than j), each
+  // expanded along row a.
+  constexpr int kTriples[4][2] = {{0, 0}, {0, 1}, {0, 2}, {1, 2}};
+  T best = T{} - 1.0;
+  for (int k = 0; k < 4; ++k) {
+    const int a = kTriples[k][0];
+    const T* mm = m[kTriples[k][1]];
+    const T n[4] = {A[a][1] * mm[5] - A[a][2] * mm[4] + A[a][3] * mm[3],
+                    -(A[a][0] * mm[5] - A[a][2] * mm[2] + A[a][3] * mm[1]),
+                    A[a][0] * mm[4] - A[a][1] * mm[2] + A[a][3] * mm[0],
+                    -(A[a][0] * mm[3] - A[a][1] * mm[1] + A[a][2] * mm[0])};
+    const T norm2 = n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + n[3] * n[3];
+    const auto larger = norm2 > best;
+    for (int j = 0; j < 4; ++j) u[j] = k == 0 ? n[j] : select(larger, n[j], u[j]);
+    best = select(larger, norm2, best);
   }
-  return candidates[best];
 }
 
-// Null vector of a rank-3 4x4 matrix. Usually the cofactor vectors of the
-// triples {0,2,3} and {1,2,3} (sharing the minors of rows 2, 3) suffice: the
-// larger is taken when it is well conditioned, i.e. rows 2, 3 and the third
-// row are far from dependent (sines of their angles above 0.1); otherwise all
-// four triples are compared.
-Eigen::Vector4d null_vector4(const Eigen::Matrix4d& A) {
-  // 2x2 minors of rows 2, 3 on the column pairs (0,1), (0,2), (0,3), (1,2), (1,3), (2,3).
-  double m[6];
-  m[0] = A(2, 0) * A(3, 1) - A(2, 1) * A(3, 0);
-  m[1] = A(2, 0) * A(3, 2) - A(2, 2) * A(3, 0);
-  m[2] = A(2, 0) * A(3, 3) - A(2, 3) * A(3, 0);
-  m[3] = A(2, 1) * A(3, 2) - A(2, 2) * A(3, 1);
-  m[4] = A(2, 1) * A(3, 3) - A(2, 3) * A(3, 1);
-  m[5] = A(2, 2) * A(3, 3) - A(2, 3) * A(3, 2);
-  auto cross3 = [&](int a) {
-    Eigen::Vector4d n;
-    n(0) = A(a, 1) * m[5] - A(a, 2) * m[4] + A(a, 3) * m[3];
-    n(1) = -(A(a, 0) * m[5] - A(a, 2) * m[2] + A(a, 3) * m[1]);
-    n(2) = A(a, 0) * m[4] - A(a, 1) * m[2] + A(a, 3) * m[0];
-    n(3) = -(A(a, 0) * m[3] - A(a, 1) * m[1] + A(a, 2) * m[0]);
-    return n;
-  };
-  const Eigen::Vector4d n0 = cross3(0), n1 = cross3(1);
-  const double s0 = n0.squaredNorm(), s1 = n1.squaredNorm();
-  const int a = s1 > s0 ? 1 : 0;
-  const double best = std::max(s0, s1);
-  // |r2 ^ r3|^2 = sum of the squared 2x2 minors (Lagrange's identity).
-  double area2 = 0.0;
-  for (double v : m) area2 += v * v;
-  constexpr double kSin2 = 1e-2;
-  if (area2 >= kSin2 * A.row(2).squaredNorm() * A.row(3).squaredNorm() &&
-      best >= kSin2 * A.row(a).squaredNorm() * area2 && best > 0.0) {
-    return a == 1 ? n1 : n0;
-  }
-  return null_vector4_full(A);
-}
-
-// F(qx, qy) (4x3) from the structured row parameters.
-Eigen::Matrix<double, 4, 3> evaluate_f(const double fp[4][generated::kRowParams], double qx,
-                                       double qy) {
-  const double d = qx * qx - qy * qy, m = qx * qy, c = 1.0 - qx * qx - qy * qy;
-  Eigen::Matrix<double, 4, 3> F;
+// (fc, fs, qy) for a root qx given the null vector u of M(qx): u = [1, qy,
+// qy^2, qy^3] up to scale gives qy by least squares on the ratios; [fc, fs, 1]
+// spans the null space of F(qx, qy) (Sec. 4.3), least squares [F0 F1] (fc,
+// fs) = -F2 by the normal equations (the accuracy check and the polishing
+// catch the rare ill-conditioned case). Returns where this is defined.
+template <class T>
+MaskOf<T> unknowns_from_null_vector(const double fp[4][generated::kRowParams], T qx,
+                                    const T u[4], T z[4]) {
+  const T den = u[0] * u[0] + u[1] * u[1] + u[2] * u[2];
+  const T qy = (u[1] * u[0] + u[2] * u[1] + u[3] * u[2]) / den;
+  const T d = qx * qx - qy * qy, m = qx * qy, c = 1.0 - qx * qx - qy * qy;
+  T a11 = T{} + 0.0, a12 = a11, a22 = a11, r1 = a11, r2 = a11;
   for (int r = 0; r < 4; ++r) {
-    const double* p = fp[r];
-    F(r, 0) = p[0] + p[1] * qx + p[2] * qy + p[3] * d + p[4] * m;
-    F(r, 1) = p[5] + p[6] * qx + p[7] * qy + p[8] * d + p[9] * m;
-    F(r, 2) = p[10] * qx + p[11] * qy + p[12] * c;
+    const double* q = fp[r];
+    const T f0 = q[0] + q[1] * qx + q[2] * qy + q[3] * d + q[4] * m;
+    const T f1 = q[5] + q[6] * qx + q[7] * qy + q[8] * d + q[9] * m;
+    const T f2 = q[10] * qx + q[11] * qy + q[12] * c;
+    a11 += f0 * f0;
+    a12 += f0 * f1;
+    a22 += f1 * f1;
+    r1 -= f0 * f2;
+    r2 -= f1 * f2;
   }
-  return F;
+  const T det = a11 * a22 - a12 * a12;
+  const T inv_det = 1.0 / det;
+  z[0] = (a22 * r1 - a12 * r2) * inv_det;
+  z[1] = (a11 * r2 - a12 * r1) * inv_det;
+  z[2] = qx;
+  z[3] = qy;
+  return (den > 0.0) & (det > 0.0) & finite(z[0]) & finite(z[1]) & finite(qy) &
+         (z[0] * z[0] + z[1] * z[1] > kMinFocal * kMinFocal);
 }
 
 // Residual and Jacobian of the quadruple constraints F(qx, qy) [fc, fs, 1]^T
@@ -801,48 +812,54 @@ void polish(const double fp[4][generated::kRowParams], Eigen::Vector4d* z) {
   }
 }
 
-// How well a working-frame camera fits: the largest error of the 7 used
-// coordinates (NaN if undefined), the error of the filtering coordinate y_4
-// and whether all 4 points are in front (all in normalised image units).
-struct Fit {
-  double used_error;
-  double filter_error;
-  bool in_front;
+// A working-frame camera and how well it fits: the largest error of the 7
+// used coordinates (NaN if undefined), the error of the filtering coordinate
+// y_4 and whether all 4 points are in front (all in normalised image units).
+template <class T>
+struct CameraFit {
+  T R[3][3], t[3], focal;
+  T used_error, filter_error;
+  MaskOf<T> in_front;
 };
 
-// Pose and focal from (fc, fs, qx, qy) (Eq. 8-11), then t by least squares on
-// the 7 image coordinate constraints. False if the camera is not finite.
-bool recover_camera(const Problem& p, const Eigen::Vector4d& z, Candidate* out, Fit* fit) {
-  const double fc = z(0), fs = z(1), qx = z(2), qy = z(3);
-  const double focal = std::sqrt(fc * fc + fs * fs);  // normalised: no overflow
-  if (!(focal > kMinFocal) || !std::isfinite(focal)) return false;
+// Pose and focal from z = (fc, fs, qx, qy) (Eq. 8-11), then t by least
+// squares on the 7 image coordinate constraints. Returns where the camera is
+// finite.
+template <class T>
+MaskOf<T> recover_camera(const Problem& p, const T z[4], CameraFit<T>* cam) {
+  const T fc = z[0], fs = z[1], qx = z[2], qy = z[3];
+  const T focal = sqrt(fc * fc + fs * fs);  // normalised: no overflow
   // R = R(z, theta) R_rho, R_rho from the quaternion [1, qx, qy, 0] / norm.
-  const double s = 1.0 / (1.0 + qx * qx + qy * qy);
-  Eigen::Matrix3d R_rho;
-  R_rho << 1 + qx * qx - qy * qy, 2 * qx * qy, 2 * qy,
-           2 * qx * qy, 1 - qx * qx + qy * qy, -2 * qx,
-           -2 * qy, 2 * qx, 1 - qx * qx - qy * qy;
-  // Reciprocals once: divisions are slow and the recovery runs per root.
-  const double inv_focal = 1.0 / focal;
-  const double c = fc * inv_focal, sn = fs * inv_focal;
-  Eigen::Matrix3d R;
-  R.row(0) = s * (c * R_rho.row(0) - sn * R_rho.row(1));
-  R.row(1) = s * (sn * R_rho.row(0) + c * R_rho.row(1));
-  R.row(2) = s * R_rho.row(2);
+  const T s = 1.0 / (1.0 + qx * qx + qy * qy);
+  const T R_rho[3][3] = {{1.0 + qx * qx - qy * qy, 2.0 * qx * qy, 2.0 * qy},
+                         {2.0 * qx * qy, 1.0 - qx * qx + qy * qy, -2.0 * qx},
+                         {-2.0 * qy, 2.0 * qx, 1.0 - qx * qx - qy * qy}};
+  // Reciprocals once: divisions are slow.
+  const T inv_focal = 1.0 / focal;
+  const T c = fc * inv_focal * s, sn = fs * inv_focal * s;
+  T(&R)[3][3] = cam->R;
+  for (int j = 0; j < 3; ++j) {
+    R[0][j] = c * R_rho[0][j] - sn * R_rho[1][j];
+    R[1][j] = sn * R_rho[0][j] + c * R_rho[1][j];
+    R[2][j] = s * R_rho[2][j];
+  }
 
   // f (RX + t)_x = x (RX + t)_z for x_1..x_4 and likewise y_1..y_3: rows
   // [f, 0, -x_i] and [0, f, -y_i]; the normal equations solved in closed form.
-  Eigen::Vector3d RX[4];
-  double sx = 0, sy = 0, sxx = 0, b0 = 0, b1 = 0, b2 = 0;
+  T RX[4][3];
+  T b0 = T{} + 0.0, b1 = b0, b2 = b0;
+  double sx = 0, sy = 0, sxx = 0;
   for (int i = 0; i < 4; ++i) {
-    RX[i] = R * Eigen::Vector3d(p.X[i][0], p.X[i][1], p.X[i][2]);
-    const double ex = p.x[i] * RX[i](2) - focal * RX[i](0);
+    for (int r = 0; r < 3; ++r) {
+      RX[i][r] = R[r][0] * p.X[i][0] + R[r][1] * p.X[i][1] + R[r][2] * p.X[i][2];
+    }
+    const T ex = p.x[i] * RX[i][2] - focal * RX[i][0];
     sx += p.x[i];
     sxx += p.x[i] * p.x[i];
     b0 += focal * ex;
     b2 -= p.x[i] * ex;
     if (i < 3) {
-      const double ey = p.y[i] * RX[i](2) - focal * RX[i](1);
+      const T ey = p.y[i] * RX[i][2] - focal * RX[i][1];
       sy += p.y[i];
       sxx += p.y[i] * p.y[i];
       b1 += focal * ey;
@@ -851,39 +868,60 @@ bool recover_camera(const Problem& p, const Eigen::Vector4d& z, Candidate* out, 
   }
   // [[4f^2, 0, -f sx], [0, 3f^2, -f sy], [-f sx, -f sy, sxx]] t = b.
   const double schur = sxx - sx * sx / 4.0 - sy * sy / 3.0;
-  if (!(std::abs(schur) > 0.0)) return false;
-  Eigen::Vector3d t;
-  t(2) = (b2 + (0.25 * sx * b0 + (1.0 / 3.0) * sy * b1) * inv_focal) / schur;
-  const double inv_focal2 = inv_focal * inv_focal;
-  t(0) = (b0 + focal * sx * t(2)) * (0.25 * inv_focal2);
-  t(1) = (b1 + focal * sy * t(2)) * ((1.0 / 3.0) * inv_focal2);
-  if (!t.allFinite()) return false;
+  T(&t)[3] = cam->t;
+  t[2] = (b2 + (0.25 * sx * b0 + (1.0 / 3.0) * sy * b1) * inv_focal) * (1.0 / schur);
+  const T inv_focal2 = inv_focal * inv_focal;
+  t[0] = (b0 + focal * sx * t[2]) * (0.25 * inv_focal2);
+  t[1] = (b1 + focal * sy * t[2]) * ((1.0 / 3.0) * inv_focal2);
   // A root that did not converge to a solution of the 7 constraints is no
-  // solution at all, whatever the filter says (NaN errors stay NaN).
-  // Branch-free: max (which drops NaNs) plus a sum that keeps them.
-  double used = 0.0, sum = 0.0;
-  bool in_front = true;
+  // solution at all, whatever the filter says (NaN errors stay NaN): max
+  // (which drops NaNs) plus a sum that keeps them.
+  T used = T{} + 0.0, sum = used;
+  MaskOf<T> in_front = t[2] == t[2];  // all true
   for (int i = 0; i < 4; ++i) {
-    const Eigen::Vector3d q = RX[i] + t;
-    const double iz = focal / q(2);
-    const double ex = std::abs(q(0) * iz - p.x[i]);
-    const double ey = std::abs(q(1) * iz - p.y[i]);
-    used = std::max(used, ex);
+    const T q0 = RX[i][0] + t[0], q1 = RX[i][1] + t[1], q2 = RX[i][2] + t[2];
+    const T iz = focal / q2;
+    const T ex = abs(q0 * iz - p.x[i]);
+    used = max(used, ex);
     sum += ex;
     if (i < 3) {
-      used = std::max(used, ey);
+      const T ey = abs(q1 * iz - p.y[i]);
+      used = max(used, ey);
       sum += ey;
     } else {
-      fit->filter_error = ey;
+      cam->filter_error = abs(q1 * iz - p.y[i]);
     }
-    in_front &= q(2) > 0.0;
+    in_front = in_front & (q2 > 0.0);
   }
-  fit->used_error = std::isfinite(sum) ? used : std::numeric_limits<double>::quiet_NaN();
-  fit->in_front = in_front;
-  out->R = R;
-  out->t = t;
-  out->focal = focal;
-  return true;
+  cam->used_error = select(finite(sum), used, T{} + std::numeric_limits<double>::quiet_NaN());
+  cam->in_front = in_front;
+  cam->focal = focal;
+  return (focal > kMinFocal) & finite(focal) & (std::abs(schur) > 0.0) & finite(t[0]) &
+         finite(t[1]) & finite(t[2]);
+}
+
+// Lane l of a camera.
+CameraFit<double> lane_of(const CameraFit<Lanes>& cam, int l) {
+  CameraFit<double> out;
+  for (int r = 0; r < 3; ++r) {
+    for (int j = 0; j < 3; ++j) out.R[r][j] = cam.R[r][j][l];
+    out.t[r] = cam.t[r][l];
+  }
+  out.focal = cam.focal[l];
+  out.used_error = cam.used_error[l];
+  out.filter_error = cam.filter_error[l];
+  out.in_front = cam.in_front[l] != 0;
+  return out;
+}
+
+Candidate candidate_of(const CameraFit<double>& cam) {
+  Candidate c;
+  for (int r = 0; r < 3; ++r) {
+    for (int j = 0; j < 3; ++j) c.R(r, j) = cam.R[r][j];
+    c.t(r) = cam.t[r];
+  }
+  c.focal = cam.focal;
+  return c;
 }
 
 enum class AttemptResult { kSolved, kRankDeficient };
@@ -947,51 +985,41 @@ AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon,
 
   double roots[10];
   const int num_roots = real_roots(charpoly, roots);
-  for (int i = 0; i < num_roots; ++i) {
-    const double qx = roots[i];
-    Eigen::Matrix4d Mq;
-    for (int r = 0; r < 4; ++r) {
-      Mq(r, 0) = horner_fixed<generated::kPencilDegree[0]>(M[r][0], qx);
-      Mq(r, 1) = horner_fixed<generated::kPencilDegree[1]>(M[r][1], qx);
-      Mq(r, 2) = horner_fixed<generated::kPencilDegree[2]>(M[r][2], qx);
-      Mq(r, 3) = horner_fixed<generated::kPencilDegree[3]>(M[r][3], qx);
-    }
-    // u = [1, qy, qy^2, qy^3] up to scale: qy by least squares on the ratios.
-    const Eigen::Vector4d u = null_vector4(Mq);
-    const double den = u.head<3>().squaredNorm();
-    if (!(den > 0.0)) continue;
-    const double qy = u.tail<3>().dot(u.head<3>()) / den;
-    // [fc, fs, 1] spans the null space of F(qx, qy) (Sec. 4.3): least squares
-    // [F0 F1] (fc, fs) = -F2 by the normal equations (the accuracy check and
-    // the polishing below catch the rare ill-conditioned case).
-    const Eigen::Matrix<double, 4, 3> F = evaluate_f(fp, qx, qy);
-    const double a11 = F.col(0).squaredNorm(), a12 = F.col(0).dot(F.col(1)),
-                 a22 = F.col(1).squaredNorm();
-    const double r1 = -F.col(0).dot(F.col(2)), r2 = -F.col(1).dot(F.col(2));
-    const double det = a11 * a22 - a12 * a12;
-    if (!(det > 0.0)) continue;
-    const double inv_det = 1.0 / det;
-    Eigen::Vector4d z((a22 * r1 - a12 * r2) * inv_det, (a11 * r2 - a12 * r1) * inv_det, qx, qy);
-    if (!z.allFinite() || !(z(0) * z(0) + z(1) * z(1) > kMinFocal * kMinFocal)) continue;
-    // Most roots are accurate already; the others are polished, unless the
-    // filter is sure to reject them.
-    Candidate c;
-    Fit fit;
-    if (!recover_camera(p, z, &c, &fit)) continue;
-    if (!(fit.used_error < kAccurate)) {
-      if (filter && fit.used_error < kPrefilterConsistency &&
-          !(fit.filter_error <= 2.0 * epsilon * c.focal)) {
+  // The roots kLanes at a time through (fc, fs, qx, qy) to cameras, then the
+  // accuracy and filter decisions root by root.
+  for (int base = 0; base < num_roots; base += kLanes) {
+    const int n = std::min(kLanes, num_roots - base);
+    Lanes qx;
+    for (int l = 0; l < kLanes; ++l) qx[l] = roots[base + (l < n ? l : 0)];
+    Lanes Mq[4][4], u[4], z[4];
+    evaluate_pencil(M, qx, Mq);
+    null_vector4(Mq, u);
+    const LaneMask defined = unknowns_from_null_vector(fp, qx, u, z);
+    CameraFit<Lanes> cameras;
+    const LaneMask usable = recover_camera(p, z, &cameras) & defined;
+    for (int l = 0; l < n; ++l) {
+      if (!lane(usable, l)) continue;
+      CameraFit<double> cam = lane_of(cameras, l);
+      double zl[4] = {z[0][l], z[1][l], z[2][l], z[3][l]};
+      // Most roots are accurate already; the others are polished, unless the
+      // filter is sure to reject them.
+      if (!(cam.used_error < kAccurate)) {
+        if (filter && cam.used_error < kPrefilterConsistency &&
+            !(cam.filter_error <= 2.0 * epsilon * cam.focal)) {
+          continue;
+        }
+        Eigen::Vector4d polished(zl[0], zl[1], zl[2], zl[3]);
+        polish(fp, &polished);
+        for (int j = 0; j < 4; ++j) zl[j] = polished(j);
+        if (!recover_camera(p, zl, &cam) || !(cam.used_error < kConsistency)) continue;
+      }
+      // The filter in the working frame (its decision is made again in the input
+      // frame on the survivors; the margin covers the rounding of the transform).
+      if (filter && (!cam.in_front || !(cam.filter_error <= (1.0 + 1e-6) * epsilon * cam.focal))) {
         continue;
       }
-      polish(fp, &z);
-      if (!recover_camera(p, z, &c, &fit) || !(fit.used_error < kConsistency)) continue;
+      sink(candidate_of(cam));
     }
-    // The filter in the working frame (its decision is made again in the input
-    // frame on the survivors; the margin covers the rounding of the transform).
-    if (filter && (!fit.in_front || !(fit.filter_error <= (1.0 + 1e-6) * epsilon * c.focal))) {
-      continue;
-    }
-    sink(c);
   }
   return AttemptResult::kSolved;
 }
