@@ -98,10 +98,9 @@ def solve_p35p(
     Raises:
         ValueError: wrong shapes, non-finite values, bad ``half`` / ``epsilon``.
     """
-    cx, cy = _principal_point(principal_point)
-    return _core.solve_p35p(
-        _as_float64(points2D, "points2D"), _as_float64(points3D, "points3D"), cx, cy, bool(filter), float(epsilon), half
-    )
+    # One native call: it reads float64 arrays in place and hands other inputs
+    # to _as_float64 / _principal_point below.
+    return _core.solve_p35p(points2D, points3D, principal_point, filter, epsilon, half)
 
 
 class P35PBatchSolutions(NamedTuple):

@@ -12,6 +12,7 @@
 #include <nanobind/stl/tuple.h>
 #include <nanobind/stl/vector.h>
 #include <nanobind/stl/optional.h>
+#include <nanobind/stl/pair.h>
 
 #include "p35p/p35p.h"
 #include "p35p/pose_focal_ransac.h"
@@ -100,17 +101,99 @@ void load_problem(const double* x2, const double* x3, double cx, double cy,
   }
 }
 
-std::vector<p35p::CameraPoseFocal> solve_one(const InArray& points2D, const InArray& points3D, double cx,
-                                             double cy, bool filter, double epsilon, const std::string& half) {
-  check_shape(points2D, "points2D", {4, 2});
-  check_shape(points3D, "points3D", {4, 3});
-  check_finite(points2D, "points2D");
-  check_finite(points3D, "points3D");
+// A C-contiguous float64 buffer of a Python object (a numpy array, usually).
+class Float64Buffer {
+ public:
+  Float64Buffer() = default;
+  Float64Buffer(const Float64Buffer&) = delete;
+  Float64Buffer& operator=(const Float64Buffer&) = delete;
+  ~Float64Buffer() { release(); }
+
+  // False (and no Python error set) when obj exports no such buffer.
+  bool acquire(nb::handle obj) {
+    release();
+    if (PyObject_GetBuffer(obj.ptr(), &view_, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) {
+      PyErr_Clear();
+      return false;
+    }
+    held_ = true;
+    const char* f = view_.format;
+    if (f && (*f == '<' || *f == '=' || *f == '@')) ++f;
+    return view_.itemsize == 8 && f && f[0] == 'd' && f[1] == '\0';
+  }
+  const double* data() const { return static_cast<const double*>(view_.buf); }
+  // Shape as (d0, d1, ...), for messages.
+  std::string shape() const {
+    std::string s = "(";
+    for (int i = 0; i < view_.ndim; ++i) s += (i ? ", " : "") + std::to_string(view_.shape[i]);
+    return s + (view_.ndim == 1 ? ",)" : ")");
+  }
+  bool has_shape(Py_ssize_t rows, Py_ssize_t cols) const {
+    return view_.ndim == 2 && view_.shape[0] == rows && view_.shape[1] == cols;
+  }
+
+ private:
+  void release() {
+    if (held_) PyBuffer_Release(&view_);
+    held_ = false;
+  }
+  Py_buffer view_{};
+  bool held_ = false;
+};
+
+// p35p_sfm.geometry.<name>: the Python-side conversions with their error
+// messages, for inputs off the fast path (lists, other dtypes, ...).
+nb::object geometry_helper(const char* name) {
+  return nb::module_::import_("p35p_sfm.geometry").attr(name);
+}
+
+// `obj` as a (rows, cols) float64 array in `buffer`; *holder keeps a
+// converted copy alive. ValueError naming `name` for anything else.
+void load_points(nb::handle obj, const char* name, Py_ssize_t rows, Py_ssize_t cols,
+                 Float64Buffer* buffer, nb::object* holder) {
+  if (!buffer->acquire(obj)) {
+    *holder = geometry_helper("_as_float64")(obj, name);
+    if (!buffer->acquire(*holder)) throw nb::value_error((std::string(name) + " must be a numeric array").c_str());
+  }
+  if (!buffer->has_shape(rows, cols)) {
+    throw nb::value_error((std::string(name) + " must have shape (" + std::to_string(rows) + ", " +
+                           std::to_string(cols) + "), got " + buffer->shape()).c_str());
+  }
+  for (Py_ssize_t i = 0; i < rows * cols; ++i) {
+    if (!std::isfinite(buffer->data()[i])) {
+      throw nb::value_error((std::string(name) + " contains a non-finite value (NaN or inf)").c_str());
+    }
+  }
+}
+
+// (cx, cy) from a tuple of two numbers, else through the Python helper.
+std::pair<double, double> load_principal_point(nb::handle obj) {
+  if (PyTuple_Check(obj.ptr()) && PyTuple_GET_SIZE(obj.ptr()) == 2) {
+    const double cx = PyFloat_AsDouble(PyTuple_GET_ITEM(obj.ptr(), 0));
+    const double cy = PyFloat_AsDouble(PyTuple_GET_ITEM(obj.ptr(), 1));
+    if (!PyErr_Occurred()) return {cx, cy};
+    PyErr_Clear();
+  }
+  return nb::cast<std::pair<double, double>>(geometry_helper("_principal_point")(obj));
+}
+
+// One solve from Python, in one call: the arrays are read in place when they
+// are C-contiguous float64 (numpy's default), converted otherwise.
+std::vector<p35p::CameraPoseFocal> solve_one(nb::handle points2D, nb::handle points3D,
+                                             nb::handle principal_point, nb::handle filter,
+                                             double epsilon, const std::string& half) {
+  Float64Buffer x2, x3;
+  nb::object holder2, holder3;
+  load_points(points2D, "points2D", 4, 2, &x2, &holder2);
+  load_points(points3D, "points3D", 4, 3, &x3, &holder3);
+  const auto [cx, cy] = load_principal_point(principal_point);
   if (!std::isfinite(cx) || !std::isfinite(cy)) throw nb::value_error("principal_point must be finite");
-  const p35p::P35POptions options = make_solver_options(filter, epsilon, half);
+  const int filter_on = PyObject_IsTrue(filter.ptr());
+  if (filter_on < 0) throw nb::python_error();
+  const p35p::P35POptions options = make_solver_options(filter_on != 0, epsilon, half);
   std::array<Eigen::Vector2d, 4> x;
   std::array<Eigen::Vector3d, 4> X;
-  load_problem(points2D.data(), points3D.data(), cx, cy, &x, &X);
+  load_problem(x2.data(), x3.data(), cx, cy, &x, &X);
   std::vector<p35p::CameraPoseFocal> solutions;
   p35p::solve_p35p(x, X, options, &solutions);
   return solutions;
@@ -237,8 +320,8 @@ NB_MODULE(_core, m) {
         return std::string(text);
       });
 
-  m.def("solve_p35p", &solve_one, "points2D"_a, "points3D"_a, "cx"_a, "cy"_a, "filter"_a, "epsilon"_a,
-        "half"_a, "Solve one P3.5P problem; the solutions as P35PSolution objects.");
+  m.def("solve_p35p", &solve_one, "points2D"_a.none(), "points3D"_a.none(),
+        "principal_point"_a.none(), "filter"_a.none(), "epsilon"_a, "half"_a, "Solve one P3.5P problem; the solutions as P35PSolution objects.");
   m.def("solve_p35p_batch", &solve_batch, "points2D"_a, "points3D"_a, "cx"_a, "cy"_a, "filter"_a,
         "epsilon"_a, "half"_a, "Solve N problems in one call; rows and the problem index of each row.");
   m.def("estimate_pose_focal", &estimate, "points2D"_a, "points3D"_a, "cx"_a, "cy"_a, "options"_a,
