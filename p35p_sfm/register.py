@@ -839,9 +839,16 @@ def run(args: argparse.Namespace, config: Config, observers: Sequence[Observer] 
 
     output = Path(args.output)
     model_dir = Path(args.model_dir)
-    target = output / "sparse" / "0"
-    if target.resolve() == model_dir.resolve() or model_dir.resolve() in target.resolve().parents:
-        raise PipelineError(f"the output {target} would overwrite the input model {model_dir}")
+    # The output replaces OUT/sparse as a whole: it must not hold the input model (or lie in it),
+    # nor belong to a reconstruction (summary.json) whose other models it would drop.
+    sparse, model = (output / "sparse").resolve(), model_dir.resolve()
+    if sparse == model or sparse in model.parents or model in sparse.parents:
+        raise PipelineError(f"the output {output / 'sparse'} would overwrite the input model {model_dir}")
+    if (output / "summary.json").exists():
+        raise PipelineError(
+            f"{output} holds a reconstruction (summary.json) whose models the output would replace; "
+            "choose another --output"
+        )
     result = register_images(
         load_model(model_dir),
         args.database,

@@ -314,6 +314,25 @@ def test_incomplete_model_is_an_error_naming_the_missing_file(
     assert f"{missing} missing" in capsys.readouterr().err
 
 
+def test_register_never_replaces_a_model_or_a_reconstruction(previous_run: Path, tmp_path: Path, capsys) -> None:
+    """`register` replaces OUT/sparse as a whole: an input model below it, or a reconstruction
+    in OUT (its other models, its summary), is refused before any work, and left byte-identical."""
+    model_dir = previous_run / "sparse" / "0"
+    other = tmp_path / "other"
+    shutil.copytree(model_dir, other / "sparse" / "1")  # the input model as OUT/sparse/1
+    cases = {
+        "input model below OUT/sparse": (other / "sparse" / "1", other, "would overwrite the input model"),
+        "OUT holds a reconstruction": (other / "sparse" / "1", previous_run, "holds a reconstruction"),
+    }
+    for case, (model, out, message) in cases.items():
+        before = _hashes(model, out)
+        argv = ["register", str(model), str(previous_run.parent), "--output", str(out)]
+        assert main(argv) == 1, case
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, (case, err)
+        assert _hashes(model, out) == before, case
+
+
 def test_text_model_works_for_evaluate_and_view(broken_models: dict[str, Path], previous_run: Path, tmp_path: Path) -> None:
     text = broken_models["text"]
     report = tmp_path / "eval.json"
