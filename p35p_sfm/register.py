@@ -456,22 +456,38 @@ def _retrieve_candidates(
 
 def _match_pairs(working: Path, pairs: Sequence[tuple[str, str]], matching: MatchingConfig, scratch_dir: Path) -> None:
     """Match and verify the given image pairs (by name) on the CPU."""
-    # pycolmap reads the pair list as whitespace-separated names.
-    unusable = sorted({name for pair in pairs for name in pair if any(c.isspace() for c in name)})
-    if unusable:
-        logger.warning("image names with spaces cannot be matched: %s", ", ".join(unusable))
+    # pycolmap reads the pair list as whitespace-separated names: images whose names hold
+    # whitespace are renamed in the working database while it matches, then named back.
+    with pycolmap.Database.open(working) as db:
+        images = {image.name: image for image in db.read_all_images()}
+        aliases = {name: f"p35p-alias-{images[name].image_id}" for pair in pairs for name in pair
+                   if any(c.isspace() for c in name)}
+        _rename_images(db, images, aliases)
     pairs_path = scratch_dir / "pairs.txt"
-    pairs_path.write_text("".join(f"{a} {b}\n" for a, b in pairs if a not in unusable and b not in unusable))
+    pairs_path.write_text("".join(f"{aliases.get(a, a)} {aliases.get(b, b)}\n" for a, b in pairs))
     options = pycolmap.FeatureMatchingOptions()
     options.num_threads = matching.num_threads
     options.use_gpu = False
-    pycolmap.match_image_pairs(
-        working,
-        options,
-        pycolmap.ImportedPairingOptions(match_list_path=pairs_path),
-        pycolmap.TwoViewGeometryOptions(),
-        device=pycolmap.Device.cpu,
-    )
+    try:
+        pycolmap.match_image_pairs(
+            working,
+            options,
+            pycolmap.ImportedPairingOptions(match_list_path=pairs_path),
+            pycolmap.TwoViewGeometryOptions(),
+            device=pycolmap.Device.cpu,
+        )
+    finally:
+        with pycolmap.Database.open(working) as db:
+            _rename_images(db, {alias: images[name] for name, alias in aliases.items()},
+                           {alias: name for name, alias in aliases.items()})
+
+
+def _rename_images(db: pycolmap.Database, images: dict[str, pycolmap.Image], new_names: dict[str, str]) -> None:
+    """Give the database images ``images[old]`` the names ``new_names[old]``."""
+    for old, new in new_names.items():
+        image = images[old]
+        image.name = new
+        db.update_image(image)
 
 
 # --------------------------------------------------------------------------- registration

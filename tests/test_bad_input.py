@@ -349,22 +349,33 @@ def _leave_one_out(model_dir: Path, left_out: str) -> pycolmap.Reconstruction:
     return model
 
 
-def test_register_works_from_a_text_model(broken_models: dict[str, Path], scene: Path, tmp_path: Path) -> None:
-    """register_images on a text model without its image (the API: the CLI's [register] section may not exist yet)."""
+@pytest.mark.parametrize("new_name", [None, "photo with  spaces.png"])
+def test_register_works_from_a_text_model(
+    broken_models: dict[str, Path], scene: Path, tmp_path: Path, new_name: str | None
+) -> None:
+    """register_images on a text model without its image (the API: the CLI's [register] section
+    may not exist yet); also under a new name with whitespace (pycolmap's pair lists split names
+    on it)."""
     from p35p_sfm.features import FeaturesConfig
     from p35p_sfm.register import register_images, write_outputs
 
-    new = sorted(scene.glob("*.png"))[5]
+    left_out = sorted(scene.glob("*.png"))[5]
+    new = left_out
+    if new_name is not None:
+        new = tmp_path / "new" / new_name
+        new.parent.mkdir()
+        shutil.copyfile(left_out, new)
     text = tmp_path / "text_minus_one"
     text.mkdir()
-    _leave_one_out(broken_models["text"], new.name).write_text(text)
+    _leave_one_out(broken_models["text"], left_out.name).write_text(text)
     before = _hashes(text)
     result = register_images(
         load_model(text), None, [new], model_image_dir=scene, features=FeaturesConfig(max_image_size=640, num_threads=2)
     )
     assert result.images[0].registered, result.images[0].reason
     write_outputs(result, tmp_path / "out")
-    assert _registered_names(tmp_path / "out" / "sparse" / "0") == {p.name for p in scene.glob("*.png")}
+    expected = {p.name for p in scene.glob("*.png")} - {left_out.name} | {new.name}
+    assert _registered_names(tmp_path / "out" / "sparse" / "0") == expected
     assert _hashes(text) == before  # the input model is left byte-identical
 
 
