@@ -371,14 +371,18 @@ def find_2d3d_correspondences(session: MappingSession, image_id: int) -> tuple[n
     return unique[:, 0].astype(np.int64), unique[:, 1]
 
 
+def _camera_in_model(session: MappingSession, camera: pycolmap.Camera) -> bool:
+    """Whether ``camera`` is shared with an image already in the model (and so refined from it)."""
+    rec = session.reconstruction
+    return any(rec.images[i].camera_id == camera.camera_id for i in rec.reg_image_ids())
+
+
 def _focal_plan(session: MappingSession, camera: pycolmap.Camera) -> list[bool]:
     """Registration attempts for ``camera``: True = estimate the focal (P3.5P), False = keep it."""
     config = session.config
     if camera.has_bogus_params(config.min_focal_ratio, config.max_focal_ratio, config.max_extra_param):
         return [True]
-    # A camera shared with an image already in the model has been refined from it.
-    rec = session.reconstruction
-    if any(rec.images[i].camera_id == camera.camera_id for i in rec.reg_image_ids()):
+    if _camera_in_model(session, camera):
         return [False]
     if camera.has_prior_focal_length and config.exif_focal == "trust":
         # EXIF can lie (digital zoom, crops): P3.5P is the fallback.
@@ -448,7 +452,13 @@ def _estimate_with_unknown_focal(
 def _estimate_with_known_focal(
     session: MappingSession, camera: pycolmap.Camera, points2D: np.ndarray, points3D: np.ndarray
 ) -> tuple[pycolmap.Rigid3d, np.ndarray] | None:
-    """pycolmap's calibrated absolute pose (P3P LO-RANSAC + refinement), intrinsics fixed."""
+    """pycolmap's calibrated absolute pose: P3P LO-RANSAC with the focal fixed, then a refinement.
+
+    The refinement adjusts the focal length and distortion with the pose, as stock COLMAP's
+    does, unless the camera is already in the model (then it was refined from that image).
+    Refining the pose alone against an unrefined camera (EXIF focal, no distortion) also
+    converges, but slowly: 100-230 ms per image of 6000 matches, 35-45 ms with the intrinsics.
+    """
     config = session.config
     estimation = pycolmap.AbsolutePoseEstimationOptions()
     estimation.estimate_focal_length = False
@@ -458,8 +468,7 @@ def _estimate_with_known_focal(
     estimation.ransac.max_num_trials = config.ransac_max_iterations
     estimation.ransac.random_seed = config.seed
     refinement = pycolmap.AbsolutePoseRefinementOptions()
-    refinement.refine_focal_length = False
-    refinement.refine_extra_params = False
+    refinement.refine_focal_length = refinement.refine_extra_params = not _camera_in_model(session, camera)
     answer = pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, camera, estimation, refinement)
     if answer is None:
         return None
@@ -474,8 +483,8 @@ def register_image(
     The focal length is estimated with P3.5P when the camera's focal is not
     trusted (no EXIF prior, EXIF ``soft`` or ``ignore``, bogus values). A
     camera already refined from another image of the model keeps its focal;
-    a trusted EXIF focal is tried fixed first and P3.5P is the fallback.
-    ``estimate_focal`` forces one path.
+    a trusted EXIF focal is tried fixed first (then refined with the pose on
+    the inliers) and P3.5P is the fallback. ``estimate_focal`` forces one path.
 
     On success the camera holds the focal (principal point at the image
     centre), the frame holds the pose and is registered, every inlier 2D point
@@ -562,8 +571,9 @@ def _continue_tracks(session: MappingSession, image_id: int, point2D_idxs: np.nd
 
 @dataclass
 class LocalBundleReport:
-    """What one local bundle adjustment changed (observation counts)."""
+    """What one local bundle adjustment changed (observation counts) and how many images it held."""
 
+    num_images: int = 0  # images in the bundle; 0 when none is connected and nothing was adjusted
     num_adjusted: int = 0
     num_merged: int = 0
     num_completed: int = 0
@@ -605,6 +615,7 @@ def _adjust_local_bundle_once(
             for data_id in rec.frames[frame_id].image_ids:
                 ba_config.add_image(data_id.id)
         image_ids = set(ba_config.images)
+        report.num_images = len(image_ids)
         # Cameras and rigs also seen outside the bundle stay fixed: the bundle alone
         # would pull them towards its own few images.
         per_camera, per_rig = _registered_counts(rec)
@@ -663,6 +674,7 @@ def adjust_local_bundle(session: MappingSession, image_id: int) -> LocalBundleRe
     for round_index in range(config.ba_local_max_refinements):
         point3D_ids = set(session.triangulator.get_modified_points3D())
         report = _adjust_local_bundle_once(session, image_id, point3D_ids, robust=round_index == 0)
+        total.num_images = report.num_images
         total.num_adjusted = max(total.num_adjusted, report.num_adjusted)
         total.num_merged += report.num_merged
         total.num_completed += report.num_completed
@@ -694,10 +706,6 @@ def adjust_global_bundle(session: MappingSession, *, refine_intrinsics: bool = T
     options = _ba_options(session.config, "global")
     if not refine_intrinsics:
         options.refine_focal_length = options.refine_extra_params = options.refine_principal_point = False
-    if len(reg_frame_ids) < 10:
-        # Small models are cheap and their calibration is still poor: solve them tighter.
-        options.ceres.solver_options.gradient_tolerance /= 10
-        options.ceres.solver_options.max_num_iterations *= 2
     summary = pycolmap.create_default_bundle_adjuster(options, ba_config, rec).solve()
     return summary.is_solution_usable()
 
@@ -1150,14 +1158,19 @@ def _grow_model(session: MappingSession) -> None:
             continue
         epoch += 1
         refined_since_last_registration = False
-        if schedule.due(rec):
-            # The global refinement adjusts, completes, merges and filters everything the
-            # local one would, so the local one is skipped (stock COLMAP runs both).
+        # A local adjustment after every registration, also when a global refinement follows:
+        # its robust loss and filtering deal with the new image's outliers (its pose and focal
+        # come from RANSAC) before the global one, whose loss is not robust, fits everything
+        # to them. Skipping it cost accuracy, most where the focal lengths differ
+        # (fountain-P11 with crops: camera centres 22 mm instead of 17 mm at 400 px).
+        local = adjust_local_bundle(session, registered.image_id)
+        # While the local bundle holds the whole model, the local adjustment was a global one
+        # (robust, then plain, with the same merging, completion and filtering): the global
+        # refinement waits until the model outgrows the bundle.
+        if schedule.due(rec) and local.num_images < rec.num_reg_images():
             refine_globally(session)
             schedule.mark(rec)
             refined_since_last_registration = True
-        else:
-            adjust_local_bundle(session, registered.image_id)
 
 
 def _remaining_cache(

@@ -72,8 +72,11 @@ def test_observers_hear_the_whole_story(mapped) -> None:
         assert event.inlier_mask.dtype == bool and event.inlier_mask.sum() >= 30
         assert event.focal_length > 0
     scopes = Counter(e.scope for e in events if isinstance(e, BundleAdjusted))
-    # Small models grow by more than 10 % per image: a global refinement each time, no local one.
-    assert scopes["global"] >= 8
+    # A local adjustment after every registration; small models grow by more than 10 % per
+    # image, so a global refinement follows each one once the model outgrows the local bundle
+    # (6 images: until then the local adjustment spans the whole model).
+    assert scopes["local"] >= 8
+    assert scopes["global"] >= 4
     assert kinds["PointsFiltered"] >= 1  # the wrong matches leave outlier observations
     assert all(e.num_filtered > 0 for e in events if isinstance(e, PointsFiltered))
     finished = [e for e in events if isinstance(e, ModelFinished)]
