@@ -27,36 +27,45 @@ using OutArray = nb::ndarray<nb::numpy, double>;
 using OutIndex = nb::ndarray<nb::numpy, std::int64_t>;
 using OutBool = nb::ndarray<nb::numpy, bool>;
 
-std::string shape_of(const InArray& a) {
+// A shape as "(d0, d1, ...)" (or "(d0,)"), for messages.
+template <class Dim>
+std::string shape_text(const Dim* dims, size_t ndim) {
   std::string s = "(";
-  for (size_t i = 0; i < a.ndim(); ++i) s += (i ? ", " : "") + std::to_string(a.shape(i));
-  return s + (a.ndim() == 1 ? ",)" : ")");
+  for (size_t i = 0; i < ndim; ++i) s += (i ? ", " : "") + std::to_string(dims[i]);
+  return s + (ndim == 1 ? ",)" : ")");
 }
 
-// Checks that `a` has shape (lead..., cols) where lead dims are given; -1 = any.
-void check_shape(const InArray& a, const char* name, std::initializer_list<long> shape) {
-  bool ok = a.ndim() == shape.size();
+// Checks that dims[0, ndim) match `shape`, where -1 = any length.
+template <class Dim>
+void check_shape(const Dim* dims, size_t ndim, const char* name, std::initializer_list<long> shape) {
+  bool ok = ndim == shape.size();
   size_t i = 0;
   for (long d : shape) {
-    if (ok && d >= 0 && a.shape(i) != static_cast<size_t>(d)) ok = false;
+    if (ok && d >= 0 && dims[i] != static_cast<Dim>(d)) ok = false;
     ++i;
   }
   if (!ok) {
     std::string want = "(";
     i = 0;
     for (long d : shape) want += (i++ ? ", " : "") + (d < 0 ? std::string("N") : std::to_string(d));
-    throw nb::value_error((std::string(name) + " must have shape " + want + "), got " + shape_of(a)).c_str());
+    throw nb::value_error((std::string(name) + " must have shape " + want + "), got " +
+                           shape_text(dims, ndim)).c_str());
   }
 }
 
-void check_finite(const InArray& a, const char* name) {
-  const double* p = a.data();
-  for (size_t i = 0; i < a.size(); ++i) {
+void check_shape(const InArray& a, const char* name, std::initializer_list<long> shape) {
+  check_shape(a.shape_ptr(), a.ndim(), name, shape);
+}
+
+void check_finite(const double* p, size_t n, const char* name) {
+  for (size_t i = 0; i < n; ++i) {
     if (!std::isfinite(p[i])) {
       throw nb::value_error((std::string(name) + " contains a non-finite value (NaN or inf)").c_str());
     }
   }
 }
+
+void check_finite(const InArray& a, const char* name) { check_finite(a.data(), a.size(), name); }
 
 template <typename T, typename Out>
 Out to_numpy(std::vector<T>&& values, std::initializer_list<size_t> shape) {
@@ -122,15 +131,9 @@ class Float64Buffer {
     return view_.itemsize == 8 && f && f[0] == 'd' && f[1] == '\0';
   }
   const double* data() const { return static_cast<const double*>(view_.buf); }
-  // Shape as (d0, d1, ...), for messages.
-  std::string shape() const {
-    std::string s = "(";
-    for (int i = 0; i < view_.ndim; ++i) s += (i ? ", " : "") + std::to_string(view_.shape[i]);
-    return s + (view_.ndim == 1 ? ",)" : ")");
-  }
-  bool has_shape(Py_ssize_t rows, Py_ssize_t cols) const {
-    return view_.ndim == 2 && view_.shape[0] == rows && view_.shape[1] == cols;
-  }
+  size_t size() const { return static_cast<size_t>(view_.len) / sizeof(double); }
+  const Py_ssize_t* shape() const { return view_.shape; }
+  size_t ndim() const { return static_cast<size_t>(view_.ndim); }
 
  private:
   void release() {
@@ -149,21 +152,14 @@ nb::object geometry_helper(const char* name) {
 
 // `obj` as a (rows, cols) float64 array in `buffer`; *holder keeps a
 // converted copy alive. ValueError naming `name` for anything else.
-void load_points(nb::handle obj, const char* name, Py_ssize_t rows, Py_ssize_t cols,
-                 Float64Buffer* buffer, nb::object* holder) {
+void load_points(nb::handle obj, const char* name, long rows, long cols, Float64Buffer* buffer,
+                 nb::object* holder) {
   if (!buffer->acquire(obj)) {
     *holder = geometry_helper("_as_float64")(obj, name);
     if (!buffer->acquire(*holder)) throw nb::value_error((std::string(name) + " must be a numeric array").c_str());
   }
-  if (!buffer->has_shape(rows, cols)) {
-    throw nb::value_error((std::string(name) + " must have shape (" + std::to_string(rows) + ", " +
-                           std::to_string(cols) + "), got " + buffer->shape()).c_str());
-  }
-  for (Py_ssize_t i = 0; i < rows * cols; ++i) {
-    if (!std::isfinite(buffer->data()[i])) {
-      throw nb::value_error((std::string(name) + " contains a non-finite value (NaN or inf)").c_str());
-    }
-  }
+  check_shape(buffer->shape(), buffer->ndim(), name, {rows, cols});
+  check_finite(buffer->data(), buffer->size(), name);
 }
 
 // (cx, cy) from a tuple of two numbers, else through the Python helper.
