@@ -269,7 +269,11 @@ template <class T>
 MaskOf<T> finite(T v) {
   return (v - v) == 0.0;
 }
-inline bool lane(LaneMask m, int l) { return m[l] != 0; }
+
+// s_1 of the Sturm chains: p' / 10 of the monic degree-10 p, monic itself.
+inline void monic_derivative(const double c[11], double d[10]) {
+  for (int i = 0; i < 10; ++i) d[i] = (i + 1) * c[i + 1] * 0.1;
+}
 
 // Sturm sequence s_0 = p, s_1 = p', s_{k+1} = -(s_{k-1} mod s_k), each
 // scaled to a unit leading coefficient. Stored as the quotients of
@@ -281,7 +285,7 @@ class SturmChain {
   explicit SturmChain(const double c[11]) {
     double prev[11], cur[11];
     for (int i = 0; i <= 10; ++i) prev[i] = c[i];
-    for (int i = 0; i < 10; ++i) cur[i] = (i + 1) * c[i + 1] * 0.1;  // monic p' / 10
+    monic_derivative(c, cur);
     int dp = 10, dc = 9;
     length_ = 2;
     while (true) {
@@ -367,11 +371,10 @@ class SturmChain {
 class GenericSturmChain {
  public:
   bool build(const double c[11]) {
-    double prev[11], cur[10];
-    for (int i = 0; i <= 10; ++i) prev[i] = c[i];
-    for (int i = 0; i < 10; ++i) cur[i] = (i + 1) * c[i + 1] * 0.1;  // monic p' / 10
+    double cur[10];
+    monic_derivative(c, cur);
     bool lead_negative[11] = {false, false};
-    return step<1>(prev, cur, lead_negative);
+    return step<1>(c, cur, lead_negative);
   }
 
   // Sign changes of the sequence at kLanes points x; p0 = p(x).
@@ -585,10 +588,11 @@ void isolate_roots(const Chain& chain, double lo, double hi, int v_lo, int v_hi,
     // The pieces holding roots become the pending intervals of the next round.
     num_pending = num_carried;
     const int capacity = 10 - *num_brackets - *num_clusters;
-    for (int k = 0, l = 0; k < num_split; ++k) {
+    for (int k = 0, first = 0; k < num_split; first += points[k++]) {
       double a = split[k].a, pa = split[k].pa;
       int va = split[k].va;
-      for (int j = 0; j <= points[k]; ++j, ++l) {
+      for (int j = 0; j <= points[k]; ++j) {
+        const int l = first + j;  // the piece's right end: point l, or split[k].b for the last
         const bool last = j == points[k];
         const double b = last ? split[k].b : x[l], pb = last ? split[k].pb : p[l];
         const int vb = last ? split[k].vb : static_cast<int>(v[l]);
@@ -597,7 +601,6 @@ void isolate_roots(const Chain& chain, double lo, double hi, int v_lo, int v_hi,
         pa = pb;
         va = vb;
       }
-      --l;  // the last piece ends at split[k].b, not at a point
     }
   }
 }
@@ -998,7 +1001,7 @@ AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon,
     CameraFit<Lanes> cameras;
     const LaneMask usable = recover_camera(p, z, &cameras) & defined;
     for (int l = 0; l < n; ++l) {
-      if (!lane(usable, l)) continue;
+      if (!usable[l]) continue;
       CameraFit<double> cam = lane_of(cameras, l);
       double zl[4] = {z[0][l], z[1][l], z[2][l], z[3][l]};
       // Most roots are accurate already; the others are polished, unless the
