@@ -458,11 +458,14 @@ def _match_pairs(working: Path, pairs: Sequence[tuple[str, str]], matching: Matc
     """Match and verify the given image pairs (by name) on the CPU."""
     # pycolmap reads the pair list as whitespace-separated names: images whose names hold
     # whitespace are renamed in the working database while it matches, then named back.
-    with pycolmap.Database.open(working) as db:
-        images = {image.name: image for image in db.read_all_images()}
-        aliases = {name: f"p35p-alias-{images[name].image_id}" for pair in pairs for name in pair
-                   if any(c.isspace() for c in name)}
-        _rename_images(db, images, aliases)
+    spaced = {name for pair in pairs for name in pair if any(c.isspace() for c in name)}
+    images: dict[str, pycolmap.Image] = {}
+    aliases: dict[str, str] = {}
+    if spaced:
+        with pycolmap.Database.open(working) as db:
+            images = {image.name: image for image in db.read_all_images()}
+            aliases = {name: f"p35p-alias-{images[name].image_id}" for name in spaced}
+            _rename_images(db, images, aliases)
     pairs_path = scratch_dir / "pairs.txt"
     pairs_path.write_text("".join(f"{aliases.get(a, a)} {aliases.get(b, b)}\n" for a, b in pairs))
     options = pycolmap.FeatureMatchingOptions()
@@ -477,9 +480,10 @@ def _match_pairs(working: Path, pairs: Sequence[tuple[str, str]], matching: Matc
             device=pycolmap.Device.cpu,
         )
     finally:
-        with pycolmap.Database.open(working) as db:
-            _rename_images(db, {alias: images[name] for name, alias in aliases.items()},
-                           {alias: name for name, alias in aliases.items()})
+        if aliases:
+            with pycolmap.Database.open(working) as db:
+                _rename_images(db, {alias: images[name] for name, alias in aliases.items()},
+                               {alias: name for name, alias in aliases.items()})
 
 
 def _rename_images(db: pycolmap.Database, images: dict[str, pycolmap.Image], new_names: dict[str, str]) -> None:
