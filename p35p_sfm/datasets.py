@@ -71,16 +71,22 @@ def crop_window(width: int, height: int) -> tuple[int, int, int, int]:
     return width // 4, height // 4, width // 2, height // 2
 
 
+#: File endings :func:`write_cropped_images` takes for images (compared in lower case).
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
 def write_cropped_images(source: Path, target: Path, crop: Callable[[str], bool] = is_cropped) -> list[str]:
     """Copy the images in ``source`` to ``target``, centre-cropping those ``crop`` selects.
 
-    Crops are written as JPEG at quality 95; the other images are copied byte for byte. Each
-    file is written atomically (:mod:`p35p_sfm.io`), replacing one of the same name.
-    Returns the names of the cropped images.
+    Images are the files ending in .jpg, .jpeg or .png in any letter case. Crops keep their
+    name and so their format (JPEG at quality 95); the other images are copied byte for
+    byte. Each file is written atomically (:mod:`p35p_sfm.io`), replacing one of the same
+    name. Returns the names of the cropped images.
     """
     target.mkdir(parents=True, exist_ok=True)
     cropped = []
-    for path in sorted(source.glob("*.jpg")):
+    images = (path for path in source.iterdir() if path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES)
+    for path in sorted(images):
         with atomic_path(target / path.name) as tmp:
             if not crop(path.name):
                 shutil.copyfile(path, tmp)
