@@ -231,7 +231,10 @@ class MappingSession:
         database_cache: pycolmap.DatabaseCache,
         config: MapperConfig,
         observers: Sequence[Observer] = (),
+        keypoints: dict[int, np.ndarray] | None = None,
     ) -> None:
+        """``keypoints``: (N, 2) pixel positions per image id (:func:`read_keypoints`), read from
+        the model's images when absent."""
         self.database_cache = database_cache
         self.config = config
         self.observers = tuple(observers)
@@ -239,7 +242,7 @@ class MappingSession:
         self.mapper_options = _mapper_options(config)
         self.triangulation_options = _triangulation_options(config)
         self._reconstruction: pycolmap.Reconstruction | None = None
-        self._keypoints: dict[int, np.ndarray] = {}
+        self._keypoints: dict[int, np.ndarray] = dict(keypoints or {})
         #: Frames registered by the mapper itself (the initial pair), which its counters know.
         self.mapper_frame_ids: set[int] = set()
         #: How often the initial-pair requirements have been relaxed.
@@ -285,7 +288,11 @@ class MappingSession:
         return self.database_cache.correspondence_graph
 
     def keypoints(self, image_id: int) -> np.ndarray:
-        """(N, 2) pixel positions of an image's 2D points (fixed for the run, so cached)."""
+        """(N, 2) pixel positions of an image's 2D points (fixed for the run, so cached).
+
+        Read from the database when the session was given them (one array per image),
+        else from the model's image, one 2D point at a time (a millisecond per thousand).
+        """
         xy = self._keypoints.get(image_id)
         if xy is None:
             points2D = self.reconstruction.images[image_id].points2D
@@ -295,6 +302,11 @@ class MappingSession:
 
     def notify(self, event) -> None:
         notify(self.observers, event)
+
+
+def read_keypoints(database: pycolmap.Database, cache: pycolmap.DatabaseCache) -> dict[int, np.ndarray]:
+    """(N, 2) keypoint positions of every image in ``cache``, as its 2D points hold them."""
+    return {image_id: database.read_keypoints(image_id)[:, :2].astype(np.float64) for image_id in cache.images}
 
 
 # --------------------------------------------------------------------------- registration
@@ -511,7 +523,8 @@ def register_image(
         result.reason = f"{len(point2D_idxs)} 2D-3D correspondences < {config.abs_pose_min_num_inliers}"
         return result
     points2D = session.keypoints(image_id)[point2D_idxs]
-    points3D = np.array([rec.points3D[int(i)].xyz for i in point3D_ids])
+    model_points3D = rec.points3D
+    points3D = np.array([model_points3D[int(i)].xyz for i in point3D_ids])
     result.points2D, result.points3D = points2D, points3D
     min_inliers = max(config.abs_pose_min_num_inliers, config.abs_pose_min_inlier_ratio * len(point2D_idxs))
 
@@ -636,8 +649,9 @@ def _adjust_local_bundle_once(
                     ba_config.set_constant_sensor_from_rig_pose(sensor_id)
         # New and short-track points move; long tracks are already stable and slow BA down.
         variable = set()
+        points3D = rec.points3D
         for point3D_id in point3D_ids:
-            if rec.exists_point3D(point3D_id) and rec.points3D[point3D_id].track.length() <= 15:
+            if rec.exists_point3D(point3D_id) and points3D[point3D_id].track.length() <= 15:
                 ba_config.add_variable_point(point3D_id)
                 variable.add(point3D_id)
         options = _ba_options(config, "local", robust=robust)
@@ -761,25 +775,25 @@ def _centred_keypoints(session: MappingSession, image_id: int) -> np.ndarray:
     return session.keypoints(image_id) - np.array([camera.principal_point_x, camera.principal_point_y])
 
 
-def _essential_focal(F: np.ndarray, focal1: float, candidates2: np.ndarray) -> float:
-    """The focal of image 2 that makes ``K2ᵀ F K1`` closest to an essential matrix (equal singular values).
+def _essential_focal(F: np.ndarray, focal1: float, min_focal2: float, max_focal2: float) -> float:
+    """The focal of image 2 that makes ``K2ᵀ F K1`` closest to an essential matrix, in a range.
 
-    ``F`` maps principal-point-centred pixels; ``candidates2`` is a fine log-spaced grid.
+    ``F`` maps principal-point-centred pixels. With ``E = diag(f, f, 1) M``, ``M = F K1`` of
+    rank 2, and ``w = f²``, the two non-zero squared singular values of ``E`` have the sum
+    ``T = a w + c`` and the product ``P = p w² + q w`` (``A = M Mᵀ``: ``a = A00 + A11``,
+    ``c = A22``, ``p`` the upper-left 2×2 minor, ``q`` the other two principal minors).
+    They are most nearly equal where ``P / T²`` peaks, at ``w = q c / (a q - 2 p c)``; the
+    ratio rises up to that point and falls after it, so outside the range the nearer end wins.
     """
     m = F @ np.diag([focal1, focal1, 1.0])
-    e = np.repeat(m[None], len(candidates2), axis=0)
-    e[:, :2, :] *= candidates2[:, None, None]
-    sv = np.linalg.svd(e, compute_uv=False)
-    cost = (sv[:, 0] - sv[:, 1]) / (sv[:, 0] + sv[:, 1])
-    k = int(np.argmin(cost))
-    if 0 < k < len(cost) - 1:
-        # Parabola through the neighbours, in log focal.
-        c0, c1, c2 = cost[k - 1 : k + 2]
-        denominator = c0 - 2 * c1 + c2
-        step = 0.5 * (c0 - c2) / denominator if denominator > 0 else 0.0
-        log_f = np.log(candidates2)
-        return float(np.exp(log_f[k] + step * (log_f[k + 1] - log_f[k])))
-    return float(candidates2[k])
+    A = m @ m.T
+    a, c = A[0, 0] + A[1, 1], A[2, 2]
+    p = A[0, 0] * A[1, 1] - A[0, 1] ** 2
+    q = A[0, 0] * A[2, 2] - A[0, 2] ** 2 + A[1, 1] * A[2, 2] - A[1, 2] ** 2
+    denominator = a * q - 2 * p * c
+    # No peak (ratio rising for every w): the largest focal is the best one.
+    w = q * c / denominator if denominator > 0 else math.inf
+    return float(np.clip(math.sqrt(w), min_focal2, max_focal2))
 
 
 def _triangulate_midpoint(rotation: np.ndarray, t: np.ndarray, n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
@@ -941,8 +955,12 @@ def calibrate_initial_pair(
     matches = session.correspondence_graph.extract_matches_between_images(image_id1, image_id2)
     x1 = _centred_keypoints(session, image_id1)[matches[:, 0]]
     x2 = _centred_keypoints(session, image_id2)[matches[:, 1]]
-    # Capped: the homography of a non-planar pair finds few inliers and would use every trial.
-    ransac = pycolmap.RANSACOptions(max_error=config.init_max_error, random_seed=config.seed, max_num_trials=2000)
+    # The matches are verified already (inlier ratio near 1): pycolmap's default of at least
+    # 1000 trials would cost more than the rest of the fit. Capped: the homography of a
+    # non-planar pair finds few inliers and would use every trial.
+    ransac = pycolmap.RANSACOptions(
+        max_error=config.init_max_error, random_seed=config.seed, min_num_trials=100, max_num_trials=2000
+    )
     fundamental = pycolmap.estimate_fundamental_matrix(x1, x2, ransac)
     if fundamental is None or fundamental["num_inliers"] < config.abs_pose_min_num_inliers:
         return None
@@ -957,7 +975,6 @@ def calibrate_initial_pair(
 
     size1 = max(camera1.width, camera1.height)
     size2 = max(camera2.width, camera2.height)
-    fine2 = size2 * np.exp(np.linspace(np.log(config.min_focal_ratio), np.log(config.max_focal_ratio), 200))
     shared = camera1.camera_id == camera2.camera_id
     two_free = free1 and free2 and not shared and planar
 
@@ -972,7 +989,9 @@ def calibrate_initial_pair(
             return camera1.mean_focal_length(), size2 * f
         if not free2:
             return size1 * f, camera2.mean_focal_length()
-        return size1 * f, _essential_focal(fundamental["F"], size1 * f, fine2)
+        return size1 * f, _essential_focal(
+            fundamental["F"], size1 * f, config.min_focal_ratio * size2, config.max_focal_ratio * size2
+        )
 
     def poses(f1: float, f2: float) -> list[tuple[np.ndarray, np.ndarray]]:
         """Relative poses (R, t) the two-view geometry allows for these focal lengths."""
@@ -1214,12 +1233,13 @@ def run_mapper(
         cache = pycolmap.DatabaseCache.create(
             database, pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches)
         )
+        keypoints = read_keypoints(database, cache)
     logger.info("database %s: %d images, %d cameras", database_path, cache.num_images(), cache.num_cameras())
     models: list[pycolmap.Reconstruction] = []
     done: set[str] = set()
     remaining: pycolmap.DatabaseCache | None = cache if cache.num_images() >= 2 else None
     while remaining is not None and len(models) < config.max_num_models:
-        session = MappingSession(remaining, config, observers)
+        session = MappingSession(remaining, config, observers, keypoints)
         model = _reconstruct_one(session, image_dir, len(models))
         if model is None:
             break

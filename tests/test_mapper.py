@@ -14,6 +14,7 @@ from p35p_sfm.events import BundleAdjusted, ImageRegistered, ModelFinished, Poin
 from p35p_sfm.mapper import (
     MapperConfig,
     MappingSession,
+    _essential_focal,
     adjust_local_bundle,
     calibrate_initial_pair,
     register_image,
@@ -138,6 +139,22 @@ def test_initial_pair_focal_lengths_come_from_a_third_view(scene) -> None:
     angle = np.degrees((cam2_from_cam1.rotation * true_relative.rotation.inverse()).angle())
     assert angle < 1.0
     session.end_model(discard=True)
+
+
+def test_essential_focal_is_exact_on_a_noise_free_pair() -> None:
+    """For a known focal of image 1, the closed form gives image 2's focal; outside the range, its nearer end."""
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        f1, f2 = rng.uniform(300, 5000, size=2)
+        rotation = pycolmap.Rotation3d(rng.normal(size=3) * 0.3).matrix()
+        t = rng.normal(size=3)
+        cross = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+        # Principal-point-centred pixels: F = K2^-T [t]x R K1^-1.
+        F = np.diag([1 / f2, 1 / f2, 1.0]) @ cross @ rotation @ np.diag([1 / f1, 1 / f1, 1.0])
+        F *= rng.uniform(0.1, 10)  # F's scale is arbitrary
+        assert _essential_focal(F, f1, 100.0, 10000.0) == pytest.approx(f2, rel=1e-6)
+        assert _essential_focal(F, f1, 2 * f2, 3 * f2) == pytest.approx(2 * f2)
+        assert _essential_focal(F, f1, f2 / 3, f2 / 2) == pytest.approx(f2 / 2)
 
 
 def test_register_and_adjust_an_image_into_an_existing_model(scene, mapped) -> None:
