@@ -41,6 +41,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+import numpy as np
 import pycolmap
 
 from p35p_sfm.datasets import FOUNTAIN, LUND_DOOR, crop_ground_truth, data_root, find_scene, write_cropped_images
@@ -132,6 +133,7 @@ def bench_scene(
     for method in ("ours", "stock"):
         shutil.copyfile(database, work / f"{method}.db")
     runs: dict[str, list[dict[str, Any]]] = {"ours": [], "stock": []}
+    last: dict[str, pycolmap.Reconstruction] = {}
     for repeat in range(args.repeats):
         order = ("ours", "stock") if repeat % 2 == 0 else ("stock", "ours")
         for method in order:
@@ -141,6 +143,7 @@ def bench_scene(
                 models, wall, cpu = run_stock(work / "stock.db", image_dir, work / "stock_sparse", args.num_threads)
             runs[method].append(measure(models, truth) | {"wall_s": wall, "cpu_s": cpu})
             if models:
+                last[method] = models[0]
                 model_dir = work / f"{method}_model"
                 model_dir.mkdir(exist_ok=True)
                 models[0].write(model_dir)
@@ -148,7 +151,46 @@ def bench_scene(
     for method in ("ours", "stock"):
         row[method] = summarize(runs[method])
     row["ratio"] = {key: row["ours"][key] / row["stock"][key] for key in ("wall_s", "cpu_s")}
+    if len(last) == 2:
+        row["agreement"] = compare_models(last["ours"], last["stock"], truth)
     return row
+
+
+def compare_models(
+    ours: pycolmap.Reconstruction, stock: pycolmap.Reconstruction, truth: pycolmap.Reconstruction
+) -> dict[str, float]:
+    """How far apart the two mappers' models are: are their errors those of one solution?
+
+    ``shared_observations``: observations (image name, 2D point) in both models over those in
+    either. ``center_difference_*``: per image registered in both, the distance between its two
+    camera centres, each model mapped onto ``truth`` by its own Sim3 (ground-truth units).
+    """
+    def observations(model: pycolmap.Reconstruction) -> set[tuple[str, int]]:
+        return {
+            (image.name, int(idx))
+            for image in model.images.values()
+            if image.has_pose
+            for idx in image.get_observation_point2D_idxs()
+        }
+
+    mine, theirs = observations(ours), observations(stock)
+    result = {"shared_observations": len(mine & theirs) / max(1, len(mine | theirs))}
+    aligned = []
+    for model in (ours, stock):
+        sim3 = evaluate_model(model, truth).sim3
+        if sim3 is None:
+            return result
+        aligned.append({
+            image.name: sim3.matrix()[:, :3] @ image.projection_center() + sim3.matrix()[:, 3]
+            for image in model.images.values()
+            if image.has_pose
+        })
+    names = sorted(aligned[0].keys() & aligned[1].keys())
+    distances = [float(np.linalg.norm(aligned[0][n] - aligned[1][n])) for n in names]
+    if distances:
+        result["center_difference_median"] = statistics.median(distances)
+        result["center_difference_max"] = max(distances)
+    return result
 
 
 def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -176,7 +218,16 @@ def _pair(row: dict[str, Any], key: str, scale: float, spec: str) -> str:
     return "/".join("-" if v is None else format(scale * v, spec) for v in values)
 
 
-def format_table(report: dict[str, Any]) -> str:
+LEGEND = (
+    "reg: ground-truth images in the largest model; all: images registered in all models; mdl: models.\n"
+    "centre: 1e-3 ground-truth units (mm for fountain-P11; the lund-door reference has an arbitrary scale).\n"
+    "Errors are those of the largest model; wall/cpu: mapping stage only (process CPU time, all threads).\n"
+    "models agree: the two largest models of the last run, observations in both / in either, and the distance\n"
+    "between an image's two camera centres, each model aligned to the ground truth (units as centre)."
+)
+
+
+def format_table(report: dict[str, Any], *, legend: bool = True) -> str:
     header = (
         f"{'scene':<17} {'mapper':<6} {'reg':>5} {'all':>3} {'mdl':>3}  {'rot ° med/max':>13}  "
         f"{'centre med/max':>15}  {'focal % med/max':>15}  {'wall s':>6} {'cpu s':>6}"
@@ -199,11 +250,15 @@ def format_table(report: dict[str, Any]) -> str:
                 f"{r['wall_s']:>6.2f} {r['cpu_s']:>6.2f}"
             )
         lines.append(f"{'':<17} {'ours/stock':<{len(header) - 32}} {row['ratio']['wall_s']:>6.2f} {row['ratio']['cpu_s']:>6.2f}")
-    lines.append(
-        "reg: ground-truth images in the largest model; all: images registered in all models; mdl: models.\n"
-        "centre: 1e-3 ground-truth units (mm for fountain-P11; the lund-door reference has an arbitrary scale).\n"
-        "Errors are those of the largest model; wall/cpu: mapping stage only (process CPU time, all threads)."
-    )
+        agreement = row.get("agreement")
+        if agreement and "center_difference_max" in agreement:
+            lines.append(
+                f"{'':<17} models agree: {100 * agreement['shared_observations']:.2f} % of observations shared, "
+                f"centres {1000 * agreement['center_difference_median']:.2f} / "
+                f"{1000 * agreement['center_difference_max']:.2f} apart (med/max)"
+            )
+    if legend:
+        lines.append(LEGEND)
     return "\n".join(lines)
 
 
@@ -245,7 +300,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             truth = load_ground_truth(folder / "colmap_ground_truth")
             row = bench_scene(folder / "images", truth, work / scene, args, use_exif_focal=scene == "lund-door")
         report["scenes"][scene] = row
-        print("\n".join(format_table({**report, "scenes": {scene: row}}).splitlines()[3:6]), file=sys.stderr, flush=True)
+        print("\n".join(format_table({**report, "scenes": {scene: row}}, legend=False).splitlines()[3:]), file=sys.stderr, flush=True)
     if not report["scenes"]:
         print(f"no scene found in {data} (set P35P_DATA to the datasets folder)", file=sys.stderr)
         return 1
