@@ -64,7 +64,7 @@ class MapperConfig:
     init_max_forward_motion: float = 0.95
     init_min_tri_angle: float = 16.0  # degrees
     init_max_reg_trials: int = 2
-    init_num_relaxations: int = 2  # halve min inliers, then min angle, this many times
+    init_num_relaxations: int = 4  # halve min inliers, then min angle, in turn, this many times
     init_num_trials: int = 50  # initial pairs tried per model before giving up
     init_calibrate_focal: bool = True  # search the initial pair's untrusted focal lengths (third-view score)
     init_focal_search_min_ratio: float = 0.35  # search range, multiples of max(width, height)
@@ -1047,10 +1047,11 @@ def _find_initial_pair(session: MappingSession) -> tuple[int, int, pycolmap.Rigi
             return image_id1, image_id2, cam2_from_cam1
         if session.init_relaxations >= session.config.init_num_relaxations:
             return None
-        # Like stock COLMAP: accept fewer inliers first, then a smaller angle too.
+        # Like stock COLMAP: halve the minimum inliers, then the minimum angle, in turn.
         session.init_relaxations += 1
-        options.init_min_num_inliers = max(1, options.init_min_num_inliers // 2)
-        if session.init_relaxations > 1:
+        if session.init_relaxations % 2 == 1:
+            options.init_min_num_inliers = max(1, options.init_min_num_inliers // 2)
+        else:
             options.init_min_tri_angle /= 2
         mapper.reset_initialization_stats()
         logger.info(
