@@ -1,4 +1,4 @@
-"""The public scenes the tests and benchmarks run on, and the cropped variant made from one.
+"""The public scenes the tests and benchmarks run on, and the cropped and zoomed variants made from them.
 
 The scenes are not part of the project: they are looked for in the datasets folder,
 ``$P35P_DATA`` if set, else ``../shared/datasets`` beside the source checkout (see
@@ -12,7 +12,9 @@ The scenes are not part of the project: they are looked for in the datasets fold
 The *cropped variant* of fountain-P11 (:func:`write_cropped_images`, :func:`crop_ground_truth`)
 has its odd-numbered images centre-cropped to half size: their focal length in pixels is
 unchanged, so the default focal guess 1.2·max(w, h) is 0.67× the truth for the crops and 1.34×
-for the full images, off by 2× between the two.
+for the full images, off by 2× between the two. The *zoomed variant* of lund-door
+(``zoom=True``) has every image's centre window resampled to the full size, as a digital zoom
+with the EXIF stripped: at a fraction of 0.3 the guess is 0.29× the truth for every image.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import cv2
+import numpy as np
 import pycolmap
 
 from .io import atomic_path
@@ -58,7 +61,7 @@ def find_scene(name: str, root: Path, *, require: Sequence[str] = ("images",)) -
     return folder
 
 
-# --------------------------------------------------------------------------- cropped variant
+# --------------------------------------------------------------------------- cropped and zoomed variants
 
 
 def is_cropped(name: str) -> bool:
@@ -66,22 +69,35 @@ def is_cropped(name: str) -> bool:
     return int(Path(name).stem) % 2 == 1
 
 
-def crop_window(width: int, height: int) -> tuple[int, int, int, int]:
-    """(x0, y0, w, h) of the centred half-size crop of a ``width``×``height`` image."""
-    return width // 4, height // 4, width // 2, height // 2
+def crop_window(width: int, height: int, fraction: float = 0.5) -> tuple[int, int, int, int]:
+    """(x0, y0, w, h) of the centred crop of ``fraction`` of each side of a ``width``×``height`` image."""
+    if not 0 < fraction <= 1:
+        raise ValueError(f"crop fraction must be in (0, 1], got {fraction}")
+    return (
+        int(width * (1 - fraction) / 2), int(height * (1 - fraction) / 2), int(width * fraction), int(height * fraction)
+    )
 
 
 #: File endings :func:`write_cropped_images` takes for images (compared in lower case).
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
-def write_cropped_images(source: Path, target: Path, crop: Callable[[str], bool] = is_cropped) -> list[str]:
+def write_cropped_images(
+    source: Path,
+    target: Path,
+    crop: Callable[[str], bool] = is_cropped,
+    *,
+    fraction: float = 0.5,
+    zoom: bool = False,
+) -> list[str]:
     """Copy the images in ``source`` to ``target``, centre-cropping those ``crop`` selects.
 
-    Images are the files ending in .jpg, .jpeg or .png in any letter case. Crops keep their
-    name and so their format (JPEG at quality 95); the other images are copied byte for
-    byte. Each file is written atomically (:mod:`p35p_sfm.io`), replacing one of the same
-    name. Returns the names of the cropped images.
+    A crop keeps ``fraction`` of each side (:func:`crop_window`); with ``zoom`` it is resampled
+    (bicubic) back to the image's size, as a camera's digital zoom by ``1 / fraction`` would
+    make it. Images are the files ending in .jpg, .jpeg or .png in any letter case. Crops
+    keep their name and so their format (JPEG at quality 95) but no EXIF; the other images
+    are copied byte for byte. Each file is written atomically (:mod:`p35p_sfm.io`), replacing
+    one of the same name. Returns the names of the cropped images.
     """
     target.mkdir(parents=True, exist_ok=True)
     cropped = []
@@ -92,24 +108,49 @@ def write_cropped_images(source: Path, target: Path, crop: Callable[[str], bool]
                 shutil.copyfile(path, tmp)
                 continue
             picture = cv2.imread(str(path))
-            x0, y0, w, h = crop_window(picture.shape[1], picture.shape[0])
-            if not cv2.imwrite(str(tmp), picture[y0 : y0 + h, x0 : x0 + w], [cv2.IMWRITE_JPEG_QUALITY, 95]):
+            if picture is None:
+                raise RuntimeError(f"cannot read {path}")
+            height, width = picture.shape[:2]
+            x0, y0, w, h = crop_window(width, height, fraction)
+            picture = picture[y0 : y0 + h, x0 : x0 + w]
+            if zoom:
+                picture = cv2.resize(picture, (width, height), interpolation=cv2.INTER_CUBIC)
+            quality = [cv2.IMWRITE_JPEG_QUALITY, 95] if path.suffix.lower() in (".jpg", ".jpeg") else []
+            if not cv2.imwrite(str(tmp), picture, quality):
                 raise RuntimeError(f"cannot write {target / path.name}")
         cropped.append(path.name)
     return cropped
 
 
-def crop_ground_truth(truth: pycolmap.Reconstruction, names: Sequence[str]) -> pycolmap.Reconstruction:
-    """Ground truth of the cropped variant: same poses and focal, half the size, principal point shifted.
+def crop_ground_truth(
+    truth: pycolmap.Reconstruction, names: Sequence[str], *, fraction: float = 0.5, zoom: bool = False
+) -> pycolmap.Reconstruction:
+    """Ground truth of images that :func:`write_cropped_images` cropped, as a copy of ``truth``.
 
-    ``truth`` is left as it is; images ``names`` (those :func:`write_cropped_images` cropped)
-    get the crop's size and principal point in the copy returned.
+    Poses stay. A crop has the window's size, the same focal length and the principal point
+    moved with the window; a zoomed crop keeps the image's size, and its focal length and
+    principal point (in the window) scale by the resampling, ``width / w`` across and
+    ``height / h`` down (a single focal length by their mean; distortion, in normalised
+    coordinates, is unchanged). ``truth`` is left as it is.
     """
     truth = pycolmap.Reconstruction(truth)
-    for name in names:
-        camera = truth.cameras[truth.find_image_with_name(name).camera_id]
-        x0, y0, w, h = crop_window(camera.width, camera.height)
-        fx, fy, cx, cy = camera.params  # PINHOLE, as load_ground_truth makes Strecha cameras
-        camera.width, camera.height = w, h
-        camera.params = [fx, fy, cx - x0, cy - y0]
+    images = [truth.find_image_with_name(name) for name in names]
+    if None in images:
+        raise ValueError(f"not in the ground truth: {[n for n, i in zip(names, images) if i is None]}")
+    camera_ids = {image.camera_id for image in images}
+    shared = [i.name for i in truth.images.values() if i.camera_id in camera_ids and i.name not in set(names)]
+    if shared:
+        raise ValueError(f"images {shared} share a camera with cropped ones: give them the same crop")
+    for camera_id in camera_ids:  # a camera shared by several cropped images changes once
+        camera = truth.cameras[camera_id]
+        x0, y0, w, h = crop_window(camera.width, camera.height, fraction)
+        scale_x, scale_y = (camera.width / w, camera.height / h) if zoom else (1.0, 1.0)
+        params = np.array(camera.params, dtype=np.float64)
+        focal_idxs = list(camera.focal_length_idxs())
+        params[focal_idxs] *= (scale_x, scale_y) if len(focal_idxs) == 2 else (scale_x + scale_y) / 2
+        cx, cy = camera.principal_point_idxs()
+        params[cx], params[cy] = (params[cx] - x0) * scale_x, (params[cy] - y0) * scale_y
+        if not zoom:
+            camera.width, camera.height = w, h
+        camera.params = params
     return truth

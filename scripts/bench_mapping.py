@@ -14,6 +14,11 @@ exhaustive matching, one camera per image), so only the mapping stage differs. S
 - ``lund-door``: lund-door with its EXIF focal lengths as priors; reference = the COLMAP
   text model in ``colmap_ground_truth/`` (a reconstruction; centre errors in its units).
 - ``lund-door-noexif``: the same with the EXIF focal ignored (``use_exif_focal=false``).
+- ``lund-door-zoomed``: every lund-door image digitally zoomed: its centre window of
+  ``F`` of each side resampled to the full size, no EXIF (a phone's zoom, metadata
+  stripped). The focal length grows by ``1 / F``, so at ``F = 0.3`` the guess is 0.29× the
+  truth for every image and no pair starts near it. One row per ``--zoom-fractions`` value,
+  named ``lund-door-zF``; reference = the COLMAP model with focal and principal point scaled.
 
 For each scene and mapper: images registered (largest model, and in all models), number of
 models, relative rotation / camera-centre / focal errors against ground truth (median and
@@ -39,7 +44,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import pycolmap
@@ -53,7 +58,7 @@ from p35p_sfm.mapper import MapperConfig, run_mapper
 from p35p_sfm.matching import MatchingConfig, match_features
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENES = ("fountain", "fountain-cropped", "lund-door", "lund-door-noexif")
+SCENES = ("fountain", "fountain-cropped", "lund-door", "lund-door-noexif", "lund-door-zoomed")
 
 
 # --------------------------------------------------------------------------- running both mappers
@@ -262,6 +267,34 @@ def format_table(report: dict[str, Any], *, legend: bool = True) -> str:
     return "\n".join(lines)
 
 
+def bench_variants(
+    scene: str, folder: Path, work: Path, args: argparse.Namespace
+) -> Iterator[tuple[str, dict[str, Any]]]:
+    """(row label, :func:`bench_scene` row) of ``scene`` (one row per zoom fraction for the zoomed one)."""
+    if scene == "fountain":
+        print(f"{scene} ...", file=sys.stderr, flush=True)
+        yield scene, bench_scene(folder / "images", load_ground_truth(folder), work / scene, args)
+    elif scene == "fountain-cropped":
+        print(f"{scene} ...", file=sys.stderr, flush=True)
+        images = work / scene / "images"
+        cropped = write_cropped_images(folder / "images", images)
+        truth = crop_ground_truth(load_ground_truth(folder), cropped)
+        yield scene, bench_scene(images, truth, work / scene, args) | {"cropped_images": cropped}
+    elif scene == "lund-door-zoomed":
+        reference = load_ground_truth(folder / "colmap_ground_truth")
+        for fraction in args.zoom_fractions:
+            label = f"lund-door-z{fraction:g}"
+            print(f"{label} ...", file=sys.stderr, flush=True)
+            images = work / label / "images"
+            zoomed = write_cropped_images(folder / "images", images, lambda _: True, fraction=fraction, zoom=True)
+            truth = crop_ground_truth(reference, zoomed, fraction=fraction, zoom=True)
+            yield label, bench_scene(images, truth, work / label, args) | {"zoom_fraction": fraction}
+    else:
+        print(f"{scene} ...", file=sys.stderr, flush=True)
+        truth = load_ground_truth(folder / "colmap_ground_truth")
+        yield scene, bench_scene(folder / "images", truth, work / scene, args, use_exif_focal=scene == "lund-door")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--max-image-size", type=int, default=1600, help="longest side SIFT sees (default 1600)")
@@ -270,6 +303,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--num-threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=1, help="mapping runs per mapper; times are medians")
     parser.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES))
+    parser.add_argument("--zoom-fractions", nargs="+", type=float, default=[0.3], metavar="F",
+                        help="lund-door-zoomed: share of each side zoomed into (default 0.3)")
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
@@ -287,20 +322,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if folder is None:
             print(f"{scene}: not found at {data / name} (set P35P_DATA); skipped", file=sys.stderr)
             continue
-        print(f"{scene} ...", file=sys.stderr, flush=True)
-        if scene == "fountain":
-            row = bench_scene(folder / "images", load_ground_truth(folder), work / scene, args)
-        elif scene == "fountain-cropped":
-            images = work / scene / "images"
-            cropped = write_cropped_images(folder / "images", images)
-            truth = crop_ground_truth(load_ground_truth(folder), cropped)
-            row = bench_scene(images, truth, work / scene, args)
-            row["cropped_images"] = cropped
-        else:
-            truth = load_ground_truth(folder / "colmap_ground_truth")
-            row = bench_scene(folder / "images", truth, work / scene, args, use_exif_focal=scene == "lund-door")
-        report["scenes"][scene] = row
-        print("\n".join(format_table({**report, "scenes": {scene: row}}, legend=False).splitlines()[3:]), file=sys.stderr, flush=True)
+        for label, row in bench_variants(scene, folder, work, args):
+            report["scenes"][label] = row
+            table = format_table({**report, "scenes": {label: row}}, legend=False)
+            print("\n".join(table.splitlines()[3:]), file=sys.stderr, flush=True)
     if not report["scenes"]:
         print(f"no scene found in {data} (set P35P_DATA to the datasets folder)", file=sys.stderr)
         return 1

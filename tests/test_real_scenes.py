@@ -1,13 +1,15 @@
-"""Mapping real photos: fountain-P11 at a reduced size, our mapper beside stock pycolmap.
+"""Mapping real photos at a reduced size: our mapper beside stock pycolmap.
 
 Both mappers run on copies of one database per scene (SIFT at ``SIZE`` px on the CPU,
-exhaustive matching) and are evaluated against the Strecha ground truth, so the only
-difference measured is the mapping. Two scenes:
+exhaustive matching) and are evaluated against the ground truth (Strecha's for fountain-P11,
+the reference model for lund-door), so the only difference measured is the mapping. Scenes:
 
 - fountain-P11 as it is (no EXIF: every focal length unknown, prior 1.2·max(w, h) = 1.34×
   the truth);
 - the same with its odd-numbered images centre-cropped to half size: their focal length in
-  pixels is unchanged, so their prior is 0.67× the truth, off by 2× from the full images'.
+  pixels is unchanged, so their prior is 0.67× the truth, off by 2× from the full images';
+- lund-door with every image digitally zoomed 3.3× (the centre 0.3 of each side resampled to
+  the full size, no EXIF): every prior is 0.29× the truth, so no initial pair starts near it.
 
 The scenes and the cropping come from ``p35p_sfm.datasets``, and the database and both mapper
 runs are set up as in ``scripts/bench_mapping.py``, so the test and the benchmark measure the
@@ -40,21 +42,35 @@ SIZE = 400  # longest side SIFT sees: the whole file then takes 10–20 s on 2 c
 THREADS = 2
 
 
-def _line(name: str, evaluation: Evaluation) -> str:
+def _line(name: str, evaluation: Evaluation, centre_unit: str) -> str:
     s = evaluation.summary()
+
+    def pair(key: str, scale: float, spec: str, unit: str) -> str:
+        values = [s[f"{key}_median"], s[f"{key}_max"]]
+        return " max ".join("-" if v is None else f"{scale * v:{spec}}{unit}" for v in values)
+
     return (
         f"{name:>6}: {evaluation.num_registered}/{evaluation.num_ground_truth} registered, "
-        f"rotation median {s['rotation_error_deg_median']:.3f}° max {s['rotation_error_deg_max']:.3f}°, "
-        f"centre median {1000 * s['center_error_median']:.1f} mm max {1000 * s['center_error_max']:.1f} mm, "
-        f"focal median {100 * s['focal_error_median']:.2f} % max {100 * s['focal_error_max']:.2f} %"
+        f"rotation median {pair('rotation_error_deg', 1, '.3f', '°')}, "
+        f"centre median {pair('center_error', 1000, '.1f', centre_unit)}, "
+        f"focal median {pair('focal_error', 100, '.2f', ' %')}"
     )
 
 
-def _map_both(label: str, image_dir: Path, truth: pycolmap.Reconstruction, work: Path) -> SimpleNamespace:
+def _map_both(
+    label: str,
+    image_dir: Path,
+    truth: pycolmap.Reconstruction,
+    work: Path,
+    *,
+    allow_stock_failure: bool = False,
+    centre_unit: str = " mm",
+) -> SimpleNamespace:
     """One database for ``image_dir``, then ours and stock on copies of it, both evaluated.
 
     Features and exhaustive matching, then each mapper with seed 0 and no point colours; the
-    models are sorted largest first.
+    models are sorted largest first. ``allow_stock_failure``: stock may build no model (its
+    evaluation is then of an empty one); ``centre_unit`` labels the printed centre errors.
     """
     database = work / "database.db"
     extract_features(image_dir, database, FeaturesConfig(max_image_size=SIZE, num_threads=THREADS))
@@ -77,16 +93,16 @@ def _map_both(label: str, image_dir: Path, truth: pycolmap.Reconstruction, work:
     stock_wall = time.perf_counter() - start
     stock = sorted(models.values(), key=lambda m: -m.num_reg_images())
     assert ours, "our mapper built no model"
-    assert stock, "stock pycolmap built no model"
+    assert stock or allow_stock_failure, "stock pycolmap built no model"
     result = SimpleNamespace(
         ours=evaluate_model(ours[0], truth),
-        stock=evaluate_model(stock[0], truth),
+        stock=evaluate_model(stock[0] if stock else pycolmap.Reconstruction(), truth),
         num_ours_models=len(ours),
         estimators=Counter(e.estimator for e in events if isinstance(e, ImageRegistered)),
     )
     print(f"\n{label} at {SIZE} px: mapping ours {ours_wall:.1f} s, stock {stock_wall:.1f} s")
-    print(_line("ours", result.ours))
-    print(_line("stock", result.stock))
+    print(_line("ours", result.ours, centre_unit))
+    print(_line("stock", result.stock, centre_unit))
     return result
 
 
@@ -150,4 +166,31 @@ def test_cropped_images_registered_with_their_focal_length(cropped) -> None:
             f"{100 * ours.focal_error:.2f} %, stock {stock} (truth {row.ground_truth_focal_length:.0f} px)"
         )
     worst = max(row.focal_error for row in cropped.ours.images)
+    assert worst < 0.02, f"worst focal error {100 * worst:.2f} %"
+
+
+ZOOM_FRACTION = 0.3  # stock's first pair at the 0.29× guess goes astray here (benchmark: 3/12)
+
+
+@pytest.fixture(scope="module")
+def zoomed(lund_door_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
+    work = tmp_path_factory.mktemp("lund-door-zoomed")
+    names = write_cropped_images(
+        lund_door_dir / "images", work / "images", lambda _: True, fraction=ZOOM_FRACTION, zoom=True
+    )
+    assert len(names) == 12
+    truth = crop_ground_truth(
+        load_ground_truth(lund_door_dir / "colmap_ground_truth"), names, fraction=ZOOM_FRACTION, zoom=True
+    )
+    return _map_both(
+        "lund-door zoomed 3.3x", work / "images", truth, work, allow_stock_failure=True, centre_unit="e-3 (reference units)"
+    )
+
+
+def test_zoomed_images_all_registered_with_their_focal_length(zoomed) -> None:
+    """No image's prior is near the truth: the initial pair's focal search is what holds the model together."""
+    assert zoomed.ours.num_registered == 12
+    assert zoomed.num_ours_models == 1
+    assert zoomed.ours.num_registered >= zoomed.stock.num_registered
+    worst = max(row.focal_error for row in zoomed.ours.images)
     assert worst < 0.02, f"worst focal error {100 * worst:.2f} %"
