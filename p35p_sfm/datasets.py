@@ -71,11 +71,10 @@ def is_cropped(name: str) -> bool:
 
 def crop_window(width: int, height: int, fraction: float = 0.5) -> tuple[int, int, int, int]:
     """(x0, y0, w, h) of the centred crop of ``fraction`` of each side of a ``width``×``height`` image."""
-    if not 0 < fraction <= 1:
-        raise ValueError(f"crop fraction must be in (0, 1], got {fraction}")
-    return (
-        int(width * (1 - fraction) / 2), int(height * (1 - fraction) / 2), int(width * fraction), int(height * fraction)
-    )
+    w, h = int(width * fraction), int(height * fraction)
+    if not (0 < fraction <= 1 and w > 0 and h > 0):
+        raise ValueError(f"crop fraction must be in (0, 1] and leave a pixel of {width}×{height}, got {fraction}")
+    return int(width * (1 - fraction) / 2), int(height * (1 - fraction) / 2), w, h
 
 
 #: File endings :func:`write_cropped_images` takes for images (compared in lower case).

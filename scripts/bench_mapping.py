@@ -14,11 +14,14 @@ exhaustive matching, one camera per image), so only the mapping stage differs. S
 - ``lund-door``: lund-door with its EXIF focal lengths as priors; reference = the COLMAP
   text model in ``colmap_ground_truth/`` (a reconstruction; centre errors in its units).
 - ``lund-door-noexif``: the same with the EXIF focal ignored (``use_exif_focal=false``).
-- ``lund-door-zoomed``: every lund-door image digitally zoomed: its centre window of
-  ``F`` of each side resampled to the full size, no EXIF (a phone's zoom, metadata
-  stripped). The focal length grows by ``1 / F``, so at ``F = 0.3`` the guess is 0.29× the
-  truth for every image and no pair starts near it. One row per ``--zoom-fractions`` value,
-  named ``lund-door-zF``; reference = the COLMAP model with focal and principal point scaled.
+- ``lund-door-cropped``: every lund-door image centre-cropped to ``F`` of each side, no EXIF.
+  The focal length in pixels stays, so at ``F = 0.3`` the guess 1.2·max(w, h) is 0.29× the
+  truth for every image and no pair starts near it. One row per ``--fractions`` value, named
+  ``lund-door-cF``; reference = the COLMAP model with the principal point moved.
+- ``lund-door-zoomed``: the same crops resampled (bicubic) to the full size, as a phone's
+  digital zoom by ``1 / F`` with the metadata stripped: the focal length grows by ``1 / F``,
+  the guess is again 0.29× the truth at ``F = 0.3``. Rows ``lund-door-zF``; reference with
+  focal and principal point scaled.
 
 For each scene and mapper: images registered (largest model, and in all models), number of
 models, relative rotation / camera-centre / focal errors against ground truth (median and
@@ -58,7 +61,7 @@ from p35p_sfm.mapper import MapperConfig, run_mapper
 from p35p_sfm.matching import MatchingConfig, match_features
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENES = ("fountain", "fountain-cropped", "lund-door", "lund-door-noexif", "lund-door-zoomed")
+SCENES = ("fountain", "fountain-cropped", "lund-door", "lund-door-noexif", "lund-door-cropped", "lund-door-zoomed")
 
 
 # --------------------------------------------------------------------------- running both mappers
@@ -270,7 +273,7 @@ def format_table(report: dict[str, Any], *, legend: bool = True) -> str:
 def bench_variants(
     scene: str, folder: Path, work: Path, args: argparse.Namespace
 ) -> Iterator[tuple[str, dict[str, Any]]]:
-    """(row label, :func:`bench_scene` row) of ``scene`` (one row per zoom fraction for the zoomed one)."""
+    """(row label, :func:`bench_scene` row) of ``scene`` (one per fraction for the cropped/zoomed lund-door)."""
     if scene == "fountain":
         print(f"{scene} ...", file=sys.stderr, flush=True)
         yield scene, bench_scene(folder / "images", load_ground_truth(folder), work / scene, args)
@@ -280,15 +283,16 @@ def bench_variants(
         cropped = write_cropped_images(folder / "images", images)
         truth = crop_ground_truth(load_ground_truth(folder), cropped)
         yield scene, bench_scene(images, truth, work / scene, args) | {"cropped_images": cropped}
-    elif scene == "lund-door-zoomed":
+    elif scene in ("lund-door-cropped", "lund-door-zoomed"):
         reference = load_ground_truth(folder / "colmap_ground_truth")
-        for fraction in args.zoom_fractions:
-            label = f"lund-door-z{fraction:g}"
+        zoom = scene == "lund-door-zoomed"
+        for fraction in args.fractions:
+            label = f"lund-door-{'z' if zoom else 'c'}{fraction:g}"
             print(f"{label} ...", file=sys.stderr, flush=True)
             images = work / label / "images"
-            zoomed = write_cropped_images(folder / "images", images, lambda _: True, fraction=fraction, zoom=True)
-            truth = crop_ground_truth(reference, zoomed, fraction=fraction, zoom=True)
-            yield label, bench_scene(images, truth, work / label, args) | {"zoom_fraction": fraction}
+            names = write_cropped_images(folder / "images", images, lambda _: True, fraction=fraction, zoom=zoom)
+            truth = crop_ground_truth(reference, names, fraction=fraction, zoom=zoom)
+            yield label, bench_scene(images, truth, work / label, args) | {"fraction": fraction, "zoom": zoom}
     else:
         print(f"{scene} ...", file=sys.stderr, flush=True)
         truth = load_ground_truth(folder / "colmap_ground_truth")
@@ -303,8 +307,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--num-threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=1, help="mapping runs per mapper; times are medians")
     parser.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES))
-    parser.add_argument("--zoom-fractions", nargs="+", type=float, default=[0.3], metavar="F",
-                        help="lund-door-zoomed: share of each side zoomed into (default 0.3)")
+    parser.add_argument("--fractions", nargs="+", type=float, default=[0.3], metavar="F",
+                        help="lund-door-cropped/-zoomed: share of each side kept (default 0.3)")
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
