@@ -341,14 +341,13 @@ def _notify_registered(session: MappingSession, result: RegistrationResult) -> N
     )
 
 
-def _point3D_ids_of(image: pycolmap.Image) -> np.ndarray:
-    """point3D_id per 2D point of ``image`` (INVALID for untriangulated ones)."""
-    ids = np.full(image.num_points2D(), _INVALID_POINT3D_ID, dtype=np.uint64)
-    idxs = image.get_observation_point2D_idxs()
-    if idxs:
-        points2D = image.points2D
-        ids[idxs] = [points2D[i].point3D_id for i in idxs]
-    return ids
+def _point3D_ids_at(image: pycolmap.Image, point2D_idxs: np.ndarray) -> np.ndarray:
+    """point3D_id of each of the given 2D points of ``image`` (INVALID for untriangulated ones).
+
+    Read one point at a time (pycolmap has no bulk accessor), so only the points asked for.
+    """
+    points2D = image.points2D
+    return np.array([points2D[i].point3D_id for i in point2D_idxs.tolist()], dtype=np.uint64)
 
 
 def find_2d3d_correspondences(session: MappingSession, image_id: int) -> tuple[np.ndarray, np.ndarray]:
@@ -374,7 +373,7 @@ def find_2d3d_correspondences(session: MappingSession, image_id: int) -> tuple[n
         ):
             continue
         matches = graph.extract_matches_between_images(image_id, other_id)
-        point3D_ids = _point3D_ids_of(other)[matches[:, 1]]
+        point3D_ids = _point3D_ids_at(other, matches[:, 1])
         valid = point3D_ids != _INVALID_POINT3D_ID
         pairs.append(np.stack([matches[valid, 0].astype(np.uint64), point3D_ids[valid]], axis=1))
     if not pairs:
@@ -612,6 +611,10 @@ def _registered_counts(rec: pycolmap.Reconstruction) -> tuple[dict[int, int], di
     return per_camera, per_rig
 
 
+#: Longest track a local bundle adjustment moves beyond its images' own points (as stock COLMAP).
+_MAX_VARIABLE_TRACK_LENGTH = 15
+
+
 def _adjust_local_bundle_once(
     session: MappingSession, image_id: int, point3D_ids: set[int], *, robust: bool
 ) -> LocalBundleReport:
@@ -648,10 +651,16 @@ def _adjust_local_bundle_once(
                 for sensor_id in rec.rigs[rig_id].non_ref_sensors:
                     ba_config.set_constant_sensor_from_rig_pose(sensor_id)
         # New and short-track points move; long tracks are already stable and slow BA down.
+        # In a model of at most 15 images a longer track needs an image seeing the point twice
+        # (lund-door: 24 of 13.6k points), and moving it costs little: there the lengths,
+        # read a point at a time and the loop's main cost, are not read.
         variable = set()
         points3D = rec.points3D
+        check_length = rec.num_reg_images() > _MAX_VARIABLE_TRACK_LENGTH
         for point3D_id in point3D_ids:
-            if rec.exists_point3D(point3D_id) and points3D[point3D_id].track.length() <= 15:
+            if rec.exists_point3D(point3D_id) and (
+                not check_length or points3D[point3D_id].track.length() <= _MAX_VARIABLE_TRACK_LENGTH
+            ):
                 ba_config.add_variable_point(point3D_id)
                 variable.add(point3D_id)
         options = _ba_options(config, "local", robust=robust)
