@@ -1002,9 +1002,12 @@ def calibrate_initial_pair(
             fundamental["F"], size1 * f, config.min_focal_ratio * size2, config.max_focal_ratio * size2
         )
 
+    # Points in front of both cameras choose between decompositions: a few hundred vote as all would.
+    voters = np.linspace(0, len(x1) - 1, min(len(x1), 200)).astype(int)
+
     def poses(f1: float, f2: float) -> list[tuple[np.ndarray, np.ndarray]]:
         """Relative poses (R, t) the two-view geometry allows for these focal lengths."""
-        n1, n2 = x1 / f1, x2 / f2
+        n1, n2 = x1[voters] / f1, x2[voters] / f2
         if not planar:
             E = np.diag([f2, f2, 1.0]) @ fundamental["F"] @ np.diag([f1, f1, 1.0])
             return [_relative_pose(E, n1, n2)]
