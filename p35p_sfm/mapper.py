@@ -651,16 +651,10 @@ def _adjust_local_bundle_once(
                 for sensor_id in rec.rigs[rig_id].non_ref_sensors:
                     ba_config.set_constant_sensor_from_rig_pose(sensor_id)
         # New and short-track points move; long tracks are already stable and slow BA down.
-        # In a model of at most 15 images a longer track needs an image seeing the point twice
-        # (lund-door: 24 of 13.6k points), and moving it costs little: there the lengths,
-        # read a point at a time and the loop's main cost, are not read.
         variable = set()
         points3D = rec.points3D
-        check_length = rec.num_reg_images() > _MAX_VARIABLE_TRACK_LENGTH
         for point3D_id in point3D_ids:
-            if rec.exists_point3D(point3D_id) and (
-                not check_length or points3D[point3D_id].track.length() <= _MAX_VARIABLE_TRACK_LENGTH
-            ):
+            if rec.exists_point3D(point3D_id) and points3D[point3D_id].track.length() <= _MAX_VARIABLE_TRACK_LENGTH:
                 ba_config.add_variable_point(point3D_id)
                 variable.add(point3D_id)
         options = _ba_options(config, "local", robust=robust)
