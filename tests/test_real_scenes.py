@@ -183,7 +183,8 @@ def zoomed(lund_door_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Sim
         load_ground_truth(lund_door_dir / "colmap_ground_truth"), names, fraction=ZOOM_FRACTION, zoom=True
     )
     return _map_both(
-        "lund-door zoomed 3.3x", work / "images", truth, work, allow_stock_failure=True, centre_unit="e-3 (reference units)"
+        "lund-door zoomed 3.3x", work / "images", truth, work,
+        allow_stock_failure=True, centre_unit="e-3 (reference units)",
     )
 
 
