@@ -388,12 +388,15 @@ def _camera_in_model(session: MappingSession, camera: pycolmap.Camera) -> bool:
     return any(rec.images[i].camera_id == camera.camera_id for i in rec.reg_image_ids())
 
 
-def _focal_plan(session: MappingSession, camera: pycolmap.Camera) -> list[bool]:
-    """Registration attempts for ``camera``: True = estimate the focal (P3.5P), False = keep it."""
+def _focal_plan(session: MappingSession, camera: pycolmap.Camera, in_model: bool) -> list[bool]:
+    """Registration attempts for ``camera``: True = estimate the focal (P3.5P), False = keep it.
+
+    ``in_model``: :func:`_camera_in_model` of the camera.
+    """
     config = session.config
     if camera.has_bogus_params(config.min_focal_ratio, config.max_focal_ratio, config.max_extra_param):
         return [True]
-    if _camera_in_model(session, camera):
+    if in_model:
         return [False]
     if camera.has_prior_focal_length and config.exif_focal == "trust":
         # EXIF can lie (digital zoom, crops): P3.5P is the fallback.
@@ -403,7 +406,7 @@ def _focal_plan(session: MappingSession, camera: pycolmap.Camera) -> list[bool]:
 
 def _focal_is_trusted(session: MappingSession, camera: pycolmap.Camera) -> bool:
     """Whether registration would first try ``camera`` with its focal fixed."""
-    return not _focal_plan(session, camera)[0]
+    return not _focal_plan(session, camera, _camera_in_model(session, camera))[0]
 
 
 def _ransac_options(config: MapperConfig, camera: pycolmap.Camera, seed: int, focal_prior: float = 0.0) -> RansacOptions:
@@ -461,12 +464,18 @@ def _estimate_with_unknown_focal(
 
 
 def _estimate_with_known_focal(
-    session: MappingSession, camera: pycolmap.Camera, points2D: np.ndarray, points3D: np.ndarray
+    session: MappingSession,
+    camera: pycolmap.Camera,
+    points2D: np.ndarray,
+    points3D: np.ndarray,
+    *,
+    refine_intrinsics: bool,
 ) -> tuple[pycolmap.Rigid3d, np.ndarray] | None:
     """pycolmap's calibrated absolute pose: P3P LO-RANSAC with the focal fixed, then a refinement.
 
     The refinement adjusts the focal length and distortion with the pose, as stock COLMAP's
-    does, unless the camera is already in the model (then it was refined from that image).
+    does, when ``refine_intrinsics`` (the camera is not yet in the model, else it was refined
+    from that image).
     Refining the pose alone against an unrefined camera (EXIF focal, no distortion) also
     converges, but slowly: 100-230 ms per image of 6000 matches, 35-45 ms with the intrinsics.
     """
@@ -479,7 +488,7 @@ def _estimate_with_known_focal(
     estimation.ransac.max_num_trials = config.ransac_max_iterations
     estimation.ransac.random_seed = config.seed
     refinement = pycolmap.AbsolutePoseRefinementOptions()
-    refinement.refine_focal_length = refinement.refine_extra_params = not _camera_in_model(session, camera)
+    refinement.refine_focal_length = refinement.refine_extra_params = refine_intrinsics
     answer = pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, camera, estimation, refinement)
     if answer is None:
         return None
@@ -508,7 +517,8 @@ def register_image(
     config = session.config
     image = rec.images[image_id]
     camera = rec.cameras[image.camera_id]
-    plan = _focal_plan(session, camera) if estimate_focal is None else [estimate_focal]
+    in_model = _camera_in_model(session, camera)
+    plan = _focal_plan(session, camera, in_model) if estimate_focal is None else [estimate_focal]
     result = RegistrationResult(
         image_id=image_id, registered=False, reason="", estimator="p35p" if plan[0] else "p3p"
     )
@@ -534,7 +544,7 @@ def register_image(
         if estimate:
             found = _estimate_with_unknown_focal(session, camera, image_id, points2D, points3D)
         else:
-            found = _estimate_with_known_focal(session, camera, points2D, points3D)
+            found = _estimate_with_known_focal(session, camera, points2D, points3D, refine_intrinsics=not in_model)
         if found is not None:
             cam_from_world, inlier_mask = found
             result.num_inliers, result.inlier_mask = int(inlier_mask.sum()), inlier_mask
