@@ -137,7 +137,8 @@ def crop_ground_truth(
     if None in images:
         raise ValueError(f"not in the ground truth: {[n for n, i in zip(names, images) if i is None]}")
     camera_ids = {image.camera_id for image in images}
-    shared = [i.name for i in truth.images.values() if i.camera_id in camera_ids and i.name not in set(names)]
+    cropped = set(names)
+    shared = [i.name for i in truth.images.values() if i.camera_id in camera_ids and i.name not in cropped]
     if shared:
         raise ValueError(f"images {shared} share a camera with cropped ones: give them the same crop")
     for camera_id in camera_ids:  # a camera shared by several cropped images changes once
