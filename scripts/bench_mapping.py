@@ -10,7 +10,7 @@ exhaustive matching, one camera per image), so only the mapping stage differs. S
   half size. The focal length in pixels is unchanged, so the default guess 1.2·max(w, h) is
   0.67× the truth for the crops and 1.34× for the full images: off by 2× between the two.
   Ground truth: same focal, principal point moved with the crop (both made by
-  ``p35p_sfm.datasets``).
+  ``p35p_sfm.testing.datasets``).
 - ``lund-door``: lund-door with its EXIF focal lengths as priors; reference = the COLMAP
   text model in ``colmap_ground_truth/`` (a reconstruction; centre errors in its units).
 - ``lund-door-noexif``: the same with the EXIF focal ignored (``use_exif_focal=false``).
@@ -52,7 +52,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 import pycolmap
 
-from p35p_sfm.datasets import FOUNTAIN, LUND_DOOR, crop_ground_truth, data_root, find_scene, write_cropped_images
+from p35p_sfm.testing.datasets import FOUNTAIN, LUND_DOOR, crop_ground_truth, data_root, find_scene, write_cropped_images
 from p35p_sfm.events import Observer
 from p35p_sfm.evaluate import evaluate_model, load_ground_truth
 from p35p_sfm.features import FeaturesConfig, extract_features

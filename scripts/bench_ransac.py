@@ -27,7 +27,7 @@ import numpy as np
 import pycolmap
 
 from p35p_sfm import RansacOptions, estimate_pose_focal
-from p35p_sfm.problems import PoseFocalProblem, make_pose_focal_problem, rotation_error_deg
+from p35p_sfm.testing.problems import PoseFocalProblem, make_pose_focal_problem, rotation_error_deg
 
 MAX_ERROR = 4.0  # pixels, the inlier threshold of every method
 SCENES = {  # name -> (scene kind, 3D noise of the plane relative to the extent)

@@ -31,7 +31,7 @@ from typing import Any, Sequence
 import numpy as np
 import pycolmap
 
-from p35p_sfm.datasets import FOUNTAIN, LUND_DOOR, data_root, find_scene
+from p35p_sfm.testing.datasets import FOUNTAIN, LUND_DOOR, data_root, find_scene
 from p35p_sfm.evaluate import evaluate_model, load_ground_truth
 from p35p_sfm.features import FeaturesConfig, extract_features
 from p35p_sfm.io import write_json_atomic

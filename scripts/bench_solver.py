@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from p35p_sfm import solve_p35p, solve_p35p_batch
-from p35p_sfm.problems import make_minimal_problems
+from p35p_sfm.testing.problems import make_minimal_problems
 
 
 def per_call_seconds(fn, problems, repeats: int) -> tuple[float, list]:

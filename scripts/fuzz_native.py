@@ -49,7 +49,7 @@ import numpy as np
 
 from p35p_sfm import _core
 from p35p_sfm.geometry import RansacOptions, solve_p35p, solve_p35p_batch
-from p35p_sfm.problems import make_minimal_problems, make_pose_focal_problem, random_rotations
+from p35p_sfm.testing.problems import make_minimal_problems, make_pose_focal_problem, random_rotations
 
 KINDS = {"solver": 1, "estimator": 2}
 SOLVER_CONFIGS = [(f, h) for f in (True, False) for h in ("x", "y")]

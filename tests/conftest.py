@@ -1,4 +1,4 @@
-"""Shared fixtures: the public scenes of the datasets folder (see :mod:`p35p_sfm.datasets`).
+"""Shared fixtures: the public scenes of the datasets folder (see :mod:`p35p_sfm.testing.datasets`).
 
 Each fixture skips the tests using it, saying where it looked, when its data is absent.
 """
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from p35p_sfm.datasets import FOUNTAIN, LUND_DOOR, data_root, find_scene
+from p35p_sfm.testing.datasets import FOUNTAIN, LUND_DOOR, data_root, find_scene
 
 _HINT = "(set P35P_DATA to the datasets folder)"
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from p35p_sfm.datasets import crop_ground_truth, crop_window, write_cropped_images
+from p35p_sfm.testing.datasets import crop_ground_truth, crop_window, write_cropped_images
 
 
 def test_crops_selected_images_of_any_suffix_case_and_copies_the_rest(tmp_path: Path) -> None:

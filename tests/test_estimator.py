@@ -7,7 +7,7 @@ import pycolmap
 import pytest
 
 from p35p_sfm import RansacOptions, camera_from_estimate, estimate_pose_focal, focal_bounds_from_field_of_view
-from p35p_sfm.problems import PoseFocalProblem, make_pose_focal_problem, rotation_error_deg
+from p35p_sfm.testing.problems import PoseFocalProblem, make_pose_focal_problem, rotation_error_deg
 
 TRIALS = 60
 

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from p35p_sfm import RansacOptions, estimate_pose_focal, solve_p35p, solve_p35p_batch
-from p35p_sfm.problems import make_minimal_problems, make_pose_focal_problem
+from p35p_sfm.testing.problems import make_minimal_problems, make_pose_focal_problem
 
 SETTINGS = settings(
     derandomize=True,

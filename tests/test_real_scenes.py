@@ -11,7 +11,7 @@ the reference model for lund-door), so the only difference measured is the mappi
 - lund-door with every image digitally zoomed 3.3× (the centre 0.3 of each side resampled to
   the full size, no EXIF): every prior is 0.29× the truth, so no initial pair starts near it.
 
-The scenes and the cropping come from ``p35p_sfm.datasets``, and the database and both mapper
+The scenes and the cropping come from ``p35p_sfm.testing.datasets``, and the database and both mapper
 runs are set up as in ``scripts/bench_mapping.py``, so the test and the benchmark measure the
 same thing.
 """
@@ -28,7 +28,7 @@ import cv2
 import pycolmap
 import pytest
 
-from p35p_sfm.datasets import crop_ground_truth, write_cropped_images
+from p35p_sfm.testing.datasets import crop_ground_truth, write_cropped_images
 from p35p_sfm.evaluate import Evaluation, evaluate_model, load_ground_truth
 from p35p_sfm.events import ImageRegistered
 from p35p_sfm.features import FeaturesConfig, extract_features

@@ -7,7 +7,7 @@ import pycolmap
 import pytest
 
 from p35p_sfm import solve_p35p, solve_p35p_batch
-from p35p_sfm.problems import make_minimal_problems
+from p35p_sfm.testing.problems import make_minimal_problems
 
 RUNS = 4000
 

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from .io import atomic_path
+from ..io import atomic_path
 
 DATA_ENV = "P35P_DATA"
 """Environment variable naming the datasets folder."""
