@@ -10,6 +10,13 @@ module does not import every other one (nor the native core).
 from __future__ import annotations
 
 import importlib
+
+# Before anything can import pycolmap: pycolmap exports its own copy of zlib's symbols, and a
+# system zlib loaded after it binds its internal calls to that copy, so that the first deflate
+# (an OpenCV PNG, zlib.compress) aborts the process. Loaded first, the system zlib binds to
+# itself. When the user imported pycolmap before us this is too late; our own outputs then
+# still work because they never deflate through the system zlib (see io.write_png).
+import zlib  # noqa: F401
 from typing import Any
 
 __version__ = "0.1.0"

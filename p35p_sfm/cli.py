@@ -1,4 +1,8 @@
-"""The ``p35p-sfm`` command: reconstruct, register, evaluate, view, demo.
+"""The ``p35p-sfm`` command: reconstruct, register, evaluate, view, demo, features, matching.
+
+All argument parsing lives here (as COLMAP keeps its command lines in ``exe/``); the steps
+are plain library functions. Progress bars and log lines share stderr through
+:class:`TqdmLogHandler`, so a log line never cuts through a bar.
 
 Exit codes: 0 success, 1 a problem with the input or settings (the message
 says which), 130 interrupted (Ctrl-C), 143 stopped by SIGTERM. Outputs are
@@ -17,12 +21,61 @@ from typing import Callable, Sequence
 
 from tqdm import tqdm
 
-from .config import Config, add_config_arguments, config_from_args
-from .errors import run_cli
+from .config import Config, load_config
+from .errors import PipelineError
 from .events import Event, ImageRegistered, ModelFinished
-from .register import add_arguments as add_register_arguments
 
 logger = logging.getLogger("p35p_sfm")
+
+
+class TqdmLogHandler(logging.Handler):
+    """Writes log records with ``tqdm.write``, which clears the open bars, prints the line and
+    redraws them: plain stderr writes would land in the middle of a bar."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            tqdm.write(self.format(record), file=sys.stderr)
+        except Exception:  # noqa: BLE001 - logging must never raise (logging.Handler's own rule)
+            self.handleError(record)
+
+
+def run_cli(body: Callable[[], None], log_handler: logging.Handler | None = None) -> int:
+    """Run a command's ``body`` and return its exit code: 0, or 1 after printing a PipelineError.
+
+    Logging goes to ``log_handler`` (default: stderr) at INFO level; COLMAP's own log is limited
+    to errors, since our warnings already name each skipped file and its INFO stream would bury
+    them.
+    """
+    import pycolmap
+
+    handlers = [log_handler] if log_handler is not None else None
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s: %(message)s", handlers=handlers)
+    pycolmap.logging.minloglevel = 2
+    try:
+        body()
+    except PipelineError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--config FILE`` and repeatable ``--set section.key=value`` to ``parser``."""
+    group = parser.add_argument_group("configuration")
+    group.add_argument("--config", type=Path, metavar="FILE", help="TOML settings (see configs/default.toml)")
+    group.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override one setting, e.g. --set features.max_image_size=800 (repeatable)",
+    )
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    """The Config described by the arguments ``add_config_arguments`` added."""
+    return load_config(args.config, args.overrides)
 
 
 class RegistrationProgress:
@@ -112,21 +165,28 @@ def _reconstruct_command(args: argparse.Namespace) -> None:
 
 
 def _register_command(args: argparse.Namespace) -> None:
-    from .register import expand_images, run
+    from .register import expand_images, register_into
 
     config = _with_shortcuts(args)
     observers = _observers(config, None, len(expand_images(args.images)))
     try:
-        run(args, config, observers)
+        result = register_into(
+            args.model_dir, args.images, args.output,
+            database_path=args.database, model_image_dir=args.model_images,
+            config=config.register, features=config.features, matching=config.matching,
+            mapper=config.mapper, export=config.export, observers=observers,
+        )
     except BaseException as error:
         _close(observers, error)
         raise
     _close(observers)
+    print(result.format_table())
+    print(f"output: {args.output}")
 
 
 def _demo_command(args: argparse.Namespace) -> None:
-    from .evaluate import evaluate_model, load_model
-    from .io import atomic_outputs, write_json_atomic
+    from .evaluate import evaluate_model
+    from .io import atomic_outputs, load_model, write_json_atomic
     from .reconstruct import format_summary, reconstruct
     from .synthetic import render_scene_images
 
@@ -155,25 +215,85 @@ def _demo_command(args: argparse.Namespace) -> None:
         print(f"picture: {plot_evaluation(model, truth, evaluation.sim3, out / 'evaluation.png')}")
 
 
-def _forward(module: str) -> Callable[[Sequence[str]], int]:
-    def run(argv: Sequence[str]) -> int:
-        import importlib
+def _features_command(args: argparse.Namespace) -> None:
+    from .features import extract_features
 
-        return importlib.import_module(f".{module}", __package__).main(argv)
+    config = config_from_args(args)
+    names = extract_features(args.image_dir, args.database, config.features, progress=_feature_progress())
+    print(f"{len(names)} images with features in {args.database}")
 
-    return run
+
+def _matching_command(args: argparse.Namespace) -> None:
+    import pycolmap
+
+    from .matching import match_features
+
+    match_features(args.database, config_from_args(args).matching)
+    with pycolmap.Database.open(args.database) as db:
+        print(f"{db.num_verified_image_pairs()} verified image pairs in {args.database}")
 
 
-# Steps with a main() of their own: `p35p-sfm NAME ...` hands the rest of the line to it.
-_FORWARDED = {
-    "features": "features",
-    "matching": "matching",
-    "evaluate": "evaluate",
-    "view": "viz.rerun_recorder",
+def _evaluate_command(args: argparse.Namespace) -> None:
+    from .evaluate import evaluate_model, load_ground_truth, point_cloud_errors
+    from .io import load_model, write_json_atomic
+
+    model = load_model(args.model_dir)
+    truth = load_ground_truth(args.ground_truth)
+    evaluation = evaluate_model(model, truth)
+    print(evaluation.format_table())
+    report = evaluation.to_json()
+    if args.reference_points is not None:
+        from .export import read_points
+
+        distances = point_cloud_errors(model, evaluation, read_points(args.reference_points))
+        print("point cloud (ground-truth units): " + ", ".join(f"{k} {v:.4g}" for k, v in distances.items()))
+        report["point_cloud"] = distances
+    if args.picture is not None:
+        if evaluation.sim3 is None:
+            raise PipelineError("cannot draw the picture: fewer than 3 registered images to align")
+        from .plots import plot_evaluation
+
+        print(f"picture: {plot_evaluation(model, truth, evaluation.sim3, args.picture)}")
+    if args.json is not None:
+        write_json_atomic(args.json, report)
+
+
+def _view_command(args: argparse.Namespace) -> None:
+    from .io import load_model
+    from .viz.options import RerunConfig
+    from .viz.rerun_recorder import record_model
+
+    reconstruction = load_model(args.model_dir)
+    if args.images is not None:
+        if not args.images.is_dir():
+            raise PipelineError(f"image folder not found: {args.images}")
+        names = [reconstruction.images[i].name for i in reconstruction.reg_image_ids()]
+        missing = sorted(name for name in names if not (args.images / name).is_file())
+        if missing:
+            logger.warning(
+                "%d of %d model images are not in %s (e.g. %s): their cameras are shown without a picture",
+                len(missing), len(names), args.images, missing[0],
+            )
+    config = RerunConfig(max_points=args.max_points, image_max_size=args.image_max_size, spawn=args.spawn)
+    written = record_model(reconstruction, args.images, args.rrd, config)
+    logger.info("wrote %s (%d images, %d points)", written, reconstruction.num_reg_images(), reconstruction.num_points3D())
+
+
+_COMMANDS: dict[str, Callable[[argparse.Namespace], None]] = {
+    "reconstruct": _reconstruct_command,
+    "register": _register_command,
+    "demo": _demo_command,
+    "evaluate": _evaluate_command,
+    "view": _view_command,
+    "features": _features_command,
+    "matching": _matching_command,
 }
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``p35p-sfm`` argument parser, one sub-command per entry of ``_COMMANDS``."""
+    from .viz.options import RerunConfig
+
     parser = argparse.ArgumentParser(prog="p35p-sfm", description="Structure from motion for photos of unknown focal length.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -181,8 +301,14 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("image_dir", type=Path, help="folder of images")
     rec.add_argument("output_dir", type=Path, help="output folder (database.db, sparse/<k>/, summary.json)")
     rec.add_argument("--database", type=Path, help="use this feature/match database instead of OUT/database.db")
+
     reg = sub.add_parser("register", help="place new photos of unknown focal into an existing model")
-    add_register_arguments(reg)
+    reg.add_argument("model_dir", type=Path, help="COLMAP model directory, binary or text (only read)")
+    reg.add_argument("images", type=Path, nargs="+", help="new images (a folder stands for its files)")
+    reg.add_argument("--output", "-o", type=Path, required=True, help="output folder (sparse/0, register.json, database.db)")
+    reg.add_argument("--database", type=Path, help="the model's feature/match database (only read)")
+    reg.add_argument("--model-images", type=Path, metavar="DIR", help="the model's images, for features the database lacks")
+
     demo = sub.add_parser("demo", help="reconstruct a built-in synthetic scene and evaluate it")
     demo.add_argument("output_dir", type=Path, nargs="?", default=Path("demo-output"))
     demo.add_argument("--num-images", type=int, default=8)
@@ -192,8 +318,38 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--rerun", type=Path, metavar="FILE.rrd", help="write a rerun recording of the process")
         p.add_argument("--spawn", action="store_true", help="also open the rerun viewer (needs a display)")
         add_config_arguments(p)
-    for name in _FORWARDED:
-        sub.add_parser(name, help=f"see `p35p-sfm {name} --help`", add_help=False)
+
+    ev = sub.add_parser("evaluate", help="evaluate a model against ground truth")
+    ev.add_argument("model_dir", type=Path, help="COLMAP model directory (e.g. OUT/sparse/0)")
+    ev.add_argument("--ground-truth", type=Path, required=True, help="COLMAP model or Strecha gt_dense_cameras/ directory")
+    ev.add_argument(
+        "--reference-points", type=Path, metavar="PLY",
+        help="reference point cloud in the ground-truth frame: adds accuracy / completeness / Chamfer",
+    )
+    ev.add_argument("--picture", type=Path, metavar="PNG", help="draw camera centres and focal errors here")
+    ev.add_argument("--json", type=Path, metavar="OUT", help="also write the evaluation as JSON")
+
+    view = sub.add_parser("view", help="turn a COLMAP model into a rerun recording")
+    view.add_argument("model_dir", type=Path, help="COLMAP model (cameras/images/points3D)")
+    view.add_argument("--rrd", type=Path, required=True, metavar="FILE.rrd", help="recording to write")
+    view.add_argument("--images", type=Path, metavar="DIR", help="image directory (pictures in the recording)")
+    view.add_argument(
+        "--max-points", type=int, default=RerunConfig.max_points, metavar="N",
+        help="3D points kept, a random subset beyond (default %(default)s)",
+    )
+    view.add_argument(
+        "--image-max-size", type=int, default=RerunConfig.image_max_size, metavar="PX",
+        help="longest side of the image copies, 0: full size (default %(default)s)",
+    )
+    view.add_argument("--spawn", action="store_true", help="also open a rerun viewer")
+
+    feat = sub.add_parser("features", help="this step alone: images → SIFT features in a database")
+    feat.add_argument("image_dir", type=Path, help="folder of images")
+    feat.add_argument("database", type=Path, help="COLMAP database to create or extend")
+    match = sub.add_parser("matching", help="this step alone: match and verify the pairs of a database")
+    match.add_argument("database", type=Path, help="COLMAP database with features")
+    for p in (feat, match):
+        add_config_arguments(p)
     return parser
 
 
@@ -210,13 +366,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous_sigterm = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
     try:
-        if argv and argv[0] in _FORWARDED:
-            return _forward(_FORWARDED[argv[0]])(argv[1:])
         args = build_parser().parse_args(argv)
-        command = {"reconstruct": _reconstruct_command, "register": _register_command, "demo": _demo_command}[
-            args.command
-        ]
-        return run_cli(lambda: command(args))
+        return run_cli(lambda: _COMMANDS[args.command](args), log_handler=TqdmLogHandler())
     except KeyboardInterrupt as stop:
         print("\ninterrupted; outputs written so far are intact", file=sys.stderr)
         return 128 + signal.SIGTERM if isinstance(stop, _Terminated) else 130

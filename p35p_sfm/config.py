@@ -9,24 +9,24 @@ overrides are applied on top, and everything is validated before any work starts
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import difflib
-import tomllib
 import types
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Sequence, Union, get_args, get_origin, get_type_hints
 
-from p35p_sfm.errors import ConfigError
-from p35p_sfm.export import ExportConfig
-from p35p_sfm.features import FeaturesConfig
-from p35p_sfm.mapper import MapperConfig
-from p35p_sfm.matching import MatchingConfig
-from p35p_sfm.register import RegisterConfig
-from p35p_sfm.viz.rerun_recorder import RerunConfig
+import tomllib
 
-__all__ = ["Config", "ConfigError", "add_config_arguments", "config_from_args", "load_config", "sections"]
+from .errors import ConfigError
+from .export import ExportConfig
+from .features import FeaturesConfig
+from .mapper import MapperConfig
+from .matching import MatchingConfig
+from .register import RegisterConfig
+from .viz.options import RerunConfig
+
+__all__ = ["Config", "ConfigError", "load_config", "sections"]
 
 
 @dataclass(frozen=True)
@@ -74,25 +74,6 @@ def load_config(path: Path | None = None, overrides: Sequence[str] = ()) -> Conf
         except ValueError as error:  # range checks in the section's __post_init__
             raise ConfigError(f"invalid [{section}] setting: {error}") from None
     return Config(**built)
-
-
-def add_config_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--config FILE`` and repeatable ``--set section.key=value`` to ``parser``."""
-    group = parser.add_argument_group("configuration")
-    group.add_argument("--config", type=Path, metavar="FILE", help="TOML settings (see configs/default.toml)")
-    group.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="override one setting, e.g. --set features.max_image_size=800 (repeatable)",
-    )
-
-
-def config_from_args(args: argparse.Namespace) -> Config:
-    """The Config described by the arguments ``add_config_arguments`` added."""
-    return load_config(args.config, args.overrides)
 
 
 def _read_file(path: Path, known: dict[str, type]) -> list[tuple[str, str, Any]]:

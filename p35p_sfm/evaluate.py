@@ -12,20 +12,18 @@ Ground truth is read from a COLMAP model directory (binary or text) or from a St
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import logging
 import math
-import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import pycolmap
 
-from p35p_sfm.errors import PipelineError, run_cli
-from p35p_sfm.io import write_json_atomic
+from .errors import PipelineError
+from .io import load_model
 
 logger = logging.getLogger(__name__)
 
@@ -250,62 +248,6 @@ def load_ground_truth(path: Path) -> pycolmap.Reconstruction:
     return load_model(path)
 
 
-def load_model(path: Path) -> pycolmap.Reconstruction:
-    """A COLMAP model (binary or text) from ``path``, checked for obvious corruption.
-
-    Raises PipelineError when ``path`` is not a model directory (naming its sub-models if it
-    holds several, like ``sparse/``) or when the files cannot be read.
-    """
-    path = Path(path)
-    if not path.is_dir():
-        raise PipelineError(f"model directory not found: {path}")
-    if not _has_cameras(path):
-        submodels = sorted(p.name for p in path.iterdir() if _has_cameras(p))
-        hint = f"; it holds the models {', '.join(submodels)}: pass one of them" if submodels else ""
-        raise PipelineError(f"{path} is not a COLMAP model (no cameras.bin or cameras.txt){hint}")
-    missing = _missing_model_files(path)
-    if missing:
-        raise PipelineError(f"incomplete COLMAP model in {path}: {' and '.join(missing)} missing")
-    try:
-        model = pycolmap.Reconstruction(path)
-    except (ValueError, RuntimeError) as error:
-        raise PipelineError(f"cannot read the COLMAP model in {path}: {error}") from None
-    # A truncated binary file reads as zeros rather than failing, so check what was read.
-    for camera in model.cameras.values():
-        params = np.asarray(camera.params)
-        sane = camera.width >= 1 and camera.height >= 1 and np.all(np.isfinite(params))
-        if not (sane and camera.mean_focal_length() > 0):
-            raise PipelineError(f"corrupt COLMAP model in {path}: camera {camera.camera_id} is {camera}")
-    for image in model.images.values():
-        if image.has_pose and not np.all(np.isfinite(image.cam_from_world().matrix())):
-            raise PipelineError(f"corrupt COLMAP model in {path}: image {image.name!r} has a non-finite pose")
-    return model
-
-
-def _has_cameras(path: Path) -> bool:
-    return (path / "cameras.bin").is_file() or (path / "cameras.txt").is_file()
-
-
-def _missing_model_files(path: Path) -> list[str]:
-    """The files a binary or text model in ``path`` lacks ([] when one of the two is complete).
-
-    A model needs cameras, images and points3D in one format; rigs and frames (COLMAP ≥ 3.12)
-    are optional, but one without the other does not read.
-    """
-    reports = []
-    for ext in (".bin", ".txt"):
-        if not (path / f"cameras{ext}").is_file():
-            continue
-        missing = [f"{name}{ext}" for name in ("images", "points3D") if not (path / f"{name}{ext}").is_file()]
-        rig_files = [(path / f"{name}{ext}").is_file() for name in ("rigs", "frames")]
-        if any(rig_files) and not all(rig_files):
-            missing.append(f"{'frames' if rig_files[0] else 'rigs'}{ext}")
-        if not missing:
-            return []
-        reports.append(missing)
-    return reports[0] if reports else []
-
-
 def _read_strecha(files: list[Path]) -> pycolmap.Reconstruction:
     reconstruction = pycolmap.Reconstruction()
     for camera_id, file in enumerate(files, start=1):
@@ -345,7 +287,7 @@ def point_cloud_errors(model: pycolmap.Reconstruction, evaluation: Evaluation, r
     """Accuracy / completeness / Chamfer distance of the model's points, mapped into the
     ground-truth frame by ``evaluation.sim3``, against ``reference`` points (N, 3), in
     ground-truth units."""
-    from p35p_sfm.export import point_cloud_distance, reconstruction_points
+    from .export import point_cloud_distance, reconstruction_points
 
     if evaluation.sim3 is None:
         raise PipelineError("cannot compare point clouds: fewer than 3 registered images to align the model with")
@@ -355,45 +297,3 @@ def point_cloud_errors(model: pycolmap.Reconstruction, evaluation: Evaluation, r
     sim3 = evaluation.sim3
     aligned = sim3.scale * xyz @ sim3.rotation.matrix().T + np.asarray(sim3.translation)
     return point_cloud_distance(aligned, reference)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Command line: ``evaluate MODEL_DIR --ground-truth PATH [--reference-points PLY] [--json OUT]``."""
-    parser = argparse.ArgumentParser(prog="p35p-sfm evaluate", description="Evaluate a model against ground truth.")
-    parser.add_argument("model_dir", type=Path, help="COLMAP model directory (e.g. OUT/sparse/0)")
-    parser.add_argument(
-        "--ground-truth", type=Path, required=True, help="COLMAP model or Strecha gt_dense_cameras/ directory"
-    )
-    parser.add_argument(
-        "--reference-points", type=Path, metavar="PLY",
-        help="reference point cloud in the ground-truth frame: adds accuracy / completeness / Chamfer",
-    )
-    parser.add_argument("--picture", type=Path, metavar="PNG", help="draw camera centres and focal errors here")
-    parser.add_argument("--json", type=Path, metavar="OUT", help="also write the evaluation as JSON")
-    args = parser.parse_args(argv)
-
-    def run() -> None:
-        model = load_model(args.model_dir)
-        evaluation = evaluate_model(model, load_ground_truth(args.ground_truth))
-        print(evaluation.format_table())
-        report = evaluation.to_json()
-        if args.reference_points is not None:
-            from p35p_sfm.export import read_points
-
-            distances = point_cloud_errors(model, evaluation, read_points(args.reference_points))
-            print("point cloud (ground-truth units): " + ", ".join(f"{k} {v:.4g}" for k, v in distances.items()))
-            report["point_cloud"] = distances
-        if args.picture is not None:
-            if evaluation.sim3 is None:
-                raise PipelineError("cannot draw the picture: fewer than 3 registered images to align")
-            from p35p_sfm.plots import plot_evaluation
-
-            print(f"picture: {plot_evaluation(model, load_ground_truth(args.ground_truth), evaluation.sim3, args.picture)}")
-        if args.json is not None:
-            write_json_atomic(args.json, report)
-
-    return run_cli(run)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

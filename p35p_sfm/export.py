@@ -1,4 +1,5 @@
-"""Point clouds through Open3D: coloured PLY export and cloud-to-cloud distances.
+"""Outputs of a finished reconstruction: the model set on disk, coloured PLY export and
+cloud-to-cloud distances through Open3D.
 
 Open3D is imported only when one of these functions runs, so the rest of the
 tool works on a machine where it cannot load (it needs the Debian library
@@ -7,15 +8,19 @@ tool works on a machine where it cannot load (it needs the Debian library
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
+from typing import Sequence
 
 import numpy as np
 import pycolmap
 
-from p35p_sfm.errors import PipelineError
-from p35p_sfm.io import atomic_path
+from .errors import PipelineError
+from .io import atomic_path
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -138,3 +143,16 @@ def point_cloud_distance(points_a: np.ndarray, points_b: np.ndarray) -> dict[str
         "completeness_median": float(np.median(b_to_a)),
         "chamfer": float((a_to_b.mean() + b_to_a.mean()) / 2.0),
     }
+
+
+def write_model_set(models: Sequence[pycolmap.Reconstruction], directory: Path, export: ExportConfig) -> None:
+    """``directory/<k>/``: model k (COLMAP binary) and, if ``export.write_ply``, its coloured points.ply."""
+    for k, model in enumerate(models):
+        model_dir = directory / str(k)
+        model_dir.mkdir()
+        model.write(model_dir)
+        if export.write_ply:
+            try:
+                write_point_cloud(model, model_dir / "points.ply", config=export)
+            except PipelineError as error:  # open3d unavailable: the model itself still counts
+                logger.warning("no points.ply for model %d: %s", k, error)

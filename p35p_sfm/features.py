@@ -7,10 +7,8 @@ processes what is missing.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Literal, Sequence
@@ -18,9 +16,8 @@ from typing import Callable, Literal, Sequence
 import cv2
 import numpy as np
 import pycolmap
-from tqdm import tqdm
 
-from p35p_sfm.errors import PipelineError, run_cli
+from .errors import PipelineError
 
 logger = logging.getLogger(__name__)
 
@@ -212,31 +209,3 @@ def _drop_focal_priors(database_path: Path) -> None:
                 camera.focal_length = factor * max(camera.width, camera.height)
                 camera.has_prior_focal_length = False
                 db.update_camera(camera)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Command line for this step alone: ``features IMAGE_DIR DATABASE [--config FILE] [--set k=v]``."""
-    from p35p_sfm.config import add_config_arguments, config_from_args  # config imports this module
-
-    parser = argparse.ArgumentParser(prog="p35p-sfm features", description=__doc__.splitlines()[0])
-    parser.add_argument("image_dir", type=Path, help="folder of images")
-    parser.add_argument("database", type=Path, help="COLMAP database to create or extend")
-    add_config_arguments(parser)
-    args = parser.parse_args(argv)
-
-    def run() -> None:
-        config = config_from_args(args)
-        with tqdm(desc="features", unit="image", disable=not sys.stderr.isatty()) as bar:
-
-            def show(done: int, total: int) -> None:
-                bar.total = total
-                bar.update(done - bar.n)
-
-            names = extract_features(args.image_dir, args.database, config.features, progress=show)
-        print(f"{len(names)} images with features in {args.database}")
-
-    return run_cli(run)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""Atomic output: nothing a user sees is ever half-written.
+"""Reading and writing what a user sees: atomic outputs, COLMAP models, PNG pictures.
 
 Every file or model directory is produced under a temporary sibling name and
 renamed into place only once complete, so an interrupted run leaves the
@@ -17,6 +17,11 @@ import tempfile
 import threading
 from pathlib import Path
 from typing import Any, Iterator
+
+import numpy as np
+import pycolmap
+
+from .errors import PipelineError
 
 
 class AtomicOutputs:
@@ -173,3 +178,80 @@ def write_text_atomic(path: Path, text: str) -> None:
 def write_json_atomic(path: Path, data: Any) -> None:
     """Write ``data`` as indented JSON to ``path`` atomically."""
     write_text_atomic(path, json_text(data))
+
+
+def load_model(path: Path) -> pycolmap.Reconstruction:
+    """A COLMAP model (binary or text) from ``path``, checked for obvious corruption.
+
+    Raises PipelineError when ``path`` is not a model directory (naming its sub-models if it
+    holds several, like ``sparse/``) or when the files cannot be read.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise PipelineError(f"model directory not found: {path}")
+    if not _has_cameras(path):
+        submodels = sorted(p.name for p in path.iterdir() if _has_cameras(p))
+        hint = f"; it holds the models {', '.join(submodels)}: pass one of them" if submodels else ""
+        raise PipelineError(f"{path} is not a COLMAP model (no cameras.bin or cameras.txt){hint}")
+    missing = _missing_model_files(path)
+    if missing:
+        raise PipelineError(f"incomplete COLMAP model in {path}: {' and '.join(missing)} missing")
+    try:
+        model = pycolmap.Reconstruction(path)
+    except (ValueError, RuntimeError) as error:
+        raise PipelineError(f"cannot read the COLMAP model in {path}: {error}") from None
+    # A truncated binary file reads as zeros rather than failing, so check what was read.
+    for camera in model.cameras.values():
+        params = np.asarray(camera.params)
+        sane = camera.width >= 1 and camera.height >= 1 and np.all(np.isfinite(params))
+        if not (sane and camera.mean_focal_length() > 0):
+            raise PipelineError(f"corrupt COLMAP model in {path}: camera {camera.camera_id} is {camera}")
+    for image in model.images.values():
+        if image.has_pose and not np.all(np.isfinite(image.cam_from_world().matrix())):
+            raise PipelineError(f"corrupt COLMAP model in {path}: image {image.name!r} has a non-finite pose")
+    return model
+
+
+def _has_cameras(path: Path) -> bool:
+    return (path / "cameras.bin").is_file() or (path / "cameras.txt").is_file()
+
+
+def _missing_model_files(path: Path) -> list[str]:
+    """The files a binary or text model in ``path`` lacks ([] when one of the two is complete).
+
+    A model needs cameras, images and points3D in one format; rigs and frames (COLMAP ≥ 3.12)
+    are optional, but one without the other does not read.
+    """
+    reports = []
+    for ext in (".bin", ".txt"):
+        if not (path / f"cameras{ext}").is_file():
+            continue
+        missing = [f"{name}{ext}" for name in ("images", "points3D") if not (path / f"{name}{ext}").is_file()]
+        rig_files = [(path / f"{name}{ext}").is_file() for name in ("rigs", "frames")]
+        if any(rig_files) and not all(rig_files):
+            missing.append(f"{'frames' if rig_files[0] else 'rigs'}{ext}")
+        if not missing:
+            return []
+        reports.append(missing)
+    return reports[0] if reports else []
+
+
+def write_png(path: Path, rgb: np.ndarray) -> Path:
+    """Write an (H, W, 3) uint8 RGB picture as a PNG at ``path``, atomically.
+
+    Encoded by pycolmap's ``Bitmap``, never by OpenCV or Python's zlib: pycolmap carries its own
+    zlib and exports its symbols, so once pycolmap is imported before anything else has loaded
+    the system zlib, the system zlib's internal calls bind to pycolmap's copy and any deflate
+    through it (OpenCV's PNG writer, ``zlib.compress``) aborts the process. pycolmap's encoder
+    only ever calls its own copy, whatever the import order.
+    """
+    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"a PNG picture must be (H, W, 3) RGB, got shape {rgb.shape}")
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise ValueError(f"a PNG picture needs a .png name, got {path}")
+    with atomic_path(path) as tmp:  # the temporary keeps the suffix, from which Bitmap picks the format
+        if not pycolmap.Bitmap.from_array(rgb).write(str(tmp)):
+            raise PipelineError(f"cannot write the picture {path}")
+    return path

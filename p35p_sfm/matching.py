@@ -6,17 +6,15 @@ Pairs already matched and verified are kept; when all of them are, the step does
 
 from __future__ import annotations
 
-import argparse
 import logging
-import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Literal
 
 import pycolmap
 
-from p35p_sfm.errors import PipelineError, run_cli
-from p35p_sfm.features import keypoint_counts
+from .errors import PipelineError
+from .features import keypoint_counts
 
 logger = logging.getLogger(__name__)
 
@@ -97,24 +95,3 @@ def _pairing_options(
     options.quadratic_overlap = config.sequential_quadratic_overlap
     options.num_threads = config.num_threads
     return options
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Command line for this step alone: ``matching DATABASE [--config FILE] [--set k=v]``."""
-    from p35p_sfm.config import add_config_arguments, config_from_args  # config imports this module
-
-    parser = argparse.ArgumentParser(prog="p35p-sfm matching", description=__doc__.splitlines()[0])
-    parser.add_argument("database", type=Path, help="COLMAP database with features")
-    add_config_arguments(parser)
-    args = parser.parse_args(argv)
-
-    def run() -> None:
-        match_features(args.database, config_from_args(args).matching)
-        with pycolmap.Database.open(args.database) as db:
-            print(f"{db.num_verified_image_pairs()} verified image pairs in {args.database}")
-
-    return run_cli(run)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

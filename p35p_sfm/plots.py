@@ -1,6 +1,7 @@
 """A picture of an evaluation: camera centres from above, and focal errors per image.
 
-Drawn with OpenCV, which needs no display and is already a dependency.
+Drawn with OpenCV, which needs no display and is already a dependency; encoded by
+:func:`p35p_sfm.io.write_png`, which works whatever was imported first.
 """
 
 from __future__ import annotations
@@ -12,8 +13,8 @@ import cv2
 import numpy as np
 import pycolmap
 
-from p35p_sfm.errors import PipelineError
-from p35p_sfm.io import atomic_path
+from .errors import PipelineError
+from .io import write_png
 
 _WIDTH, _HEIGHT = 1600, 820
 _MARGIN = 60
@@ -65,13 +66,7 @@ def plot_evaluation(
     }
     _draw_focal_errors(focal, names, errors)
 
-    ok, png = cv2.imencode(".png", canvas)
-    if not ok:
-        raise RuntimeError("OpenCV could not encode the PNG")
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(png.tobytes())
-    return path
+    return write_png(Path(path), canvas[:, :, ::-1])  # not cv2.imencode: see write_png
 
 
 def _draw_top_view(

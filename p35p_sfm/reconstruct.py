@@ -25,8 +25,8 @@ import pycolmap
 
 from .config import Config
 from .errors import PipelineError
-from .export import ExportConfig
 from .events import Event, ImageRegistered, Observer
+from .export import write_model_set
 from .features import Progress, extract_features, keypoint_counts, list_images
 from .io import atomic_outputs, json_text, recover_interrupted
 from .mapper import run_mapper
@@ -100,21 +100,6 @@ def _model_report(model: pycolmap.Reconstruction, log: RegistrationLog) -> dict[
         "mean_reprojection_error": float(model.compute_mean_reprojection_error()),
         "images": images,
     }
-
-
-def write_model_set(models: Sequence[pycolmap.Reconstruction], directory: Path, export: ExportConfig) -> None:
-    """``directory/<k>/``: model k (COLMAP binary) and, if ``export.write_ply``, its coloured points.ply."""
-    for k, model in enumerate(models):
-        model_dir = directory / str(k)
-        model_dir.mkdir()
-        model.write(model_dir)
-        if export.write_ply:
-            from .export import write_point_cloud
-
-            try:
-                write_point_cloud(model, model_dir / "points.ply", config=export)
-            except PipelineError as error:  # open3d unavailable: the model itself still counts
-                logger.warning("no points.ply for model %d: %s", k, error)
 
 
 def reconstruct(

@@ -21,29 +21,24 @@ and never enters the model.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import logging
-import math
 import shutil
-import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, Sequence
+from typing import Any, Literal, Sequence
 
 import cv2
 import numpy as np
 import pycolmap
 
-from .errors import PipelineError, run_cli
-from .evaluate import pose_errors
+from .errors import PipelineError
 from .events import ModelFinished, Observer, notify
-from .export import ExportConfig
+from .export import ExportConfig, write_model_set
 from .features import FeaturesConfig, extract_features
-from .geometry import RansacOptions, estimate_pose_focal
-from .io import atomic_outputs, atomic_path, json_text
+from .io import atomic_outputs, atomic_path, json_text, load_model
 from .mapper import (
     EXIF_FOCAL_MODES,
     MapperConfig,
@@ -54,9 +49,6 @@ from .mapper import (
 )
 from .matching import MatchingConfig
 
-if TYPE_CHECKING:
-    from .config import Config
-
 logger = logging.getLogger(__name__)
 
 __all__ = [
@@ -64,13 +56,9 @@ __all__ = [
     "ImageResult",
     "RegisterResult",
     "register_images",
+    "register_into",
     "write_outputs",
-    "model_without",
-    "measure_registration",
     "expand_images",
-    "add_arguments",
-    "run",
-    "main",
 ]
 
 
@@ -708,121 +696,12 @@ def _register_all(
     notify(observers, ModelFinished(rec, 0))
 
 
-# --------------------------------------------------------------------------- outputs and command line
-
-
-def model_without(model: pycolmap.Reconstruction, name: str) -> pycolmap.Reconstruction:
-    """A copy of ``model`` in which image ``name`` is not registered (its observations removed)."""
-    model = pycolmap.Reconstruction(model)
-    image = model.find_image_with_name(name)
-    model.deregister_frame(image.frame_id)
-    return model
-
-
-def _rerun_estimators(
-    result: ImageResult, width: int, height: int, mapper: MapperConfig
-) -> dict[str, dict[str, Any]]:
-    """Ours and stock pycolmap on the correspondences ``result`` holds, same threshold and trial cap."""
-    size = max(width, height)
-    centre = (width / 2.0, height / 2.0)
-    out: dict[str, dict[str, Any]] = {}
-
-    options = RansacOptions(
-        confidence=mapper.ransac_confidence,
-        max_iterations=mapper.ransac_max_iterations,
-        min_num_inliers=mapper.abs_pose_min_num_inliers,
-        min_focal=mapper.min_focal_ratio * size,
-        max_focal=mapper.max_focal_ratio * size,
-    )
-    start = time.perf_counter()
-    ours = estimate_pose_focal(result.points2D, result.points3D, centre, max_error=mapper.abs_pose_max_error, options=options)
-    seconds = time.perf_counter() - start
-    out["ours"] = {"seconds": seconds, "estimate": None if ours is None else (ours.cam_from_world, ours.focal_length, ours.num_inliers)}
-
-    estimation = pycolmap.AbsolutePoseEstimationOptions()
-    estimation.estimate_focal_length = True
-    estimation.ransac.max_error = mapper.abs_pose_max_error
-    estimation.ransac.confidence = mapper.ransac_confidence
-    estimation.ransac.max_num_trials = mapper.ransac_max_iterations
-    estimation.ransac.random_seed = 0
-    # "stock": pose + focal, the camera model ours estimates; "stock+k": also the radial
-    # distortion, as the stock incremental mapper refines an image of unknown focal.
-    for method, refine_distortion in (("stock", False), ("stock+k", True)):
-        camera = pycolmap.Camera.create_from_model_name(0, "SIMPLE_RADIAL", 1.2 * size, width, height)
-        refinement = pycolmap.AbsolutePoseRefinementOptions()
-        refinement.refine_focal_length = True
-        refinement.refine_extra_params = refine_distortion
-        start = time.perf_counter()
-        answer = (
-            pycolmap.estimate_and_refine_absolute_pose(result.points2D, result.points3D, camera, estimation, refinement)
-            if len(result.points2D) >= 4
-            else None
-        )
-        seconds = time.perf_counter() - start
-        out[method] = {
-            "seconds": seconds,
-            "estimate": None if answer is None else (answer["cam_from_world"], camera.mean_focal_length(), answer["num_inliers"]),
-        }
-    return out
-
-
-def measure_registration(
-    result: ImageResult,
-    output_model: pycolmap.Reconstruction,
-    truth: pycolmap.Reconstruction,
-    truth_from_model: pycolmap.Sim3d,
-    mapper: MapperConfig,
-) -> dict[str, Any]:
-    """Errors against ground truth of one image's registration, and of estimators re-run on its correspondences.
-
-    For leave-one-out tests and benchmarks. ``result`` is a row of :func:`register_images`
-    and ``output_model`` its reconstruction; ``truth_from_model`` maps the model's frame onto
-    ``truth``'s (see :func:`p35p_sfm.evaluate.pose_errors`). On the very 2D-3D
-    correspondences the registration found, our estimator and stock pycolmap (P4Pf, then
-    refinement of pose and focal: ``"stock"``; also of the radial distortion: ``"stock+k"``)
-    run again with the mapper's inlier threshold and trial cap. Returns ``name``,
-    ``num_correspondences`` and one dict per method (``"register"``, ``"ours"``, ``"stock"``,
-    ``"stock+k"``) with ``success`` (a pose the mapper's acceptance rule takes), ``num_inliers``,
-    ``seconds`` (NaN for ``"register"``) and, for a pose returned, ``rotation_error_deg``,
-    ``centre_error`` and ``focal_error`` (relative); an image not registered gets ``reason``
-    in its ``"register"`` dict instead.
-    """
-    truth_image = truth.find_image_with_name(result.name)
-    truth_focal = truth.cameras[truth_image.camera_id].mean_focal_length()
-    width, height = truth.cameras[truth_image.camera_id].width, truth.cameras[truth_image.camera_id].height
-    rows: dict[str, Any] = {"name": result.name, "num_correspondences": result.num_correspondences}
-
-    # Success is the mapper's acceptance rule: enough inliers, and a large enough share of them.
-    min_inliers = max(mapper.abs_pose_min_num_inliers, mapper.abs_pose_min_inlier_ratio * result.num_correspondences)
-
-    def row(pose: pycolmap.Rigid3d | None, focal: float | None, inliers: int, seconds: float) -> dict[str, Any]:
-        if pose is None:
-            return {"success": False, "num_inliers": 0, "seconds": seconds}
-        rotation, centre = pose_errors(pose, truth_image, truth_from_model)
-        return {
-            "success": inliers >= min_inliers, "num_inliers": inliers, "seconds": seconds,
-            "rotation_error_deg": rotation, "centre_error": centre, "focal_error": abs(focal - truth_focal) / truth_focal,
-        }
-
-    if result.registered:
-        image = output_model.images[result.image_id]
-        rows["register"] = row(image.cam_from_world(), result.focal_length, result.num_inliers, math.nan)
-    else:
-        rows["register"] = {"success": False, "reason": result.reason, "num_inliers": result.num_inliers}
-    for method, outcome in _rerun_estimators(result, width, height, mapper).items():
-        estimate = outcome["estimate"]
-        if estimate is None:
-            rows[method] = row(None, None, 0, outcome["seconds"])
-        else:
-            rows[method] = row(estimate[0], estimate[1], estimate[2], outcome["seconds"])
-    return rows
+# --------------------------------------------------------------------------- outputs
 
 
 def write_outputs(result: RegisterResult, output_dir: Path, export: ExportConfig | None = None) -> None:
     """Write ``output_dir/sparse/0`` (the new model, binary, with its points.ply) and
     ``output_dir/register.json``, atomically and together."""
-    from .reconstruct import write_model_set
-
     output_dir = Path(output_dir)
     with atomic_outputs() as outputs:  # the model and its report appear together
         write_model_set([result.reconstruction], outputs.path(output_dir / "sparse", directory=True), export or ExportConfig())
@@ -840,63 +719,50 @@ def expand_images(paths: Sequence[Path]) -> list[Path]:
     return files
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The arguments of ``register`` (without the configuration ones)."""
-    parser.add_argument("model_dir", type=Path, help="COLMAP model directory, binary or text (only read)")
-    parser.add_argument("images", type=Path, nargs="+", help="new images (a folder stands for its files)")
-    parser.add_argument(
-        "--output", "-o", type=Path, required=True, help="output folder (sparse/0, register.json, database.db)"
-    )
-    parser.add_argument("--database", type=Path, help="the model's feature/match database (only read)")
-    parser.add_argument(
-        "--model-images", type=Path, metavar="DIR", help="the model's images, for features the database lacks"
-    )
+def register_into(
+    model_dir: Path,
+    image_paths: Sequence[Path],
+    output_dir: Path,
+    *,
+    database_path: Path | None = None,
+    model_image_dir: Path | None = None,
+    config: RegisterConfig | None = None,
+    features: FeaturesConfig | None = None,
+    matching: MatchingConfig | None = None,
+    mapper: MapperConfig | None = None,
+    export: ExportConfig | None = None,
+    observers: Sequence[Observer] = (),
+) -> RegisterResult:
+    """``p35p-sfm register``: read the model in ``model_dir``, register ``image_paths`` (a folder
+    stands for its files) into a copy of it, and write ``output_dir/sparse/0``,
+    ``output_dir/register.json`` and ``output_dir/database.db``.
 
-
-def run(args: argparse.Namespace, config: Config, observers: Sequence[Observer] = ()) -> RegisterResult:
-    """Run ``register`` as parsed by :func:`add_arguments`: register, write the outputs, print the table."""
-    from .evaluate import load_model  # the reader with the corruption checks
-
-    output = Path(args.output)
-    model_dir = Path(args.model_dir)
+    The input model and database are only read. Raises PipelineError before any work when the
+    output would overwrite the input model, or would replace a reconstruction's models (an
+    ``output_dir`` holding ``summary.json``); see :func:`register_images` for the rest.
+    """
+    output_dir, model_dir = Path(output_dir), Path(model_dir)
     # The output replaces OUT/sparse as a whole: it must not hold the input model (or lie in it),
     # nor belong to a reconstruction (summary.json) whose other models it would drop.
-    sparse, model = (output / "sparse").resolve(), model_dir.resolve()
+    sparse, model = (output_dir / "sparse").resolve(), model_dir.resolve()
     if sparse == model or sparse in model.parents or model in sparse.parents:
-        raise PipelineError(f"the output {output / 'sparse'} would overwrite the input model {model_dir}")
-    if (output / "summary.json").exists():
+        raise PipelineError(f"the output {output_dir / 'sparse'} would overwrite the input model {model_dir}")
+    if (output_dir / "summary.json").exists():
         raise PipelineError(
-            f"{output} holds a reconstruction (summary.json) whose models the output would replace; "
+            f"{output_dir} holds a reconstruction (summary.json) whose models the output would replace; "
             "choose another --output"
         )
     result = register_images(
         load_model(model_dir),
-        args.database,
-        expand_images(args.images),
-        model_image_dir=args.model_images,
-        config=config.register,
-        features=config.features,
-        matching=config.matching,
-        mapper=config.mapper,
-        database_out=output / "database.db",
+        database_path,
+        expand_images(image_paths),
+        model_image_dir=model_image_dir,
+        config=config,
+        features=features,
+        matching=matching,
+        mapper=mapper,
+        database_out=output_dir / "database.db",
         observers=observers,
     )
-    write_outputs(result, output, config.export)
-    print(result.format_table())
-    print(f"output: {output}")
+    write_outputs(result, output_dir, export)
     return result
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Command line for this step alone (``p35p-sfm register`` adds progress bars and recordings)."""
-    from .config import add_config_arguments, config_from_args  # config imports the step modules
-
-    parser = argparse.ArgumentParser(prog="p35p-sfm register", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    add_config_arguments(parser)
-    args = parser.parse_args(argv)
-    return run_cli(lambda: run(args, config_from_args(args)))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

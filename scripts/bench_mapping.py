@@ -52,13 +52,13 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 import pycolmap
 
-from p35p_sfm.testing.datasets import FOUNTAIN, LUND_DOOR, crop_ground_truth, data_root, find_scene, write_cropped_images
-from p35p_sfm.events import Observer
 from p35p_sfm.evaluate import evaluate_model, load_ground_truth
+from p35p_sfm.events import Observer
 from p35p_sfm.features import FeaturesConfig, extract_features
 from p35p_sfm.io import write_json_atomic
 from p35p_sfm.mapper import MapperConfig, run_mapper
 from p35p_sfm.matching import MatchingConfig, match_features
+from p35p_sfm.testing.datasets import FOUNTAIN, LUND_DOOR, crop_ground_truth, data_root, find_scene, write_cropped_images
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ("fountain", "fountain-cropped", "lund-door", "lund-door-noexif", "lund-door-cropped", "lund-door-zoomed")

@@ -31,14 +31,15 @@ from typing import Any, Sequence
 import numpy as np
 import pycolmap
 
-from p35p_sfm.testing.datasets import FOUNTAIN, LUND_DOOR, data_root, find_scene
 from p35p_sfm.evaluate import evaluate_model, load_ground_truth
 from p35p_sfm.features import FeaturesConfig, extract_features
 from p35p_sfm.io import write_json_atomic
 from p35p_sfm.mapper import MapperConfig, run_mapper
 from p35p_sfm.matching import MatchingConfig, match_features
-from p35p_sfm.register import ImageResult, measure_registration, model_without, register_images
+from p35p_sfm.register import ImageResult, register_images
 from p35p_sfm.synthetic import render_planar_lattice_images
+from p35p_sfm.testing.datasets import FOUNTAIN, LUND_DOOR, data_root, find_scene
+from p35p_sfm.testing.registration import measure_registration, model_without
 
 logger = logging.getLogger("bench_register")
 

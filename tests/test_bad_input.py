@@ -37,12 +37,10 @@ import pycolmap
 import pytest
 
 import p35p_sfm
-
 from p35p_sfm.cli import main
 from p35p_sfm.config import Config
 from p35p_sfm.errors import PipelineError
-from p35p_sfm.evaluate import load_model
-from p35p_sfm.io import atomic_outputs, recover_interrupted
+from p35p_sfm.io import atomic_outputs, load_model, recover_interrupted
 from p35p_sfm.synthetic import render_scene_images
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -48,9 +48,9 @@ def test_rerun_is_idempotent_and_reuses_database(demo_dir: Path, tmp_path: Path)
 
 
 def test_evaluate_with_reference_points_and_json(demo_dir: Path, tmp_path: Path, capsys) -> None:
-    from p35p_sfm.export import reconstruction_points
-
     import open3d as o3d
+
+    from p35p_sfm.export import reconstruction_points
 
     xyz, _ = reconstruction_points(pycolmap.Reconstruction(demo_dir / "ground_truth"))
     reference = tmp_path / "reference.ply"

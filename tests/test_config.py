@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import tomllib
 from pathlib import Path
 from typing import Literal
 
 import pytest
+import tomllib
 
 from p35p_sfm import config as config_module
-from p35p_sfm.config import Config, ConfigError, add_config_arguments, load_config, sections
+from p35p_sfm.cli import add_config_arguments, config_from_args
+from p35p_sfm.config import Config, ConfigError, load_config, sections
 from p35p_sfm.errors import PipelineError
 
 DEFAULT_TOML = Path(__file__).resolve().parents[1] / "configs" / "default.toml"
@@ -117,9 +118,9 @@ def test_argparse_helper() -> None:
     parser = argparse.ArgumentParser()
     add_config_arguments(parser)
     args = parser.parse_args(["--set", "features.max_image_size=500", "--set", "matching.method=exhaustive"])
-    config = config_module.config_from_args(args)
+    config = config_from_args(args)
     assert config.features.max_image_size == 500 and config.matching.method == "exhaustive"
-    assert config_module.config_from_args(parser.parse_args([])) == Config()
+    assert config_from_args(parser.parse_args([])) == Config()
 
 
 @dataclasses.dataclass(frozen=True)

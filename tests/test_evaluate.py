@@ -9,8 +9,11 @@ import numpy as np
 import pycolmap
 import pytest
 
+from p35p_sfm.cli import main
 from p35p_sfm.errors import PipelineError
-from p35p_sfm.evaluate import evaluate_model, load_ground_truth, load_model, main
+from p35p_sfm.evaluate import evaluate_model, load_ground_truth
+from p35p_sfm.io import load_model
+
 
 @pytest.fixture(scope="module")
 def fountain(fountain_dir: Path) -> pycolmap.Reconstruction:
@@ -98,14 +101,14 @@ def test_cli_prints_table_and_writes_json(
     model_dir.mkdir(parents=True)
     fountain.write(model_dir)
     out = tmp_path / "eval.json"
-    assert main([str(model_dir), "--ground-truth", str(gt), "--json", str(out)]) == 0
+    assert main(["evaluate", str(model_dir), "--ground-truth", str(gt), "--json", str(out)]) == 0
     assert "registered: 11/11" in capsys.readouterr().out
     report = json.loads(out.read_text())
     assert report["num_registered"] == 11 and len(report["images"]) == 11
     assert report["ground_truth_from_model"]["scale"] == pytest.approx(1)
 
     # The parent of several models is not a model: the message names them.
-    assert main([str(model_dir.parent), "--ground-truth", str(gt)]) == 1
+    assert main(["evaluate", str(model_dir.parent), "--ground-truth", str(gt)]) == 1
     assert "pass one of them" in capsys.readouterr().err
 
 

@@ -12,7 +12,8 @@ import numpy as np
 import pycolmap
 import pytest
 
-from p35p_sfm import features, matching
+from p35p_sfm import matching
+from p35p_sfm.cli import main as cli_main
 from p35p_sfm.errors import PipelineError
 from p35p_sfm.features import FeaturesConfig, extract_features
 from p35p_sfm.matching import MatchingConfig, match_features
@@ -216,12 +217,12 @@ def test_matching_needs_a_database_with_two_images(rendered: Path, tmp_path: Pat
 def test_command_lines(rendered: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     database = tmp_path / "database.db"
     threads = ["--set", "features.num_threads=2", "--set", "matching.num_threads=2"]
-    assert features.main([str(rendered), str(database), *threads]) == 0
+    assert cli_main(["features", str(rendered), str(database), *threads]) == 0
     assert "6 images with features" in capsys.readouterr().out
-    assert matching.main([str(database), *threads]) == 0
+    assert cli_main(["matching", str(database), *threads]) == 0
     assert "verified image pairs" in capsys.readouterr().out
 
-    assert features.main([str(tmp_path / "absent"), str(database)]) == 1
+    assert cli_main(["features", str(tmp_path / "absent"), str(database)]) == 1
     assert "image folder not found" in capsys.readouterr().err
-    assert features.main([str(rendered), str(database), "--set", "features.nope=1"]) == 1
+    assert cli_main(["features", str(rendered), str(database), "--set", "features.nope=1"]) == 1
     assert "unknown setting features.nope" in capsys.readouterr().err

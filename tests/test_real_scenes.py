@@ -28,12 +28,12 @@ import cv2
 import pycolmap
 import pytest
 
-from p35p_sfm.testing.datasets import crop_ground_truth, write_cropped_images
 from p35p_sfm.evaluate import Evaluation, evaluate_model, load_ground_truth
 from p35p_sfm.events import ImageRegistered
 from p35p_sfm.features import FeaturesConfig, extract_features
 from p35p_sfm.mapper import MapperConfig, run_mapper
 from p35p_sfm.matching import MatchingConfig, match_features
+from p35p_sfm.testing.datasets import crop_ground_truth, write_cropped_images
 
 pycolmap.logging.minloglevel = 2
 pytestmark = pytest.mark.slow

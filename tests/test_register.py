@@ -18,13 +18,15 @@ import pycolmap
 import pytest
 
 from p35p_sfm.errors import PipelineError
-from p35p_sfm.evaluate import evaluate_model, load_ground_truth, load_model, pose_errors
+from p35p_sfm.evaluate import evaluate_model, load_ground_truth, pose_errors
 from p35p_sfm.events import BundleAdjusted, ImageRegistered, ModelFinished
 from p35p_sfm.features import FeaturesConfig, extract_features
+from p35p_sfm.io import load_model
 from p35p_sfm.mapper import MapperConfig, run_mapper
 from p35p_sfm.matching import MatchingConfig, match_features
-from p35p_sfm.register import RegisterConfig, measure_registration, model_without, register_images, write_outputs
+from p35p_sfm.register import RegisterConfig, register_images, write_outputs
 from p35p_sfm.synthetic import DEMO_FOCAL_FACTORS, render_planar_lattice_images, render_scene_images
+from p35p_sfm.testing.registration import measure_registration, model_without
 
 pycolmap.logging.minloglevel = 2
 

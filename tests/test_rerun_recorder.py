@@ -10,6 +10,7 @@ import pycolmap
 import pytest
 from rerun.chunk import RrdReader
 
+from p35p_sfm.cli import main as cli_main
 from p35p_sfm.events import BundleAdjusted, ImageRegistered, ModelFinished, PointsFiltered
 from p35p_sfm.viz import RerunConfig, RerunRecorder, record_model
 from p35p_sfm.viz import rerun_recorder as rrec
@@ -217,9 +218,9 @@ def test_record_model_and_cli(scene, tmp_path: Path) -> None:
     model_dir.mkdir()
     rec.write(model_dir)
     cli_path = tmp_path / "cli.rrd"
-    assert rrec.main([str(model_dir), "--rrd", str(cli_path), "--images", str(image_dir)]) == 0
+    assert cli_main(["view", str(model_dir), "--rrd", str(cli_path), "--images", str(image_dir)]) == 0
     assert len(camera_first_steps(read_recording(cli_path))) == rec.num_reg_images()
-    assert rrec.main([str(tmp_path / "missing"), "--rrd", str(tmp_path / "no.rrd")]) == 1
+    assert cli_main(["view", str(tmp_path / "missing"), "--rrd", str(tmp_path / "no.rrd")]) == 1
 
 
 def test_failed_run_writes_nothing(scene, tmp_path: Path) -> None:

@@ -12,7 +12,10 @@ from typing import Any
 __all__ = ["RerunConfig", "RerunRecorder", "record_model"]
 
 
+_MODULES = {"RerunConfig": ".options", "RerunRecorder": ".rerun_recorder", "record_model": ".rerun_recorder"}
+
+
 def __getattr__(name: str) -> Any:
-    if name in __all__:
-        return getattr(importlib.import_module(".rerun_recorder", __name__), name)
+    if name in _MODULES:
+        return getattr(importlib.import_module(_MODULES[name], __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

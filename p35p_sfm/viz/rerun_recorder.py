@@ -41,14 +41,12 @@ the focal and model series, the log.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import logging
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import TracebackType
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -56,34 +54,11 @@ import pycolmap
 import rerun as rr
 import rerun.blueprint as rrb
 
-from p35p_sfm.errors import PipelineError, run_cli
-from p35p_sfm.events import BundleAdjusted, Event, ImageRegistered, ModelFinished
-from p35p_sfm.io import atomic_path
+from ..events import BundleAdjusted, Event, ImageRegistered, ModelFinished
+from ..io import atomic_path
+from .options import RerunConfig
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class RerunConfig:
-    """Settings of a rerun recording.
-
-    Attributes:
-        path: the ``.rrd`` file to write; None writes no file (only useful with ``spawn``).
-        max_points: most 3D points logged per snapshot (a stable random subset beyond it).
-        image_max_size: longest side, in pixels, of the image copies in the recording;
-            0 keeps full resolution.
-        points_interval: log the point cloud every this many registrations (and always
-            after a global bundle adjustment and when a model is finished).
-        spawn: also stream to a rerun viewer started on this machine (needs a display).
-        application_id: the rerun application id.
-    """
-
-    path: Path | None = None
-    max_points: int = 50_000
-    image_max_size: int = 320
-    points_interval: int = 1
-    spawn: bool = False
-    application_id: str = "p35p_sfm"
 
 
 TIMELINE = "registration"
@@ -531,53 +506,3 @@ def record_model(
             if step == 1:
                 recorder._log_points(reconstruction)  # same module: no public snapshot API needed
     return Path(path)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """`p35p-sfm view MODEL_DIR --rrd FILE.rrd [--images DIR]`; returns the exit code."""
-    parser = argparse.ArgumentParser(
-        prog="p35p-sfm view", description="Turn a COLMAP model into a rerun recording."
-    )
-    parser.add_argument("model_dir", type=Path, help="COLMAP model (cameras/images/points3D)")
-    parser.add_argument("--rrd", type=Path, required=True, metavar="FILE.rrd",
-                        help="recording to write")
-    parser.add_argument("--images", type=Path, metavar="DIR",
-                        help="image directory (pictures in the recording)")
-    parser.add_argument("--max-points", type=int, default=RerunConfig.max_points, metavar="N",
-                        help="3D points kept, a random subset beyond (default %(default)s)")
-    parser.add_argument("--image-max-size", type=int, default=RerunConfig.image_max_size,
-                        metavar="PX", help="longest side of the image copies, 0: full size "
-                        "(default %(default)s)")
-    parser.add_argument("--spawn", action="store_true", help="also open a rerun viewer")
-    args = parser.parse_args(argv)
-
-    def body() -> None:
-        from p35p_sfm.evaluate import load_model  # the reader naming missing files, with corruption checks
-
-        reconstruction = load_model(args.model_dir)
-        if args.images is not None:
-            if not args.images.is_dir():
-                raise PipelineError(f"image folder not found: {args.images}")
-            names = [reconstruction.images[i].name for i in reconstruction.reg_image_ids()]
-            missing = sorted(name for name in names if not (args.images / name).is_file())
-            if missing:
-                logger.warning(
-                    "%d of %d model images are not in %s (e.g. %s): their cameras are shown without a picture",
-                    len(missing), len(names), args.images, missing[0],
-                )
-        config = RerunConfig(
-            max_points=args.max_points, image_max_size=args.image_max_size, spawn=args.spawn
-        )
-        written = record_model(reconstruction, args.images, args.rrd, config)
-        logger.info(
-            "wrote %s (%d images, %d points)",
-            written,
-            reconstruction.num_reg_images(),
-            reconstruction.num_points3D(),
-        )
-
-    return run_cli(body)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
