@@ -14,12 +14,12 @@ from p35p_sfm.events import BundleAdjusted, ImageRegistered, ModelFinished, Poin
 from p35p_sfm.mapper import (
     MapperConfig,
     MappingSession,
-    _essential_focal,
     adjust_local_bundle,
     calibrate_initial_pair,
     register_image,
     run_mapper,
 )
+from p35p_sfm.mapper.initial_pair import _essential_focal
 from p35p_sfm.synthetic import synthesize_scene_database
 
 pycolmap.logging.minloglevel = 2

@@ -1,0 +1,57 @@
+"""Incremental structure from motion with P3.5P registration of images of unknown focal.
+
+The loop is ours; the pieces are pycolmap's: ``DatabaseCache`` and
+``IncrementalMapper`` (initial pair, next-best-view order, triangulation,
+track completion, retriangulation, point filtering), its
+``ObservationManager`` and ``IncrementalTriangulator``, and the Ceres bundle
+adjuster. What we replace is registration: an image whose focal length is not
+trusted is registered by :func:`p35p_sfm.geometry.estimate_pose_focal`
+(LO-RANSAC around Wu's P3.5P, which, unlike P4Pf, also works on planar
+scenes); an image with a trusted focal goes through pycolmap's calibrated
+absolute pose estimator. The initial pair's untrusted focal lengths are
+found before it is triangulated (:func:`calibrate_initial_pair`): a structure
+built on the default guess would be too distorted for the next images to
+register into it.
+
+The modules follow COLMAP's split of the steps (``sfm/incremental_mapper``) from
+the loop (``controllers/incremental_pipeline``); each imports only those listed before it:
+
+- :mod:`.options`: :class:`MapperConfig` and its translation to pycolmap's options;
+- :mod:`.session`: :class:`MappingSession`, one model under construction;
+- :mod:`.registration`: registering the next image (:func:`register_image`);
+- :mod:`.bundle`: local and global bundle adjustment, frame filtering;
+- :mod:`.initial_pair`: the initial pair's focal lengths and its registration;
+- :mod:`.pipeline`: the loop, one model after another (:func:`run_mapper`).
+
+The two steps the ``register`` feature reuses on an existing model are
+:func:`register_image` and :func:`adjust_local_bundle`, both working on a
+:class:`MappingSession`.
+"""
+
+# cv2 loads before pycolmap, as it did when the mapper was one module: pycolmap's
+# statically linked zlib, loaded first, aborts the process at the first PNG write
+# (../shared/notes/ecosystem-facts.md, "import order and zlib").
+import cv2  # noqa: F401  (isort: skip)
+
+from .bundle import LocalBundleReport, adjust_global_bundle, adjust_local_bundle, refine_globally
+from .initial_pair import calibrate_initial_pair
+from .options import EXIF_FOCAL_MODES, MapperConfig
+from .pipeline import run_mapper
+from .registration import RegistrationResult, find_2d3d_correspondences, register_image
+from .session import MappingSession, read_keypoints
+
+__all__ = [
+    "EXIF_FOCAL_MODES",
+    "LocalBundleReport",
+    "MapperConfig",
+    "MappingSession",
+    "RegistrationResult",
+    "adjust_global_bundle",
+    "adjust_local_bundle",
+    "calibrate_initial_pair",
+    "find_2d3d_correspondences",
+    "read_keypoints",
+    "refine_globally",
+    "register_image",
+    "run_mapper",
+]

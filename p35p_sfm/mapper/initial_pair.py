@@ -1,0 +1,377 @@
+"""The initial pair: its untrusted focal lengths (two-view math), then its registration.
+
+The initial pair's untrusted focal lengths are found before it is triangulated
+(:func:`calibrate_initial_pair`): a structure built on the default guess would be
+too distorted for the next images to register into it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import pycolmap
+
+from ..geometry import estimate_pose_focal
+from .bundle import adjust_global_bundle
+from .options import MapperConfig, _triangulation_options
+from .registration import RegistrationResult, _focal_is_trusted, _notify_registered, _ransac_options, _set_focal
+from .session import MappingSession
+
+logger = logging.getLogger(__name__)
+
+
+# --------------------------------------------------------------------------- initial focal lengths
+
+
+def _centred_keypoints(session: MappingSession, image_id: int) -> np.ndarray:
+    camera = session.reconstruction.cameras[session.reconstruction.images[image_id].camera_id]
+    return session.keypoints(image_id) - np.array([camera.principal_point_x, camera.principal_point_y])
+
+
+def _essential_focal(F: np.ndarray, focal1: float, min_focal2: float, max_focal2: float) -> float:
+    """The focal of image 2 that makes ``K2ᵀ F K1`` closest to an essential matrix, in a range.
+
+    ``F`` maps principal-point-centred pixels. With ``E = diag(f, f, 1) M``, ``M = F K1`` of
+    rank 2, and ``w = f²``, the two non-zero squared singular values of ``E`` have the sum
+    ``T = a w + c`` and the product ``P = p w² + q w`` (``A = M Mᵀ``: ``a = A00 + A11``,
+    ``c = A22``, ``p`` the upper-left 2×2 minor, ``q`` the other two principal minors).
+    They are most nearly equal where ``P / T²`` peaks, at ``w = q c / (a q - 2 p c)``; the
+    ratio rises up to that point and falls after it, so outside the range the nearer end wins.
+    """
+    m = F @ np.diag([focal1, focal1, 1.0])
+    A = m @ m.T
+    a, c = A[0, 0] + A[1, 1], A[2, 2]
+    p = A[0, 0] * A[1, 1] - A[0, 1] ** 2
+    q = A[0, 0] * A[2, 2] - A[0, 2] ** 2 + A[1, 1] * A[2, 2] - A[1, 2] ** 2
+    denominator = a * q - 2 * p * c
+    # No peak (ratio rising for every w): the largest focal is the best one.
+    w = q * c / denominator if denominator > 0 else math.inf
+    return float(np.clip(math.sqrt(w), min_focal2, max_focal2))
+
+
+def _triangulate_midpoint(rotation: np.ndarray, t: np.ndarray, n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
+    """Mid-point triangulation in camera-1 coordinates (camera 2 = ``[R | t]``); NaN behind a camera.
+
+    ``n1``, ``n2`` are (N, 2) normalised image points.
+    """
+    rays1 = np.column_stack([n1, np.ones(len(n1))])
+    rays2 = np.column_stack([n2, np.ones(len(n2))]) @ rotation  # rows: R^T r2
+    centre2 = -rotation.T @ t
+    # Depths l1, l2 minimising |l1 r1 - (c2 + l2 r2)|: a 2x2 system per point.
+    a11 = np.einsum("ij,ij->i", rays1, rays1)
+    a12 = -np.einsum("ij,ij->i", rays1, rays2)
+    a22 = np.einsum("ij,ij->i", rays2, rays2)
+    b1 = rays1 @ centre2
+    b2 = -(rays2 @ centre2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        det = a11 * a22 - a12 * a12
+        l1 = (b1 * a22 - a12 * b2) / det
+        l2 = (a11 * b2 - a12 * b1) / det
+    points = 0.5 * (l1[:, None] * rays1 + centre2 + l2[:, None] * rays2)
+    points[~((l1 > 0) & (l2 > 0))] = np.nan
+    return points
+
+
+def _relative_pose(E: np.ndarray, n1: np.ndarray, n2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) of camera 2: the decomposition of ``E`` with most points in front of both cameras."""
+    u, _, vt = np.linalg.svd(E)
+    u *= np.sign(np.linalg.det(u))
+    vt *= np.sign(np.linalg.det(vt))
+    w = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    candidates = [(r, t) for r in (u @ w @ vt, u @ w.T @ vt) for t in (u[:, 2], -u[:, 2])]
+    in_front = [np.isfinite(_triangulate_midpoint(r, t, n1, n2)[:, 0]).sum() for r, t in candidates]
+    return candidates[int(np.argmax(in_front))]
+
+
+def _view_cost(config: MapperConfig, view: "_ScoringView", points3D: np.ndarray) -> float:
+    """How badly an image fits a triangulated pair: mean truncated squared error (MSAC), pixels².
+
+    The image is registered into ``points3D`` by P3.5P; points the pair could
+    not triangulate count as outliers.
+    """
+    threshold2 = config.init_max_error**2
+    valid = np.all(np.isfinite(points3D), axis=1)
+    if valid.sum() < config.abs_pose_min_num_inliers:
+        return threshold2
+    # Few iterations: good candidates have a high inlier ratio, bad ones score badly anyway.
+    options = dataclasses.replace(_ransac_options(config, view.camera, config.seed + view.image_id), max_iterations=300)
+    estimate = estimate_pose_focal(
+        view.points2D[valid], points3D[valid], (0.0, 0.0), max_error=config.init_max_error, options=options
+    )
+    if estimate is None:
+        return threshold2
+    pose = estimate.cam_from_world
+    in_cam = points3D[valid] @ pose.rotation.matrix().T + pose.translation
+    with np.errstate(divide="ignore", invalid="ignore"):
+        projected = estimate.focal_length * in_cam[:, :2] / in_cam[:, 2:3]
+    errors2 = np.sum((projected - view.points2D[valid]) ** 2, axis=1)
+    errors2[~np.isfinite(errors2) | (in_cam[:, 2] <= 0)] = threshold2
+    return float((np.minimum(errors2, threshold2).sum() + (~valid).sum() * threshold2) / len(valid))
+
+
+@dataclass
+class _ScoringView:
+    """An image that judges focal candidates of an initial pair through the tracks it shares with it."""
+
+    image_id: int
+    camera: pycolmap.Camera
+    rows: np.ndarray  # rows of the pair's matches that this image also sees
+    points2D: np.ndarray  # its principal-point-centred pixels of those tracks
+
+
+def _scoring_views(
+    session: MappingSession, image_id1: int, image_id2: int, pair_idx1: np.ndarray, count: int
+) -> list[_ScoringView]:
+    """The ``count`` images sharing most tracks (at least the registration minimum) with the pair."""
+    graph = session.correspondence_graph
+    rec = session.reconstruction
+    config = session.config
+    views = []
+    for image_id in rec.images:
+        if image_id in (image_id1, image_id2) or graph.num_matches_between_images(image_id1, image_id) == 0:
+            continue
+        matches = graph.extract_matches_between_images(image_id1, image_id)
+        _, rows, cols = np.intersect1d(pair_idx1, matches[:, 0], return_indices=True)
+        if len(rows) >= config.abs_pose_min_num_inliers:
+            views.append((len(rows), image_id, rows, matches[cols, 1]))
+    views.sort(key=lambda v: v[0], reverse=True)
+    # A few hundred tracks tell good focal lengths from bad ones; more only cost time.
+    rng = np.random.default_rng(config.seed)
+    chosen = []
+    for _, image_id, rows, idx in views[:count]:
+        if len(rows) > 300:
+            keep = rng.choice(len(rows), 300, replace=False)
+            rows, idx = rows[keep], idx[keep]
+        camera = rec.cameras[rec.images[image_id].camera_id]
+        chosen.append(_ScoringView(image_id, camera, rows, _centred_keypoints(session, image_id)[idx]))
+    return chosen
+
+
+def _grid_search(cost, dims: int, low: float, high: float, steps: int) -> tuple[np.ndarray, object]:
+    """Minimise ``cost(coords)`` over a ``dims``-D grid on [low, high], then a finer grid around the best.
+
+    ``cost`` returns ``(value, payload)``; gives the best coordinates and their payload.
+    """
+    coarse = np.linspace(low, high, steps)
+    step = coarse[1] - coarse[0]
+    best = None
+    for coords in np.array(np.meshgrid(*[coarse] * dims, indexing="ij")).reshape(dims, -1).T:
+        value, payload = cost(coords)
+        if best is None or value < best[0]:
+            best = (value, coords, payload)
+    offsets = np.linspace(-step, step, 7 if dims == 1 else 5)
+    centre = best[1]
+    for delta in np.array(np.meshgrid(*[offsets] * dims, indexing="ij")).reshape(dims, -1).T:
+        if not np.any(delta):
+            continue
+        value, payload = cost(centre + delta)
+        if value < best[0]:
+            best = (value, centre + delta, payload)
+    return best[1], best[2]
+
+
+#: A pair is planar (F meaningless) when a homography explains this share of the F inliers.
+_PLANAR_INLIER_RATIO = 0.8
+
+
+def calibrate_initial_pair(
+    session: MappingSession, image_id1: int, image_id2: int
+) -> tuple[float, float, pycolmap.Rigid3d] | None:
+    """Focal lengths and relative pose for an initial pair whose focal lengths are not trusted.
+
+    Two views hardly fix two focal lengths. In a general scene the fundamental
+    matrix leaves at least a one-parameter family of focal pairs (exactly that
+    when the optical axes meet, as for cameras aimed at one object): for each
+    focal of image 1 on a log grid, the focal of image 2 that makes
+    ``K2ᵀ F K1`` essential. A planar scene (one homography explains the
+    matches) leaves both focal lengths free, searched on a 2-D grid with the
+    poses from the homography (both decompositions that keep the points in
+    front). Each candidate is judged by the two images
+    sharing most tracks with the pair: the pair is triangulated with the
+    candidate focals and each image registered into it by P3.5P; the candidate
+    whose structure they fit best wins and is refined on a finer grid. A
+    trusted focal stays fixed; images sharing one camera get one focal.
+
+    Returns:
+        ``(focal1, focal2, cam2_from_cam1)``, or None when both focal lengths are
+        trusted, the two-view geometry fails or no other image shares enough
+        tracks with the pair.
+    """
+    config = session.config
+    rec = session.reconstruction
+    camera1 = rec.cameras[rec.images[image_id1].camera_id]
+    camera2 = rec.cameras[rec.images[image_id2].camera_id]
+    free1 = not _focal_is_trusted(session, camera1)
+    free2 = not _focal_is_trusted(session, camera2)
+    if not (free1 or free2):
+        return None
+    matches = session.correspondence_graph.extract_matches_between_images(image_id1, image_id2)
+    x1 = _centred_keypoints(session, image_id1)[matches[:, 0]]
+    x2 = _centred_keypoints(session, image_id2)[matches[:, 1]]
+    # The matches are verified already (inlier ratio near 1): pycolmap's default of at least
+    # 1000 trials would cost more than the rest of the fit. Capped: the homography of a
+    # non-planar pair finds few inliers and would use every trial.
+    ransac = pycolmap.RANSACOptions(
+        max_error=config.init_max_error, random_seed=config.seed, min_num_trials=100, max_num_trials=2000
+    )
+    fundamental = pycolmap.estimate_fundamental_matrix(x1, x2, ransac)
+    if fundamental is None or fundamental["num_inliers"] < config.abs_pose_min_num_inliers:
+        return None
+    homography = pycolmap.estimate_homography_matrix(x1, x2, ransac)
+    planar = homography is not None and homography["num_inliers"] >= _PLANAR_INLIER_RATIO * fundamental["num_inliers"]
+    inliers = np.asarray((homography if planar else fundamental)["inlier_mask"], dtype=bool)
+    matches, x1, x2 = matches[inliers], x1[inliers], x2[inliers]
+    # A plane leaves one more focal free after three views: it takes a fourth to judge.
+    views = _scoring_views(session, image_id1, image_id2, matches[:, 0], count=2)
+    if not views or (planar and len(views) < 2):
+        return None
+
+    size1 = max(camera1.width, camera1.height)
+    size2 = max(camera2.width, camera2.height)
+    shared = camera1.camera_id == camera2.camera_id
+    two_free = free1 and free2 and not shared and planar
+
+    def focals(coords: np.ndarray) -> tuple[float, float]:
+        """Candidate focal pair at search coordinates (log focal ratios of the free images)."""
+        if two_free:
+            return size1 * math.exp(coords[0]), size2 * math.exp(coords[1])
+        f = math.exp(coords[0])
+        if shared:  # one camera for both images (single-camera mode): one focal
+            return size1 * f, size1 * f
+        if not free1:
+            return camera1.mean_focal_length(), size2 * f
+        if not free2:
+            return size1 * f, camera2.mean_focal_length()
+        return size1 * f, _essential_focal(
+            fundamental["F"], size1 * f, config.min_focal_ratio * size2, config.max_focal_ratio * size2
+        )
+
+    # Points in front of both cameras choose between decompositions: a few hundred vote as all would.
+    voters = np.linspace(0, len(x1) - 1, min(len(x1), 200)).astype(int)
+
+    def poses(f1: float, f2: float) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Relative poses (R, t) the two-view geometry allows for these focal lengths."""
+        n1, n2 = x1[voters] / f1, x2[voters] / f2
+        if not planar:
+            E = np.diag([f2, f2, 1.0]) @ fundamental["F"] @ np.diag([f1, f1, 1.0])
+            return [_relative_pose(E, n1, n2)]
+        # A plane leaves two decompositions with the points in front; the views decide.
+        normalised = np.diag([1 / f2, 1 / f2, 1.0]) @ homography["H"] @ np.diag([f1, f1, 1.0])
+        _, rotations, translations, _ = cv2.decomposeHomographyMat(normalised, np.eye(3))
+        candidates = [(r, t.ravel()) for r, t in zip(rotations, translations)]
+        in_front = [np.isfinite(_triangulate_midpoint(r, t, n1, n2)[:, 0]).sum() for r, t in candidates]
+        return [c for c, n in zip(candidates, in_front) if n >= 0.9 * max(in_front)]
+
+    def cost(coords: np.ndarray) -> tuple[float, tuple[np.ndarray, np.ndarray]]:
+        f1, f2 = focals(coords)
+        best = None
+        for rotation, translation in poses(f1, f2):
+            total = 0.0
+            for view in views:
+                points = _triangulate_midpoint(rotation, translation, x1[view.rows] / f1, x2[view.rows] / f2)
+                total += _view_cost(config, view, points)
+            if best is None or total < best[0]:
+                best = (total, (rotation, translation))
+        return best
+
+    coords, (rotation, translation) = _grid_search(
+        cost,
+        2 if two_free else 1,
+        math.log(config.init_focal_search_min_ratio),
+        math.log(config.init_focal_search_max_ratio),
+        config.init_focal_search_steps if not two_free else (config.init_focal_search_steps + 1) // 2 + 3,
+    )
+    f1, f2 = focals(coords)
+    logger.info(
+        "initial pair focal lengths %.1f, %.1f (x max(w,h): %.2f, %.2f)%s, judged by images %s",
+        f1, f2, f1 / size1, f2 / size2, " on a plane" if planar else "", [v.image_id for v in views],
+    )
+    return f1, f2, pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), translation)
+
+
+# --------------------------------------------------------------------------- initialisation
+
+
+def _find_initial_pair(session: MappingSession) -> tuple[int, int, pycolmap.Rigid3d] | None:
+    """The next untried initial pair, relaxing the requirements when none is left."""
+    mapper = session.mapper
+    options = session.mapper_options
+    while True:
+        found = mapper.find_initial_image_pair(options, -1, -1)  # -1: let the mapper choose
+        if found is not None:
+            (image_id1, image_id2), cam2_from_cam1 = found
+            return image_id1, image_id2, cam2_from_cam1
+        if session.init_relaxations >= session.config.init_num_relaxations:
+            return None
+        # Like stock COLMAP: halve the minimum inliers, then the minimum angle, in turn.
+        session.init_relaxations += 1
+        if session.init_relaxations % 2 == 1:
+            options.init_min_num_inliers = max(1, options.init_min_num_inliers // 2)
+        else:
+            options.init_min_tri_angle /= 2
+        mapper.reset_initialization_stats()
+        logger.info(
+            "relaxing the initial pair: min inliers %d, min angle %.1f°",
+            options.init_min_num_inliers, options.init_min_tri_angle,
+        )
+
+
+def _initialize(session: MappingSession) -> bool | None:
+    """Register, triangulate and bundle-adjust an initial pair.
+
+    Returns True on success, False when the pair was bad (discard the model and
+    try again: the mapper will not offer the pair again), None when no pair is left.
+    """
+    config = session.config
+    mapper = session.mapper
+    rec = session.reconstruction
+    options = session.mapper_options
+    pair = _find_initial_pair(session)
+    if pair is None:
+        return None
+    image_id1, image_id2, cam2_from_cam1 = pair
+    calibration = calibrate_initial_pair(session, image_id1, image_id2) if config.init_calibrate_focal else None
+    if calibration is not None:
+        focal1, focal2, cam2_from_cam1 = calibration
+        for image_id, focal in ((image_id1, focal1), (image_id2, focal2)):
+            _set_focal(rec.cameras[rec.images[image_id].camera_id], focal)
+    # Positional: the binding's keyword names are wrong.
+    mapper.register_initial_image_pair(options, image_id1, image_id2, cam2_from_cam1)
+    session.mapper_frame_ids = {rec.images[i].frame_id for i in (image_id1, image_id2)}
+    init_tri = _triangulation_options(config, min_angle=options.init_min_tri_angle)
+    for image_id in (image_id1, image_id2):
+        mapper.triangulate_image(init_tri, image_id)
+    # Two views hardly constrain focal lengths (not at all when the optical axes meet):
+    # refined here they wander off; the third image and global BA calibrate them.
+    adjust_global_bundle(session, refine_intrinsics=False)
+    rec.normalize()
+    mapper.filter_points(options)
+    if rec.num_reg_frames() < 2 or rec.num_points3D() < config.abs_pose_min_num_inliers:
+        logger.info("initial pair %d + %d failed: %d points", image_id1, image_id2, rec.num_points3D())
+        return False
+    for image_id in (image_id1, image_id2):
+        image = rec.images[image_id]
+        xy = session.keypoints(image_id)[image.get_observation_point2D_idxs()]
+        _notify_registered(
+            session,
+            RegistrationResult(
+                image_id=image_id,
+                registered=True,
+                reason="",
+                estimator="initial-pair",
+                num_correspondences=len(xy),
+                num_inliers=len(xy),
+                focal_length=rec.cameras[image.camera_id].mean_focal_length(),
+                points2D=xy,
+                inlier_mask=np.ones(len(xy), dtype=bool),
+            ),
+        )
+    logger.info(
+        "initial pair %s + %s: %d points", rec.images[image_id1].name, rec.images[image_id2].name, rec.num_points3D()
+    )
+    return True

@@ -1,0 +1,171 @@
+"""The mapper's configuration, and its translation to pycolmap's option objects."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import pycolmap
+
+
+#: Ways to treat a focal length from EXIF (``has_prior_focal_length=True``).
+EXIF_FOCAL_MODES = ("trust", "soft", "ignore")
+
+
+@dataclass
+class MapperConfig:
+    """Every knob of the incremental mapper (plain values, so it round-trips through TOML)."""
+
+    # Database
+    min_num_matches: int = 15  # image pairs with fewer verified matches are ignored
+    # Initial pair
+    init_min_num_inliers: int = 100
+    init_max_error: float = 4.0  # pixels
+    init_max_forward_motion: float = 0.95
+    init_min_tri_angle: float = 16.0  # degrees
+    init_max_reg_trials: int = 2
+    init_num_relaxations: int = 4  # halve min inliers, then min angle, in turn, this many times
+    init_num_trials: int = 50  # initial pairs tried per model before giving up
+    init_calibrate_focal: bool = True  # search the initial pair's untrusted focal lengths (third-view score)
+    init_focal_search_min_ratio: float = 0.35  # search range, multiples of max(width, height)
+    init_focal_search_max_ratio: float = 6.0
+    init_focal_search_steps: int = 15
+    # Registration of the next images
+    abs_pose_max_error: float = 8.0  # pixels, RANSAC inlier threshold
+    abs_pose_min_num_inliers: int = 30
+    abs_pose_min_inlier_ratio: float = 0.25
+    max_reg_trials: int = 3  # attempts per image and model; retried only after the model changed
+    ransac_confidence: float = 0.9999
+    ransac_max_iterations: int = 10000
+    # Focal length
+    exif_focal: str = "trust"  # "trust": fixed-focal registration; "soft": P3.5P with a prior; "ignore"
+    exif_focal_sigma: float = 0.1  # relative standard deviation of the EXIF prior in "soft" mode
+    min_focal_ratio: float = 0.1  # plausible focal range, multiples of max(width, height)
+    max_focal_ratio: float = 10.0
+    max_extra_param: float = 1.0  # larger distortion parameters mark a camera as bogus
+    # Triangulation
+    tri_min_angle: float = 1.5  # degrees
+    tri_create_max_angle_error: float = 2.0  # degrees
+    tri_continue_max_angle_error: float = 2.0  # degrees
+    tri_merge_max_reproj_error: float = 4.0  # pixels
+    tri_complete_max_reproj_error: float = 4.0  # pixels
+    tri_ignore_two_view_tracks: bool = True
+    # Bundle adjustment
+    ba_refine_focal_length: bool = True
+    ba_refine_principal_point: bool = False
+    ba_refine_extra_params: bool = True
+    ba_local_num_images: int = 6
+    ba_local_max_num_iterations: int = 25
+    ba_local_max_refinements: int = 2
+    ba_local_max_refinement_change: float = 0.001
+    ba_global_images_ratio: float = 1.1  # global BA once the model grew by 10 % ...
+    ba_global_points_ratio: float = 1.1
+    ba_global_images_freq: int = 500  # ... or by this many images / points
+    ba_global_points_freq: int = 250000
+    ba_global_max_num_iterations: int = 50
+    ba_global_max_refinements: int = 5
+    ba_global_max_refinement_change: float = 0.0005
+    # Filtering
+    filter_max_reproj_error: float = 4.0  # pixels
+    filter_min_tri_angle: float = 1.5  # degrees
+    # Models
+    multiple_models: bool = True
+    max_num_models: int = 50
+    min_model_size: int = 3  # smaller models are discarded
+    # Run
+    extract_colors: bool = True
+    num_threads: int = 2  # -1: all cores
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.exif_focal not in EXIF_FOCAL_MODES:
+            raise ValueError(f"exif_focal must be one of {EXIF_FOCAL_MODES}, got {self.exif_focal!r}")
+        if not 0 < self.min_focal_ratio < self.max_focal_ratio:
+            raise ValueError(
+                f"need 0 < min_focal_ratio < max_focal_ratio, got {self.min_focal_ratio}, {self.max_focal_ratio}"
+            )
+        positive = (
+            "init_min_num_inliers", "init_max_error", "abs_pose_max_error", "abs_pose_min_num_inliers",
+            "max_reg_trials", "ba_local_max_num_iterations", "ba_local_max_refinements",
+            "ba_global_max_num_iterations", "ba_global_max_refinements", "max_num_models",
+            "filter_max_reproj_error", "exif_focal_sigma", "init_max_reg_trials", "init_num_trials",
+        )
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.abs_pose_min_num_inliers < 4:
+            raise ValueError("abs_pose_min_num_inliers must be at least 4")
+        if self.ba_local_num_images < 2:
+            raise ValueError("ba_local_num_images must be at least 2")
+        if self.ba_global_images_ratio <= 1 or self.ba_global_points_ratio <= 1:
+            raise ValueError("ba_global_*_ratio must be greater than 1")
+        if not 0 <= self.abs_pose_min_inlier_ratio <= 1:
+            raise ValueError("abs_pose_min_inlier_ratio must be in [0, 1]")
+        if not 0 <= self.init_max_forward_motion <= 1:
+            raise ValueError("init_max_forward_motion must be in [0, 1]")
+        if self.num_threads == 0 or self.num_threads < -1:
+            raise ValueError("num_threads must be -1 (all cores) or positive")
+        if self.seed < 0:
+            raise ValueError("seed must be non-negative")
+
+
+def _mapper_options(config: MapperConfig) -> pycolmap.IncrementalMapperOptions:
+    return pycolmap.IncrementalMapperOptions(
+        init_min_num_inliers=config.init_min_num_inliers,
+        init_max_error=config.init_max_error,
+        init_max_forward_motion=config.init_max_forward_motion,
+        init_min_tri_angle=config.init_min_tri_angle,
+        init_max_reg_trials=config.init_max_reg_trials,
+        abs_pose_max_error=config.abs_pose_max_error,
+        abs_pose_min_num_inliers=config.abs_pose_min_num_inliers,
+        abs_pose_min_inlier_ratio=config.abs_pose_min_inlier_ratio,
+        ba_local_num_images=config.ba_local_num_images,
+        min_focal_length_ratio=config.min_focal_ratio,
+        max_focal_length_ratio=config.max_focal_ratio,
+        max_extra_param=config.max_extra_param,
+        filter_max_reproj_error=config.filter_max_reproj_error,
+        filter_min_tri_angle=config.filter_min_tri_angle,
+        max_reg_trials=config.max_reg_trials,
+        num_threads=config.num_threads,
+        random_seed=config.seed,
+    )
+
+
+def _triangulation_options(config: MapperConfig, min_angle: float | None = None) -> pycolmap.IncrementalTriangulatorOptions:
+    return pycolmap.IncrementalTriangulatorOptions(
+        create_max_angle_error=config.tri_create_max_angle_error,
+        continue_max_angle_error=config.tri_continue_max_angle_error,
+        merge_max_reproj_error=config.tri_merge_max_reproj_error,
+        complete_max_reproj_error=config.tri_complete_max_reproj_error,
+        min_angle=config.tri_min_angle if min_angle is None else min_angle,
+        ignore_two_view_tracks=config.tri_ignore_two_view_tracks,
+        min_focal_length_ratio=config.min_focal_ratio,
+        max_focal_length_ratio=config.max_focal_ratio,
+        max_extra_param=config.max_extra_param,
+        random_seed=config.seed,
+    )
+
+
+def _ba_options(config: MapperConfig, scope: str, *, robust: bool = False) -> pycolmap.BundleAdjustmentOptions:
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = config.ba_refine_focal_length
+    options.refine_principal_point = config.ba_refine_principal_point
+    options.refine_extra_params = config.ba_refine_extra_params
+    options.print_summary = False
+    solver = options.ceres.solver_options
+    # Ceres wants a real count; -1 means all cores.
+    solver.num_threads = config.num_threads if config.num_threads > 0 else (os.cpu_count() or 1)
+    solver.function_tolerance = 0.0
+    solver.parameter_tolerance = 0.0
+    solver.max_linear_solver_iterations = 100
+    if scope == "local":
+        # Loose tolerance: the local problem is re-solved after every registration anyway.
+        solver.gradient_tolerance = 10.0
+        solver.max_num_iterations = config.ba_local_max_num_iterations
+    else:
+        solver.gradient_tolerance = 1.0
+        solver.max_num_iterations = config.ba_global_max_num_iterations
+    if robust:
+        options.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
+        options.ceres.loss_function_scale = 1.0
+    return options

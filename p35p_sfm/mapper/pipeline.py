@@ -1,0 +1,167 @@
+"""The loop (COLMAP's ``controllers/incremental_pipeline``): grow one model after another."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Sequence
+
+import pycolmap
+
+from ..events import ModelFinished, Observer
+from .bundle import _GrowthSchedule, adjust_local_bundle, refine_globally
+from .initial_pair import _initialize
+from .options import MapperConfig
+from .registration import register_image
+from .session import MappingSession, read_keypoints
+
+logger = logging.getLogger(__name__)
+
+
+def _grow_model(session: MappingSession) -> None:
+    """Register images one at a time (next best first) until none can join.
+
+    Always ends with a global refinement: the last round that registers nothing
+    runs one and retries the failed images after it.
+    """
+    config = session.config
+    rec = session.reconstruction
+    mapper = session.mapper
+    trials: dict[int, int] = {}
+    failed_at: dict[int, int] = {}  # image -> model epoch of its last failure
+    epoch = 0  # grows whenever the model changes enough to retry failed images
+    schedule = _GrowthSchedule(config, rec)
+    refined_since_last_registration = True
+    while True:
+        candidates = [
+            image_id
+            for image_id in mapper.find_next_images(session.mapper_options, False)
+            if trials.get(image_id, 0) < config.max_reg_trials and failed_at.get(image_id, -1) < epoch
+        ]
+        registered = None
+        for image_id in candidates:
+            trials[image_id] = trials.get(image_id, 0) + 1
+            result = register_image(session, image_id)
+            if result.registered:
+                registered = result
+                break
+            failed_at[image_id] = epoch
+            logger.debug("image %d not registered: %s", image_id, result.reason)
+        if registered is None:
+            if refined_since_last_registration:
+                break
+            # A global refinement may rescue the failed images: retry them once after it.
+            refine_globally(session)
+            schedule.mark(rec)
+            refined_since_last_registration = True
+            epoch += 1
+            continue
+        epoch += 1
+        refined_since_last_registration = False
+        # A local adjustment after every registration, also when a global refinement follows:
+        # its robust loss and filtering deal with the new image's outliers (its pose and focal
+        # come from RANSAC) before the global one, whose loss is not robust, fits everything
+        # to them. Skipping it cost accuracy, most where the focal lengths differ
+        # (fountain-P11 with crops: camera centres 22 mm instead of 17 mm at 400 px).
+        local = adjust_local_bundle(session, registered.image_id)
+        # While the local bundle holds the whole model, the local adjustment was a global one
+        # (robust, then plain, with the same merging, completion and filtering): the global
+        # refinement waits until the model outgrows the bundle.
+        if schedule.due(rec) and local.num_images < rec.num_reg_images():
+            refine_globally(session)
+            schedule.mark(rec)
+            refined_since_last_registration = True
+
+
+def _remaining_cache(
+    cache: pycolmap.DatabaseCache, done: set[str], config: MapperConfig
+) -> pycolmap.DatabaseCache | None:
+    """A database cache of the images no model holds yet (None if fewer than two)."""
+    names = {image.name for image in cache.images.values()} - done
+    if len(names) < 2:
+        return None
+    options = pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches, image_names=names)
+    return pycolmap.DatabaseCache.create_from_cache(cache, options)
+
+
+def run_mapper(
+    database_path: Path,
+    image_dir: Path | None,
+    config: MapperConfig,
+    observers: Sequence[Observer] = (),
+) -> list[pycolmap.Reconstruction]:
+    """Reconstruct the scene in a feature/match database, one model per connected part.
+
+    Args:
+        database_path: pycolmap database with keypoints, matches and two-view geometries.
+        image_dir: where the images are, for point colours (None: no colours).
+        config: the mapper's knobs.
+        observers: called with :mod:`p35p_sfm.events` as the models grow.
+
+    Returns:
+        The models in the order they were built (``ModelFinished.model_index``);
+        the first starts from the best initial pair and is usually the largest.
+        A model holds the database images it was built from (all images for
+        the first, those left over for later ones); only its registered images
+        have poses.
+    """
+    database_path = Path(database_path)
+    if not database_path.is_file():
+        raise FileNotFoundError(f"no database at {database_path}")
+    pycolmap.set_random_seed(config.seed)
+    start = time.perf_counter()
+    with pycolmap.Database.open(database_path) as database:
+        cache = pycolmap.DatabaseCache.create(
+            database, pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches)
+        )
+        keypoints = read_keypoints(database, cache)
+    logger.info("database %s: %d images, %d cameras", database_path, cache.num_images(), cache.num_cameras())
+    models: list[pycolmap.Reconstruction] = []
+    done: set[str] = set()
+    remaining: pycolmap.DatabaseCache | None = cache if cache.num_images() >= 2 else None
+    while remaining is not None and len(models) < config.max_num_models:
+        session = MappingSession(remaining, config, observers, keypoints)
+        model = _reconstruct_one(session, image_dir, len(models))
+        if model is None:
+            break
+        models.append(model)
+        done |= {model.images[i].name for i in model.reg_image_ids()}
+        if not config.multiple_models:
+            break
+        # A fresh cache (and mapper) without the registered images: the next model
+        # cannot start from, or re-register, images a model already holds.
+        remaining = _remaining_cache(cache, done, config)
+    logger.info(
+        "mapping done in %.1f s: %d model(s), %s images registered of %d",
+        time.perf_counter() - start, len(models), "+".join(str(m.num_reg_images()) for m in models),
+        cache.num_images(),
+    )
+    return models
+
+
+def _reconstruct_one(session: MappingSession, image_dir: Path | None, model_index: int) -> pycolmap.Reconstruction | None:
+    """Build one model; discard bad starts and too small models and try another pair.
+
+    None when no initial pair is left (or ``init_num_trials`` starts failed).
+    """
+    config = session.config
+    for _ in range(config.init_num_trials):
+        rec = pycolmap.Reconstruction()
+        session.begin_model(rec)
+        status = _initialize(session)
+        if status is None:
+            session.end_model(discard=True)
+            return None
+        if status:
+            _grow_model(session)
+            if rec.num_reg_images() >= config.min_model_size:
+                session.end_model(discard=False)
+                if image_dir is not None and config.extract_colors:
+                    rec.extract_colors_for_all_images(str(image_dir))
+                session.notify(ModelFinished(rec, model_index))
+                logger.info("model %d: %d images, %d points", model_index, rec.num_reg_images(), rec.num_points3D())
+                return rec
+            logger.info("discarding a model of %d images (< %d)", rec.num_reg_images(), config.min_model_size)
+        session.end_model(discard=True)
+    return None

@@ -1,0 +1,303 @@
+"""Registration of the next image: 2D-3D correspondences, then P3.5P or calibrated absolute pose.
+
+An image whose focal length is not trusted is registered by
+:func:`p35p_sfm.geometry.estimate_pose_focal` (LO-RANSAC around Wu's P3.5P, which,
+unlike P4Pf, also works on planar scenes); an image with a trusted focal goes through
+pycolmap's calibrated absolute pose estimator. The inliers continue their tracks and
+the image's other matches are triangulated.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pycolmap
+
+from ..events import ImageRegistered
+from ..geometry import RansacOptions, estimate_pose_focal
+from .options import MapperConfig
+from .session import MappingSession
+
+logger = logging.getLogger(__name__)
+
+
+_INVALID_POINT3D_ID = pycolmap.INVALID_POINT3D_ID
+
+
+@dataclass
+class RegistrationResult:
+    """Outcome of :func:`register_image`."""
+
+    image_id: int
+    registered: bool
+    reason: str  # why it failed; "" on success
+    estimator: str  # "p35p" (focal estimated) or "p3p" (focal trusted)
+    num_correspondences: int = 0
+    num_inliers: int = 0
+    focal_length: float = math.nan
+    points2D: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (N, 2) pixels of the 2D-3D matches
+    points3D: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (N, 3) their 3D points, as matched
+    inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (N,)
+
+
+def _notify_registered(session: MappingSession, result: RegistrationResult) -> None:
+    session.notify(
+        ImageRegistered(
+            reconstruction=session.reconstruction,
+            image_id=result.image_id,
+            points2D=result.points2D,
+            inlier_mask=result.inlier_mask,
+            focal_length=result.focal_length,
+            estimator=result.estimator,
+        )
+    )
+
+
+def _point3D_ids_at(image: pycolmap.Image, point2D_idxs: np.ndarray) -> np.ndarray:
+    """point3D_id of each of the given 2D points of ``image`` (INVALID for untriangulated ones).
+
+    Read one point at a time (pycolmap has no bulk accessor), so only the points asked for.
+    """
+    points2D = image.points2D
+    return np.array([points2D[i].point3D_id for i in point2D_idxs.tolist()], dtype=np.uint64)
+
+
+def find_2d3d_correspondences(session: MappingSession, image_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """2D-3D correspondences of an unregistered image through the correspondence graph.
+
+    Every 2D point of ``image_id`` matched to a triangulated point of a
+    registered image (whose camera is not bogus) gives one pair; a 2D point
+    seen with several 3D points keeps each of them once.
+
+    Returns:
+        ``(point2D_idxs, point3D_ids)``, two equal-length integer arrays.
+    """
+    rec = session.reconstruction
+    graph = session.correspondence_graph
+    config = session.config
+    pairs = []
+    for other_id in rec.reg_image_ids():
+        if other_id == image_id or graph.num_matches_between_images(image_id, other_id) == 0:
+            continue
+        other = rec.images[other_id]
+        if rec.cameras[other.camera_id].has_bogus_params(
+            config.min_focal_ratio, config.max_focal_ratio, config.max_extra_param
+        ):
+            continue
+        matches = graph.extract_matches_between_images(image_id, other_id)
+        point3D_ids = _point3D_ids_at(other, matches[:, 1])
+        valid = point3D_ids != _INVALID_POINT3D_ID
+        pairs.append(np.stack([matches[valid, 0].astype(np.uint64), point3D_ids[valid]], axis=1))
+    if not pairs:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.uint64)
+    unique = np.unique(np.concatenate(pairs), axis=0)
+    return unique[:, 0].astype(np.int64), unique[:, 1]
+
+
+def _camera_in_model(session: MappingSession, camera: pycolmap.Camera) -> bool:
+    """Whether ``camera`` is shared with an image already in the model (and so refined from it)."""
+    rec = session.reconstruction
+    return any(rec.images[i].camera_id == camera.camera_id for i in rec.reg_image_ids())
+
+
+def _focal_plan(session: MappingSession, camera: pycolmap.Camera, in_model: bool) -> list[bool]:
+    """Registration attempts for ``camera``: True = estimate the focal (P3.5P), False = keep it.
+
+    ``in_model``: :func:`_camera_in_model` of the camera.
+    """
+    config = session.config
+    if camera.has_bogus_params(config.min_focal_ratio, config.max_focal_ratio, config.max_extra_param):
+        return [True]
+    if in_model:
+        return [False]
+    if camera.has_prior_focal_length and config.exif_focal == "trust":
+        # EXIF can lie (digital zoom, crops): P3.5P is the fallback.
+        return [False, True]
+    return [True]
+
+
+def _focal_is_trusted(session: MappingSession, camera: pycolmap.Camera) -> bool:
+    """Whether registration would first try ``camera`` with its focal fixed."""
+    return not _focal_plan(session, camera, _camera_in_model(session, camera))[0]
+
+
+def _ransac_options(config: MapperConfig, camera: pycolmap.Camera, seed: int, focal_prior: float = 0.0) -> RansacOptions:
+    """P3.5P RANSAC options: plausible focal range of ``camera``, iterations capped for the min inlier ratio."""
+    size = max(camera.width, camera.height)
+    # Enough samples to find a model at the smallest acceptable inlier ratio; more
+    # would only be spent on images that are then rejected for their ratio anyway.
+    ratio = max(config.abs_pose_min_inlier_ratio, 0.05)
+    needed = math.log(1.0 - config.ransac_confidence) / math.log(1.0 - ratio**4)
+    max_iterations = max(50, min(config.ransac_max_iterations, math.ceil(needed)))
+    return RansacOptions(
+        confidence=config.ransac_confidence,
+        min_iterations=min(50, max_iterations),
+        max_iterations=max_iterations,
+        min_num_inliers=config.abs_pose_min_num_inliers,
+        seed=seed,
+        min_focal=config.min_focal_ratio * size,
+        max_focal=config.max_focal_ratio * size,
+        focal_prior=focal_prior,
+        focal_prior_sigma=config.exif_focal_sigma,
+    )
+
+
+def _set_focal(camera: pycolmap.Camera, focal: float) -> None:
+    """Set the focal length and put the principal point at the image centre."""
+    params = np.array(camera.params, dtype=np.float64)
+    params[list(camera.focal_length_idxs())] = focal
+    params[list(camera.principal_point_idxs())] = (camera.width / 2.0, camera.height / 2.0)
+    camera.params = params
+
+
+def _estimate_with_unknown_focal(
+    session: MappingSession, camera: pycolmap.Camera, image_id: int, points2D: np.ndarray, points3D: np.ndarray
+) -> tuple[pycolmap.Rigid3d, np.ndarray] | None:
+    """P3.5P LO-RANSAC; on success the camera gets the focal, its principal point the image centre."""
+    # Start from the database camera: an earlier, filtered attempt may have left bogus values.
+    params = np.array(session.database_cache.camera(camera.camera_id).params, dtype=np.float64)
+    config = session.config
+    centre = (camera.width / 2.0, camera.height / 2.0)
+    prior = 0.0
+    if camera.has_prior_focal_length and config.exif_focal == "soft":
+        prior = session.database_cache.camera(camera.camera_id).mean_focal_length()
+    estimate = estimate_pose_focal(
+        points2D,
+        points3D,
+        centre,
+        max_error=config.abs_pose_max_error,
+        options=_ransac_options(config, camera, config.seed * 1_000_003 + image_id, prior),
+    )
+    if estimate is None:
+        return None
+    camera.params = params
+    _set_focal(camera, estimate.focal_length)
+    return estimate.cam_from_world, np.asarray(estimate.inlier_mask, dtype=bool)
+
+
+def _estimate_with_known_focal(
+    session: MappingSession,
+    camera: pycolmap.Camera,
+    points2D: np.ndarray,
+    points3D: np.ndarray,
+    *,
+    refine_intrinsics: bool,
+) -> tuple[pycolmap.Rigid3d, np.ndarray] | None:
+    """pycolmap's calibrated absolute pose: P3P LO-RANSAC with the focal fixed, then a refinement.
+
+    The refinement adjusts the focal length and distortion with the pose, as stock COLMAP's
+    does, when ``refine_intrinsics`` (the camera is not yet in the model, else it was refined
+    from that image).
+    Refining the pose alone against an unrefined camera (EXIF focal, no distortion) also
+    converges, but slowly: 100-230 ms per image of 6000 matches, 35-45 ms with the intrinsics.
+    """
+    config = session.config
+    estimation = pycolmap.AbsolutePoseEstimationOptions()
+    estimation.estimate_focal_length = False
+    estimation.ransac.max_error = config.abs_pose_max_error
+    estimation.ransac.min_inlier_ratio = config.abs_pose_min_inlier_ratio
+    estimation.ransac.confidence = config.ransac_confidence
+    estimation.ransac.max_num_trials = config.ransac_max_iterations
+    estimation.ransac.random_seed = config.seed
+    refinement = pycolmap.AbsolutePoseRefinementOptions()
+    refinement.refine_focal_length = refinement.refine_extra_params = refine_intrinsics
+    answer = pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, camera, estimation, refinement)
+    if answer is None:
+        return None
+    return answer["cam_from_world"], np.asarray(answer["inlier_mask"], dtype=bool)
+
+
+def register_image(
+    session: MappingSession, image_id: int, *, estimate_focal: bool | None = None
+) -> RegistrationResult:
+    """Register one image into the session's model from its 2D-3D correspondences.
+
+    The focal length is estimated with P3.5P when the camera's focal is not
+    trusted (no EXIF prior, EXIF ``soft`` or ``ignore``, bogus values). A
+    camera already refined from another image of the model keeps its focal;
+    a trusted EXIF focal is tried fixed first (then refined with the pose on
+    the inliers) and P3.5P is the fallback. ``estimate_focal`` forces one path.
+
+    On success the camera holds the focal (principal point at the image
+    centre), the frame holds the pose and is registered, every inlier 2D point
+    continues its 3D point's track, the image's other matches are triangulated
+    (all these points are marked modified for the next
+    :func:`adjust_local_bundle`), and :class:`ImageRegistered` is sent. On
+    failure the model is unchanged.
+    """
+    rec = session.reconstruction
+    config = session.config
+    image = rec.images[image_id]
+    camera = rec.cameras[image.camera_id]
+    in_model = _camera_in_model(session, camera)
+    plan = _focal_plan(session, camera, in_model) if estimate_focal is None else [estimate_focal]
+    result = RegistrationResult(
+        image_id=image_id, registered=False, reason="", estimator="p35p" if plan[0] else "p3p"
+    )
+    if image.has_pose:
+        result.reason = "already registered"
+        return result
+
+    point2D_idxs, point3D_ids = find_2d3d_correspondences(session, image_id)
+    result.num_correspondences = len(point2D_idxs)
+    if len(point2D_idxs) < config.abs_pose_min_num_inliers:
+        result.reason = f"{len(point2D_idxs)} 2D-3D correspondences < {config.abs_pose_min_num_inliers}"
+        return result
+    points2D = session.keypoints(image_id)[point2D_idxs]
+    model_points3D = rec.points3D
+    points3D = np.array([model_points3D[int(i)].xyz for i in point3D_ids])
+    result.points2D, result.points3D = points2D, points3D
+    min_inliers = max(config.abs_pose_min_num_inliers, config.abs_pose_min_inlier_ratio * len(point2D_idxs))
+
+    saved_params = np.array(camera.params)
+    reasons = []
+    for estimate in plan:
+        result.estimator = "p35p" if estimate else "p3p"
+        if estimate:
+            found = _estimate_with_unknown_focal(session, camera, image_id, points2D, points3D)
+        else:
+            found = _estimate_with_known_focal(session, camera, points2D, points3D, refine_intrinsics=not in_model)
+        if found is not None:
+            cam_from_world, inlier_mask = found
+            result.num_inliers, result.inlier_mask = int(inlier_mask.sum()), inlier_mask
+            result.focal_length = camera.mean_focal_length()
+            if result.num_inliers >= min_inliers:
+                break
+            reasons.append(f"{result.estimator}: {result.num_inliers} inliers < {min_inliers:.0f}")
+        else:
+            reasons.append(f"{result.estimator}: no model")
+        camera.params = saved_params
+    else:
+        result.reason = "; ".join(reasons)
+        return result
+
+    rec.frames[image.frame_id].set_cam_from_world(image.camera_id, cam_from_world)
+    session.observation_manager.register_frame(image.frame_id)
+    _continue_tracks(session, image_id, point2D_idxs[inlier_mask], point3D_ids[inlier_mask])
+    session.mapper.triangulate_image(session.triangulation_options, image_id)
+    result.registered = True
+    _notify_registered(session, result)
+    logger.info(
+        "registered %s (%s, %d/%d inliers, focal %.1f): %d images, %d points",
+        image.name, result.estimator, result.num_inliers, len(inlier_mask), result.focal_length,
+        rec.num_reg_images(), rec.num_points3D(),
+    )
+    return result
+
+
+def _continue_tracks(session: MappingSession, image_id: int, point2D_idxs: np.ndarray, point3D_ids: np.ndarray) -> None:
+    """Add the inlier observations: each 2D point and each 3D point at most once."""
+    manager = session.observation_manager
+    triangulator = session.triangulator
+    used2D: set[int] = set()
+    used3D: set[int] = set()
+    for point2D_idx, point3D_id in zip(point2D_idxs.tolist(), point3D_ids.tolist()):
+        if point2D_idx in used2D or point3D_id in used3D:
+            continue
+        used2D.add(point2D_idx)
+        used3D.add(point3D_id)
+        manager.add_observation(point3D_id, pycolmap.TrackElement(image_id, point2D_idx))
+        triangulator.add_modified_point3D(point3D_id)

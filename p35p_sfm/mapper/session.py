@@ -1,0 +1,103 @@
+"""One model under construction: pycolmap's ``IncrementalMapper`` around it, plus our bookkeeping."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import pycolmap
+
+from ..events import Observer, notify
+from .options import MapperConfig, _mapper_options, _triangulation_options
+
+
+class MappingSession:
+    """One model under construction: pycolmap's mapper around it plus our own bookkeeping.
+
+    ``IncrementalMapper`` owns the reconstruction's observation manager and
+    triangulator between :meth:`begin_model` and :meth:`end_model`. One
+    mapper serves several models in a row (it remembers which initial pairs
+    failed), so a session is reused after :meth:`end_model`.
+    """
+
+    def __init__(
+        self,
+        database_cache: pycolmap.DatabaseCache,
+        config: MapperConfig,
+        observers: Sequence[Observer] = (),
+        keypoints: dict[int, np.ndarray] | None = None,
+    ) -> None:
+        """``keypoints``: (N, 2) pixel positions per image id (:func:`read_keypoints`), read from
+        the model's images when absent."""
+        self.database_cache = database_cache
+        self.config = config
+        self.observers = tuple(observers)
+        self.mapper = pycolmap.IncrementalMapper(database_cache)
+        self.mapper_options = _mapper_options(config)
+        self.triangulation_options = _triangulation_options(config)
+        self._reconstruction: pycolmap.Reconstruction | None = None
+        self._keypoints: dict[int, np.ndarray] = dict(keypoints or {})
+        #: Frames registered by the mapper itself (the initial pair), which its counters know.
+        self.mapper_frame_ids: set[int] = set()
+        #: How often the initial-pair requirements have been relaxed.
+        self.init_relaxations = 0
+
+    # -- model lifetime
+    def begin_model(self, reconstruction: pycolmap.Reconstruction) -> None:
+        """Attach ``reconstruction`` (empty, or an existing model) and load the database into it."""
+        self.mapper.begin_reconstruction(reconstruction)
+        self._reconstruction = reconstruction
+
+    def end_model(self, discard: bool = False) -> None:
+        """Detach the current model; ``discard=True`` de-registers all its frames first."""
+        if discard:
+            # The mapper's end_reconstruction(discard=True) decrements its private counters
+            # for every registered frame; frames registered from outside it were never
+            # counted, so those are de-registered here first.
+            rec = self.reconstruction
+            for frame_id in list(rec.reg_frame_ids()):
+                if frame_id not in self.mapper_frame_ids:
+                    self.observation_manager.deregister_frame(frame_id)
+        self.mapper.end_reconstruction(discard)
+        self._reconstruction = None
+        self.mapper_frame_ids = set()
+
+    # -- views of pycolmap's state
+    @property
+    def reconstruction(self) -> pycolmap.Reconstruction:
+        if self._reconstruction is None:
+            raise RuntimeError("no model attached: call begin_model first")
+        return self._reconstruction
+
+    @property
+    def observation_manager(self) -> pycolmap.ObservationManager:
+        return self.mapper.observation_manager
+
+    @property
+    def triangulator(self) -> pycolmap.IncrementalTriangulator:
+        return self.mapper.triangulator
+
+    @property
+    def correspondence_graph(self) -> pycolmap.CorrespondenceGraph:
+        return self.database_cache.correspondence_graph
+
+    def keypoints(self, image_id: int) -> np.ndarray:
+        """(N, 2) pixel positions of an image's 2D points (fixed for the run, so cached).
+
+        Read from the database when the session was given them (one array per image),
+        else from the model's image, one 2D point at a time (a millisecond per thousand).
+        """
+        xy = self._keypoints.get(image_id)
+        if xy is None:
+            points2D = self.reconstruction.images[image_id].points2D
+            xy = np.array([p.xy for p in points2D], dtype=np.float64).reshape(-1, 2)
+            self._keypoints[image_id] = xy
+        return xy
+
+    def notify(self, event) -> None:
+        notify(self.observers, event)
+
+
+def read_keypoints(database: pycolmap.Database, cache: pycolmap.DatabaseCache) -> dict[int, np.ndarray]:
+    """(N, 2) keypoint positions of every image in ``cache``, as its 2D points hold them."""
+    return {image_id: database.read_keypoints(image_id)[:, :2].astype(np.float64) for image_id in cache.images}
