@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from pathlib import Path
 
@@ -196,3 +197,10 @@ def test_config_is_validated() -> None:
         MapperConfig(num_threads=0)
     with pytest.raises(FileNotFoundError):
         run_mapper(Path("/nonexistent/database.db"), None, MapperConfig())
+
+
+def test_config_is_frozen() -> None:
+    config = MapperConfig()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.seed = 1  # type: ignore[misc]
+    assert dataclasses.replace(config, seed=1).seed == 1 and config.seed == 0

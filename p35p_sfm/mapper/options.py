@@ -12,7 +12,7 @@ import pycolmap
 EXIF_FOCAL_MODES = ("trust", "soft", "ignore")
 
 
-@dataclass
+@dataclass(frozen=True)
 class MapperConfig:
     """Every knob of the incremental mapper (plain values, so it round-trips through TOML)."""
 
