@@ -8,6 +8,7 @@ too distorted for the next images to register into it.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import logging
 import math
 from dataclasses import dataclass
@@ -321,19 +322,27 @@ def _find_initial_pair(session: MappingSession) -> tuple[int, int, pycolmap.Rigi
         )
 
 
-def _initialize(session: MappingSession) -> bool | None:
-    """Register, triangulate and bundle-adjust an initial pair.
+class InitOutcome(enum.Enum):
+    """What became of an attempt to start a model (:func:`_initialize`)."""
 
-    Returns True on success, False when the pair was bad (discard the model and
-    try again: the mapper will not offer the pair again), None when no pair is left.
-    """
+    #: The pair is registered, triangulated and adjusted: grow the model from it.
+    INITIALIZED = "initialized"
+    #: The pair kept too few 3D points (or lost a frame): discard the model and try again
+    #: (the mapper will not offer this pair again).
+    PAIR_FAILED = "pair failed"
+    #: No initial pair is left, even with the requirements relaxed: no more models.
+    NO_PAIR_LEFT = "no pair left"
+
+
+def _initialize(session: MappingSession) -> InitOutcome:
+    """Register, triangulate and bundle-adjust an initial pair."""
     config = session.config
     mapper = session.mapper
     rec = session.reconstruction
     options = session.mapper_options
     pair = _find_initial_pair(session)
     if pair is None:
-        return None
+        return InitOutcome.NO_PAIR_LEFT
     image_id1, image_id2, cam2_from_cam1 = pair
     calibration = calibrate_initial_pair(session, image_id1, image_id2) if config.init_calibrate_focal else None
     if calibration is not None:
@@ -353,7 +362,7 @@ def _initialize(session: MappingSession) -> bool | None:
     mapper.filter_points(options)
     if rec.num_reg_frames() < 2 or rec.num_points3D() < config.abs_pose_min_num_inliers:
         logger.info("initial pair %d + %d failed: %d points", image_id1, image_id2, rec.num_points3D())
-        return False
+        return InitOutcome.PAIR_FAILED
     for image_id in (image_id1, image_id2):
         image = rec.images[image_id]
         xy = session.keypoints(image_id)[image.get_observation_point2D_idxs()]
@@ -374,4 +383,4 @@ def _initialize(session: MappingSession) -> bool | None:
     logger.info(
         "initial pair %s + %s: %d points", rec.images[image_id1].name, rec.images[image_id2].name, rec.num_points3D()
     )
-    return True
+    return InitOutcome.INITIALIZED

@@ -11,7 +11,7 @@ import pycolmap
 
 from ..events import ModelFinished, Observer
 from .bundle import _GrowthSchedule, adjust_local_bundle, refine_globally
-from .initial_pair import _initialize
+from .initial_pair import InitOutcome, _initialize
 from .options import MapperConfig
 from .registration import register_image
 from .session import MappingSession, read_keypoints
@@ -149,11 +149,11 @@ def _reconstruct_one(session: MappingSession, image_dir: Path | None, model_inde
     for _ in range(config.init_num_trials):
         rec = pycolmap.Reconstruction()
         session.begin_model(rec)
-        status = _initialize(session)
-        if status is None:
+        outcome = _initialize(session)
+        if outcome is InitOutcome.NO_PAIR_LEFT:
             session.end_model(discard=True)
             return None
-        if status:
+        if outcome is InitOutcome.INITIALIZED:
             _grow_model(session)
             if rec.num_reg_images() >= config.min_model_size:
                 session.end_model(discard=False)
