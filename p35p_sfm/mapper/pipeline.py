@@ -63,7 +63,7 @@ def _grow_model(session: MappingSession) -> None:
         # its robust loss and filtering deal with the new image's outliers (its pose and focal
         # come from RANSAC) before the global one, whose loss is not robust, fits everything
         # to them. Skipping it cost accuracy, most where the focal lengths differ
-        # (fountain-P11 with crops: camera centres 22 mm instead of 17 mm at 400 px).
+        # (docs/benchmarks.md).
         local = adjust_local_bundle(session, registered.image_id)
         # While the local bundle holds the whole model, the local adjustment was a global one
         # (robust, then plain, with the same merging, completion and filtering): the global

@@ -192,7 +192,7 @@ def _estimate_with_known_focal(
     does, when ``refine_intrinsics`` (the camera is not yet in the model, else it was refined
     from that image).
     Refining the pose alone against an unrefined camera (EXIF focal, no distortion) also
-    converges, but slowly: 100-230 ms per image of 6000 matches, 35-45 ms with the intrinsics.
+    converges, but several times more slowly (docs/benchmarks.md).
     """
     config = session.config
     estimation = pycolmap.AbsolutePoseEstimationOptions()

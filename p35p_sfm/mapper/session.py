@@ -85,7 +85,7 @@ class MappingSession:
         """(N, 2) pixel positions of an image's 2D points (fixed for the run, so cached).
 
         Read from the database when the session was given them (one array per image),
-        else from the model's image, one 2D point at a time (a millisecond per thousand).
+        else from the model's image, one 2D point at a time (slower).
         """
         xy = self._keypoints.get(image_id)
         if xy is None:
