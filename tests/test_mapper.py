@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from pathlib import Path
 
@@ -14,12 +15,12 @@ from p35p_sfm.events import BundleAdjusted, ImageRegistered, ModelFinished, Poin
 from p35p_sfm.mapper import (
     MapperConfig,
     MappingSession,
-    _essential_focal,
     adjust_local_bundle,
     calibrate_initial_pair,
     register_image,
     run_mapper,
 )
+from p35p_sfm.mapper.initial_pair import _essential_focal
 from p35p_sfm.synthetic import synthesize_scene_database
 
 pycolmap.logging.minloglevel = 2
@@ -196,3 +197,10 @@ def test_config_is_validated() -> None:
         MapperConfig(num_threads=0)
     with pytest.raises(FileNotFoundError):
         run_mapper(Path("/nonexistent/database.db"), None, MapperConfig())
+
+
+def test_config_is_frozen() -> None:
+    config = MapperConfig()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.seed = 1  # type: ignore[misc]
+    assert dataclasses.replace(config, seed=1).seed == 1 and config.seed == 0
