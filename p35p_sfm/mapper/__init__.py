@@ -28,11 +28,6 @@ The two steps the ``register`` feature reuses on an existing model are
 :class:`MappingSession`.
 """
 
-# cv2 loads before pycolmap, as it did when the mapper was one module: pycolmap's
-# statically linked zlib, loaded first, aborts the process at the first PNG write
-# (../shared/notes/ecosystem-facts.md, "import order and zlib").
-import cv2  # noqa: F401  (isort: skip)
-
 from .bundle import LocalBundleReport, adjust_global_bundle, adjust_local_bundle, refine_globally
 from .initial_pair import calibrate_initial_pair
 from .options import EXIF_FOCAL_MODES, MapperConfig

@@ -7,7 +7,6 @@ from dataclasses import dataclass
 
 import pycolmap
 
-
 #: Ways to treat a focal length from EXIF (``has_prior_focal_length=True``).
 EXIF_FOCAL_MODES = ("trust", "soft", "ignore")
 

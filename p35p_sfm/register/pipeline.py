@@ -1,0 +1,316 @@
+"""The registration of new images into a copy of a model, and its outputs."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import pycolmap
+
+from ..errors import PipelineError
+from ..events import ModelFinished, Observer, notify
+from ..export import ExportConfig, write_model_set
+from ..features import FeaturesConfig
+from ..io import atomic_outputs, atomic_path, json_text, load_model
+from ..mapper import (
+    MapperConfig,
+    MappingSession,
+    adjust_local_bundle,
+    find_2d3d_correspondences,
+    register_image,
+)
+from ..matching import MatchingConfig
+from .candidates import match_pairs, retrieve_candidates
+from .results import ImageResult, RegisterConfig, RegisterResult
+from .working_database import build_working_database, import_new_images
+
+logger = logging.getLogger(__name__)
+
+
+def _mean_reprojection_error(rec: pycolmap.Reconstruction, image_id: int) -> float | None:
+    image = rec.images[image_id]
+    idxs = image.get_observation_point2D_idxs()
+    if not idxs:
+        return None
+    camera = rec.cameras[image.camera_id]
+    pose = image.cam_from_world()
+    points2D = image.points2D
+    xy = np.array([points2D[i].xy for i in idxs])
+    xyz = np.array([rec.points3D[points2D[i].point3D_id].xyz for i in idxs])
+    projected = camera.img_from_cam(xyz @ pose.rotation.matrix().T + pose.translation)
+    return float(np.mean(np.linalg.norm(projected - xy, axis=1)))
+
+
+def _register_one(
+    session: MappingSession, image_id: int, config: RegisterConfig, result: ImageResult
+) -> None:
+    """Register one new image (the mapper also triangulates it and tells the observers), adjust it; fills ``result``."""
+    rec = session.reconstruction
+    mapper = session.config
+    point2D_idxs, point3D_ids = find_2d3d_correspondences(session, image_id)
+    result.points2D = session.keypoints(image_id)[point2D_idxs]
+    result.points3D = np.array([rec.points3D[int(i)].xyz for i in point3D_ids]).reshape(-1, 3)
+    outcome = register_image(session, image_id)
+    result.estimator = outcome.estimator
+    result.num_correspondences = outcome.num_correspondences
+    result.num_inliers = outcome.num_inliers
+    if not outcome.registered:
+        result.reason = outcome.reason
+        return
+    if config.local_bundle_adjustment:
+        adjust_local_bundle(session, image_id)
+    image = rec.images[image_id]
+    camera = rec.cameras[image.camera_id]
+    # Bundle adjustment may pull a weakly constrained camera somewhere implausible: such an
+    # image leaves again rather than stay with a wrong pose.
+    if camera.has_bogus_params(mapper.min_focal_ratio, mapper.max_focal_ratio, mapper.max_extra_param):
+        session.observation_manager.deregister_frame(image.frame_id)
+        result.reason = f"implausible camera after bundle adjustment ({camera.params_to_string()})"
+        return
+    result.registered = True
+    result.reason = ""
+
+
+def register_images(
+    reconstruction: pycolmap.Reconstruction,
+    database_path: Path | None,
+    image_paths: Sequence[Path],
+    *,
+    model_image_dir: Path | None = None,
+    config: RegisterConfig | None = None,
+    features: FeaturesConfig | None = None,
+    matching: MatchingConfig | None = None,
+    mapper: MapperConfig | None = None,
+    database_out: Path | None = None,
+    observers: Sequence[Observer] = (),
+) -> RegisterResult:
+    """Register new images (of unknown focal length) into a copy of ``reconstruction``.
+
+    Args:
+        reconstruction: the model; it is not modified.
+        database_path: the model's feature/match database, or None. Only read: its features
+            are reused for the model images whose keypoints are exactly their 2D points,
+            and its verified matches between those images.
+        image_paths: the new images; each is known by its file name.
+        model_image_dir: the model's images, for features the database does not provide.
+        config, features, matching, mapper: settings of the steps (defaults when None).
+            ``config.exif_focal`` replaces ``mapper.exif_focal`` for the new images.
+        database_out: keep the working database (model images and new ones, with their
+            matches) here, written atomically; it matches the returned model's ids.
+        observers: receive :class:`~p35p_sfm.events.ImageRegistered` for each registered
+            image, the local bundle adjustments, and :class:`~p35p_sfm.events.ModelFinished`.
+
+    Returns:
+        Per-image results in the order given, and the new model (the input one plus the
+        registered images with their own cameras and the points triangulated from them).
+
+    Raises:
+        PipelineError: no images, duplicate names, a model without registered images, a
+            missing database, or no features for any model image.
+    """
+    config = config or RegisterConfig()
+    features = features or FeaturesConfig()
+    matching = matching or MatchingConfig()
+    mapper = dataclasses.replace(mapper or MapperConfig(), exif_focal=config.exif_focal)
+    paths = [Path(p) for p in image_paths]
+    if not paths:
+        raise PipelineError("no images to register")
+    names = [p.name for p in paths]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise PipelineError(f"several new images are named {', '.join(duplicates)}: names must be unique")
+    if reconstruction.num_reg_images() == 0 or reconstruction.num_points3D() == 0:
+        raise PipelineError("the model has no registered images or no 3D points")
+    if database_path is not None and not Path(database_path).is_file():
+        raise PipelineError(f"database not found: {database_path}")
+    if database_out is not None and database_path is not None and Path(database_out).resolve() == Path(database_path).resolve():
+        raise PipelineError(f"the working database would overwrite the input database {database_path}")
+    if model_image_dir is not None and not Path(model_image_dir).is_dir():
+        raise PipelineError(f"model image folder not found: {model_image_dir}")
+
+    pycolmap.set_random_seed(mapper.seed)
+    timings: dict[str, float] = {}
+    results = [ImageResult(name=p.name, path=str(p), registered=False) for p in paths]
+    rec = pycolmap.Reconstruction(reconstruction)
+    # Unregistered images of the model play no part (and the output holds only registered ones).
+    rec.tear_down()
+    model_names = {image.name for image in rec.images.values()}
+    todo = []
+    for path, result in zip(paths, results):
+        if result.name in model_names:
+            result.reason = "already in the model"
+        elif not path.is_file():
+            result.reason = "file not found"
+        else:
+            todo.append(result)
+
+    if not todo:
+        notify(observers, ModelFinished(rec, 0))
+        return RegisterResult(rec, results, reconstruction.num_reg_images(), timings)
+    with tempfile.TemporaryDirectory(prefix="p35p-register-") as scratch_name:
+        scratch = Path(scratch_name)
+        working = scratch / "database.db"
+        start = time.perf_counter()
+        model_ids = build_working_database(rec, database_path, model_image_dir, working, features, config)
+        timings["model_features"] = time.perf_counter() - start
+
+        start = time.perf_counter()
+        new_ids = import_new_images([Path(result.path) for result in todo], working, features)
+        for result in todo:
+            result.image_id = new_ids.get(result.name)
+            if result.image_id is None:
+                result.reason = "no features (unreadable, too small or blank image)"
+        todo = [result for result in todo if result.image_id is not None]
+        timings["features"] = time.perf_counter() - start
+
+        if todo:
+            start = time.perf_counter()
+            query_ids = [result.image_id for result in todo]
+            if len(model_ids) > config.retrieval_min_images:
+                candidates = retrieve_candidates(
+                    working, sorted(model_ids), query_ids, config, matching.num_threads, scratch
+                )
+                timings["retrieval"] = time.perf_counter() - start
+            else:
+                candidates = {i: sorted(model_ids) for i in query_ids}
+            start = time.perf_counter()
+            name_of = {i: rec.images[i].name for i in model_ids} | {r.image_id: r.name for r in todo}
+            pairs = [(name_of[q], name_of[c]) for q in query_ids for c in candidates[q]]
+            match_pairs(working, pairs, matching, scratch)
+            timings["matching"] = time.perf_counter() - start
+
+            start = time.perf_counter()
+            _register_all(rec, working, todo, model_ids, config, mapper, observers)
+            timings["registration"] = time.perf_counter() - start
+        else:
+            notify(observers, ModelFinished(rec, 0))
+
+        if database_out is not None:
+            with atomic_path(Path(database_out)) as tmp:
+                shutil.copyfile(working, tmp)
+    return RegisterResult(rec, results, reconstruction.num_reg_images(), timings)
+
+
+def _register_all(
+    rec: pycolmap.Reconstruction,
+    working: Path,
+    todo: list[ImageResult],
+    model_ids: set[int],
+    config: RegisterConfig,
+    mapper: MapperConfig,
+    observers: Sequence[Observer],
+) -> None:
+    """Register the matched new images into ``rec``, retrying failed ones while others join."""
+    names = {rec.images[i].name for i in rec.reg_image_ids()} | {result.name for result in todo}
+    with pycolmap.Database.open(working) as db:
+        cache = pycolmap.DatabaseCache.create(
+            db, pycolmap.DatabaseCacheOptions(min_num_matches=mapper.min_num_matches, image_names=names, load_all_images=True)
+        )
+    session = MappingSession(cache, mapper, observers)
+    session.begin_model(rec)
+    graph = session.correspondence_graph
+    for result in todo:
+        result.num_matched_images = sum(
+            graph.num_matches_between_images(result.image_id, other) > 0 for other in model_ids
+        )
+        if result.num_matched_images == 0:
+            result.reason = "no verified matches with the model's images"
+    pending = [result for result in todo if result.num_matched_images > 0]
+    # Images that fail may succeed once others have added their points: retry while any joins.
+    while pending:
+        for result in pending:
+            _register_one(session, result.image_id, config, result)
+        still = [result for result in pending if not result.registered]
+        if len(still) == len(pending):
+            break
+        pending = still
+    session.end_model(discard=False)
+    for result in todo:
+        if not result.registered:
+            continue
+        image = rec.images[result.image_id]
+        camera = rec.cameras[image.camera_id]
+        result.focal_length = float(camera.mean_focal_length())
+        result.mean_reprojection_error = _mean_reprojection_error(rec, result.image_id)
+        result.num_observations = image.num_points3D
+        if mapper.extract_colors:
+            rec.extract_colors_for_image(result.image_id, str(Path(result.path).parent))
+    notify(observers, ModelFinished(rec, 0))
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def write_outputs(result: RegisterResult, output_dir: Path, export: ExportConfig | None = None) -> None:
+    """Write ``output_dir/sparse/0`` (the new model, binary, with its points.ply) and
+    ``output_dir/register.json``, atomically and together."""
+    output_dir = Path(output_dir)
+    with atomic_outputs() as outputs:  # the model and its report appear together
+        write_model_set([result.reconstruction], outputs.path(output_dir / "sparse", directory=True), export or ExportConfig())
+        outputs.path(output_dir / "register.json").write_text(json_text(result.to_json()))
+
+
+def expand_images(paths: Sequence[Path]) -> list[Path]:
+    """The files given, with a folder standing for its (non-hidden) files."""
+    files: list[Path] = []
+    for path in map(Path, paths):
+        if path.is_dir():
+            files.extend(sorted(p for p in path.iterdir() if p.is_file() and not p.name.startswith(".")))
+        else:
+            files.append(path)
+    return files
+
+
+def register_into(
+    model_dir: Path,
+    image_paths: Sequence[Path],
+    output_dir: Path,
+    *,
+    database_path: Path | None = None,
+    model_image_dir: Path | None = None,
+    config: RegisterConfig | None = None,
+    features: FeaturesConfig | None = None,
+    matching: MatchingConfig | None = None,
+    mapper: MapperConfig | None = None,
+    export: ExportConfig | None = None,
+    observers: Sequence[Observer] = (),
+) -> RegisterResult:
+    """``p35p-sfm register``: read the model in ``model_dir``, register ``image_paths`` (a folder
+    stands for its files) into a copy of it, and write ``output_dir/sparse/0``,
+    ``output_dir/register.json`` and ``output_dir/database.db``.
+
+    The input model and database are only read. Raises PipelineError before any work when the
+    output would overwrite the input model, or would replace a reconstruction's models (an
+    ``output_dir`` holding ``summary.json``); see :func:`register_images` for the rest.
+    """
+    output_dir, model_dir = Path(output_dir), Path(model_dir)
+    # The output replaces OUT/sparse as a whole: it must not hold the input model (or lie in it),
+    # nor belong to a reconstruction (summary.json) whose other models it would drop.
+    sparse, model = (output_dir / "sparse").resolve(), model_dir.resolve()
+    if sparse == model or sparse in model.parents or model in sparse.parents:
+        raise PipelineError(f"the output {output_dir / 'sparse'} would overwrite the input model {model_dir}")
+    if (output_dir / "summary.json").exists():
+        raise PipelineError(
+            f"{output_dir} holds a reconstruction (summary.json) whose models the output would replace; "
+            "choose another --output"
+        )
+    result = register_images(
+        load_model(model_dir),
+        database_path,
+        expand_images(image_paths),
+        model_image_dir=model_image_dir,
+        config=config,
+        features=features,
+        matching=matching,
+        mapper=mapper,
+        database_out=output_dir / "database.db",
+        observers=observers,
+    )
+    write_outputs(result, output_dir, export)
+    return result

@@ -1,0 +1,117 @@
+"""What ``register`` is told (:class:`RegisterConfig`) and what it reports, per image and in all."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import pycolmap
+
+from ..mapper import (
+    EXIF_FOCAL_MODES,
+)
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RegisterConfig:
+    """Settings of registration into an existing model (config section ``[register]``)."""
+
+    # EXIF focal of the new images: "ignore" (P3.5P, the default: a crop or a digital zoom
+    # keeps the EXIF focal in mm but changes it in pixels), "soft" (P3.5P with the EXIF
+    # focal as prior) or "trust" (focal fixed, calibrated pose).
+    exif_focal: Literal["ignore", "soft", "trust"] = "ignore"
+    local_bundle_adjustment: bool = True  # refine each new image with its neighbours
+    retrieval_min_images: int = 50  # models with more registered images use retrieval
+    retrieval_num_images: int = 20  # model images each new image is matched with, by retrieval
+    retrieval_num_visual_words: int = 1024  # vocabulary trained on the model (time grows with it)
+    association_max_error: float = 1.5  # px at SIFT's resolution: fresh keypoint ↔ model 2D point
+
+    def __post_init__(self) -> None:
+        if self.exif_focal not in EXIF_FOCAL_MODES:
+            raise ValueError(f"exif_focal must be one of {EXIF_FOCAL_MODES}, got {self.exif_focal!r}")
+        for name in ("retrieval_min_images", "retrieval_num_images", "retrieval_num_visual_words"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if not self.association_max_error > 0:
+            raise ValueError(f"association_max_error must be positive, got {self.association_max_error}")
+
+
+@dataclass
+class ImageResult:
+    """What happened to one new image."""
+
+    name: str
+    path: str
+    registered: bool
+    reason: str = ""  # why it is not registered; "" when it is
+    image_id: int | None = None  # in the returned model (registered images) or the working database
+    estimator: str = ""  # "p35p" (focal estimated) or "p3p" (EXIF focal trusted)
+    num_matched_images: int = 0  # model images with verified matches
+    num_correspondences: int = 0  # 2D-3D correspondences through the model's tracks
+    num_inliers: int = 0
+    focal_length: float | None = None  # pixels, after refinement
+    mean_reprojection_error: float | None = None  # pixels, over the image's observations
+    num_observations: int = 0  # 2D points of the image in the final model
+    #: The 2D-3D correspondences the estimator saw, (N, 2) pixels and (N, 3) model coordinates
+    #: (3D as they were before this image joined; for benchmarks, not written to JSON).
+    points2D: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
+    points3D: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("points2D", "points3D")
+        }
+
+
+@dataclass
+class RegisterResult:
+    """The result of :func:`register_images`: per-image outcomes and the extended model."""
+
+    reconstruction: pycolmap.Reconstruction  # a new model: the input one plus the registered images
+    images: list[ImageResult]  # in the order the images were given
+    num_model_images: int  # registered images of the input model
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def num_registered(self) -> int:
+        return sum(image.registered for image in self.images)
+
+    def to_json(self) -> dict[str, Any]:
+        rec = self.reconstruction
+        return {
+            "num_images": len(self.images),
+            "num_registered": self.num_registered,
+            "model": {
+                "num_images_before": self.num_model_images,
+                "num_images_after": rec.num_reg_images(),
+                "num_points3D": rec.num_points3D(),
+                "mean_reprojection_error": float(rec.compute_mean_reprojection_error()),
+            },
+            "images": [image.to_json() for image in self.images],
+            "timings": self.timings,
+        }
+
+    def format_table(self) -> str:
+        """One line per image and a summary, for a terminal."""
+        width = max([len("image")] + [len(image.name) for image in self.images])
+        lines = [f"{'image':<{width}}  reg    inliers     focal  reproj px  reason"]
+        for image in self.images:
+            inliers = f"{image.num_inliers}/{image.num_correspondences}" if image.num_correspondences else "-"
+            focal = f"{image.focal_length:9.1f}" if image.registered and image.focal_length else f"{'-':>9}"
+            error = f"{image.mean_reprojection_error:9.2f}" if image.mean_reprojection_error is not None else f"{'-':>9}"
+            lines.append(
+                f"{image.name:<{width}}  {'yes' if image.registered else ' no'}  {inliers:>9}  {focal}  {error}"
+                f"  {image.reason}"
+            )
+        rec = self.reconstruction
+        lines.append(
+            f"registered {self.num_registered} of {len(self.images)} images; model: "
+            f"{self.num_model_images} → {rec.num_reg_images()} images, {rec.num_points3D()} points"
+        )
+        lines.append("time: " + ", ".join(f"{stage} {seconds:.1f} s" for stage, seconds in self.timings.items()))
+        return "\n".join(lines)
