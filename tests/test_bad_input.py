@@ -751,10 +751,11 @@ def test_every_output_goes_through_atomic_writes() -> None:
     import re
 
     allowed = {  # (module, how the line starts)
-        ("register.py", "shutil.copyfile(database_path, copy)"),  # into the scratch directory
-        ("register.py", "shutil.copyfile(wal, "),  # into the scratch directory
-        ("register.py", "index.write(index_path)"),  # scratch directory
-        ("register.py", "pairs_path.write_text("),  # scratch directory
+        ("working_database.py", "shutil.copyfile(database_path, copy)"),  # into the scratch directory
+        ("working_database.py", "shutil.copyfile(wal, "),  # into the scratch directory
+        ("candidates.py", "index.write(index_path)"),  # scratch directory
+        ("candidates.py", "pairs_path.write_text("),  # scratch directory
+        ("cli.py", "tqdm.write("),  # a log line to stderr
     }
     writes = re.compile(
         r"\.write_text\(|\.write_bytes\(|open\([^)]*['\"][wa]|\.savefig\(|imwrite\(|np\.save|"
