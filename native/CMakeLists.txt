@@ -50,15 +50,27 @@ target_include_directories(p35p_core
   PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(p35p_core PUBLIC Eigen3::Eigen)
 target_compile_options(p35p_core PRIVATE -Wall -Wextra ${P35P_EXTRA_FLAGS})
+if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU")
+  # The solver's vector values (src/math/lanes.h) never cross an ABI boundary:
+  # GCC's note on the calling convention of 32-byte vector arguments does not
+  # apply, and no pragma silences it.
+  target_compile_options(p35p_core PRIVATE -Wno-psabi)
+endif()
 
 if(P35P_BUILD_TESTS)
   enable_testing()
-  foreach(name test_p35p test_pose_focal_ransac bench_native)
+  foreach(name test_p35p test_pose_focal_ransac test_sturm bench_native)
     add_executable(${name} tests/${name}.cc)
     target_link_libraries(${name} PRIVATE p35p::core)
     target_compile_options(${name} PRIVATE ${P35P_EXTRA_FLAGS})
   endforeach()
+  # test_sturm tests an internal header (src/math/).
+  target_include_directories(test_sturm PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
+  if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU")
+    target_compile_options(test_sturm PRIVATE -Wno-psabi)
+  endif()
   add_test(NAME test_p35p COMMAND test_p35p)
+  add_test(NAME test_sturm COMMAND test_sturm)
   add_test(NAME test_pose_focal_ransac COMMAND test_pose_focal_ransac)
   add_test(NAME bench_native_smoke COMMAND bench_native --quick)
 endif()

@@ -4,14 +4,16 @@
 // equivalent, smaller form of the paper's 20x30 one); its reduction yields
 // the Groebner basis quartics. The eigenproblem of their action matrix
 // (multiplication by qx) is solved as the equivalent monic degree-10
-// polynomial det M(qx) (generated): real roots by Sturm sequences and
-// Laguerre steps, qy from the null vector of M(qx), (fc, fs) from F(qx, qy)
-// by least squares, then the camera. Root finding and the per-root recovery
-// run on several points or roots at once (vector lanes, branch-free). Roots
-// not accurate enough are polished by Newton on the quadruple constraints
-// before the camera is accepted (with the filter on, only if they can pass
-// it). The arithmetic of a solve is one flattened function, compiled for
-// AVX2/FMA and baseline x86-64 (chosen at load time).
+// polynomial det M(qx) (generated): its real roots (math/sturm.h), qy from the
+// null vector of M(qx), (fc, fs) from F(qx, qy) by least squares, then the
+// camera. Roots not accurate enough are polished by Newton on the quadruple
+// constraints before the camera is accepted (with the filter on, only if they
+// can pass it). The per-root recovery, like the root finding, runs on several
+// roots at once (math/lanes.h: vector lanes, branch-free).
+//
+// The arithmetic of a solve is one flattened function (solve_working_frame),
+// compiled for AVX2/FMA and for baseline x86-64, chosen at load time where
+// the compiler supports it (see native/CMakeLists.txt).
 #include "p35p/p35p.h"
 
 #include <algorithm>
@@ -22,13 +24,10 @@
 
 #include <Eigen/Geometry>
 
+#include "math/lanes.h"
+#include "math/polynomial.h"
+#include "math/sturm.h"
 #include "solvers/p35p_template.generated.h"
-
-#if defined(__GNUC__) && !defined(__clang__)
-// The vector-extension values below never cross an ABI boundary (internal,
-// inlined functions): GCC's note on their calling convention does not apply.
-#pragma GCC diagnostic ignored "-Wpsabi"
-#endif
 
 namespace p35p {
 
@@ -58,9 +57,24 @@ struct Candidate {
   double focal;
 };
 
+using math::abs;
+using math::finite;
+using math::horner_fixed;
+using math::kLanes;
+using math::LaneMask;
+using math::Lanes;
+using math::MaskOf;
+using math::max;
+using math::select;
+using math::sqrt;
+
 using generated::kEliminated;
 using generated::kTemplateCols;
 using generated::kTemplateRows;
+
+enum class AttemptResult { kSolved, kRankDeficient };
+
+// --- degeneracy (Sec. 4.4) ---------------------------------------------------------
 
 // D (rows scaled to unit length) with no 3-row subset of volume above this
 // is (close to) rank 2: some solution has a rotation quaternion [0, *, *, 0],
@@ -71,32 +85,6 @@ constexpr double kRankOneArea = 1e-10;
 // Normalised world points closer than this (or collinear to this level),
 // plus their rounding error, leave the pose undetermined.
 constexpr double kWorldDegenerate = 1e-8;
-// Relative pivot size below which the template is treated as rank deficient.
-constexpr double kPivotRatio = 1e-13;
-// Relative Laguerre step below which a root of the degree-10 polynomial is
-// taken as converged.
-constexpr double kRootStep = 1e-6;
-// After a Laguerre step below this (relative), one Newton step finishes.
-constexpr double kNewtonSwitch = 1e-3;
-// Newton iterations when polishing a root, and the relative step below which
-// it has converged.
-constexpr int kPolishIterations = 3;
-constexpr double kPolishConverged = 1e-9;
-// Largest error of the 7 used coordinates (normalised image units, ~1e-12
-// for converged roots) for a candidate to count as a solution.
-constexpr double kConsistency = 1e-9;
-// Below this error a root is accepted without polishing.
-constexpr double kAccurate = 1e-12;
-// With the filter on, a root whose camera already fits the 7 used coordinates
-// to this level but misses the filtering coordinate by twice the threshold is
-// dropped without polishing: polishing moves the camera by about the error of
-// the 7 coordinates, far less than the margin.
-constexpr double kPrefilterConsistency = 1e-5;
-// Working-frame focal lengths below this are the trivial (f = 0) solutions of
-// coplanar points (Sec. 3.3); image coordinates are normalised to O(1).
-constexpr double kMinFocal = 1e-6;
-
-// --- degeneracy (Sec. 4.4) ------------------------------------------------------
 
 // Largest volume of 3 and area of 2 unit-scaled rows of D: 0 when rank(D) is
 // below 3 resp. 2, up to 1 for orthogonal rows.
@@ -138,7 +126,21 @@ bool world_points_degenerate(const Eigen::Vector3d Xn[4], double tolerance) {
   return !(max_area > tolerance);
 }
 
-// --- elimination template -------------------------------------------------------
+// --- elimination template ----------------------------------------------------------
+
+// Relative pivot size below which the template is treated as rank deficient.
+constexpr double kPivotRatio = 1e-13;
+
+// Divides the coefficients by their largest magnitude; false if all vanish.
+template <int kSize>
+bool scale_to_unit(double* c) {
+  Eigen::Map<Eigen::Matrix<double, kSize, 1>> v(c);
+  // NaN-propagating (maxCoeff would skip NaNs): a NaN makes the sum NaN.
+  const double scale = v.cwiseAbs().maxCoeff();
+  if (!(scale > 0.0) || !std::isfinite(scale) || !std::isfinite(v.sum())) return false;
+  v *= 1.0 / scale;
+  return true;
+}
 
 // row[r] -= (row[r][k] / pivot) * pivot_row on columns >= kFirstColumn, for
 // the rows r in [begin, end). Rows whose entry in column k is zero (the
@@ -209,486 +211,53 @@ bool reduce_template(generated::TemplateMatrix& T, double red[4][10]) {
   return true;
 }
 
-// --- real roots of the degree-10 polynomial -----------------------------------------
+// --- action matrix -----------------------------------------------------------------
 
-double horner(const double* c, int degree, double x) {
-  double v = c[degree];
-  for (int i = degree - 1; i >= 0; --i) v = v * x + c[i];
-  return v;
-}
-
-template <int kDegree, class T>
-T horner_fixed(const double* c, T x) {
-  T v = c[kDegree] + 0.0 * x;
-  for (int i = kDegree - 1; i >= 0; --i) v = v * x + c[i];
-  return v;
-}
-
-// kLanes doubles as one value (GCC/Clang vector extension, split into the
-// CPU's vector registers): the root finding evaluates several points at once,
-// branch-free, so that their independent dependent chains overlap.
-constexpr int kLanes = 4;
-typedef double Lanes __attribute__((vector_size(8 * kLanes)));
-typedef std::int64_t LaneMask __attribute__((vector_size(8 * kLanes)));  // -1 / 0 per lane
-typedef std::uint64_t LaneBits __attribute__((vector_size(8 * kLanes)));
-
-inline Lanes select(LaneMask m, Lanes a, Lanes b) {
-  return (Lanes)(((LaneMask)a & m) | ((LaneMask)b & ~m));
-}
-inline Lanes abs(Lanes v) { return (Lanes)((LaneMask)v & std::numeric_limits<std::int64_t>::max()); }
-inline Lanes copysign(Lanes magnitude, Lanes sign) {
-  const LaneMask bit = (LaneMask)sign & std::numeric_limits<std::int64_t>::min();
-  return (Lanes)(((LaneMask)magnitude & std::numeric_limits<std::int64_t>::max()) | bit);
-}
-// 1 where the signs of u and v differ (sign bits: +-0 count by their sign).
-inline LaneMask sign_differs(Lanes u, Lanes v) {
-  return (LaneMask)(((LaneBits)u ^ (LaneBits)v) >> 63);
-}
-inline Lanes sqrt(Lanes v) {
-  Lanes r;
-  for (int l = 0; l < kLanes; ++l) r[l] = std::sqrt(v[l]);
-  return r;
-}
-inline bool all(LaneMask m) {
-  std::int64_t acc = -1;
-  for (int l = 0; l < kLanes; ++l) acc &= m[l];
-  return acc != 0;
-}
-inline Lanes max(Lanes a, Lanes b) { return select(a > b, a, b); }
-
-// The same operations on plain doubles, so that code templated on the value
-// type serves one root (double) or kLanes roots (Lanes) alike.
-inline double select(bool m, double a, double b) { return m ? a : b; }
-inline double abs(double v) { return std::abs(v); }
-inline double sqrt(double v) { return std::sqrt(v); }
-inline double max(double a, double b) { return std::max(a, b); }
-template <class T>
-using MaskOf = decltype(T{} > 0.0);  // bool or LaneMask
-// Finite (not NaN, not +-inf), per lane.
-template <class T>
-MaskOf<T> finite(T v) {
-  return (v - v) == 0.0;
-}
-
-// s_1 of the Sturm chains: p' / 10 of the monic degree-10 p, monic itself.
-inline void monic_derivative(const double c[11], double d[10]) {
-  for (int i = 0; i < 10; ++i) d[i] = (i + 1) * c[i + 1] * 0.1;
-}
-
-// Sturm sequence s_0 = p, s_1 = p', s_{k+1} = -(s_{k-1} mod s_k), each
-// scaled to a unit leading coefficient. Stored as the quotients of
-// s_{k-1} = Q_k s_k - n_k s_{k+1}, so that evaluating the whole sequence
-// costs a few flops per member.
-class SturmChain {
- public:
-  // c: coefficients ascending, c[10] = 1.
-  explicit SturmChain(const double c[11]) {
-    double prev[11], cur[11];
-    for (int i = 0; i <= 10; ++i) prev[i] = c[i];
-    monic_derivative(c, cur);
-    int dp = 10, dc = 9;
-    length_ = 2;
-    while (true) {
-      // prev = Q cur + rem.
-      double rem[11];
-      for (int i = 0; i <= dp; ++i) rem[i] = prev[i];
-      double* q = quotient_[length_ - 1];
-      qdeg_[length_ - 1] = dp - dc;
-      for (int d = dp; d >= dc; --d) {
-        const double f = rem[d] * cur[dc];  // cur[dc] = +-1
-        q[d - dc] = f;
-        for (int i = 0; i <= dc; ++i) rem[d - dc + i] -= f * cur[i];
-      }
-      int dr = dc - 1;
-      double scale = 0.0;
-      for (int i = 0; i <= dp; ++i) scale = std::max(scale, std::abs(prev[i]));
-      // Leading coefficients that are zero up to rounding are dropped.
-      while (dr >= 0 && std::abs(rem[dr]) <= 1e-14 * scale) --dr;
-      if (dr < 0) break;  // cur is the gcd: a multiple root; the chain ends at cur
-      const double lead = std::abs(rem[dr]);
-      scale_[length_ - 1] = lead;
-      for (int i = 0; i <= dc; ++i) prev[i] = cur[i];
-      const double inv = -1.0 / lead;
-      for (int i = 0; i <= dr; ++i) cur[i] = rem[i] * inv;
-      dp = dc;
-      dc = dr;
-      ++length_;
-      if (dc == 0) break;
-    }
-    // The last two members, evaluated directly.
-    for (int i = 0; i <= dp; ++i) last_[0][i] = prev[i];
-    for (int i = 0; i <= dc; ++i) last_[1][i] = cur[i];
-    last_deg_[0] = dp;
-    last_deg_[1] = dc;
-    all_linear_ = true;
-    for (int k = 1; k <= length_ - 2; ++k) all_linear_ = all_linear_ && qdeg_[k] == 1;
-  }
-
-  // Number of sign changes of the sequence at x. An exact zero counts as
-  // positive, which only matters on a measure-zero set of points.
-  // *p0 = s_0(x) = p(x).
-  int sign_changes(double x, double* p0) const {
-    double next = horner(last_[1], last_deg_[1], x);   // s_m
-    double value = horner(last_[0], last_deg_[0], x);  // s_{m-1}
-    int changes = std::signbit(next) != std::signbit(value);
-    for (int k = length_ - 2; k >= 1; --k) {
-      const double q = all_linear_ ? quotient_[k][0] + quotient_[k][1] * x
-                                   : horner(quotient_[k], qdeg_[k], x);
-      const double prev = q * value - scale_[k] * next;
-      changes += std::signbit(prev) != std::signbit(value);
-      next = value;
-      value = prev;
-    }
-    *p0 = value;
-    return changes;
-  }
-
-  // The same at kLanes points (the interface of GenericSturmChain).
-  void sign_changes(Lanes x, LaneMask* changes, Lanes* p0) const {
-    for (int l = 0; l < kLanes; ++l) {
-      double value;
-      (*changes)[l] = sign_changes(x[l], &value);
-      (*p0)[l] = value;
+// The action matrix of multiplication by qx, as the 4x4 polynomial pencil
+// M(qx) whose determinant is the monic degree-10 polynomial in qx (both
+// generated): from the F(qx, qy) parameters, the four sextic minors, their
+// quintic reductions and the eliminated template. kRankDeficient when a
+// step's matrix or coefficients degenerate (then another frame is tried).
+AttemptResult action_matrix(const Problem& p, double fp[4][generated::kRowParams],
+                            double M[4][4][5], double charpoly[11]) {
+  generated::compute_f_params(p.x, p.y, p.X, fp);
+  double minors[4][generated::kSexticSize];
+  generated::compute_minors(fp, minors);
+  // Unit-scaled minors; the one with the largest top coefficient is the base
+  // whose multiples cancel the others' top forms.
+  int base = 0;
+  for (int k = 0; k < 4; ++k) {
+    if (!scale_to_unit<generated::kSexticSize>(minors[k])) return AttemptResult::kRankDeficient;
+    if (std::abs(minors[k][generated::kTopIndex]) > std::abs(minors[base][generated::kTopIndex])) {
+      base = k;
     }
   }
-
- private:
-  double quotient_[11][11];
-  int qdeg_[11];
-  double scale_[11];
-  double last_[2][11];
-  int last_deg_[2];
-  int length_;
-  bool all_linear_;  // the generic case: every degree drops by one
-};
-
-// The Sturm chain of the generic case, where every remainder's degree drops by
-// exactly one: s_{k-1} = (a_k + b_k x) s_k - n_k s_{k+1} (k = 1..9), s_9
-// linear, s_10 constant, members scaled to leading coefficients +-1 (s_0 = p,
-// s_1 = p' / 10). Fixed sizes throughout: construction and evaluation unroll.
-// build() returns false (use SturmChain) when a leading coefficient vanishes
-// up to rounding, i.e. the degree drops by more (a multiple root, say).
-class GenericSturmChain {
- public:
-  bool build(const double c[11]) {
-    double cur[10];
-    monic_derivative(c, cur);
-    bool lead_negative[11] = {false, false};
-    return step<1>(c, cur, lead_negative);
+  if (!(std::abs(minors[base][generated::kTopIndex]) > 0.0)) return AttemptResult::kRankDeficient;
+  double quintics[3][generated::kQuinticSize];
+  generated::reduce_minors(minors, base, quintics);
+  for (auto& q : quintics) {
+    if (!scale_to_unit<generated::kQuinticSize>(q)) return AttemptResult::kRankDeficient;
   }
 
-  // Sign changes of the sequence at kLanes points x; p0 = p(x).
-  void sign_changes(Lanes x, LaneMask* changes, Lanes* p0) const {
-    Lanes next = Lanes{} + s10_;
-    Lanes value = s9_[0] + s9_[1] * x;
-    LaneMask count = sign_differs(next, value);
-    for (int k = 9; k >= 1; --k) {
-      const Lanes prev = (a_[k] + b_[k] * x) * value - n_[k] * next;
-      count += sign_differs(prev, value);
-      next = value;
-      value = prev;
-    }
-    *changes = count;
-    *p0 = value;
+  generated::TemplateMatrix T;
+  generated::fill_template(minors[base], quintics, T);
+  double red[4][10];
+  if (!reduce_template(T, red)) return AttemptResult::kRankDeficient;
+  generated::fill_pencil(red, M);
+  generated::pencil_determinant(M, charpoly);
+  for (int i = 0; i <= 10; ++i) {
+    if (!std::isfinite(charpoly[i])) return AttemptResult::kRankDeficient;
   }
-
-  // Sign changes at -inf and +inf (from the leading coefficients).
-  int changes_at_minus_inf() const { return v_minus_inf_; }
-  int changes_at_plus_inf() const { return v_plus_inf_; }
-
- private:
-  // prev = s_{K-1} (degree 11 - K), cur = s_K (degree 10 - K).
-  template <int K>
-  bool step(const double* prev, const double* cur, bool* lead_negative) {
-    constexpr int dp = 11 - K, dc = 10 - K;
-    if constexpr (K == 10) {
-      s9_[0] = prev[0];
-      s9_[1] = prev[1];
-      s10_ = cur[0];
-      v_plus_inf_ = v_minus_inf_ = 0;
-      for (int k = 0; k < 10; ++k) {
-        // s_k has degree 10 - k: at -inf its sign flips for odd degrees.
-        v_plus_inf_ += lead_negative[k] != lead_negative[k + 1];
-        v_minus_inf_ += (lead_negative[k] != ((10 - k) % 2 == 1)) !=
-                        (lead_negative[k + 1] != ((9 - k) % 2 == 1));
-      }
-      return true;
-    } else {
-      // prev = (q0 + q1 x) cur + rem, cur[dc] = +-1.
-      const double q1 = prev[dp] * cur[dc];
-      const double q0 = (prev[dp - 1] - q1 * cur[dc - 1]) * cur[dc];
-      double rem[dc];
-      rem[0] = prev[0] - q0 * cur[0];
-      for (int i = 1; i < dc; ++i) rem[i] = prev[i] - q1 * cur[i - 1] - q0 * cur[i];
-      double scale = 0.0;
-      for (int i = 0; i <= dp; ++i) scale = std::max(scale, std::abs(prev[i]));
-      const double lead = std::abs(rem[dc - 1]);
-      // Same test as SturmChain: a leading coefficient zero up to rounding.
-      if (!(lead > 1e-14 * scale)) return false;
-      a_[K] = q0;
-      b_[K] = q1;
-      n_[K] = lead;
-      double next[dc];
-      const double inv = -1.0 / lead;
-      for (int i = 0; i < dc; ++i) next[i] = rem[i] * inv;
-      lead_negative[K + 1] = next[dc - 1] < 0.0;
-      return step<K + 1>(cur, next, lead_negative);
-    }
-  }
-
-  double a_[10], b_[10], n_[10];
-  double s9_[2], s10_;
-  int v_minus_inf_, v_plus_inf_;
-};
-
-// p (degree 10), p' and p''/2 split into even and odd parts: q(x) = E(x^2) +
-// x O(x^2). Evaluating the halves in x^2 halves the length of the dependent
-// multiply-add chains of Horner's scheme (the root refinement is latency
-// bound).
-struct SplitPolynomial {
-  double pe[6], po[5];  // p
-  double de[5], dd[5];  // p'
-  double se[5], so[4];  // p'' / 2
-  explicit SplitPolynomial(const double c[11]) {
-    for (int j = 0; j < 6; ++j) pe[j] = c[2 * j];
-    for (int j = 0; j < 5; ++j) {
-      po[j] = c[2 * j + 1];
-      de[j] = (2 * j + 1) * c[2 * j + 1];
-      dd[j] = (2 * j + 2) * c[2 * j + 2];
-      se[j] = 0.5 * (2 * j + 2) * (2 * j + 1) * c[2 * j + 2];
-    }
-    for (int j = 0; j < 4; ++j) so[j] = 0.5 * (2 * j + 3) * (2 * j + 2) * c[2 * j + 3];
-  }
-  template <class T>
-  void evaluate(T x, T* f, T* df) const {
-    const T y = x * x;
-    *f = horner_fixed<5>(pe, y) + x * horner_fixed<4>(po, y);
-    *df = horner_fixed<4>(de, y) + x * horner_fixed<4>(dd, y);
-  }
-  template <class T>
-  void evaluate(T x, T* f, T* df, T* d2f) const {
-    const T y = x * x;
-    *f = horner_fixed<5>(pe, y) + x * horner_fixed<4>(po, y);
-    *df = horner_fixed<4>(de, y) + x * horner_fixed<4>(dd, y);
-    *d2f = horner_fixed<4>(se, y) + x * horner_fixed<3>(so, y);
-  }
-};
-
-// An interval (a, b) holding exactly one root of p, with p(a) and p(b) of
-// opposite signs; fa = p(a).
-struct Bracket {
-  double a, b, fa;
-};
-
-// The roots of p in up to kLanes brackets, refined side by side: Laguerre
-// steps (cubic convergence, and unlike Newton fast from far away), bisection
-// where one would leave the bracket. Each step is one long dependent chain;
-// the lanes make independent chains that the CPU runs in parallel (vector
-// instructions, branch-free). Moderate accuracy suffices: inaccurate roots
-// are polished afterwards.
-void refine_roots(const SplitPolynomial& poly, const Bracket* brackets, int n, double* roots) {
-  constexpr double kDegree = 10.0;
-  Lanes a, b, fa;
-  for (int l = 0; l < kLanes; ++l) {
-    const Bracket& br = brackets[l < n ? l : 0];  // spare lanes repeat a real one
-    a[l] = br.a;
-    b[l] = br.b;
-    fa[l] = br.fa;
-  }
-  Lanes x = 0.5 * (a + b);
-  Lanes step = Lanes{}, scale = Lanes{} + 1.0;  // the last step, relative to scale
-  // A lane is done once its step falls below kNewtonSwitch (relative): then
-  // its error is about step^3 and one Newton step (cheaper than a Laguerre
-  // one: no p'', no square root) squares it. Done lanes are frozen until all
-  // are done.
-  LaneMask done = LaneMask{};
-  for (int iter = 0; iter < 40 && !all(done); ++iter) {
-    Lanes f, df, d2f;  // d2f = p''/2
-    poly.evaluate(x, &f, &df, &d2f);
-    const LaneMask same_side = ~((f > 0.0) ^ (fa > 0.0));
-    const Lanes lo = select(same_side, x, a), hi = select(same_side, b, x);
-    // Laguerre: x - n / (G +- sqrt((n-1)(nH - G^2))), G = p'/p, H = G^2 - p''/p,
-    // multiplied through by p: one division on the dependent chain, not three.
-    // (Overflow of the products for huge x gives a NaN step: bisection.)
-    const Lanes H = df * df - 2.0 * f * d2f;  // p^2 H
-    const Lanes disc = (kDegree - 1.0) * (kDegree * H - df * df);
-    const Lanes root = sqrt(select(disc > 0.0, disc, Lanes{}));
-    Lanes next = x - kDegree * f / (df + copysign(root, df));
-    // Out of the bracket (aiming at another root): bisection.
-    next = select((next > lo) & (next < hi), next, 0.5 * (lo + hi));
-    const Lanes next_abs = abs(next);
-    const Lanes next_scale = select(next_abs > 1.0, next_abs, Lanes{} + 1.0);
-    const Lanes next_step = abs(next - x);
-    const LaneMask keep = done | (f == 0.0);
-    a = select(keep, a, lo);
-    b = select(keep, b, hi);
-    step = select(keep, step, next_step);
-    scale = select(keep, scale, next_scale);
-    x = select(keep, x, next);
-    done = keep | (next_step <= kNewtonSwitch * next_scale) | (hi - lo <= 1e-12 * next_scale);
-  }
-  // The finishing Newton step, except where converged to rounding already
-  // or squeezed by bisection.
-  Lanes g, dg;
-  poly.evaluate(x, &g, &dg);
-  const Lanes newton = x - g / dg;
-  const LaneMask finish = (step > kRootStep * scale) & (b - a > 1e-12 * scale) & (newton > a) &
-                          (newton < b);
-  x = select(finish, newton, x);
-  for (int l = 0; l < n; ++l) roots[l] = x[l];
+  return AttemptResult::kSolved;
 }
 
-// Real roots of p isolated by Sturm sequences on (lo, hi), which holds all of
-// them, given the sign changes and values of p at lo and hi (only the signs
-// matter): brackets of single roots, and midpoints of intervals too tight to
-// split (a cluster or a multiple root), at most 10 in all. Each round
-// evaluates the chain at kLanes points at once, spread over the intervals
-// still holding several roots (or none yet bracketed by a sign change).
-template <class Chain>
-void isolate_roots(const Chain& chain, double lo, double hi, int v_lo, int v_hi,
-                   double p_lo, double p_hi, Bracket brackets[10], int* num_brackets,
-                   double clusters[10], int* num_clusters) {
-  struct Interval {
-    double a, b;
-    double pa, pb;  // p(a), p(b)
-    int va, vb;  // sign changes of the chain at a, b
-  };
-  // Disjoint intervals, each holding a root: at most 10 (the capacity checks
-  // only guard against sign counts spoilt by rounding).
-  Interval pending[10], split[10];
-  int num_pending = 0;
-  *num_brackets = *num_clusters = 0;
-  if (v_lo > v_hi) pending[num_pending++] = {lo, hi, p_lo, p_hi, v_lo, v_hi};
-  for (int round = 0; round < 64 && num_pending > 0; ++round) {
-    int num_split = 0, num_carried = 0;
-    for (int k = 0; k < num_pending; ++k) {
-      const Interval& iv = pending[k];
-      const double mid = 0.5 * (iv.a + iv.b);
-      if (iv.va - iv.vb == 1 && iv.pa != 0.0 && iv.pb != 0.0 && (iv.pa > 0.0) != (iv.pb > 0.0)) {
-        brackets[(*num_brackets)++] = {iv.a, iv.b, iv.pa};
-      } else if (iv.b - iv.a <= 1e-12 * std::max(1.0, std::abs(mid))) {
-        clusters[(*num_clusters)++] = mid;
-      } else if (num_split < kLanes) {
-        split[num_split++] = iv;
-      } else {
-        pending[num_carried++] = iv;  // next round (k >= num_carried: no overlap)
-      }
-    }
-    if (num_split == 0) break;
-    // Interval k gets points[k] evenly spaced points, kLanes in all.
-    int points[kLanes];
-    Lanes x, p;
-    LaneMask v;
-    for (int k = 0; k < num_split; ++k) points[k] = kLanes / num_split + (k < kLanes % num_split);
-    for (int k = 0, l = 0; k < num_split; ++k) {
-      const double width = (split[k].b - split[k].a) / (points[k] + 1);
-      for (int j = 1; j <= points[k]; ++j) x[l++] = split[k].a + j * width;
-    }
-    chain.sign_changes(x, &v, &p);
-    // The pieces holding roots become the pending intervals of the next round.
-    num_pending = num_carried;
-    const int capacity = 10 - *num_brackets - *num_clusters;
-    for (int k = 0, first = 0; k < num_split; first += points[k++]) {
-      double a = split[k].a, pa = split[k].pa;
-      int va = split[k].va;
-      for (int j = 0; j <= points[k]; ++j) {
-        const int l = first + j;  // the piece's right end: point l, or split[k].b for the last
-        const bool last = j == points[k];
-        const double b = last ? split[k].b : x[l], pb = last ? split[k].pb : p[l];
-        const int vb = last ? split[k].vb : static_cast<int>(v[l]);
-        if (va > vb && num_pending < capacity) pending[num_pending++] = {a, b, pa, pb, va, vb};
-        a = b;
-        pa = pb;
-        va = vb;
-      }
-    }
-  }
-}
-
-// |v| < 2^exponent_bound(v) for finite v (v = 0: a very negative number).
-inline int exponent_bound(double v) {
-  std::uint64_t bits;
-  std::memcpy(&bits, &v, sizeof bits);
-  return static_cast<int>((bits >> 52) & 0x7ff) - 1022;
-}
-
-// Distinct real roots of the monic degree-10 polynomial c; returns their number.
-int real_roots(const double c[11], double roots[10]) {
-  // Fujiwara's bound |root| < 2 max_k |c_{10-k}|^(1/k) (|c_0 / 2| for k = 10),
-  // rounded up to a power of 2 through the exponents of the coefficients.
-  int e = -30;
-  for (int k = 1; k <= 10; ++k) {
-    const int ek = exponent_bound(c[10 - k]) - (k == 10 ? 1 : 0);
-    const int ceil_div = ek >= 0 ? (ek + k - 1) / k : -((-ek) / k);
-    e = std::max(e, ceil_div);
-  }
-  if (e > 1000) return 0;
-  // Kioustelidis' bounds, usually tighter on each side: positive roots are
-  // below 2 max |c_k|^(1/(10-k)) over the negative c_k; negative roots likewise
-  // with p(-x), i.e. c_k (-1)^k.
-  int e_pos = -30, e_neg = -30;
-  for (int k = 0; k < 10; ++k) {
-    const int d = 10 - k;
-    const int ek = exponent_bound(c[k]);
-    const int ceil_div = ek >= 0 ? (ek + d - 1) / d : -((-ek) / d);
-    const bool negative = c[k] < 0.0;
-    if (negative) e_pos = std::max(e_pos, ceil_div);
-    if (negative != (k % 2 == 1)) e_neg = std::max(e_neg, ceil_div);
-  }
-  const double hi = std::ldexp(1.0, std::min(e, e_pos) + 1);
-  const double lo = -std::ldexp(1.0, std::min(e, e_neg) + 1);
-  Bracket brackets[10];
-  double clusters[10];
-  int num_brackets, num_clusters;
-  GenericSturmChain generic;
-  if (generic.build(c)) {
-    // No root outside (lo, hi): the counts there are those at -+infinity,
-    // and the monic even-degree p is positive there.
-    isolate_roots(generic, lo, hi, generic.changes_at_minus_inf(), generic.changes_at_plus_inf(),
-                  1.0, 1.0, brackets, &num_brackets, clusters, &num_clusters);
-  } else {
-    const SturmChain chain(c);
-    double p_lo, p_hi;
-    const int v_lo = chain.sign_changes(lo, &p_lo);
-    const int v_hi = chain.sign_changes(hi, &p_hi);
-    isolate_roots(chain, lo, hi, v_lo, v_hi, p_lo, p_hi, brackets, &num_brackets, clusters,
-                  &num_clusters);
-  }
-  const SplitPolynomial poly(c);
-  for (int k = 0; k < num_brackets; k += kLanes) {
-    refine_roots(poly, brackets + k, std::min(kLanes, num_brackets - k), roots + k);
-  }
-  for (int k = 0; k < num_clusters; ++k) roots[num_brackets + k] = clusters[k];
-  return num_brackets + num_clusters;
-}
+// --- real roots of det M(qx): math/sturm.h -----------------------------------------
 
 // --- per-root recovery -------------------------------------------------------------
 
-// Solves A z = b (4x4) by Gaussian elimination with partial pivoting.
-bool solve4(Eigen::Matrix4d A, Eigen::Vector4d b, Eigen::Vector4d* z) {
-  for (int k = 0; k < 4; ++k) {
-    int p = k;
-    for (int r = k + 1; r < 4; ++r) {
-      if (std::abs(A(r, k)) > std::abs(A(p, k))) p = r;
-    }
-    if (!(A(p, k) != 0.0)) return false;
-    if (p != k) {
-      A.row(k).swap(A.row(p));
-      std::swap(b(k), b(p));
-    }
-    for (int r = k + 1; r < 4; ++r) {
-      const double f = A(r, k) / A(k, k);
-      A.row(r).tail(3 - k) -= f * A.row(k).tail(3 - k);
-      b(r) -= f * b(k);
-    }
-  }
-  for (int k = 3; k >= 0; --k) {
-    double v = b(k);
-    for (int c = k + 1; c < 4; ++c) v -= A(k, c) * (*z)(c);
-    (*z)(k) = v / A(k, k);
-  }
-  return z->allFinite();
-}
+// Working-frame focal lengths below this are the trivial (f = 0) solutions of
+// coplanar points (Sec. 3.3); image coordinates are normalised to O(1).
+constexpr double kMinFocal = 1e-6;
 
 // M(qx) (4x4) from the pencil's polynomial entries.
 template <class T>
@@ -766,53 +335,6 @@ MaskOf<T> unknowns_from_null_vector(const double fp[4][generated::kRowParams], T
   z[3] = qy;
   return (den > 0.0) & (det > 0.0) & finite(z[0]) & finite(z[1]) & finite(qy) &
          (z[0] * z[0] + z[1] * z[1] > kMinFocal * kMinFocal);
-}
-
-// Residual and Jacobian of the quadruple constraints F(qx, qy) [fc, fs, 1]^T
-// as a square system in z = (fc, fs, qx, qy).
-void quadruple_residual(const double fp[4][generated::kRowParams], const Eigen::Vector4d& z,
-                        Eigen::Vector4d* r, Eigen::Matrix4d* J) {
-  const double fc = z(0), fs = z(1), x = z(2), y = z(3);
-  const double d = x * x - y * y, m = x * y, c = 1.0 - x * x - y * y;
-  for (int k = 0; k < 4; ++k) {
-    const double* p = fp[k];
-    const double f0 = p[0] + p[1] * x + p[2] * y + p[3] * d + p[4] * m;
-    const double f1 = p[5] + p[6] * x + p[7] * y + p[8] * d + p[9] * m;
-    (*r)(k) = f0 * fc + f1 * fs + p[10] * x + p[11] * y + p[12] * c;
-    (*J)(k, 0) = f0;
-    (*J)(k, 1) = f1;
-    (*J)(k, 2) = (p[1] + 2 * p[3] * x + p[4] * y) * fc + (p[6] + 2 * p[8] * x + p[9] * y) * fs +
-                 p[10] - 2 * p[12] * x;
-    (*J)(k, 3) = (p[2] - 2 * p[3] * y + p[4] * x) * fc + (p[7] - 2 * p[8] * y + p[9] * x) * fs +
-                 p[11] - 2 * p[12] * y;
-  }
-}
-
-// Newton on the quadruple constraints: sharpens a root found through the
-// univariate polynomial, whose coefficients limit accuracy when roots cluster.
-// A step that increases the residual is not taken.
-void polish(const double fp[4][generated::kRowParams], Eigen::Vector4d* z) {
-  Eigen::Vector4d r, step;
-  Eigen::Matrix4d J;
-  quadruple_residual(fp, *z, &r, &J);
-  double norm = r.squaredNorm();
-  for (int it = 0; it < kPolishIterations && norm > 0.0; ++it) {
-    if (!solve4(J, r, &step)) return;
-    const Eigen::Vector4d next = *z - step;
-    if (step.squaredNorm() <= kPolishConverged * kPolishConverged * (1.0 + next.squaredNorm())) {
-      *z = next;  // quadratic convergence: the next step would be below rounding
-      return;
-    }
-    Eigen::Vector4d r_next;
-    Eigen::Matrix4d J_next;
-    quadruple_residual(fp, next, &r_next, &J_next);
-    const double norm_next = r_next.squaredNorm();
-    if (!(norm_next < norm)) return;
-    *z = next;
-    r = r_next;
-    J = J_next;
-    norm = norm_next;
-  }
 }
 
 // A working-frame camera and how well it fits: the largest error of the 7
@@ -927,22 +449,124 @@ Candidate candidate_of(const CameraFit<double>& cam) {
   return c;
 }
 
-enum class AttemptResult { kSolved, kRankDeficient };
+// --- polishing and filter ----------------------------------------------------------
 
-// Divides the coefficients by their largest magnitude; false if all vanish.
-template <int kSize>
-bool scale_to_unit(double* c) {
-  Eigen::Map<Eigen::Matrix<double, kSize, 1>> v(c);
-  // NaN-propagating (maxCoeff would skip NaNs): a NaN makes the sum NaN.
-  const double scale = v.cwiseAbs().maxCoeff();
-  if (!(scale > 0.0) || !std::isfinite(scale) || !std::isfinite(v.sum())) return false;
-  v *= 1.0 / scale;
-  return true;
+// Newton iterations when polishing a root, and the relative step below which
+// it has converged.
+constexpr int kPolishIterations = 3;
+constexpr double kPolishConverged = 1e-9;
+// Largest error of the 7 used coordinates (normalised image units, ~1e-12
+// for converged roots) for a candidate to count as a solution.
+constexpr double kConsistency = 1e-9;
+// Below this error a root is accepted without polishing.
+constexpr double kAccurate = 1e-12;
+// With the filter on, a root whose camera already fits the 7 used coordinates
+// to this level but misses the filtering coordinate by twice the threshold is
+// dropped without polishing: polishing moves the camera by about the error of
+// the 7 coordinates, far less than the margin.
+constexpr double kPrefilterConsistency = 1e-5;
+
+// Solves A z = b (4x4) by Gaussian elimination with partial pivoting.
+bool solve4(Eigen::Matrix4d A, Eigen::Vector4d b, Eigen::Vector4d* z) {
+  for (int k = 0; k < 4; ++k) {
+    int p = k;
+    for (int r = k + 1; r < 4; ++r) {
+      if (std::abs(A(r, k)) > std::abs(A(p, k))) p = r;
+    }
+    if (!(A(p, k) != 0.0)) return false;
+    if (p != k) {
+      A.row(k).swap(A.row(p));
+      std::swap(b(k), b(p));
+    }
+    for (int r = k + 1; r < 4; ++r) {
+      const double f = A(r, k) / A(k, k);
+      A.row(r).tail(3 - k) -= f * A.row(k).tail(3 - k);
+      b(r) -= f * b(k);
+    }
+  }
+  for (int k = 3; k >= 0; --k) {
+    double v = b(k);
+    for (int c = k + 1; c < 4; ++c) v -= A(k, c) * (*z)(c);
+    (*z)(k) = v / A(k, k);
+  }
+  return z->allFinite();
 }
 
-// Steps 2-5 of Table 2 on one working-frame problem.
-// filter, epsilon: the P3.5P filter (options.filter, options.epsilon).
-// Writes the candidates (at most 10) to out[0, *count).
+// Residual and Jacobian of the quadruple constraints F(qx, qy) [fc, fs, 1]^T
+// as a square system in z = (fc, fs, qx, qy).
+void quadruple_residual(const double fp[4][generated::kRowParams], const Eigen::Vector4d& z,
+                        Eigen::Vector4d* r, Eigen::Matrix4d* J) {
+  const double fc = z(0), fs = z(1), x = z(2), y = z(3);
+  const double d = x * x - y * y, m = x * y, c = 1.0 - x * x - y * y;
+  for (int k = 0; k < 4; ++k) {
+    const double* p = fp[k];
+    const double f0 = p[0] + p[1] * x + p[2] * y + p[3] * d + p[4] * m;
+    const double f1 = p[5] + p[6] * x + p[7] * y + p[8] * d + p[9] * m;
+    (*r)(k) = f0 * fc + f1 * fs + p[10] * x + p[11] * y + p[12] * c;
+    (*J)(k, 0) = f0;
+    (*J)(k, 1) = f1;
+    (*J)(k, 2) = (p[1] + 2 * p[3] * x + p[4] * y) * fc + (p[6] + 2 * p[8] * x + p[9] * y) * fs +
+                 p[10] - 2 * p[12] * x;
+    (*J)(k, 3) = (p[2] - 2 * p[3] * y + p[4] * x) * fc + (p[7] - 2 * p[8] * y + p[9] * x) * fs +
+                 p[11] - 2 * p[12] * y;
+  }
+}
+
+// Newton on the quadruple constraints: sharpens a root found through the
+// univariate polynomial, whose coefficients limit accuracy when roots cluster.
+// A step that increases the residual is not taken.
+void polish(const double fp[4][generated::kRowParams], Eigen::Vector4d* z) {
+  Eigen::Vector4d r, step;
+  Eigen::Matrix4d J;
+  quadruple_residual(fp, *z, &r, &J);
+  double norm = r.squaredNorm();
+  for (int it = 0; it < kPolishIterations && norm > 0.0; ++it) {
+    if (!solve4(J, r, &step)) return;
+    const Eigen::Vector4d next = *z - step;
+    if (step.squaredNorm() <= kPolishConverged * kPolishConverged * (1.0 + next.squaredNorm())) {
+      *z = next;  // quadratic convergence: the next step would be below rounding
+      return;
+    }
+    Eigen::Vector4d r_next;
+    Eigen::Matrix4d J_next;
+    quadruple_residual(fp, next, &r_next, &J_next);
+    const double norm_next = r_next.squaredNorm();
+    if (!(norm_next < norm)) return;
+    *z = next;
+    r = r_next;
+    J = J_next;
+    norm = norm_next;
+  }
+}
+
+// Whether the camera of a root (cam, from z) is a solution: most roots are
+// accurate already; the others are polished (Newton on the quadruple
+// constraints, z and cam updated), unless the filter is sure to reject them.
+// Then the filter in the working frame (its decision is made again in the
+// input frame on the survivors; the margin covers the rounding of the
+// transform).
+bool accept_root(const Problem& p, const double fp[4][generated::kRowParams], bool filter,
+                 double epsilon, double z[4], CameraFit<double>* cam) {
+  if (!(cam->used_error < kAccurate)) {
+    if (filter && cam->used_error < kPrefilterConsistency &&
+        !(cam->filter_error <= 2.0 * epsilon * cam->focal)) {
+      return false;
+    }
+    Eigen::Vector4d polished(z[0], z[1], z[2], z[3]);
+    polish(fp, &polished);
+    for (int j = 0; j < 4; ++j) z[j] = polished(j);
+    if (!recover_camera(p, z, cam) || !(cam->used_error < kConsistency)) return false;
+  }
+  return !filter || (cam->in_front && cam->filter_error <= (1.0 + 1e-6) * epsilon * cam->focal);
+}
+
+// --- one working frame -------------------------------------------------------------
+
+// One working-frame problem, along the paper's steps: action matrix, its
+// eigenvalues qx as the real roots of det M(qx), per root the unknowns and the
+// camera, polishing and the filter. filter, epsilon: the P3.5P filter
+// (options.filter, options.epsilon). Writes the candidates (at most 10) to
+// out[0, *count).
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
 // All the arithmetic of a solve, inlined (flatten): AVX2/FMA where the CPU
 // has it (chosen at load time), baseline x86-64 otherwise.
@@ -951,49 +575,21 @@ __attribute__((target_clones("arch=x86-64-v3", "default"), flatten))
 AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon,
                                   Candidate out[10], int* count) {
   *count = 0;
-  const auto sink = [&](const Candidate& c) {
-    if (*count < 10) out[(*count)++] = c;
-  };
   double fp[4][generated::kRowParams];
-  generated::compute_f_params(p.x, p.y, p.X, fp);
-  double minors[4][generated::kSexticSize];
-  generated::compute_minors(fp, minors);
-  // Unit-scaled minors; the one with the largest top coefficient is the base
-  // whose multiples cancel the others' top forms.
-  int base = 0;
-  for (int k = 0; k < 4; ++k) {
-    if (!scale_to_unit<generated::kSexticSize>(minors[k])) return AttemptResult::kRankDeficient;
-    if (std::abs(minors[k][generated::kTopIndex]) > std::abs(minors[base][generated::kTopIndex])) {
-      base = k;
-    }
-  }
-  if (!(std::abs(minors[base][generated::kTopIndex]) > 0.0)) return AttemptResult::kRankDeficient;
-  double quintics[3][generated::kQuinticSize];
-  generated::reduce_minors(minors, base, quintics);
-  for (auto& q : quintics) {
-    if (!scale_to_unit<generated::kQuinticSize>(q)) return AttemptResult::kRankDeficient;
-  }
-
-  generated::TemplateMatrix T;
-  generated::fill_template(minors[base], quintics, T);
-  double red[4][10];
-  if (!reduce_template(T, red)) return AttemptResult::kRankDeficient;
   double M[4][4][5];
-  generated::fill_pencil(red, M);
   double charpoly[11];
-  generated::pencil_determinant(M, charpoly);
-  for (double c : charpoly) {
-    if (!std::isfinite(c)) return AttemptResult::kRankDeficient;
+  if (action_matrix(p, fp, M, charpoly) != AttemptResult::kSolved) {
+    return AttemptResult::kRankDeficient;
   }
 
   double roots[10];
-  const int num_roots = real_roots(charpoly, roots);
+  const int num_roots = math::real_roots_degree10(charpoly, roots);
   // The roots kLanes at a time through (fc, fs, qx, qy) to cameras, then the
   // accuracy and filter decisions root by root.
-  for (int base = 0; base < num_roots; base += kLanes) {
-    const int n = std::min(kLanes, num_roots - base);
+  for (int first = 0; first < num_roots; first += kLanes) {
+    const int n = std::min(kLanes, num_roots - first);
     Lanes qx;
-    for (int l = 0; l < kLanes; ++l) qx[l] = roots[base + (l < n ? l : 0)];
+    for (int l = 0; l < kLanes; ++l) qx[l] = roots[first + (l < n ? l : 0)];
     Lanes Mq[4][4], u[4], z[4];
     evaluate_pencil(M, qx, Mq);
     null_vector4(Mq, u);
@@ -1004,24 +600,9 @@ AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon,
       if (!usable[l]) continue;
       CameraFit<double> cam = lane_of(cameras, l);
       double zl[4] = {z[0][l], z[1][l], z[2][l], z[3][l]};
-      // Most roots are accurate already; the others are polished, unless the
-      // filter is sure to reject them.
-      if (!(cam.used_error < kAccurate)) {
-        if (filter && cam.used_error < kPrefilterConsistency &&
-            !(cam.filter_error <= 2.0 * epsilon * cam.focal)) {
-          continue;
-        }
-        Eigen::Vector4d polished(zl[0], zl[1], zl[2], zl[3]);
-        polish(fp, &polished);
-        for (int j = 0; j < 4; ++j) zl[j] = polished(j);
-        if (!recover_camera(p, zl, &cam) || !(cam.used_error < kConsistency)) continue;
+      if (accept_root(p, fp, filter, epsilon, zl, &cam) && *count < 10) {
+        out[(*count)++] = candidate_of(cam);
       }
-      // The filter in the working frame (its decision is made again in the input
-      // frame on the survivors; the margin covers the rounding of the transform).
-      if (filter && (!cam.in_front || !(cam.filter_error <= (1.0 + 1e-6) * epsilon * cam.focal))) {
-        continue;
-      }
-      sink(candidate_of(cam));
     }
   }
   return AttemptResult::kSolved;
