@@ -135,54 +135,53 @@ def solve_p35p_batch(
     return P35PBatchSolutions(rows[:, :9].reshape(-1, 3, 3), rows[:, 9:12], rows[:, 12], rows[:, 13], index)
 
 
+# The native options with their defaults: the one definition of the estimator's options
+# (``p35p::RansacOptions`` in native/include/p35p/pose_focal_ransac.h).
+_NATIVE_DEFAULTS = _core.RansacOptions()
+
+
 @dataclass
 class RansacOptions:
-    """Options of the LO-RANSAC pose + focal estimator (the inlier threshold is ``max_error``)."""
+    """Options of the LO-RANSAC pose + focal estimator (the inlier threshold is ``max_error``).
 
-    confidence: float = 0.9999
-    min_iterations: int = 50
-    max_iterations: int = 10000
-    min_num_inliers: int = 6
-    seed: int = 0
-    filter_epsilon: float = 0.01
-    local_optimization: bool = True
-    final_refinement: bool = True
-    min_focal: float = 0.0  # pixels; hypotheses outside [min_focal, max_focal] are rejected early
-    max_focal: float = math.inf
-    focal_prior: float = 0.0  # pixels; > 0 adds a prior to the refinement (e.g. from EXIF)
-    focal_prior_sigma: float = 0.1  # relative standard deviation of the prior
+    Fields and defaults are those of the native ``p35p::RansacOptions`` (a test checks that
+    they match); the native ``check_options`` validates them, here at construction.
+    """
+
+    confidence: float = _NATIVE_DEFAULTS.confidence  # for adaptive termination
+    min_iterations: int = _NATIVE_DEFAULTS.min_iterations
+    max_iterations: int = _NATIVE_DEFAULTS.max_iterations
+    min_num_inliers: int = _NATIVE_DEFAULTS.min_num_inliers  # fewer: no model
+    seed: int = _NATIVE_DEFAULTS.seed  # same seed, same input: same result
+    filter_epsilon: float = _NATIVE_DEFAULTS.filter_epsilon  # P3.5P filter threshold (times focal)
+    local_optimization: bool = _NATIVE_DEFAULTS.local_optimization
+    final_refinement: bool = _NATIVE_DEFAULTS.final_refinement
+    # Pixels; hypotheses outside [min_focal, max_focal] are rejected early.
+    min_focal: float = _NATIVE_DEFAULTS.min_focal
+    max_focal: float = _NATIVE_DEFAULTS.max_focal
+    # Pixels; > 0 adds a prior to the refinement (e.g. from EXIF), with a relative standard deviation.
+    focal_prior: float = _NATIVE_DEFAULTS.focal_prior
+    focal_prior_sigma: float = _NATIVE_DEFAULTS.focal_prior_sigma
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.confidence < 1.0:
-            raise ValueError(f"confidence must be in (0, 1), got {self.confidence}")
-        if self.min_iterations < 0 or self.max_iterations < 1 or self.min_iterations > self.max_iterations:
-            raise ValueError(
-                f"need 0 <= min_iterations <= max_iterations, max_iterations >= 1; "
-                f"got {self.min_iterations}, {self.max_iterations}"
-            )
-        if self.min_num_inliers < 4:
-            raise ValueError(f"min_num_inliers must be >= 4, got {self.min_num_inliers}")
-        if not (self.filter_epsilon > 0 and math.isfinite(self.filter_epsilon)):
-            raise ValueError(f"filter_epsilon must be positive and finite, got {self.filter_epsilon}")
-        if not (0.0 <= self.min_focal < self.max_focal) or math.isnan(self.max_focal):
-            raise ValueError(f"need 0 <= min_focal < max_focal, got [{self.min_focal}, {self.max_focal}]")
-        if not (self.focal_prior >= 0 and math.isfinite(self.focal_prior)):
-            raise ValueError(f"focal_prior must be >= 0 and finite, got {self.focal_prior}")
-        if not (self.focal_prior_sigma > 0 and math.isfinite(self.focal_prior_sigma)):
-            raise ValueError(f"focal_prior_sigma must be positive, got {self.focal_prior_sigma}")
-        if not 0 <= self.seed < 2**64:
-            raise ValueError(f"seed must be in [0, 2**64), got {self.seed}")
+        self.to_native(_NATIVE_DEFAULTS.max_error)
 
     def to_native(self, max_error: float) -> _core.RansacOptions:
-        """The native options struct, with the inlier threshold ``max_error`` (pixels)."""
-        if not (max_error > 0 and math.isfinite(max_error)):
-            raise ValueError(f"max_error must be a positive number of pixels, got {max_error}")
+        """The native options struct, with the inlier threshold ``max_error`` (pixels), checked.
+
+        Raises:
+            ValueError: naming the first invalid option.
+        """
         native = _core.RansacOptions()
-        native.max_error = float(max_error)
-        for f in fields(self):
-            # Plain Python scalars: the native struct rejects numpy ones (np.True_, np.int64).
-            kind = {"bool": bool, "int": int}.get(f.type, float)
-            setattr(native, f.name, kind(getattr(self, f.name)))
+        for name, value in [("max_error", max_error), *((f.name, getattr(self, f.name)) for f in fields(self))]:
+            # Plain Python scalars of the native field's type: the struct rejects numpy ones (np.True_, np.int64).
+            kind = type(getattr(_NATIVE_DEFAULTS, name))
+            try:
+                setattr(native, name, kind(value))
+            except (TypeError, ValueError, OverflowError):
+                what = {bool: "a bool", int: "an integer"}.get(kind, "a number")
+                raise ValueError(f"{name} must be {what} that the native option can hold, got {value!r}") from None
+        native.check()
         return native
 
 
@@ -218,7 +217,7 @@ def estimate_pose_focal(
     points3D: np.ndarray,
     principal_point: Sequence[float],
     *,
-    max_error: float = 4.0,
+    max_error: float = _NATIVE_DEFAULTS.max_error,
     options: RansacOptions | None = None,
 ) -> PoseFocalEstimate | None:
     """Estimate camera pose and focal length from 2D-3D matches with outliers (LO-RANSAC + P3.5P).

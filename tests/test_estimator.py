@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import inspect
+from dataclasses import fields
+
 import numpy as np
 import pycolmap
 import pytest
 
-from p35p_sfm import RansacOptions, camera_from_estimate, estimate_pose_focal, focal_bounds_from_field_of_view
+from p35p_sfm import RansacOptions, _core, camera_from_estimate, estimate_pose_focal, focal_bounds_from_field_of_view
 from p35p_sfm.testing.problems import PoseFocalProblem, make_pose_focal_problem, rotation_error_deg
 
 TRIALS = 60
@@ -138,6 +141,26 @@ def test_malformed_input_raises(points2D, points3D, message: str) -> None:
 def test_invalid_options_raise(kwargs) -> None:
     with pytest.raises(ValueError):
         RansacOptions(**kwargs)
+
+
+def test_ransac_options_are_the_native_ones() -> None:
+    """One definition: the native struct's fields (but ``max_error``, an argument of
+    estimate_pose_focal) with its defaults, so that C++ and Python cannot disagree."""
+    native = _core.RansacOptions()
+    native_fields = {name for name in dir(native) if not name.startswith("_") and not callable(getattr(native, name))}
+    python = {f.name: f.default for f in fields(RansacOptions)}
+    assert set(python) == native_fields - {"max_error"}
+    assert python == {name: getattr(native, name) for name in python}
+    assert inspect.signature(estimate_pose_focal).parameters["max_error"].default == native.max_error
+
+
+@pytest.mark.parametrize(
+    "option, value",
+    [("seed", -1), ("min_iterations", 2**40), ("max_iterations", float("nan")), ("confidence", "high")],
+)
+def test_options_the_native_struct_cannot_hold_raise_naming_them(option: str, value) -> None:
+    with pytest.raises(ValueError, match=option):
+        RansacOptions(**{option: value})
 
 
 def test_invalid_threshold_and_principal_point() -> None:

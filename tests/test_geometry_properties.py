@@ -387,7 +387,7 @@ def test_estimate_pose_focal_on_random_problems_is_valid(seed, n, scene, outlier
     ],
 )
 def test_ransac_options_reject_invalid_values(bad: dict) -> None:
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=next(iter(bad))):  # the message names the bad option
         RansacOptions(**bad)
 
 

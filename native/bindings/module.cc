@@ -238,6 +238,11 @@ std::tuple<OutArray, OutIndex> solve_batch(const InArray& points2D, const InArra
           to_numpy<std::int64_t, OutIndex>(std::move(index), {m})};
 }
 
+void raise_if_invalid(const p35p::RansacOptions& options) {
+  const std::string problem = p35p::check_options(options);
+  if (!problem.empty()) throw nb::value_error(problem.c_str());
+}
+
 // Returns (row [R, t, focal, 0], inlier mask, num_inliers, num_iterations, num_hypotheses),
 // or None-equivalent (empty row) when no model was found.
 std::tuple<std::optional<OutArray>, OutBool, int, int, int> estimate(
@@ -253,6 +258,7 @@ std::tuple<std::optional<OutArray>, OutBool, int, int, int> estimate(
   check_finite(points2D, "points2D");
   check_finite(points3D, "points3D");
   if (!std::isfinite(cx) || !std::isfinite(cy)) throw nb::value_error("principal_point must be finite");
+  raise_if_invalid(options);
   std::vector<Eigen::Vector2d> x(n);
   std::vector<Eigen::Vector3d> X(n);
   const double* p2 = points2D.data();
@@ -285,6 +291,8 @@ std::tuple<std::optional<OutArray>, OutBool, int, int, int> estimate(
 NB_MODULE(_core, m) {
   m.doc() = "Native core of p35p_sfm: the P3.5P minimal solver and the LO-RANSAC pose + focal estimator.";
 
+  // The estimator's options: fields and defaults are those of the C++ struct
+  // (p35p_sfm.geometry.RansacOptions reads its defaults from here).
   nb::class_<p35p::RansacOptions>(m, "RansacOptions")
       .def(nb::init<>())
       .def_rw("max_error", &p35p::RansacOptions::max_error)
@@ -299,7 +307,8 @@ NB_MODULE(_core, m) {
       .def_rw("min_focal", &p35p::RansacOptions::min_focal)
       .def_rw("max_focal", &p35p::RansacOptions::max_focal)
       .def_rw("focal_prior", &p35p::RansacOptions::focal_prior)
-      .def_rw("focal_prior_sigma", &p35p::RansacOptions::focal_prior_sigma);
+      .def_rw("focal_prior_sigma", &p35p::RansacOptions::focal_prior_sigma)
+      .def("check", &raise_if_invalid, "Raise ValueError naming the first invalid option.");
 
   // One solution of a minimal problem; made in C++ so a single solve costs one call.
   nb::class_<p35p::CameraPoseFocal>(m, "P35PSolution")

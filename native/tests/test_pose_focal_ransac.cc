@@ -8,6 +8,7 @@
 #include <cmath>
 #include <cstdio>
 #include <cstring>
+#include <limits>
 #include <random>
 #include <string>
 #include <vector>
@@ -501,6 +502,37 @@ void test_portrait_and_prior(int trials) {
   check(prior_ok >= plain_ok, "focal prior helps a weakly observed focal");
 }
 
+// Each bad value is rejected with a message that names its option.
+void test_check_options() {
+  check(p35p::check_options(p35p::RansacOptions()).empty(), "default options are valid");
+  struct Bad {
+    const char* option;
+    void (*set)(p35p::RansacOptions*);
+  };
+  const Bad bad[] = {
+      {"max_error", [](p35p::RansacOptions* o) { o->max_error = 0.0; }},
+      {"max_error", [](p35p::RansacOptions* o) { o->max_error = std::numeric_limits<double>::infinity(); }},
+      {"confidence", [](p35p::RansacOptions* o) { o->confidence = 1.0; }},
+      {"min_iterations", [](p35p::RansacOptions* o) { o->min_iterations = -1; }},
+      {"max_iterations", [](p35p::RansacOptions* o) { o->max_iterations = 0; }},
+      {"min_num_inliers", [](p35p::RansacOptions* o) { o->min_num_inliers = 3; }},
+      {"filter_epsilon", [](p35p::RansacOptions* o) { o->filter_epsilon = 0.0; }},
+      {"min_focal", [](p35p::RansacOptions* o) { o->min_focal = -1.0; }},
+      {"max_focal", [](p35p::RansacOptions* o) { o->max_focal = std::nan(""); }},
+      {"focal_prior", [](p35p::RansacOptions* o) { o->focal_prior = -1.0; }},
+      {"focal_prior_sigma", [](p35p::RansacOptions* o) { o->focal_prior_sigma = 0.0; }},
+  };
+  for (const Bad& b : bad) {
+    p35p::RansacOptions o;
+    b.set(&o);
+    const std::string message = p35p::check_options(o);
+    check(message.find(b.option) != std::string::npos, std::string("bad ") + b.option + " named: '" + message + "'");
+  }
+  p35p::RansacOptions o;
+  o.confidence = 1.5;
+  check(p35p::check_options(o) == "confidence must be in (0, 1), got 1.5", "message shows the value");
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -511,6 +543,7 @@ int main(int argc, char** argv) {
     else if (!std::strcmp(argv[i], "--trials") && i + 1 < argc) trials = std::atoi(argv[++i]);
   }
   test_refinement();
+  test_check_options();
   if (!refine_only) {
     test_degenerate();
     test_determinism();

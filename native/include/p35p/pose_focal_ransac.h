@@ -4,6 +4,7 @@
 
 #include <cstdint>
 #include <limits>
+#include <string>
 #include <vector>
 
 #include <Eigen/Core>
@@ -12,6 +13,8 @@
 
 namespace p35p {
 
+// The estimator's options and their defaults: the one definition (the Python
+// RansacOptions reads its defaults from this struct through the bindings).
 struct RansacOptions {
   double max_error = 4.0;          // inlier threshold, pixels (reprojection error)
   double confidence = 0.9999;      // for adaptive termination
@@ -32,6 +35,10 @@ struct RansacOptions {
   double focal_prior_sigma = 0.1;
 };
 
+// "" when `options` can be used, else what is wrong, naming the first bad
+// option and its value (the bindings raise it as ValueError).
+std::string check_options(const RansacOptions& options);
+
 struct PoseFocalEstimate {
   CameraPoseFocal camera;
   std::vector<char> inlier_mask;  // one per correspondence
@@ -42,8 +49,9 @@ struct PoseFocalEstimate {
 
 // x: N image points centred at the principal point (pixels), X: N world points.
 // Returns false (estimate untouched apart from counters) when no model reaches
-// min_num_inliers. Inputs are assumed validated (finite, N >= 4, equal sizes);
-// the caller (bindings) checks and reports. Never throws.
+// min_num_inliers, or when check_options rejects the options. The points are
+// assumed validated (finite, N >= 4, equal sizes); the caller (bindings)
+// checks and reports. Never throws.
 bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
                          const std::vector<Eigen::Vector3d>& X,
                          const RansacOptions& options,

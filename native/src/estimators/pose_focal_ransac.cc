@@ -3,8 +3,11 @@
 #include <algorithm>
 #include <array>
 #include <cmath>
+#include <cstdio>
+#include <cstdlib>
 #include <limits>
 #include <random>
+#include <string>
 
 #include <Eigen/Eigenvalues>
 
@@ -216,7 +219,40 @@ int required_iterations(int num_inliers, int n, const RansacOptions& o) {
   return static_cast<int>(std::ceil(k));
 }
 
+// The shortest decimal that reads back as v ("1.5", "1e-13", "inf", "nan").
+std::string number_text(double v) {
+  char text[32];
+  for (int digits = 1; digits <= 17; ++digits) {
+    std::snprintf(text, sizeof text, "%.*g", digits, v);
+    if (!std::isfinite(v) || std::strtod(text, nullptr) == v) break;
+  }
+  return text;
+}
+
 }  // namespace
+
+std::string check_options(const RansacOptions& o) {
+  const auto got = [](double v) { return ", got " + number_text(v); };
+  if (!(o.max_error > 0.0) || !std::isfinite(o.max_error))
+    return "max_error must be a positive number of pixels" + got(o.max_error);
+  if (!(o.confidence > 0.0 && o.confidence < 1.0))
+    return "confidence must be in (0, 1)" + got(o.confidence);
+  if (o.min_iterations < 0 || o.max_iterations < 1 || o.min_iterations > o.max_iterations)
+    return "need 0 <= min_iterations <= max_iterations and max_iterations >= 1, got " +
+           std::to_string(o.min_iterations) + ", " + std::to_string(o.max_iterations);
+  if (o.min_num_inliers < 4)
+    return "min_num_inliers must be >= 4, got " + std::to_string(o.min_num_inliers);
+  if (!(o.filter_epsilon > 0.0) || !std::isfinite(o.filter_epsilon))
+    return "filter_epsilon must be positive and finite" + got(o.filter_epsilon);
+  if (!(o.min_focal >= 0.0 && o.min_focal < o.max_focal))
+    return "need 0 <= min_focal < max_focal, got [" + number_text(o.min_focal) + ", " +
+           number_text(o.max_focal) + "]";
+  if (!(o.focal_prior >= 0.0) || !std::isfinite(o.focal_prior))
+    return "focal_prior must be >= 0 and finite" + got(o.focal_prior);
+  if (!(o.focal_prior_sigma > 0.0) || !std::isfinite(o.focal_prior_sigma))
+    return "focal_prior_sigma must be positive and finite" + got(o.focal_prior_sigma);
+  return "";
+}
 
 bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
                          const std::vector<Eigen::Vector3d>& X,
@@ -225,7 +261,7 @@ bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
   estimate->num_iterations = 0;
   estimate->num_hypotheses = 0;
   const int n = static_cast<int>(x.size());
-  if (n < 4 || X.size() != x.size() || !(options.max_error > 0.0)) return false;
+  if (n < 4 || X.size() != x.size() || !check_options(options).empty()) return false;
 
   // Normalisation: xn = x / s; Xn = (X - c) / d. A camera (R, tn, fn) in these
   // units maps back to R, t = d tn - R c, f = s fn.
