@@ -237,18 +237,18 @@ def estimate_pose_focal(
     """
     options = options or RansacOptions()
     cx, cy = _principal_point(principal_point)
-    row, mask, num_inliers, num_iterations, num_hypotheses = _core.estimate_pose_focal(
+    native = _core.estimate_pose_focal(
         _as_float64(points2D, "points2D"), _as_float64(points3D, "points3D"), cx, cy, options.to_native(max_error)
     )
-    if row is None:
+    if native is None:
         return None
     return PoseFocalEstimate(
-        cam_from_world=_rigid3d(row[:9].reshape(3, 3), row[9:12]),
-        focal_length=float(row[12]),
-        inlier_mask=mask,
-        num_inliers=num_inliers,
-        num_iterations=num_iterations,
-        num_hypotheses=num_hypotheses,
+        cam_from_world=_rigid3d(native.R, native.t),
+        focal_length=native.focal,
+        inlier_mask=native.inlier_mask,
+        num_inliers=native.num_inliers,
+        num_iterations=native.num_iterations,
+        num_hypotheses=native.num_hypotheses,
         principal_point=(cx, cy),
     )
 

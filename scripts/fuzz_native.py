@@ -522,17 +522,17 @@ def run_solver_batch(res: BatchResult, rng: np.random.Generator, size: int, only
         check_solutions(res, out, xs, Xs, None if truth is None else truth[keep], filt, config, problems[keep])
 
 
-def check_estimate(res: BatchResult, case: EstimatorCase, call: int, out) -> None:
-    row, mask, num_inliers, _iterations, _hypotheses = out
-    if row is None:
+def check_estimate(res: BatchResult, case: EstimatorCase, call: int, estimate) -> None:
+    if estimate is None:
         res.counts["no_model"] += 1
         return
     res.counts["estimates"] += 1
     detail = {"problem": call}
-    if not np.all(np.isfinite(row)):
-        res.fail("nan_output", row=row.tolist(), **detail)
+    R, t, focal = estimate.R, estimate.t, estimate.focal
+    mask, num_inliers = estimate.inlier_mask, estimate.num_inliers
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and math.isfinite(focal)):
+        res.fail("nan_output", R=R.tolist(), t=t.tolist(), focal=focal, **detail)
         return
-    R, t, focal = row[:9].reshape(3, 3), row[9:12], float(row[12])
     o = case.options
     if not (focal > 0 and o.min_focal <= focal <= o.max_focal):
         res.fail("bad_focal", focal=focal, bounds=[o.min_focal, o.max_focal], **detail)
@@ -572,8 +572,9 @@ def run_estimator_batch(res: BatchResult, rng: np.random.Generator, size: int, o
         cx, cy = case.principal_point
         start = time.perf_counter()
         try:
-            out = _core.estimate_pose_focal(np.ascontiguousarray(case.points2D), np.ascontiguousarray(case.points3D),
-                                            cx, cy, case.options.to_native(case.max_error))
+            estimate = _core.estimate_pose_focal(np.ascontiguousarray(case.points2D),
+                                                 np.ascontiguousarray(case.points3D), cx, cy,
+                                                 case.options.to_native(case.max_error))
         except ValueError as error:
             res.exception(error, expected=not finite)
             if finite:
@@ -587,7 +588,7 @@ def run_estimator_batch(res: BatchResult, rng: np.random.Generator, size: int, o
             res.counts["max_ms"] = max(res.counts["max_ms"], round(1000 * (time.perf_counter() - start)))
         if not finite:
             res.fail("accepted_nonfinite", problem=call)
-        check_estimate(res, case, call, out)
+        check_estimate(res, case, call, estimate)
 
 
 def run_batch(plan: Plan, kind: str, batch: int, only: int | None = None) -> BatchResult:

@@ -243,10 +243,9 @@ void raise_if_invalid(const p35p::RansacOptions& options) {
   if (!problem.empty()) throw nb::value_error(problem.c_str());
 }
 
-// Returns (row [R, t, focal, 0], inlier mask, num_inliers, num_iterations, num_hypotheses),
-// or None-equivalent (empty row) when no model was found.
-std::tuple<std::optional<OutArray>, OutBool, int, int, int> estimate(
-    const InArray& points2D, const InArray& points3D, double cx, double cy, const p35p::RansacOptions& options) {
+// The estimate, or None when no model was found.
+std::optional<p35p::PoseFocalEstimate> estimate(const InArray& points2D, const InArray& points3D, double cx,
+                                                double cy, const p35p::RansacOptions& options) {
   check_shape(points2D, "points2D", {-1, 2});
   check_shape(points3D, "points3D", {-1, 3});
   const size_t n = points2D.shape(0);
@@ -273,17 +272,15 @@ std::tuple<std::optional<OutArray>, OutBool, int, int, int> estimate(
     nb::gil_scoped_release release;
     found = p35p::estimate_pose_focal(x, X, options, &result);
   }
-  auto* mask = new bool[n];
-  for (size_t i = 0; i < n; ++i) mask[i] = found && i < result.inlier_mask.size() && result.inlier_mask[i];
-  nb::capsule mask_owner(mask, [](void* p) noexcept { delete[] static_cast<bool*>(p); });
-  OutBool mask_array(mask, {n}, mask_owner);
-  std::optional<OutArray> row;
-  if (found) {
-    std::vector<double> values;
-    append_rows({result.camera}, &values);
-    row = to_numpy<double, OutArray>(std::move(values), {kRow});
-  }
-  return {row, mask_array, result.num_inliers, result.num_iterations, result.num_hypotheses};
+  if (!found) return std::nullopt;
+  return result;
+}
+
+OutBool mask_to_numpy(const std::vector<char>& mask) {
+  auto* values = new bool[mask.size()];
+  for (size_t i = 0; i < mask.size(); ++i) values[i] = mask[i] != 0;
+  nb::capsule owner(values, [](void* p) noexcept { delete[] static_cast<bool*>(p); });
+  return OutBool(values, {mask.size()}, owner);
 }
 
 }  // namespace
@@ -310,6 +307,27 @@ NB_MODULE(_core, m) {
       .def_rw("focal_prior_sigma", &p35p::RansacOptions::focal_prior_sigma)
       .def("check", &raise_if_invalid, "Raise ValueError naming the first invalid option.");
 
+  // The estimator's result (the principal point was subtracted before: t and
+  // focal refer to centred image coordinates).
+  nb::class_<p35p::PoseFocalEstimate>(m, "PoseFocalEstimate")
+      .def_prop_ro("R", [](const p35p::PoseFocalEstimate& e) { return matrix_to_numpy<3, 3>(e.camera.R); },
+                   nb::rv_policy::move, "(3, 3) rotation of cam_from_world.")
+      .def_prop_ro("t", [](const p35p::PoseFocalEstimate& e) { return matrix_to_numpy<3, 1>(e.camera.t); },
+                   nb::rv_policy::move, "(3,) translation of cam_from_world.")
+      .def_prop_ro("focal", [](const p35p::PoseFocalEstimate& e) { return e.camera.focal; }, "Focal length, pixels.")
+      .def_prop_ro("inlier_mask", [](const p35p::PoseFocalEstimate& e) { return mask_to_numpy(e.inlier_mask); },
+                   nb::rv_policy::move, "(N,) bool, one per correspondence.")
+      .def_ro("num_inliers", &p35p::PoseFocalEstimate::num_inliers)
+      .def_ro("num_iterations", &p35p::PoseFocalEstimate::num_iterations)
+      .def_ro("num_hypotheses", &p35p::PoseFocalEstimate::num_hypotheses,
+              "Models scored (after the P3.5P filter and the focal bounds).")
+      .def("__repr__", [](const p35p::PoseFocalEstimate& e) {
+        char text[128];
+        std::snprintf(text, sizeof text, "PoseFocalEstimate(focal=%.6g, num_inliers=%d, num_iterations=%d)",
+                      e.camera.focal, e.num_inliers, e.num_iterations);
+        return std::string(text);
+      });
+
   // One solution of a minimal problem; made in C++ so a single solve costs one call.
   nb::class_<p35p::CameraPoseFocal>(m, "P35PSolution")
       .def_prop_ro("R", [](const p35p::CameraPoseFocal& s) { return matrix_to_numpy<3, 3>(s.R); }, nb::rv_policy::move,
@@ -330,5 +348,5 @@ NB_MODULE(_core, m) {
   m.def("solve_p35p_batch", &solve_batch, "points2D"_a, "points3D"_a, "cx"_a, "cy"_a, "filter"_a,
         "epsilon"_a, "half"_a, "Solve N problems in one call; rows and the problem index of each row.");
   m.def("estimate_pose_focal", &estimate, "points2D"_a, "points3D"_a, "cx"_a, "cy"_a, "options"_a,
-        "LO-RANSAC pose + focal; (row or None, inlier mask, inliers, iterations, hypotheses).");
+        "LO-RANSAC pose + focal: a PoseFocalEstimate, or None when no model was found.");
 }
