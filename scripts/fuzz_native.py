@@ -14,8 +14,9 @@ and a new worker carries on with the next batch.
 Solver batches go through ``solve_p35p_batch`` four times (filter on/off x half x/y);
 problems with NaN/inf go one by one through ``solve_p35p`` and must raise ValueError.
 The estimator is called through the native layer (``_core``) so that its raw rotation,
-not pycolmap's re-normalised one, is checked; a model whose inliers hold fewer than 4
-distinct or only collinear world points counts as degenerate. Prints JSON and a table;
+not pycolmap's re-normalised one, is checked (by ``p35p_sfm.testing.checks``, as in the
+tests); a model whose inliers hold fewer than 4 distinct or only collinear world points
+counts as degenerate. Prints JSON and a table;
 exits 1 on any crash, hang, NaN/inf or otherwise invalid output, or unexpected exception.
 
 Under AddressSanitizer + UBSan, with ``_core`` built with -DP35P_SANITIZE=ON and placed in
@@ -49,6 +50,7 @@ import numpy as np
 
 from p35p_sfm import _core
 from p35p_sfm.geometry import RansacOptions, solve_p35p, solve_p35p_batch
+from p35p_sfm.testing.checks import estimate_violations, rotation_defect
 from p35p_sfm.testing.problems import make_minimal_problems, make_pose_focal_problem, random_rotations
 
 KINDS = {"solver": 1, "estimator": 2}
@@ -56,9 +58,10 @@ SOLVER_CONFIGS = [(f, h) for f in (True, False) for h in ("x", "y")]
 # Outcomes that fail the run; the rest of the counters are figures.
 FAILURES = (
     "crash", "hang", "worker_error", "unexpected_exception", "accepted_nonfinite", "nan_output",
-    "bad_rotation", "bad_focal", "bad_index", "filter_violation", "inlier_violation", "degenerate_model",
+    "bad_rotation", "bad_focal", "bad_index", "filter_violation", "bad_shape", "inlier_violation", "degenerate_model",
 )
-NOT_APPLICABLE = {"solver": {"inlier_violation", "degenerate_model"}, "estimator": {"bad_index", "filter_violation"}}
+NOT_APPLICABLE = {"solver": {"bad_shape", "inlier_violation", "degenerate_model"},
+                  "estimator": {"bad_index", "filter_violation"}}
 MAX_EXAMPLES = 3  # failure examples kept per batch and failure kind
 PRINTED_EXAMPLES = 10
 
@@ -433,13 +436,6 @@ class BatchResult:
                 "exceptions": dict(self.exceptions), "examples": self.examples}
 
 
-def rotation_defect(R: np.ndarray) -> np.ndarray:
-    """Per matrix: max |R R^T - I|, or inf for a reflection."""
-    with np.errstate(all="ignore"):
-        defect = np.abs(np.einsum("mij,mkj->mik", R, R) - np.eye(3)).max(axis=(1, 2))
-        return np.where(np.linalg.det(R) > 0, defect, np.inf)
-
-
 def check_solutions(res: BatchResult, out, x, X, truth, filtered: bool, config: str, problems: np.ndarray) -> None:
     """Validates one batch output; ``problems`` maps its problem indices to the generated batch."""
     m, n = len(out.focal), len(x)
@@ -523,41 +519,17 @@ def run_solver_batch(res: BatchResult, rng: np.random.Generator, size: int, only
 
 
 def check_estimate(res: BatchResult, case: EstimatorCase, call: int, estimate) -> None:
+    """Counts the violations of one native estimate (None: no model)."""
     if estimate is None:
         res.counts["no_model"] += 1
         return
     res.counts["estimates"] += 1
-    detail = {"problem": call}
-    R, t, focal = estimate.R, estimate.t, estimate.focal
-    mask, num_inliers = estimate.inlier_mask, estimate.num_inliers
-    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and math.isfinite(focal)):
-        res.fail("nan_output", R=R.tolist(), t=t.tolist(), focal=focal, **detail)
-        return
-    o = case.options
-    if not (focal > 0 and o.min_focal <= focal <= o.max_focal):
-        res.fail("bad_focal", focal=focal, bounds=[o.min_focal, o.max_focal], **detail)
-    if rotation_defect(R[None])[0] > 1e-6:
-        res.fail("bad_rotation", defect=float(rotation_defect(R[None])[0]), **detail)
-    if mask.shape != (len(case.points2D),) or int(mask.sum()) != num_inliers or num_inliers < o.min_num_inliers:
-        res.fail("inlier_violation", what="count", num_inliers=num_inliers, mask_sum=int(mask.sum()), **detail)
-        return
-    with np.errstate(all="ignore"):
-        Xc = case.points3D[mask] @ R.T + t
-        x = case.points2D[mask] - case.principal_point
-        error = np.linalg.norm(focal * Xc[:, :2] / Xc[:, 2:3] - x, axis=1)
-        tolerance = case.max_error * (1 + 1e-6) + 1e-9 * np.abs(x).max(initial=1.0)
-    if np.any(Xc[:, 2] <= 0) or np.any(error > tolerance):
-        res.fail("inlier_violation", what="depth/error", min_depth=float(Xc[:, 2].min()),
-                 max_error=float(error.max()), threshold=case.max_error, **detail)
-    # Pose and focal are unobservable from < 4 distinct points or from collinear ones (a
-    # std ratio of 1e-6 is well inside the estimator's own collinearity threshold of 1e-5).
-    distinct = np.unique(case.points3D[mask], axis=0)
-    with np.errstate(all="ignore"):
-        centred = distinct - distinct.mean(axis=0)
-    spread = np.linalg.svd(centred, compute_uv=False) if np.all(np.isfinite(centred)) else [math.inf] * 3
-    if len(distinct) < 4 or not spread[1] > 1e-6 * spread[0]:
-        res.fail("degenerate_model", distinct_points=len(distinct), spread=[float(v) for v in spread],
-                 focal=focal, num_inliers=num_inliers, **detail)
+    for v in estimate_violations(
+        estimate.R, estimate.t, estimate.focal, estimate.inlier_mask, estimate.num_inliers,
+        points2D=case.points2D, points3D=case.points3D, principal_point=case.principal_point,
+        max_error=case.max_error, options=case.options,
+    ):
+        res.fail(v.kind, problem=call, **v.detail)
 
 
 def run_estimator_batch(res: BatchResult, rng: np.random.Generator, size: int, only: int | None) -> None:

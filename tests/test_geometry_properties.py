@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from p35p_sfm import RansacOptions, estimate_pose_focal, solve_p35p, solve_p35p_batch
+from p35p_sfm.testing.checks import assert_valid_estimate
 from p35p_sfm.testing.problems import make_minimal_problems, make_pose_focal_problem
 
 SETTINGS = settings(
@@ -200,30 +201,6 @@ def test_degenerate_minimal_problems_give_no_solutions(half: str) -> None:
 
 
 # --- robust estimator -----------------------------------------------------------------
-
-
-def assert_valid_estimate(estimate, points2D, points3D, max_error: float, options: RansacOptions) -> None:
-    x = np.asarray(points2D, dtype=np.float64) - estimate.principal_point
-    X = np.asarray(points3D, dtype=np.float64)
-    R = estimate.cam_from_world.rotation.matrix()
-    t = np.asarray(estimate.cam_from_world.translation)
-    assert np.all(np.isfinite(estimate.cam_from_world.rotation.quat))
-    assert_valid_camera(R, t, estimate.focal_length)
-    assert options.min_focal <= estimate.focal_length <= options.max_focal
-    mask = estimate.inlier_mask
-    assert mask.shape == (len(X),) and mask.dtype == bool
-    assert mask.sum() == estimate.num_inliers >= options.min_num_inliers
-    projected, depth = reprojection(R, t, estimate.focal_length, X[mask])
-    assert np.all(depth > 0), "an inlier behind the camera"
-    # Rounding of the native normalisation: relative to the coordinates' magnitude.
-    tolerance = max_error * (1 + 1e-6) + 1e-9 * np.abs(x[mask]).max(initial=1.0)
-    errors = np.linalg.norm(projected - x[mask], axis=1)
-    assert errors.max(initial=0.0) <= tolerance, f"inlier error {errors.max():.6g} > {max_error}"
-    # Pose and focal need 4 distinct, non-collinear inliers (3 points fix 6 of the 7 unknowns).
-    distinct = np.unique(X[mask], axis=0)
-    assert len(distinct) >= 4, f"estimate from {len(distinct)} distinct points"
-    spread = np.linalg.svd(distinct - distinct.mean(axis=0), compute_uv=False)
-    assert spread[1] > 1e-6 * spread[0], f"estimate from collinear points (spread {spread})"
 
 
 @st.composite
