@@ -8,6 +8,17 @@ option(P35P_BUILD_PYTHON "Build the nanobind extension module" OFF)
 option(P35P_SANITIZE "Build with AddressSanitizer + UndefinedBehaviorSanitizer" OFF)
 option(P35P_MARCH_NATIVE "Optimise for the build machine (not portable)" OFF)
 
+# The vector fast path. The solver's arithmetic (solve_working_frame in
+# src/solvers/p35p.cc, with the root finder of src/math/ inlined) is compiled
+# twice when the compiler is GCC targeting x86-64 Linux: for x86-64-v3 (AVX2,
+# FMA, BMI2: Intel Haswell / AMD Zen and later) and for baseline x86-64, and
+# the loader picks the version the CPU can run (target_clones, an ifunc of
+# glibc). Every other setup (Clang, MSVC, macOS, ARM, ...) builds the portable
+# version only: the same code and results, on the target's baseline vector
+# registers, slower (figures in docs/benchmarks.md). P35P_MARCH_NATIVE=ON
+# compiles everything for the build machine instead (any compiler), for a
+# binary that runs only on CPUs like it.
+
 if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
   set(CMAKE_BUILD_TYPE Release CACHE STRING "" FORCE)
 endif()
