@@ -85,8 +85,8 @@ void bench_solve_p35p(const char* name, bool coplanar, bool filter, int count, i
 // ---- Estimator (LO-RANSAC around P3.5P) ------------------------------------
 // Median time per estimate_pose_focal on N = 100 matches, 30 % outliers,
 // sigma = 1 px (1920x1080 image, 30-90 degree horizontal FOV, general scene),
-// default options; the reference is pycolmap's estimate_and_refine_absolute_pose
-// (0.88 ms), the target half of it.
+// default options (docs/benchmarks.md compares it with pycolmap's
+// estimate_and_refine_absolute_pose).
 void bench_estimator(bool quick) {
   const int trials = quick ? 20 : 400;
   std::mt19937_64 rng(11);

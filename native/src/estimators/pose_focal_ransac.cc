@@ -22,8 +22,8 @@ namespace {
 // minimal model still hold outliers near the threshold. The final refinement
 // uses Huber, i.e. least squares on the (now clean) inliers with bounded
 // influence, which lands closest to the least-squares optimum. Inside RANSAC a
-// relative cost tolerance of 1e-6 leaves the parameters ~1 % of their standard
-// deviation from the optimum; the final refinement converges tighter.
+// loose cost tolerance suffices (LO only ranks models); the final refinement
+// converges tighter (docs/benchmarks.md: what the tolerances cost).
 constexpr int kLoRounds = 3;
 constexpr int kLoIterations = 10;
 constexpr double kLoTolerance = 1e-6;
@@ -313,11 +313,10 @@ bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
   int required = options.max_iterations;
   int hypotheses = 0;
   int iter = 0;
-  // Solve with the image axis of larger spread (X for landscape images): per
-  // all-inlier sample at 1 px noise, solving with the long axis gives a usable
-  // hypothesis ~10 % more often than the short one. Trying both halves on every
-  // sample raises that hit rate by ~8 points for twice the solver time, and on
-  // synthetic scenes did not change the final success rate: not worth it.
+  // Solve with the image axis of larger spread (X for landscape images): it
+  // gives usable hypotheses more often than the short one, and trying both
+  // halves costs twice the solver time for no better final success
+  // (docs/benchmarks.md).
   double spread_x = 0.0, spread_y = 0.0;
   for (const auto& p : xn) {
     spread_x += p.x() * p.x();
