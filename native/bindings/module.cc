@@ -8,11 +8,11 @@
 
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
+#include <nanobind/stl/optional.h>
+#include <nanobind/stl/pair.h>
 #include <nanobind/stl/string.h>
 #include <nanobind/stl/tuple.h>
 #include <nanobind/stl/vector.h>
-#include <nanobind/stl/optional.h>
-#include <nanobind/stl/pair.h>
 
 #include "p35p/p35p.h"
 #include "p35p/pose_focal_ransac.h"
@@ -37,7 +37,8 @@ std::string shape_text(const Dim* dims, size_t ndim) {
 
 // Checks that dims[0, ndim) match `shape`, where -1 = any length.
 template <class Dim>
-void check_shape(const Dim* dims, size_t ndim, const char* name, std::initializer_list<long> shape) {
+void check_shape(const Dim* dims, size_t ndim, const char* name,
+                 std::initializer_list<long> shape) {
   bool ok = ndim == shape.size();
   size_t i = 0;
   for (long d : shape) {
@@ -48,8 +49,9 @@ void check_shape(const Dim* dims, size_t ndim, const char* name, std::initialize
     std::string want = "(";
     i = 0;
     for (long d : shape) want += (i++ ? ", " : "") + (d < 0 ? std::string("N") : std::to_string(d));
-    throw nb::value_error((std::string(name) + " must have shape " + want + "), got " +
-                           shape_text(dims, ndim)).c_str());
+    throw nb::value_error(
+        (std::string(name) + " must have shape " + want + "), got " + shape_text(dims, ndim))
+            .c_str());
   }
 }
 
@@ -60,7 +62,8 @@ void check_shape(const InArray& a, const char* name, std::initializer_list<long>
 void check_finite(const double* p, size_t n, const char* name) {
   for (size_t i = 0; i < n; ++i) {
     if (!std::isfinite(p[i])) {
-      throw nb::value_error((std::string(name) + " contains a non-finite value (NaN or inf)").c_str());
+      throw nb::value_error(
+          (std::string(name) + " contains a non-finite value (NaN or inf)").c_str());
     }
   }
 }
@@ -81,7 +84,8 @@ p35p::HalfCoordinate parse_half(const std::string& half) {
 }
 
 p35p::P35POptions make_solver_options(bool filter, double epsilon, const std::string& half) {
-  if (!(epsilon > 0.0) || !std::isfinite(epsilon)) throw nb::value_error("epsilon must be a positive finite number");
+  if (!(epsilon > 0.0) || !std::isfinite(epsilon))
+    throw nb::value_error("epsilon must be a positive finite number");
   p35p::P35POptions options;
   options.filter = filter;
   options.epsilon = epsilon;
@@ -156,7 +160,8 @@ void load_points(nb::handle obj, const char* name, long rows, long cols, Float64
                  nb::object* holder) {
   if (!buffer->acquire(obj)) {
     *holder = geometry_helper("_as_float64")(obj, name);
-    if (!buffer->acquire(*holder)) throw nb::value_error((std::string(name) + " must be a numeric array").c_str());
+    if (!buffer->acquire(*holder))
+      throw nb::value_error((std::string(name) + " must be a numeric array").c_str());
   }
   check_shape(buffer->shape(), buffer->ndim(), name, {rows, cols});
   check_finite(buffer->data(), buffer->size(), name);
@@ -183,7 +188,8 @@ std::vector<p35p::CameraPoseFocal> solve_one(nb::handle points2D, nb::handle poi
   load_points(points2D, "points2D", 4, 2, &x2, &holder2);
   load_points(points3D, "points3D", 4, 3, &x3, &holder3);
   const auto [cx, cy] = load_principal_point(principal_point);
-  if (!std::isfinite(cx) || !std::isfinite(cy)) throw nb::value_error("principal_point must be finite");
+  if (!std::isfinite(cx) || !std::isfinite(cy))
+    throw nb::value_error("principal_point must be finite");
   const int filter_on = PyObject_IsTrue(filter.ptr());
   if (filter_on < 0) throw nb::python_error();
   const p35p::P35POptions options = make_solver_options(filter_on != 0, epsilon, half);
@@ -204,19 +210,22 @@ OutArray matrix_to_numpy(const Eigen::Matrix<double, Rows, Cols>& m) {
   return to_numpy<double, OutArray>(std::move(values), {size_t(Rows), size_t(Cols)});
 }
 
-std::tuple<OutArray, OutIndex> solve_batch(const InArray& points2D, const InArray& points3D, double cx,
-                                           double cy, bool filter, double epsilon, const std::string& half) {
+std::tuple<OutArray, OutIndex> solve_batch(const InArray& points2D, const InArray& points3D,
+                                           double cx, double cy, bool filter, double epsilon,
+                                           const std::string& half) {
   check_shape(points2D, "points2D", {-1, 4, 2});
   check_shape(points3D, "points3D", {-1, 4, 3});
   const size_t n = points2D.shape(0);
   if (n == 0) throw nb::value_error("points2D holds no problems (N = 0)");
   if (points3D.shape(0) != n) {
     throw nb::value_error(("points2D and points3D hold different numbers of problems: " +
-                           std::to_string(n) + " vs " + std::to_string(points3D.shape(0))).c_str());
+                           std::to_string(n) + " vs " + std::to_string(points3D.shape(0)))
+                              .c_str());
   }
   check_finite(points2D, "points2D");
   check_finite(points3D, "points3D");
-  if (!std::isfinite(cx) || !std::isfinite(cy)) throw nb::value_error("principal_point must be finite");
+  if (!std::isfinite(cx) || !std::isfinite(cy))
+    throw nb::value_error("principal_point must be finite");
   const p35p::P35POptions options = make_solver_options(filter, epsilon, half);
   std::vector<double> rows;
   std::vector<std::int64_t> index;
@@ -244,19 +253,24 @@ void raise_if_invalid(const p35p::RansacOptions& options) {
 }
 
 // The estimate, or None when no model was found.
-std::optional<p35p::PoseFocalEstimate> estimate(const InArray& points2D, const InArray& points3D, double cx,
-                                                double cy, const p35p::RansacOptions& options) {
+std::optional<p35p::PoseFocalEstimate> estimate(const InArray& points2D, const InArray& points3D,
+                                                double cx, double cy,
+                                                const p35p::RansacOptions& options) {
   check_shape(points2D, "points2D", {-1, 2});
   check_shape(points3D, "points3D", {-1, 3});
   const size_t n = points2D.shape(0);
   if (points3D.shape(0) != n) {
     throw nb::value_error(("points2D and points3D differ in length: " + std::to_string(n) + " vs " +
-                           std::to_string(points3D.shape(0))).c_str());
+                           std::to_string(points3D.shape(0)))
+                              .c_str());
   }
-  if (n < 4) throw nb::value_error(("at least 4 correspondences are needed, got " + std::to_string(n)).c_str());
+  if (n < 4)
+    throw nb::value_error(
+        ("at least 4 correspondences are needed, got " + std::to_string(n)).c_str());
   check_finite(points2D, "points2D");
   check_finite(points3D, "points3D");
-  if (!std::isfinite(cx) || !std::isfinite(cy)) throw nb::value_error("principal_point must be finite");
+  if (!std::isfinite(cx) || !std::isfinite(cy))
+    throw nb::value_error("principal_point must be finite");
   raise_if_invalid(options);
   std::vector<Eigen::Vector2d> x(n);
   std::vector<Eigen::Vector3d> X(n);
@@ -286,7 +300,8 @@ OutBool mask_to_numpy(const std::vector<char>& mask) {
 }  // namespace
 
 NB_MODULE(_core, m) {
-  m.doc() = "Native core of p35p_sfm: the P3.5P minimal solver and the LO-RANSAC pose + focal estimator.";
+  m.doc() =
+      "Native core of p35p_sfm: the P3.5P minimal solver and the LO-RANSAC pose + focal estimator.";
 
   // The estimator's options: fields and defaults are those of the C++ struct
   // (p35p_sfm.geometry.RansacOptions reads its defaults from here).
@@ -310,43 +325,55 @@ NB_MODULE(_core, m) {
   // The estimator's result (the principal point was subtracted before: t and
   // focal refer to centred image coordinates).
   nb::class_<p35p::PoseFocalEstimate>(m, "PoseFocalEstimate")
-      .def_prop_ro("R", [](const p35p::PoseFocalEstimate& e) { return matrix_to_numpy<3, 3>(e.camera.R); },
-                   nb::rv_policy::move, "(3, 3) rotation of cam_from_world.")
-      .def_prop_ro("t", [](const p35p::PoseFocalEstimate& e) { return matrix_to_numpy<3, 1>(e.camera.t); },
-                   nb::rv_policy::move, "(3,) translation of cam_from_world.")
-      .def_prop_ro("focal", [](const p35p::PoseFocalEstimate& e) { return e.camera.focal; }, "Focal length, pixels.")
-      .def_prop_ro("inlier_mask", [](const p35p::PoseFocalEstimate& e) { return mask_to_numpy(e.inlier_mask); },
-                   nb::rv_policy::move, "(N,) bool, one per correspondence.")
+      .def_prop_ro(
+          "R", [](const p35p::PoseFocalEstimate& e) { return matrix_to_numpy<3, 3>(e.camera.R); },
+          nb::rv_policy::move, "(3, 3) rotation of cam_from_world.")
+      .def_prop_ro(
+          "t", [](const p35p::PoseFocalEstimate& e) { return matrix_to_numpy<3, 1>(e.camera.t); },
+          nb::rv_policy::move, "(3,) translation of cam_from_world.")
+      .def_prop_ro(
+          "focal", [](const p35p::PoseFocalEstimate& e) { return e.camera.focal; },
+          "Focal length, pixels.")
+      .def_prop_ro(
+          "inlier_mask",
+          [](const p35p::PoseFocalEstimate& e) { return mask_to_numpy(e.inlier_mask); },
+          nb::rv_policy::move, "(N,) bool, one per correspondence.")
       .def_ro("num_inliers", &p35p::PoseFocalEstimate::num_inliers)
       .def_ro("num_iterations", &p35p::PoseFocalEstimate::num_iterations)
       .def_ro("num_hypotheses", &p35p::PoseFocalEstimate::num_hypotheses,
               "Models scored (after the P3.5P filter and the focal bounds).")
       .def("__repr__", [](const p35p::PoseFocalEstimate& e) {
         char text[128];
-        std::snprintf(text, sizeof text, "PoseFocalEstimate(focal=%.6g, num_inliers=%d, num_iterations=%d)",
+        std::snprintf(text, sizeof text,
+                      "PoseFocalEstimate(focal=%.6g, num_inliers=%d, num_iterations=%d)",
                       e.camera.focal, e.num_inliers, e.num_iterations);
         return std::string(text);
       });
 
   // One solution of a minimal problem; made in C++ so a single solve costs one call.
   nb::class_<p35p::CameraPoseFocal>(m, "P35PSolution")
-      .def_prop_ro("R", [](const p35p::CameraPoseFocal& s) { return matrix_to_numpy<3, 3>(s.R); }, nb::rv_policy::move,
-                   "(3, 3) rotation of cam_from_world.")
-      .def_prop_ro("t", [](const p35p::CameraPoseFocal& s) { return matrix_to_numpy<3, 1>(s.t); }, nb::rv_policy::move,
-                   "(3,) translation of cam_from_world.")
+      .def_prop_ro(
+          "R", [](const p35p::CameraPoseFocal& s) { return matrix_to_numpy<3, 3>(s.R); },
+          nb::rv_policy::move, "(3, 3) rotation of cam_from_world.")
+      .def_prop_ro(
+          "t", [](const p35p::CameraPoseFocal& s) { return matrix_to_numpy<3, 1>(s.t); },
+          nb::rv_policy::move, "(3,) translation of cam_from_world.")
       .def_ro("focal", &p35p::CameraPoseFocal::focal, "Focal length, pixels.")
       .def_ro("residual", &p35p::CameraPoseFocal::residual,
               "Error (pixels) of the coordinate not used to solve (the filtering coordinate).")
       .def("__repr__", [](const p35p::CameraPoseFocal& s) {
         char text[96];
-        std::snprintf(text, sizeof text, "P35PSolution(focal=%.6g, residual=%.3g)", s.focal, s.residual);
+        std::snprintf(text, sizeof text, "P35PSolution(focal=%.6g, residual=%.3g)", s.focal,
+                      s.residual);
         return std::string(text);
       });
 
   m.def("solve_p35p", &solve_one, "points2D"_a.none(), "points3D"_a.none(),
-        "principal_point"_a.none(), "filter"_a.none(), "epsilon"_a, "half"_a, "Solve one P3.5P problem; the solutions as P35PSolution objects.");
+        "principal_point"_a.none(), "filter"_a.none(), "epsilon"_a, "half"_a,
+        "Solve one P3.5P problem; the solutions as P35PSolution objects.");
   m.def("solve_p35p_batch", &solve_batch, "points2D"_a, "points3D"_a, "cx"_a, "cy"_a, "filter"_a,
-        "epsilon"_a, "half"_a, "Solve N problems in one call; rows and the problem index of each row.");
+        "epsilon"_a, "half"_a,
+        "Solve N problems in one call; rows and the problem index of each row.");
   m.def("estimate_pose_focal", &estimate, "points2D"_a, "points3D"_a, "cx"_a, "cy"_a, "options"_a,
         "LO-RANSAC pose + focal: a PoseFocalEstimate, or None when no model was found.");
 }

@@ -31,8 +31,7 @@ Eigen::Matrix3d random_rotation(std::mt19937_64& rng) {
 // similarity to the world.
 std::vector<Sample> make_samples(int count, bool coplanar, std::uint64_t seed) {
   std::mt19937_64 rng(seed);
-  std::uniform_real_distribution<double> u(-2.0, 2.0), z(4.0, 8.0), f(200.0, 2000.0),
-      s(0.5, 2.0);
+  std::uniform_real_distribution<double> u(-2.0, 2.0), z(4.0, 8.0), f(200.0, 2000.0), s(0.5, 2.0);
   std::normal_distribution<double> n(0.0, 1.0);
   std::vector<Sample> out(count);
   for (Sample& smp : out) {
@@ -96,7 +95,8 @@ void bench_estimator(bool quick) {
   long iterations = 0, hypotheses = 0;
   int accurate = 0;
   for (int k = 0; k < trials; ++k) {
-    const double focal = 960.0 / std::tan(0.5 * (30.0 + 60.0 * u01(rng)) * 3.14159265358979 / 180.0);
+    const double focal =
+        960.0 / std::tan(0.5 * (30.0 + 60.0 * u01(rng)) * 3.14159265358979 / 180.0);
     const Eigen::Matrix3d R = random_rotation(rng);
     const Eigen::Vector3d t(n01(rng), n01(rng), n01(rng));
     const double depth = 5.0 + 15.0 * u01(rng);
@@ -108,7 +108,8 @@ void bench_estimator(bool quick) {
       const Eigen::Vector3d p = depth * (0.5 + u01(rng)) * ray;
       X[i] = R.transpose() * (p - t);
       x[i] = focal * p.head<2>() / p.z() + Eigen::Vector2d(n01(rng), n01(rng));
-      if (i < 30) x[i] = Eigen::Vector2d((2.0 * u01(rng) - 1.0) * 960.0, (2.0 * u01(rng) - 1.0) * 540.0);
+      if (i < 30)
+        x[i] = Eigen::Vector2d((2.0 * u01(rng) - 1.0) * 960.0, (2.0 * u01(rng) - 1.0) * 540.0);
     }
     p35p::RansacOptions options;
     options.seed = k;

@@ -41,8 +41,8 @@ Eigen::Matrix3d random_rotation(std::mt19937_64& rng) {
 // common_world_z (coplanar only): world coordinates are those of the plane's
 // own frame, so that every world point has the same z (Sec. 4.4).
 Instance make_instance(std::mt19937_64& rng, bool coplanar, bool common_world_z = false) {
-  std::uniform_real_distribution<double> u(-2.0, 2.0), z(4.0, 8.0), f(200.0, 2000.0),
-      s(0.5, 2.0), angle(-M_PI, M_PI);
+  std::uniform_real_distribution<double> u(-2.0, 2.0), z(4.0, 8.0), f(200.0, 2000.0), s(0.5, 2.0),
+      angle(-M_PI, M_PI);
   std::normal_distribution<double> n(0.0, 1.0);
   Instance inst;
   std::array<Eigen::Vector3d, 4> Xc;
@@ -226,7 +226,8 @@ void test_common_world_z() {
     }
     if (r == 0) {
       double z_spread = 0.0;
-      for (int i = 1; i < 4; ++i) z_spread = std::max(z_spread, std::abs(inst.X[i](2) - inst.X[0](2)));
+      for (int i = 1; i < 4; ++i)
+        z_spread = std::max(z_spread, std::abs(inst.X[i](2) - inst.X[0](2)));
       check(z_spread < 1e-12, "instance has a common world z");
     }
   }

@@ -21,9 +21,9 @@
 
 namespace {
 
-using p35p::CameraPoseFocal;
 using Eigen::Vector2d;
 using Eigen::Vector3d;
+using p35p::CameraPoseFocal;
 
 constexpr double kPi = 3.14159265358979323846;
 constexpr double kHalfW = 960.0, kHalfH = 540.0;
@@ -70,8 +70,8 @@ Vector2d project(const CameraPoseFocal& cam, const Vector3d& X) {
 // uniform in [D/2, 3D/2]) or onto a plane tilted by 15-40 degrees about a
 // random axis parallel to the image; near-planar adds 3D noise of 1e-3 of the
 // plane's extent. Outliers replace image points by uniform pixels.
-Scene make_scene(std::mt19937_64& rng, SceneType type, int n, double outlier_ratio,
-                 double sigma, double min_tilt_deg = 15.0, double max_tilt_deg = 40.0) {
+Scene make_scene(std::mt19937_64& rng, SceneType type, int n, double outlier_ratio, double sigma,
+                 double min_tilt_deg = 15.0, double max_tilt_deg = 40.0) {
   std::uniform_real_distribution<double> u01(0.0, 1.0);
   std::normal_distribution<double> n01;
   Scene s;
@@ -290,8 +290,10 @@ void run_config(std::mt19937_64& rng, SceneType type, int n, double outliers, do
     }
     check(est.camera.R.allFinite() && est.camera.t.allFinite() && std::isfinite(est.camera.focal),
           "finite estimate");
-    if (accurate(est.camera, s.gt)) ++t->accurate;
-    else if (oracle_ok) ++t->lost;
+    if (accurate(est.camera, s.gt))
+      ++t->accurate;
+    else if (oracle_ok)
+      ++t->lost;
     // Estimator quality independent of what the data allow: at the optimum.
     if (focal_error(est.camera, oracle) < 2.5e-3 &&
         rotation_error_deg(est.camera.R, oracle.R) < 0.1)
@@ -511,7 +513,8 @@ void test_check_options() {
   };
   const Bad bad[] = {
       {"max_error", [](p35p::RansacOptions* o) { o->max_error = 0.0; }},
-      {"max_error", [](p35p::RansacOptions* o) { o->max_error = std::numeric_limits<double>::infinity(); }},
+      {"max_error",
+       [](p35p::RansacOptions* o) { o->max_error = std::numeric_limits<double>::infinity(); }},
       {"confidence", [](p35p::RansacOptions* o) { o->confidence = 1.0; }},
       {"min_iterations", [](p35p::RansacOptions* o) { o->min_iterations = -1; }},
       {"max_iterations", [](p35p::RansacOptions* o) { o->max_iterations = 0; }},
@@ -526,11 +529,13 @@ void test_check_options() {
     p35p::RansacOptions o;
     b.set(&o);
     const std::string message = p35p::check_options(o);
-    check(message.find(b.option) != std::string::npos, std::string("bad ") + b.option + " named: '" + message + "'");
+    check(message.find(b.option) != std::string::npos,
+          std::string("bad ") + b.option + " named: '" + message + "'");
   }
   p35p::RansacOptions o;
   o.confidence = 1.5;
-  check(p35p::check_options(o) == "confidence must be in (0, 1), got 1.5", "message shows the value");
+  check(p35p::check_options(o) == "confidence must be in (0, 1), got 1.5",
+        "message shows the value");
 }
 
 }  // namespace
@@ -539,8 +544,10 @@ int main(int argc, char** argv) {
   bool refine_only = false;
   int trials = 100;
   for (int i = 1; i < argc; ++i) {
-    if (!std::strcmp(argv[i], "--refine-only")) refine_only = true;
-    else if (!std::strcmp(argv[i], "--trials") && i + 1 < argc) trials = std::atoi(argv[++i]);
+    if (!std::strcmp(argv[i], "--refine-only"))
+      refine_only = true;
+    else if (!std::strcmp(argv[i], "--trials") && i + 1 < argc)
+      trials = std::atoi(argv[++i]);
   }
   test_refinement();
   test_check_options();

@@ -19,7 +19,8 @@ void check(bool ok, const char* what) {
 }
 
 // Coefficients (ascending) of prod (x - r_i) * prod (x^2 + q_j), degree 10.
-std::vector<double> monic(const std::vector<double>& real_roots, const std::vector<double>& positive_q) {
+std::vector<double> monic(const std::vector<double>& real_roots,
+                          const std::vector<double>& positive_q) {
   std::vector<double> c = {1.0};
   const auto multiply = [&c](const std::vector<double>& f) {
     std::vector<double> out(c.size() + f.size() - 1, 0.0);
@@ -41,13 +42,15 @@ bool same_roots(const std::vector<double>& c, std::vector<double> expected, doub
   std::sort(found.begin(), found.end());
   std::sort(expected.begin(), expected.end());
   for (int i = 0; i < n; ++i) {
-    if (!(std::abs(found[i] - expected[i]) <= tolerance * std::max(1.0, std::abs(expected[i])))) return false;
+    if (!(std::abs(found[i] - expected[i]) <= tolerance * std::max(1.0, std::abs(expected[i]))))
+      return false;
   }
   return true;
 }
 
 void test_known_roots() {
-  check(same_roots(monic({-4.5, -3, -2, -1, 0.5, 1, 2, 3, 4, 5}, {}), {-4.5, -3, -2, -1, 0.5, 1, 2, 3, 4, 5}, 1e-9),
+  check(same_roots(monic({-4.5, -3, -2, -1, 0.5, 1, 2, 3, 4, 5}, {}),
+                   {-4.5, -3, -2, -1, 0.5, 1, 2, 3, 4, 5}, 1e-9),
         "ten real roots");
   check(same_roots(monic({-0.7, 0.2, 1.3, 2.9}, {1.0, 0.5, 2.0}), {-0.7, 0.2, 1.3, 2.9}, 1e-10),
         "four real roots, three complex pairs");
@@ -55,7 +58,8 @@ void test_known_roots() {
   check(same_roots(monic({-1e3, 1e-3, 7.0, 2e4}, {1.0, 9.0, 0.25}), {-1e3, 1e-3, 7.0, 2e4}, 1e-9),
         "roots over seven orders of magnitude");
   // A double root ends the general Sturm chain early: the fallback chain reports it once.
-  check(same_roots(monic({-2, 1, 1, 3}, {1.0, 2.0, 3.0}), {-2, 1, 3}, 1e-6), "a double root counts once");
+  check(same_roots(monic({-2, 1, 1, 3}, {1.0, 2.0, 3.0}), {-2, 1, 3}, 1e-6),
+        "a double root counts once");
 }
 
 void test_random_polynomials() {
@@ -83,8 +87,10 @@ void test_random_polynomials() {
       accurate += same_roots(c, real, 1e-8);
     }
   }
-  check(count_right == counted, "random polynomials: every root at least 1e-3 from the next is found");
-  check(accurate == separated, "random polynomials: roots at least 0.05 apart are accurate to 1e-8");
+  check(count_right == counted,
+        "random polynomials: every root at least 1e-3 from the next is found");
+  check(accurate == separated,
+        "random polynomials: roots at least 0.05 apart are accurate to 1e-8");
 }
 
 }  // namespace

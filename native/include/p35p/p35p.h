@@ -37,10 +37,8 @@ const char* to_string(P35PStatus status);
 // x: 4 image points, centred at the principal point (pixels).
 // X: 4 world points. Appends nothing else: `solutions` is cleared first.
 // Returns the number of solutions written. Never throws, never writes NaN.
-int solve_p35p(const std::array<Eigen::Vector2d, 4>& x,
-               const std::array<Eigen::Vector3d, 4>& X,
-               const P35POptions& options,
-               std::vector<CameraPoseFocal>* solutions,
+int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::Vector3d, 4>& X,
+               const P35POptions& options, std::vector<CameraPoseFocal>* solutions,
                P35PStatus* status = nullptr);
 
 }  // namespace p35p

@@ -53,8 +53,7 @@ struct PoseFocalEstimate {
 // assumed validated (finite, N >= 4, equal sizes); the caller (bindings)
 // checks and reports. Never throws.
 bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
-                         const std::vector<Eigen::Vector3d>& X,
-                         const RansacOptions& options,
+                         const std::vector<Eigen::Vector3d>& X, const RansacOptions& options,
                          PoseFocalEstimate* estimate);
 
 }  // namespace p35p

@@ -48,8 +48,8 @@ constexpr double kSamePointTolerance = 1e-9;
 // same on every standard library (std::uniform_int_distribution is not).
 std::size_t uniform_index(std::mt19937_64& rng, std::size_t n) {
   const std::uint64_t range = static_cast<std::uint64_t>(n);
-  const std::uint64_t limit = std::numeric_limits<std::uint64_t>::max() -
-                              std::numeric_limits<std::uint64_t>::max() % range;
+  const std::uint64_t limit =
+      std::numeric_limits<std::uint64_t>::max() - std::numeric_limits<std::uint64_t>::max() % range;
   std::uint64_t r;
   do {
     r = rng();
@@ -173,8 +173,8 @@ class Estimator {
 
   // Rounds of (collect inliers, LM with `loss` on them); a round is kept only
   // if it lowers the MSAC score, else the loop stops.
-  void optimize(int rounds, int iterations, double tolerance, RobustLoss loss,
-                CameraPoseFocal* cam, double* best_score, int* best_inliers) {
+  void optimize(int rounds, int iterations, double tolerance, RobustLoss loss, CameraPoseFocal* cam,
+                double* best_score, int* best_inliers) {
     refine_.loss = loss;
     refine_.loss_scale = tau_;
     refine_.max_iterations = iterations;
@@ -255,8 +255,7 @@ std::string check_options(const RansacOptions& o) {
 }
 
 bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
-                         const std::vector<Eigen::Vector3d>& X,
-                         const RansacOptions& options,
+                         const std::vector<Eigen::Vector3d>& X, const RansacOptions& options,
                          PoseFocalEstimate* estimate) {
   estimate->num_iterations = 0;
   estimate->num_hypotheses = 0;

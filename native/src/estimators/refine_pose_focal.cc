@@ -25,23 +25,17 @@ struct Loss {
   // rho(s) and its derivative w = rho'(s) for s = |r|^2 (IRLS weight).
   double rho(double s) const {
     switch (type) {
-      case RobustLoss::kHuber:
-        return s <= c2 ? s : 2.0 * std::sqrt(s * c2) - c2;
-      case RobustLoss::kCauchy:
-        return c2 * std::log1p(s * inv_c2);
-      case RobustLoss::kTrivial:
-        break;
+      case RobustLoss::kHuber: return s <= c2 ? s : 2.0 * std::sqrt(s * c2) - c2;
+      case RobustLoss::kCauchy: return c2 * std::log1p(s * inv_c2);
+      case RobustLoss::kTrivial: break;
     }
     return s;
   }
   double weight(double s) const {
     switch (type) {
-      case RobustLoss::kHuber:
-        return s <= c2 ? 1.0 : std::sqrt(c2 / s);
-      case RobustLoss::kCauchy:
-        return 1.0 / (1.0 + s * inv_c2);
-      case RobustLoss::kTrivial:
-        break;
+      case RobustLoss::kHuber: return s <= c2 ? 1.0 : std::sqrt(c2 / s);
+      case RobustLoss::kCauchy: return 1.0 / (1.0 + s * inv_c2);
+      case RobustLoss::kTrivial: break;
     }
     return 1.0;
   }
@@ -58,9 +52,7 @@ class Problem {
                                   (options.focal_prior_sigma * options.focal_prior)
                             : 0.0) {}
 
-  int size() const {
-    return static_cast<int>(indices_ ? indices_->size() : x_.size());
-  }
+  int size() const { return static_cast<int>(indices_ ? indices_->size() : x_.size()); }
   int index(int k) const { return indices_ ? (*indices_)[k] : k; }
 
   double prior_residual(double f) const { return prior_k_ * (f - options_.focal_prior); }
@@ -146,12 +138,9 @@ CameraPoseFocal apply_step(const CameraPoseFocal& cam, const Eigen::Matrix<doubl
 
 }  // namespace
 
-bool refine_pose_focal(const std::vector<Eigen::Vector2d>& x,
-                       const std::vector<Eigen::Vector3d>& X,
-                       const std::vector<int>* indices,
-                       const RefineOptions& options,
-                       CameraPoseFocal* camera,
-                       RefineSummary* summary) {
+bool refine_pose_focal(const std::vector<Eigen::Vector2d>& x, const std::vector<Eigen::Vector3d>& X,
+                       const std::vector<int>* indices, const RefineOptions& options,
+                       CameraPoseFocal* camera, RefineSummary* summary) {
   if (!(options.loss_scale > 0.0) || !(camera->focal > 0.0)) return false;
   const Problem problem(x, X, indices, options);
   if (problem.size() == 0) return false;
@@ -180,8 +169,7 @@ bool refine_pose_focal(const std::vector<Eigen::Vector2d>& x,
     // (e.g. all points behind) stay solvable.
     Eigen::Matrix<double, 7, 7> A = H;
     for (int a = 0; a < 7; ++a) A(a, a) += lambda * std::max(H(a, a), 1e-12);
-    const Eigen::Matrix<double, 7, 1> step =
-        -A.selfadjointView<Eigen::Upper>().ldlt().solve(g);
+    const Eigen::Matrix<double, 7, 1> step = -A.selfadjointView<Eigen::Upper>().ldlt().solve(g);
     if (!step.allFinite()) break;
     // Decrease the Gauss-Newton model predicts (cost = sum rho, gradient 2 g,
     // Hessian ~ 2 H); when even that is negligible we are at the optimum, and

@@ -41,11 +41,8 @@ struct RefineSummary {
 // f * exp(d), so f stays positive. Residuals with the point at depth <= 0 cost
 // a constant and have no Jacobian. Returns false (camera untouched) when the
 // problem is empty or the initial cost is not finite.
-bool refine_pose_focal(const std::vector<Eigen::Vector2d>& x,
-                       const std::vector<Eigen::Vector3d>& X,
-                       const std::vector<int>* indices,
-                       const RefineOptions& options,
-                       CameraPoseFocal* camera,
-                       RefineSummary* summary = nullptr);
+bool refine_pose_focal(const std::vector<Eigen::Vector2d>& x, const std::vector<Eigen::Vector3d>& X,
+                       const std::vector<int>* indices, const RefineOptions& options,
+                       CameraPoseFocal* camera, RefineSummary* summary = nullptr);
 
 }  // namespace p35p

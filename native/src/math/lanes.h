@@ -24,7 +24,9 @@ typedef std::uint64_t LaneBits __attribute__((vector_size(8 * kLanes)));
 inline Lanes select(LaneMask m, Lanes a, Lanes b) {
   return (Lanes)(((LaneMask)a & m) | ((LaneMask)b & ~m));
 }
-inline Lanes abs(Lanes v) { return (Lanes)((LaneMask)v & std::numeric_limits<std::int64_t>::max()); }
+inline Lanes abs(Lanes v) {
+  return (Lanes)((LaneMask)v & std::numeric_limits<std::int64_t>::max());
+}
 inline Lanes copysign(Lanes magnitude, Lanes sign) {
   const LaneMask bit = (LaneMask)sign & std::numeric_limits<std::int64_t>::min();
   return (Lanes)(((LaneMask)magnitude & std::numeric_limits<std::int64_t>::max()) | bit);

@@ -94,8 +94,8 @@ class SturmChain {
     double value = horner(last_[0], last_deg_[0], x);  // s_{m-1}
     int changes = std::signbit(next) != std::signbit(value);
     for (int k = length_ - 2; k >= 1; --k) {
-      const double q = all_linear_ ? quotient_[k][0] + quotient_[k][1] * x
-                                   : horner(quotient_[k], qdeg_[k], x);
+      const double q =
+          all_linear_ ? quotient_[k][0] + quotient_[k][1] * x : horner(quotient_[k], qdeg_[k], x);
       const double prev = q * value - scale_[k] * next;
       changes += std::signbit(prev) != std::signbit(value);
       next = value;
@@ -248,7 +248,8 @@ struct Bracket {
 // the lanes make independent chains that the CPU runs in parallel (vector
 // instructions, branch-free). Moderate accuracy suffices: inaccurate roots
 // are polished afterwards.
-inline void refine_roots(const SplitPolynomial& poly, const Bracket* brackets, int n, double* roots) {
+inline void refine_roots(const SplitPolynomial& poly, const Bracket* brackets, int n,
+                         double* roots) {
   constexpr double kDegree = 10.0;
   Lanes a, b, fa;
   for (int l = 0; l < kLanes; ++l) {
@@ -287,15 +288,16 @@ inline void refine_roots(const SplitPolynomial& poly, const Bracket* brackets, i
     step = select(keep, step, next_step);
     scale = select(keep, scale, next_scale);
     x = select(keep, x, next);
-    done = keep | (next_step <= kNewtonSwitch * next_scale) | (hi - lo <= kMinRelativeWidth * next_scale);
+    done = keep | (next_step <= kNewtonSwitch * next_scale) |
+           (hi - lo <= kMinRelativeWidth * next_scale);
   }
   // The finishing Newton step, except where converged to rounding already
   // or squeezed by bisection.
   Lanes g, dg;
   poly.evaluate(x, &g, &dg);
   const Lanes newton = x - g / dg;
-  const LaneMask finish = (step > kRootStep * scale) & (b - a > kMinRelativeWidth * scale) & (newton > a) &
-                          (newton < b);
+  const LaneMask finish = (step > kRootStep * scale) & (b - a > kMinRelativeWidth * scale) &
+                          (newton > a) & (newton < b);
   x = select(finish, newton, x);
   for (int l = 0; l < n; ++l) roots[l] = x[l];
 }
@@ -307,9 +309,9 @@ inline void refine_roots(const SplitPolynomial& poly, const Bracket* brackets, i
 // evaluates the chain at kLanes points at once, spread over the intervals
 // still holding several roots (or none yet bracketed by a sign change).
 template <class Chain>
-void isolate_roots(const Chain& chain, double lo, double hi, int v_lo, int v_hi,
-                   double p_lo, double p_hi, Bracket brackets[10], int* num_brackets,
-                   double clusters[10], int* num_clusters) {
+void isolate_roots(const Chain& chain, double lo, double hi, int v_lo, int v_hi, double p_lo,
+                   double p_hi, Bracket brackets[10], int* num_brackets, double clusters[10],
+                   int* num_clusters) {
   struct Interval {
     double a, b;
     double pa, pb;  // p(a), p(b)

@@ -310,8 +310,8 @@ void null_vector4(const T A[4][4], T u[4]) {
 // fs) = -F2 by the normal equations (the accuracy check and the polishing
 // catch the rare ill-conditioned case). Returns where this is defined.
 template <class T>
-MaskOf<T> unknowns_from_null_vector(const double fp[4][generated::kRowParams], T qx,
-                                    const T u[4], T z[4]) {
+MaskOf<T> unknowns_from_null_vector(const double fp[4][generated::kRowParams], T qx, const T u[4],
+                                    T z[4]) {
   const T den = u[0] * u[0] + u[1] * u[1] + u[2] * u[2];
   const T qy = (u[1] * u[0] + u[2] * u[1] + u[3] * u[2]) / den;
   const T d = qx * qx - qy * qy, m = qx * qy, c = 1.0 - qx * qx - qy * qy;
@@ -572,8 +572,8 @@ bool accept_root(const Problem& p, const double fp[4][generated::kRowParams], bo
 // has it (chosen at load time), baseline x86-64 otherwise.
 __attribute__((target_clones("arch=x86-64-v3", "default"), flatten))
 #endif
-AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon,
-                                  Candidate out[10], int* count) {
+AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon, Candidate out[10],
+                                  int* count) {
   *count = 0;
   double fp[4][generated::kRowParams];
   double M[4][4][5];
