@@ -90,7 +90,8 @@ def estimate_violations(
     # Rounding of the native normalisation: relative to the coordinates' magnitude.
     tolerance = max_error * (1 + 1e-6) + 1e-9 * np.abs(x[mask]).max(initial=1.0)
     if not (np.all(Xc[:, 2] > 0) and np.all(error <= tolerance)):
-        found.append(Violation("inlier_violation", {"what": "depth/error", "min_depth": float(Xc[:, 2].min(initial=math.inf)),
+        found.append(Violation("inlier_violation", {"what": "depth/error",
+                                                    "min_depth": float(Xc[:, 2].min(initial=math.inf)),
                                                     "max_error": float(error.max(initial=0)),
                                                     "threshold": max_error}))
     distinct = np.unique(X[mask], axis=0)
