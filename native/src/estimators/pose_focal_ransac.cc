@@ -3,8 +3,11 @@
 #include <algorithm>
 #include <array>
 #include <cmath>
+#include <cstdio>
+#include <cstdlib>
 #include <limits>
 #include <random>
+#include <string>
 
 #include <Eigen/Eigenvalues>
 
@@ -19,8 +22,8 @@ namespace {
 // minimal model still hold outliers near the threshold. The final refinement
 // uses Huber, i.e. least squares on the (now clean) inliers with bounded
 // influence, which lands closest to the least-squares optimum. Inside RANSAC a
-// relative cost tolerance of 1e-6 leaves the parameters ~1 % of their standard
-// deviation from the optimum; the final refinement converges tighter.
+// loose cost tolerance suffices (LO only ranks models); the final refinement
+// converges tighter (docs/benchmarks.md: what the tolerances cost).
 constexpr int kLoRounds = 3;
 constexpr int kLoIterations = 10;
 constexpr double kLoTolerance = 1e-6;
@@ -45,8 +48,8 @@ constexpr double kSamePointTolerance = 1e-9;
 // same on every standard library (std::uniform_int_distribution is not).
 std::size_t uniform_index(std::mt19937_64& rng, std::size_t n) {
   const std::uint64_t range = static_cast<std::uint64_t>(n);
-  const std::uint64_t limit = std::numeric_limits<std::uint64_t>::max() -
-                              std::numeric_limits<std::uint64_t>::max() % range;
+  const std::uint64_t limit =
+      std::numeric_limits<std::uint64_t>::max() - std::numeric_limits<std::uint64_t>::max() % range;
   std::uint64_t r;
   do {
     r = rng();
@@ -170,8 +173,8 @@ class Estimator {
 
   // Rounds of (collect inliers, LM with `loss` on them); a round is kept only
   // if it lowers the MSAC score, else the loop stops.
-  void optimize(int rounds, int iterations, double tolerance, RobustLoss loss,
-                CameraPoseFocal* cam, double* best_score, int* best_inliers) {
+  void optimize(int rounds, int iterations, double tolerance, RobustLoss loss, CameraPoseFocal* cam,
+                double* best_score, int* best_inliers) {
     refine_.loss = loss;
     refine_.loss_scale = tau_;
     refine_.max_iterations = iterations;
@@ -216,16 +219,48 @@ int required_iterations(int num_inliers, int n, const RansacOptions& o) {
   return static_cast<int>(std::ceil(k));
 }
 
+// The shortest decimal that reads back as v ("1.5", "1e-13", "inf", "nan").
+std::string number_text(double v) {
+  char text[32];
+  for (int digits = 1; digits <= 17; ++digits) {
+    std::snprintf(text, sizeof text, "%.*g", digits, v);
+    if (!std::isfinite(v) || std::strtod(text, nullptr) == v) break;
+  }
+  return text;
+}
+
 }  // namespace
 
+std::string check_options(const RansacOptions& o) {
+  const auto got = [](double v) { return ", got " + number_text(v); };
+  if (!(o.max_error > 0.0) || !std::isfinite(o.max_error))
+    return "max_error must be a positive number of pixels" + got(o.max_error);
+  if (!(o.confidence > 0.0 && o.confidence < 1.0))
+    return "confidence must be in (0, 1)" + got(o.confidence);
+  if (o.min_iterations < 0 || o.max_iterations < 1 || o.min_iterations > o.max_iterations)
+    return "need 0 <= min_iterations <= max_iterations and max_iterations >= 1, got " +
+           std::to_string(o.min_iterations) + ", " + std::to_string(o.max_iterations);
+  if (o.min_num_inliers < 4)
+    return "min_num_inliers must be >= 4, got " + std::to_string(o.min_num_inliers);
+  if (!(o.filter_epsilon > 0.0) || !std::isfinite(o.filter_epsilon))
+    return "filter_epsilon must be positive and finite" + got(o.filter_epsilon);
+  if (!(o.min_focal >= 0.0 && o.min_focal < o.max_focal))
+    return "need 0 <= min_focal < max_focal, got [" + number_text(o.min_focal) + ", " +
+           number_text(o.max_focal) + "]";
+  if (!(o.focal_prior >= 0.0) || !std::isfinite(o.focal_prior))
+    return "focal_prior must be >= 0 and finite" + got(o.focal_prior);
+  if (!(o.focal_prior_sigma > 0.0) || !std::isfinite(o.focal_prior_sigma))
+    return "focal_prior_sigma must be positive and finite" + got(o.focal_prior_sigma);
+  return "";
+}
+
 bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
-                         const std::vector<Eigen::Vector3d>& X,
-                         const RansacOptions& options,
+                         const std::vector<Eigen::Vector3d>& X, const RansacOptions& options,
                          PoseFocalEstimate* estimate) {
   estimate->num_iterations = 0;
   estimate->num_hypotheses = 0;
   const int n = static_cast<int>(x.size());
-  if (n < 4 || X.size() != x.size() || !(options.max_error > 0.0)) return false;
+  if (n < 4 || X.size() != x.size() || !check_options(options).empty()) return false;
 
   // Normalisation: xn = x / s; Xn = (X - c) / d. A camera (R, tn, fn) in these
   // units maps back to R, t = d tn - R c, f = s fn.
@@ -277,11 +312,10 @@ bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
   int required = options.max_iterations;
   int hypotheses = 0;
   int iter = 0;
-  // Solve with the image axis of larger spread (X for landscape images): per
-  // all-inlier sample at 1 px noise, solving with the long axis gives a usable
-  // hypothesis ~10 % more often than the short one. Trying both halves on every
-  // sample raises that hit rate by ~8 points for twice the solver time, and on
-  // synthetic scenes did not change the final success rate: not worth it.
+  // Solve with the image axis of larger spread (X for landscape images): it
+  // gives usable hypotheses more often than the short one, and trying both
+  // halves costs twice the solver time for no better final success
+  // (docs/benchmarks.md).
   double spread_x = 0.0, spread_y = 0.0;
   for (const auto& p : xn) {
     spread_x += p.x() * p.x();
