@@ -15,14 +15,24 @@ unchanged, so the default focal guess 1.2·max(w, h) is 0.67× the truth for the
 for the full images, off by 2× between the two. The *zoomed variant* of lund-door
 (``zoom=True``) has every image's centre window resampled to the full size, as a digital zoom
 with the EXIF stripped: at a fraction of 0.3 the guess is 0.29× the truth for every image.
+
+The *mixed* and *far* variants (:func:`write_warped_images`) imitate photos from the internet,
+with exact ground truth. In the mixed variant (:func:`mixed_warps`) every image is zoomed about
+its centre by its own factor (log-uniform in 1–3×) and given its own radial distortion (k1 in
+[−0.1, 0.05], SIMPLE_RADIAL on the zoomed focal); in the far variant (:func:`far_warps`) two or
+three images become narrow central crops at full size (distant views with a focal length 3–5×
+the guess), the others stay. Both are drawn from a seed. The original's own distortion
+(lund-door's k = −0.034) is removed in the same resampling: a warped image's camera has exactly
+the drawn k1 (the far crops keep the original's k1, so their pixels are a plain crop).
 """
 
 from __future__ import annotations
 
 import os
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -98,27 +108,50 @@ def write_cropped_images(
     are copied byte for byte. Each file is written atomically (:mod:`p35p_sfm.io`), replacing
     one of the same name. Returns the names of the cropped images.
     """
+
+    def cropped(picture: np.ndarray) -> np.ndarray:
+        height, width = picture.shape[:2]
+        x0, y0, w, h = crop_window(width, height, fraction)
+        picture = picture[y0 : y0 + h, x0 : x0 + w]
+        if zoom:
+            picture = cv2.resize(picture, (width, height), interpolation=cv2.INTER_CUBIC)
+        return picture
+
+    return _rewrite_images(source, target, lambda name: cropped if crop(name) else None)
+
+
+def _rewrite_images(
+    source: Path, target: Path, change: Callable[[str], Callable[[np.ndarray], np.ndarray] | None]
+) -> list[str]:
+    """Copy the images of ``source`` to ``target``, passing the pixels of some through a function.
+
+    ``change(name)`` is None for an image to copy byte for byte, else the function making the
+    new picture from the old one (BGR, as read by OpenCV); that picture is written afresh under
+    the same name and format (JPEG at quality 95, PNG lossless), so without EXIF. Images are the
+    files ending in one of :data:`IMAGE_SUFFIXES` in any letter case; each is written
+    atomically. Returns the names of the changed images, sorted. PNG is written through zlib:
+    see the import-order note in ``../shared/notes/ecosystem-facts.md`` (JPEG is not affected).
+    """
+    if Path(target).resolve() == Path(source).resolve():
+        raise ValueError(f"{target}: the images are written beside their originals, never over them")
     target.mkdir(parents=True, exist_ok=True)
-    cropped = []
+    changed = []
     images = (path for path in source.iterdir() if path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES)
     for path in sorted(images):
+        function = change(path.name)
         with atomic_path(target / path.name) as tmp:
-            if not crop(path.name):
+            if function is None:
                 shutil.copyfile(path, tmp)
                 continue
             picture = cv2.imread(str(path))
             if picture is None:
                 raise RuntimeError(f"cannot read {path}")
-            height, width = picture.shape[:2]
-            x0, y0, w, h = crop_window(width, height, fraction)
-            picture = picture[y0 : y0 + h, x0 : x0 + w]
-            if zoom:
-                picture = cv2.resize(picture, (width, height), interpolation=cv2.INTER_CUBIC)
+            picture = function(picture)
             quality = [cv2.IMWRITE_JPEG_QUALITY, 95] if path.suffix.lower() in (".jpg", ".jpeg") else []
             if not cv2.imwrite(str(tmp), picture, quality):
                 raise RuntimeError(f"cannot write {target / path.name}")
-        cropped.append(path.name)
-    return cropped
+        changed.append(path.name)
+    return changed
 
 
 def crop_ground_truth(
@@ -154,3 +187,189 @@ def crop_ground_truth(
             camera.width, camera.height = w, h
         camera.params = params
     return truth
+
+
+# --------------------------------------------------------------------------- mixed and far variants
+
+#: Mixed variant: each image's digital zoom is drawn log-uniformly from this range ...
+MIXED_ZOOM = (1.0, 3.0)
+#: ... and its radial term k1 (SIMPLE_RADIAL, on the zoomed focal length) uniformly from this one.
+MIXED_K1 = (-0.1, 0.05)
+#: Far variant: how many images become distant views (inclusive range) ...
+FAR_COUNT = (2, 3)
+#: ... and their focal length, as a multiple of the default guess 1.2·max(w, h) (log-uniform).
+FAR_FOCAL = (3.0, 5.0)
+
+
+@dataclass(frozen=True)
+class Warp:
+    """How one image of a mixed or far variant is made from the original (see :func:`warp_image`).
+
+    ``zoom``: digital zoom about the image centre (the focal length grows by it, the principal
+    point moves away from the centre by it); ``k1``: the warped image's radial term, SIMPLE_RADIAL
+    convention x_d = x_u (1 + k1 r²), r in normalised coordinates of the zoomed camera.
+    """
+
+    zoom: float
+    k1: float
+
+
+def warped_camera(camera: pycolmap.Camera, warp: Warp, camera_id: int | None = None) -> pycolmap.Camera:
+    """The SIMPLE_RADIAL camera of an image of ``camera`` warped by ``warp`` (same size).
+
+    Its focal length is ``warp.zoom`` times the mean of the original's (a PINHOLE original with
+    fx ≠ fy is resampled to square pixels: :func:`warp_image` maps through both), its principal
+    point the original's moved away from the image centre (w/2, h/2) by the zoom, and its
+    radial term ``warp.k1``: the original's distortion, if any, is not kept but replaced.
+    """
+    zoom = warp.zoom
+    if not zoom > 0:
+        raise ValueError(f"zoom must be positive, got {zoom}")
+    cx, cy = camera.principal_point_x, camera.principal_point_y
+    width, height = camera.width, camera.height
+    params = [zoom * camera.mean_focal_length(), (cx - width / 2) * zoom + width / 2,
+              (cy - height / 2) * zoom + height / 2, warp.k1]
+    return pycolmap.Camera(
+        camera_id=camera.camera_id if camera_id is None else camera_id,
+        model="SIMPLE_RADIAL", width=width, height=height, params=params,
+    )
+
+
+def undistort_radial(distorted: np.ndarray, k1: float, iterations: int = 10) -> np.ndarray:
+    """Normalised points x_u with x_u (1 + k1 |x_u|²) = ``distorted`` (N×2), by Newton on the radius.
+
+    Solves r + k1 r³ = r_d from r = r_d; ``ValueError`` where the radius lies beyond the
+    polynomial's turning point (k1 < 0 and r_d ≥ 2 / (3 √(−3 k1))), where no undistorted point
+    maps there. Converges to rounding error in a few steps for |k1| r² ≲ 0.3.
+    """
+    distorted = np.asarray(distorted, dtype=np.float64)
+    r_d = np.hypot(distorted[..., 0], distorted[..., 1])
+    if k1 < 0 and np.any(r_d >= 2 / (3 * np.sqrt(-3 * k1))):
+        raise ValueError(f"k1 = {k1}: radius {r_d.max():.3f} is beyond the turning point of the distortion")
+    r = r_d.copy()
+    for _ in range(iterations):
+        r -= (r + k1 * r**3 - r_d) / (1 + 3 * k1 * r**2)
+    scale = np.divide(r, r_d, out=np.ones_like(r), where=r_d > 0)
+    return distorted * scale[..., None]
+
+
+def warp_image(picture: np.ndarray, source: pycolmap.Camera, target: pycolmap.Camera, *, rows: int = 256) -> np.ndarray:
+    """Resample ``picture``, taken with camera ``source``, as camera ``target`` (SIMPLE_RADIAL) sees it.
+
+    For each output pixel: its normalised coordinates in ``target``, undistorted by
+    :func:`undistort_radial`, projected with ``source`` (whatever its model, so the original's
+    own distortion is removed in the same resampling), sampled bicubically; pixels whose ray
+    falls outside ``picture`` are black. Pixel centres are at +0.5 (COLMAP convention). The
+    output has ``target``'s size; ``rows`` output rows are mapped at a time (memory).
+    """
+    if target.model != pycolmap.CameraModelId.SIMPLE_RADIAL:
+        raise ValueError(f"target camera must be SIMPLE_RADIAL, got {target.model}")
+    if picture.shape[:2] != (source.height, source.width):
+        size = f"{picture.shape[1]}×{picture.shape[0]}"
+        raise ValueError(f"picture is {size}, its camera {source.width}×{source.height}")
+    f, cx, cy, k1 = np.asarray(target.params, dtype=np.float64)
+    output = np.zeros((target.height, target.width) + picture.shape[2:], dtype=picture.dtype)
+    xs = (np.arange(target.width) + 0.5 - cx) / f
+    for top in range(0, target.height, rows):
+        ys = (np.arange(top, min(top + rows, target.height)) + 0.5 - cy) / f
+        grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+        rays = np.hstack([undistort_radial(grid, k1), np.ones((len(grid), 1))])
+        pixels = np.asarray(source.img_from_cam(rays), dtype=np.float64) - 0.5  # OpenCV: centres at integers
+        maps = pixels.astype(np.float32).reshape(len(ys), target.width, 2)
+        output[top : top + len(ys)] = cv2.remap(
+            picture, maps[..., 0], maps[..., 1], cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        ).reshape(output[top : top + len(ys)].shape)
+    return output
+
+
+def mixed_warps(
+    names: Sequence[str], seed: int, *, zoom: tuple[float, float] = MIXED_ZOOM, k1: tuple[float, float] = MIXED_K1
+) -> dict[str, Warp]:
+    """A :class:`Warp` for every image: zoom log-uniform in ``zoom``, k1 uniform in ``k1``.
+
+    Drawn from ``numpy.random.default_rng(seed)`` in sorted-name order: the same seed and
+    names give the same warps.
+    """
+    rng = np.random.default_rng(seed)
+    warps = {}
+    for name in sorted(names):
+        factor = float(np.exp(rng.uniform(np.log(zoom[0]), np.log(zoom[1]))))
+        warps[name] = Warp(zoom=factor, k1=float(rng.uniform(*k1)))
+    return warps
+
+
+def far_warps(
+    truth: pycolmap.Reconstruction,
+    seed: int,
+    *,
+    count: tuple[int, int] = FAR_COUNT,
+    focal: tuple[float, float] = FAR_FOCAL,
+) -> dict[str, Warp]:
+    """Warps making a few images of ``truth`` distant views: narrow central crops at full size.
+
+    ``count`` (inclusive range) images are drawn from ``numpy.random.default_rng(seed)``; each
+    gets a focal length log-uniform in ``focal`` times the default guess 1.2·max(w, h), that is
+    a zoom of that focal over its own, and keeps its radial term (0 for a camera without one):
+    its pixels are the original's, cropped about the centre and resampled, nothing else.
+    """
+    names = sorted(image.name for image in truth.images.values() if image.has_pose)
+    rng = np.random.default_rng(seed)
+    chosen = rng.choice(names, size=min(len(names), int(rng.integers(count[0], count[1] + 1))), replace=False)
+    warps = {}
+    for name in sorted(str(n) for n in chosen):
+        camera = truth.find_image_with_name(name).camera
+        target = float(np.exp(rng.uniform(np.log(focal[0]), np.log(focal[1])))) * 1.2 * max(camera.width, camera.height)
+        warps[name] = Warp(zoom=target / camera.mean_focal_length(), k1=radial_term(camera))
+    return warps
+
+
+def radial_term(camera: pycolmap.Camera) -> float:
+    """The first radial parameter of a SIMPLE_RADIAL or RADIAL camera, 0 for a model without one."""
+    if camera.model in (pycolmap.CameraModelId.SIMPLE_RADIAL, pycolmap.CameraModelId.RADIAL):
+        return float(camera.params[3])
+    if camera.model in (pycolmap.CameraModelId.SIMPLE_PINHOLE, pycolmap.CameraModelId.PINHOLE):
+        return 0.0
+    raise ValueError(f"no radial term for camera model {camera.model}")
+
+
+def write_warped_images(
+    source: Path, target: Path, truth: pycolmap.Reconstruction, warps: Mapping[str, Warp]
+) -> pycolmap.Reconstruction:
+    """Write the images of ``source`` to ``target``, those named in ``warps`` warped; their ground truth.
+
+    Each warped image is :func:`warp_image` of the original from its ``truth`` camera to
+    :func:`warped_camera`, written afresh (no EXIF; see :func:`write_cropped_images` for the
+    files); the others are copied. ``source`` is not touched. The ground truth returned is a new
+    Reconstruction with ``truth``'s poses, one camera per image (camera and image ids from 1
+    in name order): the warped camera for a warped image, a copy of its ``truth`` camera for the
+    others; it has no 3D points (their 2D observations no longer hold).
+    """
+    posed = {image.name: image for image in truth.images.values() if image.has_pose}
+    missing = sorted(set(warps) - set(posed))
+    if missing:
+        raise ValueError(f"not in the ground truth (or without a pose): {missing}")
+    result = pycolmap.Reconstruction()
+    cameras = {}
+    for index, name in enumerate(sorted(posed), start=1):
+        image = posed[name]
+        if name in warps:
+            camera = warped_camera(image.camera, warps[name], camera_id=index)
+        else:
+            original = image.camera
+            camera = pycolmap.Camera(
+                camera_id=index, model=original.model, width=original.width, height=original.height,
+                params=original.params,
+            )
+        cameras[name] = camera
+        result.add_camera_with_trivial_rig(camera)
+        result.add_image_with_trivial_frame(
+            pycolmap.Image(name=name, camera_id=index, image_id=index), image.cam_from_world()
+        )
+
+    def change(name: str) -> Callable[[np.ndarray], np.ndarray] | None:
+        if name not in warps:
+            return None
+        return lambda picture: warp_image(picture, posed[name].camera, cameras[name])
+
+    _rewrite_images(source, target, change)
+    return result
