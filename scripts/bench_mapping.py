@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
-"""Mapping benchmark: our mapper against stock ``pycolmap.incremental_mapping``.
+"""Mapping benchmark: our mapper against stock ``pycolmap.incremental_mapping`` and ``pycolmap.global_mapping``.
 
-Both mappers run on copies of the same database (SIFT on the CPU at ``--max-image-size``,
-exhaustive matching, one camera per image), so only the mapping stage differs. Scenes
-(from ``../shared/datasets`` or ``$P35P_DATA``):
+The mappers (``--mappers``: ``ours``, ``stock`` incremental, ``global`` = GLOMAP) run on copies
+of the same database (SIFT on the CPU at ``--max-image-size``, exhaustive matching, one camera
+per image), so only the mapping stage differs. Scenes (from ``../shared/datasets`` or
+``$P35P_DATA``):
 
 - ``fountain``: fountain-P11, no EXIF, Strecha ground truth (metres).
 - ``fountain-cropped``: the same with every odd-numbered image (5 of 11) centre-cropped to
@@ -22,25 +23,40 @@ exhaustive matching, one camera per image), so only the mapping stage differs. S
   digital zoom by ``1 / F`` with the metadata stripped: the focal length grows by ``1 / F``,
   the guess is again 0.29× the truth at ``F = 0.3``. Rows ``lund-door-zF``; reference with
   focal and principal point scaled.
+- ``fountain-mixed``, ``lund-door-mixed``: like internet photos: every image digitally zoomed
+  about its centre by its own factor (log-uniform 1–3×) and given its own radial distortion
+  (k1 uniform in [−0.1, 0.05] on the zoomed focal, SIMPLE_RADIAL), no EXIF. One row per
+  ``--seeds`` value, ``<scene>-sN``; exact ground truth (each image's K and k1; lund-door's own
+  k = −0.034 is removed in the same resampling). EXIF focal lengths are not used.
+- ``fountain-far``, ``lund-door-far``: two or three images (chosen by the seed) replaced by
+  narrow central crops resampled to full size, distant views with a focal length 3–5× the
+  guess 1.2·max(w, h); the others unchanged (EXIF not used). Rows ``<scene>-sN``.
+- ``sacre-coeur``: ten internet photos, no EXIF, no ground truth: images registered, 3D points,
+  mean reprojection error, and how the mappers' focal lengths agree, image by image.
+  (All made by ``p35p_sfm.testing.datasets``; images under ``DIR/<size>/<row>/images``.)
 
 For each scene and mapper: images registered (largest model, and in all models), number of
 models, relative rotation / camera-centre / focal errors against ground truth (median and
-max, largest model, ``p35p_sfm.evaluate.evaluate_model``), mapping-stage wall and CPU time
-(process CPU time, all threads), and the ratio ours / stock. Neither mapper extracts point
-colours; stock's time includes writing its models (it always does, a few ms here).
+max, largest model, ``p35p_sfm.evaluate.evaluate_model``), 3D points and mean reprojection
+error, mapping-stage wall and CPU time (process CPU time, all threads), and the ratios ours /
+stock and global / stock. No mapper extracts point colours; stock's and global's times include
+writing their models (they always do, a few ms here).
 
     scripts/bench_mapping.py [--max-image-size 1600] [--out DIR] [--repeats N] [--scenes ...]
+                             [--seeds 0 1 2] [--mappers ours stock global]
 
 Prints a table and writes ``DIR/bench_mapping_<size>.json`` (DIR: ``--out``, default
 ``build/bench_mapping``). Databases are kept in ``DIR/<size>/<scene>/database.db`` and reused
-by later runs (delete DIR to start afresh); so are the two models, ``ours_model`` and
-``stock_model``, for inspection. With ``--repeats N`` each mapper runs N times (alternating)
+by later runs (delete DIR to start afresh; a mixed or far row's images and database are made
+again when its warps change); so are the largest models, ``<mapper>_model``, for inspection. With ``--repeats N`` each mapper runs N times (alternating)
 and every figure is the median over the runs.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import logging
 import shutil
 import statistics
@@ -52,19 +68,37 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 import pycolmap
 
-from p35p_sfm.testing.datasets import FOUNTAIN, LUND_DOOR, crop_ground_truth, data_root, find_scene, write_cropped_images
+from p35p_sfm.testing.datasets import (
+    FOUNTAIN,
+    IMAGE_SUFFIXES,
+    LUND_DOOR,
+    SACRE_COEUR,
+    Warp,
+    crop_ground_truth,
+    data_root,
+    far_warps,
+    find_scene,
+    mixed_warps,
+    warped_ground_truth,
+    write_cropped_images,
+    write_warped_images,
+)
 from p35p_sfm.events import Observer
 from p35p_sfm.evaluate import evaluate_model, load_ground_truth
 from p35p_sfm.features import FeaturesConfig, extract_features
-from p35p_sfm.io import write_json_atomic
+from p35p_sfm.io import atomic_path, write_json_atomic
 from p35p_sfm.mapper import MapperConfig, run_mapper
 from p35p_sfm.matching import MatchingConfig, match_features
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENES = ("fountain", "fountain-cropped", "lund-door", "lund-door-noexif", "lund-door-cropped", "lund-door-zoomed")
+SCENES = (
+    "fountain", "fountain-cropped", "lund-door", "lund-door-noexif", "lund-door-cropped", "lund-door-zoomed",
+    "fountain-mixed", "lund-door-mixed", "fountain-far", "lund-door-far", "sacre-coeur",
+)
+MAPPERS = ("ours", "stock", "global")
 
 
-# --------------------------------------------------------------------------- running both mappers
+# --------------------------------------------------------------------------- running the mappers
 
 
 def build_database(
@@ -90,88 +124,132 @@ def run_ours(
     return sorted(models, key=lambda m: -m.num_reg_images()), wall, cpu
 
 
-def run_stock(
-    database: Path, image_dir: Path, output: Path, num_threads: int, seed: int = 0
+def run_pycolmap(
+    method: str, database: Path, image_dir: Path, output: Path, num_threads: int, seed: int = 0
 ) -> tuple[list[pycolmap.Reconstruction], float, float]:
-    """``pycolmap.incremental_mapping`` on ``database``: models (largest first), wall and CPU seconds."""
+    """``pycolmap.incremental_mapping`` (``stock``) or ``pycolmap.global_mapping`` (``global``,
+    GLOMAP) on ``database``, models written to ``output``: models (largest first), wall and CPU seconds."""
     shutil.rmtree(output, ignore_errors=True)
     output.mkdir(parents=True)
-    options = pycolmap.IncrementalPipelineOptions()
+    if method == "stock":
+        options, mapping = pycolmap.IncrementalPipelineOptions(), pycolmap.incremental_mapping
+        options.extract_colors = False
+    else:
+        options, mapping = pycolmap.GlobalPipelineOptions(), pycolmap.global_mapping
+        options.mapper.num_threads, options.mapper.random_seed = num_threads, seed
     options.num_threads = num_threads
     options.random_seed = seed
-    options.extract_colors = False
     wall, cpu = time.perf_counter(), time.process_time()
-    models = pycolmap.incremental_mapping(database, image_dir, output, options)
+    models = mapping(database, image_dir, output, options)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     return sorted(models.values(), key=lambda m: -m.num_reg_images()), wall, cpu
 
 
-def measure(models: Sequence[pycolmap.Reconstruction], truth: pycolmap.Reconstruction) -> dict[str, Any]:
-    """Registered counts and the errors of the largest model against ``truth``."""
+def run_mapper_named(
+    method: str, database: Path, image_dir: Path, work: Path, num_threads: int
+) -> tuple[list[pycolmap.Reconstruction], float, float]:
+    """One of :data:`MAPPERS` on ``database``: models (largest first), wall and CPU seconds."""
+    if method == "ours":
+        return run_ours(database, num_threads)
+    return run_pycolmap(method, database, image_dir, work / f"{method}_sparse", num_threads)
+
+
+def measure(
+    models: Sequence[pycolmap.Reconstruction], truth: pycolmap.Reconstruction | None, num_images: int
+) -> dict[str, Any]:
+    """Registered counts and the errors of the largest model against ``truth``.
+
+    Without ``truth`` (a scene without ground truth) the counts are over the ``num_images``
+    images of the database and there are no errors, only points and reprojection error.
+    """
     row: dict[str, Any] = {
         "num_models": len(models),
-        "num_ground_truth": sum(image.has_pose for image in truth.images.values()),
+        "num_ground_truth": num_images if truth is None else sum(image.has_pose for image in truth.images.values()),
         "num_registered": 0,
         "num_registered_all_models": sum(m.num_reg_images() for m in models),
     }
     if not models:
         return row
-    evaluation = evaluate_model(models[0], truth)
-    row["num_registered"] = evaluation.num_registered
-    row |= evaluation.summary()
+    if truth is None:
+        row["num_registered"] = models[0].num_reg_images()
+        row["focal_lengths"] = focal_lengths(models[0])
+    else:
+        evaluation = evaluate_model(models[0], truth)
+        row["num_registered"] = evaluation.num_registered
+        row |= evaluation.summary()
+        row["focal_lengths"] = {r.name: r.focal_length for r in evaluation.images}
     row["num_points3D"] = models[0].num_points3D()
     row["mean_reprojection_error"] = float(models[0].compute_mean_reprojection_error())
-    row["focal_lengths"] = {r.name: r.focal_length for r in evaluation.images}
     return row
 
 
-def bench_scene(
-    image_dir: Path, truth: pycolmap.Reconstruction, work: Path, args: argparse.Namespace, *, use_exif_focal: bool = True
-) -> dict[str, Any]:
-    """Database once, then ``args.repeats`` alternating runs of both mappers on copies of it.
+def focal_lengths(model: pycolmap.Reconstruction) -> dict[str, float]:
+    """Mean focal length (pixels) of each registered image of ``model``, by name."""
+    return {image.name: image.camera.mean_focal_length() for image in model.images.values() if image.has_pose}
 
-    Each run is measured; the summary of a mapper is the median over its runs of every figure
-    (the fewest images registered for the counts). With several threads neither mapper is
-    bit-for-bit repeatable (Ceres sums in parallel), so the errors vary a little too.
+
+def bench_scene(
+    image_dir: Path,
+    truth: pycolmap.Reconstruction | None,
+    work: Path,
+    args: argparse.Namespace,
+    *,
+    use_exif_focal: bool = True,
+) -> dict[str, Any]:
+    """Database once, then ``args.repeats`` runs of each of ``args.mappers`` on copies of it.
+
+    The order of the mappers turns round from one repeat to the next. Each run is measured;
+    the summary of a mapper is the median over its runs of every figure (the fewest images
+    registered for the counts). With several threads no mapper is bit-for-bit repeatable
+    (Ceres sums in parallel), so the errors vary a little too. ``truth`` None: a scene
+    without ground truth (see :func:`measure`).
     """
     work.mkdir(parents=True, exist_ok=True)
     database = work / "database.db"
     reused = database.is_file()  # then features and matching are found done, and their times mean nothing
     steps = build_database(image_dir, database, args.max_image_size, args.num_threads, use_exif_focal=use_exif_focal)
-    for method in ("ours", "stock"):
+    num_images = sum(path.suffix.lower() in IMAGE_SUFFIXES for path in image_dir.iterdir())
+    methods = list(args.mappers)
+    for method in methods:
         shutil.copyfile(database, work / f"{method}.db")
-    runs: dict[str, list[dict[str, Any]]] = {"ours": [], "stock": []}
+    runs: dict[str, list[dict[str, Any]]] = {method: [] for method in methods}
     last: dict[str, pycolmap.Reconstruction] = {}
     for repeat in range(args.repeats):
-        order = ("ours", "stock") if repeat % 2 == 0 else ("stock", "ours")
-        for method in order:
-            if method == "ours":
-                models, wall, cpu = run_ours(work / "ours.db", args.num_threads)
-            else:
-                models, wall, cpu = run_stock(work / "stock.db", image_dir, work / "stock_sparse", args.num_threads)
-            runs[method].append(measure(models, truth) | {"wall_s": wall, "cpu_s": cpu})
+        shift = repeat % len(methods)
+        for method in methods[shift:] + methods[:shift]:
+            models, wall, cpu = run_mapper_named(method, work / f"{method}.db", image_dir, work, args.num_threads)
+            runs[method].append(measure(models, truth, num_images) | {"wall_s": wall, "cpu_s": cpu})
             if models:
                 last[method] = models[0]
                 model_dir = work / f"{method}_model"
                 model_dir.mkdir(exist_ok=True)
                 models[0].write(model_dir)
     row: dict[str, Any] = {"database": {**steps, "max_image_size": args.max_image_size, "reused": reused}}
-    for method in ("ours", "stock"):
+    for method in methods:
         row[method] = summarize(runs[method])
-    row["ratio"] = {key: row["ours"][key] / row["stock"][key] for key in ("wall_s", "cpu_s")}
-    if len(last) == 2:
-        row["agreement"] = compare_models(last["ours"], last["stock"], truth)
+    for method in ("ours", "global"):
+        if method in methods and "stock" in methods:
+            key = "ratio" if method == "ours" else "ratio_global"
+            row[key] = {k: row[method][k] / row["stock"][k] for k in ("wall_s", "cpu_s")}
+            if method in last and "stock" in last:
+                row["agreement" if method == "ours" else "agreement_global"] = compare_models(
+                    last[method], last["stock"], truth
+                )
     return row
 
 
 def compare_models(
-    ours: pycolmap.Reconstruction, stock: pycolmap.Reconstruction, truth: pycolmap.Reconstruction
+    ours: pycolmap.Reconstruction, stock: pycolmap.Reconstruction, truth: pycolmap.Reconstruction | None
 ) -> dict[str, float]:
-    """How far apart the two mappers' models are: are their errors those of one solution?
+    """How far apart two mappers' models are: are their errors those of one solution?
 
     ``shared_observations``: observations (image name, 2D point) in both models over those in
-    either. ``center_difference_*``: per image registered in both, the distance between its two
+    either. ``focal_difference_*``: per image registered in both, |f - f_stock| / f_stock.
+    ``center_difference_*``: per image registered in both, the distance between its two
     camera centres, each model mapped onto ``truth`` by its own Sim3 (ground-truth units).
+    Without ``truth``, ``rotation_difference_deg_*``: relative rotation errors of ``ours``
+    taking ``stock`` as the reference, and ``center_difference_*`` with ``ours`` mapped onto
+    ``stock``, in units of the median distance of ``stock``'s cameras from their centroid.
     """
     def observations(model: pycolmap.Reconstruction) -> set[tuple[str, int]]:
         return {
@@ -183,6 +261,22 @@ def compare_models(
 
     mine, theirs = observations(ours), observations(stock)
     result = {"shared_observations": len(mine & theirs) / max(1, len(mine | theirs))}
+    focal_ours, focal_stock = focal_lengths(ours), focal_lengths(stock)
+    differences = [abs(focal_ours[n] / focal_stock[n] - 1) for n in sorted(focal_ours.keys() & focal_stock.keys())]
+    if differences:
+        result["focal_difference_median"] = statistics.median(differences)
+        result["focal_difference_max"] = max(differences)
+    if truth is None:
+        evaluation = evaluate_model(ours, stock)
+        stats = evaluation.summary()
+        centres = np.array([image.projection_center() for image in stock.images.values() if image.has_pose])
+        spread = float(np.median(np.linalg.norm(centres - centres.mean(axis=0), axis=1))) if len(centres) else 0.0
+        result["rotation_difference_deg_median"] = stats["rotation_error_deg_median"]
+        result["rotation_difference_deg_max"] = stats["rotation_error_deg_max"]
+        if stats["center_error_median"] is not None and spread > 0:
+            result["center_difference_median"] = stats["center_error_median"] / spread
+            result["center_difference_max"] = stats["center_error_max"] / spread
+        return result
     aligned = []
     for model in (ours, stock):
         sim3 = evaluate_model(model, truth).sim3
@@ -204,7 +298,7 @@ def compare_models(
 def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """Median of each figure over ``runs`` (minimum for the counts), with the runs themselves."""
     summary: dict[str, Any] = {}
-    for key in runs[0]:
+    for key in dict.fromkeys(key for run in runs for key in run):  # a run without a model has fewer
         if key == "focal_lengths":
             continue
         values = [run.get(key) for run in runs]
@@ -227,18 +321,21 @@ def _pair(row: dict[str, Any], key: str, scale: float, spec: str) -> str:
 
 
 LEGEND = (
-    "reg: ground-truth images in the largest model; all: images registered in all models; mdl: models.\n"
-    "centre: 1e-3 ground-truth units (mm for fountain-P11; the lund-door reference has an arbitrary scale).\n"
-    "Errors are those of the largest model; wall/cpu: mapping stage only (process CPU time, all threads).\n"
-    "models agree: the two largest models of the last run, observations in both / in either, and the distance\n"
-    "between an image's two camera centres, each model aligned to the ground truth (units as centre)."
+    "reg: ground-truth images (all images without ground truth) in the largest model; all: images registered\n"
+    "in all models; mdl: models. centre: 1e-3 ground-truth units (mm for fountain-P11; the lund-door reference\n"
+    "has an arbitrary scale). Errors, points (pts) and mean reprojection error (px) are those of the largest\n"
+    "model; wall/cpu: mapping stage only (process CPU time, all threads).\n"
+    "X vs stock: the two largest models of the last run, observations in both / in either, per-image focal\n"
+    "difference, and the distance between an image's two camera centres, each model aligned to the ground\n"
+    "truth (units as centre; without ground truth, X's model aligned to stock's, in units of the median\n"
+    "camera distance from the centroid)."
 )
 
 
 def format_table(report: dict[str, Any], *, legend: bool = True) -> str:
     header = (
-        f"{'scene':<17} {'mapper':<6} {'reg':>5} {'all':>3} {'mdl':>3}  {'rot ° med/max':>13}  "
-        f"{'centre med/max':>15}  {'focal % med/max':>15}  {'wall s':>6} {'cpu s':>6}"
+        f"{'scene':<20} {'mapper':<6} {'reg':>5} {'all':>3} {'mdl':>3}  {'rot ° med/max':>13}  "
+        f"{'centre med/max':>15}  {'focal % med/max':>15}  {'pts':>6} {'px':>5}  {'wall s':>6} {'cpu s':>6}"
     )
     lines = [
         f"max_image_size {report['max_image_size']}, {report['num_threads']} threads, pycolmap {report['pycolmap']}, "
@@ -247,34 +344,81 @@ def format_table(report: dict[str, Any], *, legend: bool = True) -> str:
         "-" * len(header),
     ]
     for scene, row in report["scenes"].items():
-        for method in ("ours", "stock"):
+        methods = [method for method in MAPPERS if method in row]
+        for method in methods:
             r = row[method]
+            points, reprojection = r.get("num_points3D"), r.get("mean_reprojection_error")
             lines.append(
-                f"{scene:<17} {method:<6} {r['num_registered']:>2}/{r['num_ground_truth']:<2} "
+                f"{scene:<20} {method:<6} {r['num_registered']:>2}/{r['num_ground_truth']:<2} "
                 f"{r['num_registered_all_models']:>3} {r['num_models']:>3}  "
                 f"{_pair(r, 'rotation_error_deg', 1, '.3f'):>13}  "
                 f"{_pair(r, 'center_error', 1000, '.1f'):>15}  "
                 f"{_pair(r, 'focal_error', 100, '.2f'):>15}  "
+                f"{'-' if points is None else points:>6} {'-' if reprojection is None else format(reprojection, '.3f'):>5}  "
                 f"{r['wall_s']:>6.2f} {r['cpu_s']:>6.2f}"
             )
-        lines.append(f"{'':<17} {'ours/stock':<{len(header) - 32}} {row['ratio']['wall_s']:>6.2f} {row['ratio']['cpu_s']:>6.2f}")
-        agreement = row.get("agreement")
-        if agreement and "center_difference_max" in agreement:
-            lines.append(
-                f"{'':<17} models agree: {100 * agreement['shared_observations']:.2f} % of observations shared, "
-                f"centres {1000 * agreement['center_difference_median']:.2f} / "
-                f"{1000 * agreement['center_difference_max']:.2f} apart (med/max)"
-            )
+        for key, name in (("ratio", "ours/stock"), ("ratio_global", "global/stock")):
+            if key in row:
+                lines.append(f"{'':<20} {name:<{len(header) - 35}} {row[key]['wall_s']:>6.2f} {row[key]['cpu_s']:>6.2f}")
+        for key, name in (("agreement", "ours"), ("agreement_global", "global")):
+            agreement = row.get(key)
+            if not agreement:
+                continue
+            text = f"{'':<20} {name} vs stock: {100 * agreement['shared_observations']:.2f} % of observations shared"
+            if "focal_difference_max" in agreement:
+                text += (
+                    f", focal {100 * agreement['focal_difference_median']:.2f} / "
+                    f"{100 * agreement['focal_difference_max']:.2f} % apart"
+                )
+            if "center_difference_max" in agreement:
+                scale, spec = (1000, ".2f") if "rotation_difference_deg_max" not in agreement else (1, ".4f")
+                text += (
+                    f", centres {format(scale * agreement['center_difference_median'], spec)} / "
+                    f"{format(scale * agreement['center_difference_max'], spec)} apart"
+                )
+            lines.append(text + " (med/max)")
+        if row.get("ground_truth") is False:
+            lines += _focal_table(row, methods)
     if legend:
         lines.append(LEGEND)
     return "\n".join(lines)
 
 
+def _focal_table(row: dict[str, Any], methods: Sequence[str]) -> list[str]:
+    """Per-image focal length (pixels) of each mapper's last run, for a scene without ground truth."""
+    focals = {method: row[method]["runs"][-1].get("focal_lengths", {}) for method in methods}
+    names = sorted(set().union(*focals.values()))
+    lines = [f"{'':<20} {'focal px':<26}" + "".join(f"{method:>9}" for method in methods)]
+    for name in names:
+        values = [focals[method].get(name) for method in methods]
+        lines.append(f"{'':<20} {name:<26}" + "".join("        -" if v is None else f"{v:>9.1f}" for v in values))
+    return lines
+
+
 def bench_variants(
     scene: str, folder: Path, work: Path, args: argparse.Namespace
 ) -> Iterator[tuple[str, dict[str, Any]]]:
-    """(row label, :func:`bench_scene` row) of ``scene`` (one per fraction for the cropped/zoomed lund-door)."""
-    if scene == "fountain":
+    """(row label, :func:`bench_scene` row) of ``scene``.
+
+    One row per fraction for the cropped/zoomed lund-door, one per seed for the mixed and far
+    variants.
+    """
+    if scene.endswith(("-mixed", "-far")):
+        reference = load_ground_truth(folder if scene.startswith("fountain") else folder / "colmap_ground_truth")
+        for seed in args.seeds:
+            label = f"{scene}-s{seed}"
+            print(f"{label} ...", file=sys.stderr, flush=True)
+            if scene.endswith("-mixed"):
+                warps = mixed_warps([image.name for image in reference.images.values() if image.has_pose], seed)
+            else:
+                warps = far_warps(reference, seed)
+            truth = prepare_warped(folder / "images", reference, warps, work / label)
+            row = bench_scene(work / label / "images", truth, work / label, args, use_exif_focal=False)
+            yield label, row | {"seed": seed, "warps": {n: dataclasses.asdict(w) for n, w in warps.items()}}
+    elif scene == "sacre-coeur":
+        print(f"{scene} ...", file=sys.stderr, flush=True)
+        yield scene, bench_scene(folder / "images", None, work / scene, args) | {"ground_truth": False}
+    elif scene == "fountain":
         print(f"{scene} ...", file=sys.stderr, flush=True)
         yield scene, bench_scene(folder / "images", load_ground_truth(folder), work / scene, args)
     elif scene == "fountain-cropped":
@@ -299,6 +443,27 @@ def bench_variants(
         yield scene, bench_scene(folder / "images", truth, work / scene, args, use_exif_focal=scene == "lund-door")
 
 
+def prepare_warped(
+    source: Path, reference: pycolmap.Reconstruction, warps: dict[str, Warp], work: Path
+) -> pycolmap.Reconstruction:
+    """Images of a mixed or far row in ``work/images`` and its ground truth (also in ``work/ground_truth``).
+
+    The images and the database are kept from an earlier run with the same warps; when the
+    warps differ both are made again (the database would hold the old images' features).
+    """
+    stamp = json.dumps({name: dataclasses.asdict(warp) for name, warp in sorted(warps.items())}, sort_keys=True)
+    stamp_file = work / "warps.json"
+    if stamp_file.is_file() and stamp_file.read_text() == stamp and (work / "images").is_dir():
+        return warped_ground_truth(reference, warps)
+    (work / "database.db").unlink(missing_ok=True)
+    truth = write_warped_images(source, work / "images", reference, warps)
+    with atomic_path(work / "ground_truth", directory=True) as tmp:
+        truth.write_text(tmp)
+    with atomic_path(stamp_file) as tmp:
+        tmp.write_text(stamp)
+    return truth
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--max-image-size", type=int, default=1600, help="longest side SIFT sees (default 1600)")
@@ -309,6 +474,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES))
     parser.add_argument("--fractions", nargs="+", type=float, default=[0.3], metavar="F",
                         help="lund-door-cropped/-zoomed: share of each side kept (default 0.3)")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], metavar="N",
+                        help="mixed and far variants: one row per seed (default 0 1 2)")
+    parser.add_argument("--mappers", nargs="+", choices=MAPPERS, default=list(MAPPERS),
+                        help="mappers to run (default: all three)")
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
@@ -321,7 +490,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "pycolmap": pycolmap.__version__, "data": str(data), "scenes": {},
     }
     for scene in args.scenes:
-        name = FOUNTAIN if scene.startswith("fountain") else LUND_DOOR
+        name = FOUNTAIN if scene.startswith("fountain") else SACRE_COEUR if scene == "sacre-coeur" else LUND_DOOR
         folder = find_scene(name, data)
         if folder is None:
             print(f"{scene}: not found at {data / name} (set P35P_DATA); skipped", file=sys.stderr)

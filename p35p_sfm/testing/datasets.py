@@ -2,12 +2,14 @@
 
 The scenes are not part of the project: they are looked for in the datasets folder,
 ``$P35P_DATA`` if set, else ``../shared/datasets`` beside the source checkout (see
-:func:`data_root`). Two are used:
+:func:`data_root`). Three are used:
 
 - ``fountain-P11`` (:data:`FOUNTAIN`): ``images/`` without EXIF and the Strecha ground truth
   in ``gt_dense_cameras/`` (metres; read by :func:`p35p_sfm.evaluate.load_ground_truth`).
 - ``lund-door`` (:data:`LUND_DOOR`): ``images/`` with EXIF focal lengths and a reference COLMAP
   text model in ``colmap_ground_truth/`` (a reconstruction, of arbitrary scale).
+- ``sacre-coeur`` (:data:`SACRE_COEUR`): ``images/``, ten internet photos without EXIF, each with
+  its own focal length; no ground truth.
 
 The *cropped variant* of fountain-P11 (:func:`write_cropped_images`, :func:`crop_ground_truth`)
 has its odd-numbered images centre-cropped to half size: their focal length in pixels is
@@ -45,6 +47,7 @@ DATA_ENV = "P35P_DATA"
 
 FOUNTAIN = "fountain-P11"
 LUND_DOOR = "lund-door"
+SACRE_COEUR = "sacre-coeur"
 
 def data_root(checkout: Path) -> Path:
     """The datasets folder: ``$P35P_DATA`` if set, else ``../shared/datasets`` beside ``checkout``.
@@ -332,24 +335,18 @@ def radial_term(camera: pycolmap.Camera) -> float:
     raise ValueError(f"no radial term for camera model {camera.model}")
 
 
-def write_warped_images(
-    source: Path, target: Path, truth: pycolmap.Reconstruction, warps: Mapping[str, Warp]
-) -> pycolmap.Reconstruction:
-    """Write the images of ``source`` to ``target``, those named in ``warps`` warped; their ground truth.
+def warped_ground_truth(truth: pycolmap.Reconstruction, warps: Mapping[str, Warp]) -> pycolmap.Reconstruction:
+    """Ground truth of the images of ``truth`` after the ``warps`` (see :func:`write_warped_images`).
 
-    Each warped image is :func:`warp_image` of the original from its ``truth`` camera to
-    :func:`warped_camera`, written afresh (no EXIF; see :func:`write_cropped_images` for the
-    files); the others are copied. ``source`` is not touched. The ground truth returned is a new
-    Reconstruction with ``truth``'s poses, one camera per image (camera and image ids from 1
-    in name order): the warped camera for a warped image, a copy of its ``truth`` camera for the
-    others; it has no 3D points (their 2D observations no longer hold).
+    A new Reconstruction with ``truth``'s poses and one camera per image (camera and image ids
+    from 1 in name order): :func:`warped_camera` for a warped image, a copy of its ``truth``
+    camera for the others. It has no 3D points (their 2D observations no longer hold).
     """
     posed = {image.name: image for image in truth.images.values() if image.has_pose}
     missing = sorted(set(warps) - set(posed))
     if missing:
         raise ValueError(f"not in the ground truth (or without a pose): {missing}")
     result = pycolmap.Reconstruction()
-    cameras = {}
     for index, name in enumerate(sorted(posed), start=1):
         image = posed[name]
         if name in warps:
@@ -360,16 +357,31 @@ def write_warped_images(
                 camera_id=index, model=original.model, width=original.width, height=original.height,
                 params=original.params,
             )
-        cameras[name] = camera
         result.add_camera_with_trivial_rig(camera)
         result.add_image_with_trivial_frame(
             pycolmap.Image(name=name, camera_id=index, image_id=index), image.cam_from_world()
         )
+    return result
+
+
+def write_warped_images(
+    source: Path, target: Path, truth: pycolmap.Reconstruction, warps: Mapping[str, Warp]
+) -> pycolmap.Reconstruction:
+    """Write the images of ``source`` to ``target``, those named in ``warps`` warped; their ground truth.
+
+    Each warped image is :func:`warp_image` of the original from its ``truth`` camera to
+    :func:`warped_camera`, written afresh (no EXIF; see :func:`write_cropped_images` for the
+    files); the others are copied. ``source`` is not touched. Returns
+    :func:`warped_ground_truth`.
+    """
+    result = warped_ground_truth(truth, warps)
+    originals = {image.name: image.camera for image in truth.images.values()}
 
     def change(name: str) -> Callable[[np.ndarray], np.ndarray] | None:
         if name not in warps:
             return None
-        return lambda picture: warp_image(picture, posed[name].camera, cameras[name])
+        camera = result.find_image_with_name(name).camera
+        return lambda picture: warp_image(picture, originals[name], camera)
 
     _rewrite_images(source, target, change)
     return result
