@@ -26,6 +26,8 @@ LAYERS: dict[str, tuple[int, int]] = {
     "viz.options": (1, 0),
     "mapper.options": (1, 0),
     "mapper.session": (1, 1),
+    "mapper.priors": (1, 1),
+    "mapper.uncertainty": (1, 2),
     "mapper.registration": (1, 2),
     "mapper.bundle": (1, 2),
     "mapper.initial_pair": (1, 3),

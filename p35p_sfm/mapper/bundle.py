@@ -18,6 +18,7 @@ import pycolmap
 
 from ..events import BundleAdjusted, PointsFiltered
 from .options import MapperConfig, _ba_options
+from .priors import add_intrinsics_priors
 from .session import MappingSession
 
 logger = logging.getLogger(__name__)
@@ -51,6 +52,18 @@ def _registered_counts(rec: pycolmap.Reconstruction) -> tuple[dict[int, int], di
         rig_id = rec.frames[frame_id].rig_id
         per_rig[rig_id] = per_rig.get(rig_id, 0) + 1
     return per_camera, per_rig
+
+
+def _solve(
+    session: MappingSession, options: pycolmap.BundleAdjustmentOptions, ba_config: pycolmap.BundleAdjustmentConfig
+):
+    """pycolmap's adjuster with our intrinsics priors and bounds (:mod:`.priors`) added; its summary."""
+    rec = session.reconstruction
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec)
+    priors = add_intrinsics_priors(adjuster.problem, rec, session.config, options, session.database_cache)
+    summary = adjuster.solve()
+    del priors  # its cost functions had to outlive the solve
+    return summary
 
 
 #: Longest track a local bundle adjustment moves beyond its images' own points (as stock COLMAP).
@@ -100,7 +113,7 @@ def _adjust_local_bundle_once(
                 ba_config.add_variable_point(point3D_id)
                 variable.add(point3D_id)
         options = _ba_options(config, "local", robust=robust)
-        summary = pycolmap.create_default_bundle_adjuster(options, ba_config, rec).solve()
+        summary = _solve(session, options, ba_config)
         report.num_adjusted = summary.num_residuals // 2
         tri_options = session.triangulation_options
         report.num_merged = session.triangulator.merge_tracks(tri_options, variable)
@@ -165,7 +178,7 @@ def adjust_global_bundle(session: MappingSession, *, refine_intrinsics: bool = T
     options = _ba_options(session.config, "global")
     if not refine_intrinsics:
         options.refine_focal_length = options.refine_extra_params = options.refine_principal_point = False
-    summary = pycolmap.create_default_bundle_adjuster(options, ba_config, rec).solve()
+    summary = _solve(session, options, ba_config)
     return summary.is_solution_usable()
 
 

@@ -64,6 +64,14 @@ class MapperConfig:
     ba_global_max_num_iterations: int = 50
     ba_global_max_refinements: int = 5
     ba_global_max_refinement_change: float = 0.0005
+    # Intrinsics priors and bounds in every bundle adjustment (mapper.priors)
+    ba_priors: bool = True  # false: no priors, bounds or observability rule (stock behaviour)
+    ba_distortion_prior_sigma: float = 0.1  # σ of the zero-mean prior on each distortion parameter
+    ba_distortion_min_radius: float = 0.5  # distortion refined once enough observations lie this far out ...
+    ba_distortion_min_observations: int = 100  # ... (fraction of the half-diagonal), at least this many
+    # Focal length uncertainty (covariance of the final adjustment)
+    focal_uncertainty: bool = True  # σ_f per camera from the final global adjustment
+    focal_sigma_flag_ratio: float = 0.02  # images with σ_f / f above this are flagged as poorly determined
     # Filtering
     filter_max_reproj_error: float = 4.0  # pixels
     filter_min_tri_angle: float = 1.5  # degrees
@@ -88,6 +96,7 @@ class MapperConfig:
             "max_reg_trials", "ba_local_max_num_iterations", "ba_local_max_refinements",
             "ba_global_max_num_iterations", "ba_global_max_refinements", "max_num_models",
             "filter_max_reproj_error", "exif_focal_sigma", "init_max_reg_trials", "init_num_trials",
+            "ba_distortion_prior_sigma", "focal_sigma_flag_ratio",
         )
         for name in positive:
             if not getattr(self, name) > 0:
@@ -104,6 +113,8 @@ class MapperConfig:
             raise ValueError("init_max_forward_motion must be in [0, 1]")
         if self.num_threads == 0 or self.num_threads < -1:
             raise ValueError("num_threads must be -1 (all cores) or positive")
+        if self.ba_distortion_min_radius < 0 or self.ba_distortion_min_observations < 0:
+            raise ValueError("ba_distortion_min_radius and ba_distortion_min_observations must be non-negative")
         if self.seed < 0:
             raise ValueError("seed must be non-negative")
 

@@ -1,0 +1,236 @@
+"""Intrinsics priors and bounds in bundle adjustment, through pyceres, and which distortion is observable.
+
+pycolmap builds the bundle adjustment problem (``create_default_ceres_bundle_adjuster``);
+its ``.problem`` is a ``pyceres.Problem`` once pyceres is imported. Before it is solved,
+:func:`add_intrinsics_priors` adds, for every camera whose parameters the problem refines:
+
+- a prior on the log focal length, centred on the EXIF focal, for cameras with an EXIF
+  focal in ``exif_focal = "soft"`` mode (σ = ``exif_focal_sigma``, a relative σ);
+- a zero-mean prior on each distortion parameter (σ = ``ba_distortion_prior_sigma``);
+- bounds: focal length in ``[min_focal_ratio, max_focal_ratio] · max(w, h)``, distortion
+  parameters in ``±max_extra_param``;
+- the distortion held at its prior value (0) until it is observable
+  (:func:`distortion_observable`): the camera's observations must reach
+  ``ba_distortion_min_radius`` of the half-diagonal away from the principal point, at
+  least ``ba_distortion_min_observations`` of them. Checked over every image of the
+  camera (``camera_mode = "single"``: all images share one).
+
+All priors of one camera are one residual block (a Python cost function: slow per
+evaluation, but one per camera).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pycolmap
+import pyceres  # noqa: F401  (registers ceres::Problem with pycolmap's bindings)
+
+from .options import MapperConfig
+
+#: Camera models whose extra parameters are not zero at "no distortion" (no zero-mean prior).
+_NON_ZERO_MEAN_MODELS = {"FOV"}
+
+
+class IntrinsicsPrior(pyceres.CostFunction):
+    """Residuals ``(log f − log f0) / σ_f`` (when ``f0``) and ``k_i / σ_k`` over a camera's params block.
+
+    ``focal_idxs``: the focal entries of the params (their mean is the focal; one entry for
+    the SIMPLE_* models). ``extra_idxs``: the distortion entries with a zero-mean prior.
+    """
+
+    def __init__(
+        self,
+        num_params: int,
+        focal_idxs: list[int],
+        prior_focal: float | None,
+        focal_sigma: float,
+        extra_idxs: list[int],
+        extra_sigma: float,
+    ) -> None:
+        super().__init__()
+        self.num_params = num_params
+        self.focal_idxs = list(focal_idxs)
+        self.prior_log_focal = None if prior_focal is None else math.log(prior_focal)
+        self.focal_sigma = focal_sigma
+        self.extra_idxs = list(extra_idxs)
+        self.extra_sigma = extra_sigma
+        self.num_residuals = (self.prior_log_focal is not None) + len(self.extra_idxs)
+        self.set_num_residuals(self.num_residuals)
+        self.set_parameter_block_sizes([num_params])
+
+    def residuals_and_jacobian(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        residuals = np.zeros(self.num_residuals)
+        jacobian = np.zeros((self.num_residuals, self.num_params))
+        row = 0
+        if self.prior_log_focal is not None:
+            focal = float(np.mean(params[self.focal_idxs]))
+            residuals[0] = (math.log(focal) - self.prior_log_focal) / self.focal_sigma
+            for idx in self.focal_idxs:
+                jacobian[0, idx] = 1.0 / (len(self.focal_idxs) * focal * self.focal_sigma)
+            row = 1
+        for idx in self.extra_idxs:
+            residuals[row] = params[idx] / self.extra_sigma
+            jacobian[row, idx] = 1.0 / self.extra_sigma
+            row += 1
+        return residuals, jacobian
+
+    def Evaluate(self, parameters, residuals, jacobians) -> bool:  # noqa: N802 (pyceres' name)
+        params = np.asarray(parameters[0], dtype=np.float64)
+        if np.any(params[self.focal_idxs] <= 0):
+            return False
+        r, jac = self.residuals_and_jacobian(params)
+        residuals[:] = r
+        if jacobians is not None and jacobians[0] is not None:
+            jacobians[0][:] = jac.ravel()
+        return True
+
+
+@dataclass
+class PriorReport:
+    """What :func:`add_intrinsics_priors` did to one problem."""
+
+    num_focal_priors: int = 0
+    num_distortion_priors: int = 0
+    num_distortion_held: int = 0  # cameras whose distortion stayed at its prior value
+    #: Params entries held constant, per camera the problem refines (its tangent space is the rest).
+    constant_idxs: dict[int, set[int]] = field(default_factory=dict)
+    #: The prior cost functions and manifolds, kept alive while the problem uses them.
+    costs: list[IntrinsicsPrior] = field(default_factory=list)
+    manifolds: list[pyceres.Manifold] = field(default_factory=list)
+
+
+def _max_radius_ratio_counts(rec: pycolmap.Reconstruction, camera_id: int, min_radius: float) -> int:
+    """Observations (over the camera's registered images) farther than ``min_radius`` of the
+    half-diagonal from the principal point."""
+    camera = rec.cameras[camera_id]
+    half_diagonal = 0.5 * math.hypot(camera.width, camera.height)
+    centre = np.array([camera.principal_point_x, camera.principal_point_y])
+    count = 0
+    for image_id in rec.reg_image_ids():
+        image = rec.images[image_id]
+        if image.camera_id != camera_id:
+            continue
+        points2D = image.points2D
+        xy = np.array([points2D[i].xy for i in image.get_observation_point2D_idxs()]).reshape(-1, 2)
+        count += int(np.count_nonzero(np.linalg.norm(xy - centre, axis=1) >= min_radius * half_diagonal))
+    return count
+
+
+def distortion_observable(rec: pycolmap.Reconstruction, camera_id: int, config: MapperConfig) -> bool:
+    """Whether the camera's observations determine its distortion: at least
+    ``ba_distortion_min_observations`` of them (over all its registered images) lie farther than
+    ``ba_distortion_min_radius`` of the half-diagonal from the principal point."""
+    if config.ba_distortion_min_observations <= 0:
+        return True
+    count = _max_radius_ratio_counts(rec, camera_id, config.ba_distortion_min_radius)
+    return count >= config.ba_distortion_min_observations
+
+
+def _distortion_idxs(camera: pycolmap.Camera) -> list[int]:
+    if camera.model.name in _NON_ZERO_MEAN_MODELS:
+        return []
+    return [int(i) for i in camera.extra_params_idxs()]
+
+
+def _constant_idxs(camera: pycolmap.Camera, options: pycolmap.BundleAdjustmentOptions) -> set[int]:
+    """The params entries pycolmap's adjuster keeps constant (as its SubsetManifold does)."""
+    constant: set[int] = set()
+    if not options.refine_focal_length:
+        constant |= {int(i) for i in camera.focal_length_idxs()}
+    if not options.refine_principal_point:
+        constant |= {int(i) for i in camera.principal_point_idxs()}
+    if not options.refine_extra_params:
+        constant |= {int(i) for i in camera.extra_params_idxs()}
+    return constant
+
+
+def prior_focal_length(camera: pycolmap.Camera, database_camera: pycolmap.Camera | None, config: MapperConfig) -> float | None:
+    """The EXIF focal a camera's log-focal prior is centred on, or None (no prior)."""
+    if config.exif_focal != "soft" or database_camera is None or not database_camera.has_prior_focal_length:
+        return None
+    return float(database_camera.mean_focal_length())
+
+
+def add_intrinsics_priors(
+    problem: pyceres.Problem,
+    rec: pycolmap.Reconstruction,
+    config: MapperConfig,
+    options: pycolmap.BundleAdjustmentOptions,
+    database_cache: pycolmap.DatabaseCache | None = None,
+) -> PriorReport:
+    """Priors, bounds and the observability rule on every camera the problem refines.
+
+    ``database_cache`` gives the EXIF focal lengths (the cameras as imported); without it no
+    camera has a focal prior. Cameras that are constant in the problem are left alone.
+    A camera whose distortion is not observable gets distortion 0 (its prior value), held
+    constant. Values outside the bounds are clipped into them first.
+    """
+    report = PriorReport()
+    for camera_id, camera in rec.cameras.items():
+        params = camera.params
+        if not problem.has_parameter_block(params) or problem.is_parameter_block_constant(params):
+            continue
+        constant = _constant_idxs(camera, options)
+        report.constant_idxs[camera_id] = constant
+        if not config.ba_priors:
+            continue
+        focal_idxs = [int(i) for i in camera.focal_length_idxs()]
+        extra = [i for i in _distortion_idxs(camera) if i not in constant]
+        if extra and not distortion_observable(rec, camera_id, config):
+            values = np.array(params)
+            values[extra] = 0.0
+            camera.params = values
+            params = camera.params
+            constant |= set(extra)
+            extra = []
+            report.num_distortion_held += 1
+        if constant:
+            if len(constant) == len(params):
+                problem.set_parameter_block_constant(params)
+                del report.constant_idxs[camera_id]
+                continue
+            manifold = pyceres.SubsetManifold(len(params), sorted(constant))
+            problem.set_manifold(params, manifold)
+            report.manifolds.append(manifold)
+        size = max(camera.width, camera.height)
+        values = np.array(params)
+        lower, upper = config.min_focal_ratio * size, config.max_focal_ratio * size
+        clipped = False
+        for idx in focal_idxs:
+            if idx in constant:
+                continue
+            if not lower <= values[idx] <= upper:
+                values[idx] = min(max(values[idx], lower), upper)
+                clipped = True
+        for idx in extra:
+            if abs(values[idx]) > config.max_extra_param:
+                values[idx] = math.copysign(config.max_extra_param, values[idx])
+                clipped = True
+        if clipped:
+            camera.params = values
+        for idx in focal_idxs:
+            if idx not in constant:
+                problem.set_parameter_lower_bound(params, idx, lower)
+                problem.set_parameter_upper_bound(params, idx, upper)
+        for idx in extra:
+            problem.set_parameter_lower_bound(params, idx, -config.max_extra_param)
+            problem.set_parameter_upper_bound(params, idx, config.max_extra_param)
+        database_camera = None
+        if database_cache is not None and database_cache.exists_camera(camera_id):
+            database_camera = database_cache.camera(camera_id)
+        prior_focal = None
+        if not set(focal_idxs) & constant:
+            prior_focal = prior_focal_length(camera, database_camera, config)
+        if prior_focal is None and not extra:
+            continue
+        cost = IntrinsicsPrior(
+            len(params), focal_idxs, prior_focal, config.exif_focal_sigma, extra, config.ba_distortion_prior_sigma
+        )
+        problem.add_residual_block(cost, None, [params])
+        report.costs.append(cost)
+        report.num_focal_priors += prior_focal is not None
+        report.num_distortion_priors += bool(extra)
+    return report
