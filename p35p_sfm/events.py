@@ -7,7 +7,7 @@ event; a run with no observers is the plain library call.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Iterable, Literal, Union
 
 import numpy as np
@@ -46,6 +46,9 @@ class ModelFinished:
 
     reconstruction: pycolmap.Reconstruction
     model_index: int
+    #: σ of each refined camera's focal length (pixels, by camera id), from the covariance
+    #: of the final adjustment (:func:`p35p_sfm.mapper.focal_sigmas`); empty when not computed.
+    focal_sigmas: dict[int, float] = field(default_factory=dict)
 
 
 Event = Union[ImageRegistered, BundleAdjusted, PointsFiltered, ModelFinished]

@@ -25,7 +25,7 @@ import pycolmap
 
 from .config import Config
 from .errors import PipelineError
-from .events import Event, ImageRegistered, Observer
+from .events import Event, ImageRegistered, ModelFinished, Observer
 from .export import write_model_set
 from .features import Progress, extract_features, keypoint_counts, list_images
 from .io import atomic_outputs, json_text, recover_interrupted
@@ -46,13 +46,21 @@ class RegistrationStats:
 
 
 class RegistrationLog:
-    """Observer keeping the last registration report of each image, by name."""
+    """Observer keeping the last registration report of each image, and the σ of its focal
+    length in the finished model, by name."""
 
     def __init__(self) -> None:
         self.by_name: dict[str, RegistrationStats] = {}
+        self.focal_sigma: dict[str, float] = {}
 
     def __call__(self, event: Event) -> None:
-        if isinstance(event, ImageRegistered):
+        if isinstance(event, ModelFinished):
+            rec = event.reconstruction
+            for image_id in rec.reg_image_ids():
+                image = rec.images[image_id]
+                if image.camera_id in event.focal_sigmas:
+                    self.focal_sigma[image.name] = event.focal_sigmas[image.camera_id]
+        elif isinstance(event, ImageRegistered):
             name = event.reconstruction.images[event.image_id].name
             self.by_name[name] = RegistrationStats(
                 event.estimator, int(len(event.inlier_mask)), int(event.inlier_mask.sum()), float(event.focal_length)
@@ -79,16 +87,28 @@ class ReconstructionSummary:
         return {**asdict(self), "num_registered": self.num_registered}
 
 
-def _model_report(model: pycolmap.Reconstruction, log: RegistrationLog) -> dict[str, Any]:
+def focal_uncertainty_fields(focal: float, sigma: float | None, flag_ratio: float) -> dict[str, Any]:
+    """``focal_sigma`` (px), ``focal_sigma_ratio`` (σ_f / f) and ``focal_flagged`` (σ_f / f above
+    ``flag_ratio``: the focal length is poorly determined) of one image; None when σ_f is unknown."""
+    if sigma is None:
+        return {"focal_sigma": None, "focal_sigma_ratio": None, "focal_flagged": False}
+    ratio = sigma / focal
+    return {"focal_sigma": float(sigma), "focal_sigma_ratio": float(ratio), "focal_flagged": bool(ratio > flag_ratio)}
+
+
+def _model_report(model: pycolmap.Reconstruction, log: RegistrationLog, flag_ratio: float) -> dict[str, Any]:
     images = []
     for image_id in sorted(model.reg_image_ids()):
         image = model.images[image_id]
         camera = model.cameras[image.camera_id]
         stats = log.by_name.get(image.name)
+        focal = float(camera.mean_focal_length())
         images.append({
             "name": image.name,
             "camera_model": camera.model.name,
-            "focal_length": float(camera.mean_focal_length()),
+            "focal_length": focal,
+            **focal_uncertainty_fields(focal, log.focal_sigma.get(image.name), flag_ratio),
+            "extra_params": [float(camera.params[i]) for i in camera.extra_params_idxs()],
             "width": camera.width,
             "height": camera.height,
             "num_observations": image.num_points3D,
@@ -98,6 +118,8 @@ def _model_report(model: pycolmap.Reconstruction, log: RegistrationLog) -> dict[
         "num_registered": model.num_reg_images(),
         "num_points3D": model.num_points3D(),
         "mean_reprojection_error": float(model.compute_mean_reprojection_error()),
+        "focal_sigma_flag_ratio": flag_ratio,
+        "focal_flagged": [image["name"] for image in images if image["focal_flagged"]],
         "images": images,
     }
 
@@ -165,7 +187,7 @@ def reconstruct(
         image_dir=str(image_dir),
         output_dir=str(output_dir),
         num_images=len(names),
-        models=[_model_report(m, log) for m in models],
+        models=[_model_report(m, log, config.mapper.focal_sigma_flag_ratio) for m in models],
         unregistered=sorted(set(names) - registered),
         skipped=sorted(set(list_images(image_dir, database_path)) - set(names)),
         timings=timings,
@@ -198,12 +220,20 @@ def format_summary(summary: ReconstructionSummary) -> str:
             f"model {k}: {model['num_registered']} images, {model['num_points3D']} points, "
             f"mean reprojection error {model['mean_reprojection_error']:.2f} px"
         )
-        lines.append(f"  {'image':<28} {'focal':>9} {'estimator':>12} {'inliers':>9}")
+        lines.append(f"  {'image':<28} {'focal':>9} {'σ_f':>7} {'σ_f/f':>7} {'estimator':>12} {'inliers':>9}")
         for image in model["images"]:
             inliers = f"{image['num_inliers']}/{image['num_matches']}" if "num_inliers" in image else "-"
+            sigma, ratio = image.get("focal_sigma"), image.get("focal_sigma_ratio")
+            sigma_text = f"{sigma:7.1f}" if sigma is not None else f"{'-':>7}"
+            ratio_text = f"{100 * ratio:6.2f}%" if ratio is not None else f"{'-':>7}"
             lines.append(
-                f"  {image['name'][:28]:<28} {image['focal_length']:9.1f} "
-                f"{image.get('estimator', '-'):>12} {inliers:>9}"
+                f"  {image['name'][:28]:<28} {image['focal_length']:9.1f} {sigma_text} {ratio_text} "
+                f"{image.get('estimator', '-'):>12} {inliers:>9}" + ("  ! focal poorly determined" if image.get("focal_flagged") else "")
+            )
+        if model.get("focal_flagged"):
+            lines.append(
+                f"  focal length poorly determined (σ_f/f > {100 * model['focal_sigma_flag_ratio']:.1f} %): "
+                + ", ".join(model["focal_flagged"])
             )
     if summary.unregistered:
         lines.append(f"not registered: {', '.join(summary.unregistered)}")

@@ -19,6 +19,8 @@ the loop (``controllers/incremental_pipeline``); each imports only those listed 
 - :mod:`.options`: :class:`MapperConfig` and its translation to pycolmap's options;
 - :mod:`.session`: :class:`MappingSession`, one model under construction;
 - :mod:`.registration`: registering the next image (:func:`register_image`);
+- :mod:`.priors`: intrinsics priors and bounds added to pycolmap's bundle adjustment problem;
+- :mod:`.uncertainty`: σ of each focal length from the final adjustment's covariance;
 - :mod:`.bundle`: local and global bundle adjustment, frame filtering;
 - :mod:`.initial_pair`: the initial pair's focal lengths and its registration;
 - :mod:`.pipeline`: the loop, one model after another (:func:`run_mapper`).
@@ -34,6 +36,7 @@ from .options import EXIF_FOCAL_MODES, MapperConfig
 from .pipeline import run_mapper
 from .registration import RegistrationResult, find_2d3d_correspondences, register_image
 from .session import MappingSession, read_keypoints
+from .uncertainty import focal_sigmas
 
 __all__ = [
     "EXIF_FOCAL_MODES",
@@ -45,6 +48,7 @@ __all__ = [
     "adjust_local_bundle",
     "calibrate_initial_pair",
     "find_2d3d_correspondences",
+    "focal_sigmas",
     "read_keypoints",
     "refine_globally",
     "register_image",

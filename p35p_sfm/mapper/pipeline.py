@@ -15,6 +15,7 @@ from .initial_pair import InitOutcome, _initialize
 from .options import MapperConfig
 from .registration import register_image
 from .session import MappingSession, read_keypoints
+from .uncertainty import focal_sigmas
 
 logger = logging.getLogger(__name__)
 
@@ -140,6 +141,13 @@ def run_mapper(
     return models
 
 
+def _focal_sigmas(session: MappingSession, rec: pycolmap.Reconstruction) -> dict[int, float]:
+    """σ_f per camera of the finished model ``rec`` (empty when ``focal_uncertainty`` is off)."""
+    if not session.config.focal_uncertainty:
+        return {}
+    return focal_sigmas(rec, session.config, session.database_cache)
+
+
 def _reconstruct_one(session: MappingSession, image_dir: Path | None, model_index: int) -> pycolmap.Reconstruction | None:
     """Build one model; discard bad starts and too small models and try another pair.
 
@@ -159,7 +167,7 @@ def _reconstruct_one(session: MappingSession, image_dir: Path | None, model_inde
                 session.end_model(discard=False)
                 if image_dir is not None and config.extract_colors:
                     rec.extract_colors_for_all_images(str(image_dir))
-                session.notify(ModelFinished(rec, model_index))
+                session.notify(ModelFinished(rec, model_index, _focal_sigmas(session, rec)))
                 logger.info("model %d: %d images, %d points", model_index, rec.num_reg_images(), rec.num_points3D())
                 return rec
             logger.info("discarding a model of %d images (< %d)", rec.num_reg_images(), config.min_model_size)

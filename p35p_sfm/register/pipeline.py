@@ -23,6 +23,7 @@ from ..mapper import (
     MappingSession,
     adjust_local_bundle,
     find_2d3d_correspondences,
+    focal_sigmas,
     register_image,
 )
 from ..matching import MatchingConfig
@@ -230,6 +231,11 @@ def _register_all(
         if len(still) == len(pending):
             break
         pending = still
+    sigmas: dict[int, float] = {}
+    new_ids = {result.image_id for result in todo if result.registered}
+    if new_ids and mapper.focal_uncertainty:
+        # The new images' σ_f given the model (its poses and cameras held fixed).
+        sigmas = focal_sigmas(rec, mapper, cache, constant_image_ids=set(rec.reg_image_ids()) - new_ids)
     session.end_model(discard=False)
     for result in todo:
         if not result.registered:
@@ -237,11 +243,15 @@ def _register_all(
         image = rec.images[result.image_id]
         camera = rec.cameras[image.camera_id]
         result.focal_length = float(camera.mean_focal_length())
+        if image.camera_id in sigmas:
+            result.focal_sigma = sigmas[image.camera_id]
+            result.focal_sigma_ratio = result.focal_sigma / result.focal_length
+            result.focal_flagged = result.focal_sigma_ratio > mapper.focal_sigma_flag_ratio
         result.mean_reprojection_error = _mean_reprojection_error(rec, result.image_id)
         result.num_observations = image.num_points3D
         if mapper.extract_colors:
             rec.extract_colors_for_image(result.image_id, str(Path(result.path).parent))
-    notify(observers, ModelFinished(rec, 0))
+    notify(observers, ModelFinished(rec, 0, sigmas))
 
 
 # --------------------------------------------------------------------------- outputs

@@ -55,6 +55,9 @@ class ImageResult:
     num_correspondences: int = 0  # 2D-3D correspondences through the model's tracks
     num_inliers: int = 0
     focal_length: float | None = None  # pixels, after refinement
+    focal_sigma: float | None = None  # σ of the focal length (pixels), given the model (covariance)
+    focal_sigma_ratio: float | None = None  # focal_sigma / focal_length
+    focal_flagged: bool = False  # focal_sigma_ratio above the mapper's focal_sigma_flag_ratio
     mean_reprojection_error: float | None = None  # pixels, over the image's observations
     num_observations: int = 0  # 2D points of the image in the final model
     #: The 2D-3D correspondences the estimator saw, (N, 2) pixels and (N, 3) model coordinates
@@ -99,19 +102,28 @@ class RegisterResult:
     def format_table(self) -> str:
         """One line per image and a summary, for a terminal."""
         width = max([len("image")] + [len(image.name) for image in self.images])
-        lines = [f"{'image':<{width}}  reg    inliers     focal  reproj px  reason"]
+        lines = [f"{'image':<{width}}  reg    inliers     focal     σ_f   σ_f/f  reproj px  reason"]
         for image in self.images:
             inliers = f"{image.num_inliers}/{image.num_correspondences}" if image.num_correspondences else "-"
             focal = f"{image.focal_length:9.1f}" if image.registered and image.focal_length else f"{'-':>9}"
+            sigma = f"{image.focal_sigma:7.1f}" if image.registered and image.focal_sigma is not None else f"{'-':>7}"
+            ratio = (
+                f"{100 * image.focal_sigma_ratio:6.2f}%"
+                if image.registered and image.focal_sigma_ratio is not None else f"{'-':>7}"
+            )
             error = f"{image.mean_reprojection_error:9.2f}" if image.mean_reprojection_error is not None else f"{'-':>9}"
+            reason = image.reason or ("focal poorly determined" if image.focal_flagged else "")
             lines.append(
-                f"{image.name:<{width}}  {'yes' if image.registered else ' no'}  {inliers:>9}  {focal}  {error}"
-                f"  {image.reason}"
+                f"{image.name:<{width}}  {'yes' if image.registered else ' no'}  {inliers:>9}  {focal}  {sigma} {ratio}"
+                f"  {error}  {reason}"
             )
         rec = self.reconstruction
         lines.append(
             f"registered {self.num_registered} of {len(self.images)} images; model: "
             f"{self.num_model_images} → {rec.num_reg_images()} images, {rec.num_points3D()} points"
         )
+        flagged = [image.name for image in self.images if image.registered and image.focal_flagged]
+        if flagged:
+            lines.append(f"focal length poorly determined: {', '.join(flagged)}")
         lines.append("time: " + ", ".join(f"{stage} {seconds:.1f} s" for stage, seconds in self.timings.items()))
         return "\n".join(lines)

@@ -23,6 +23,7 @@ Entity paths (`<name>` is the image name, escaped as one path part with
 | `new_image/inliers` | Points2D | its 2D-3D matches the estimator kept (green) |
 | `new_image/outliers` | Points2D | its 2D-3D matches the estimator rejected (red) |
 | `stats/focal/<name>` | Scalars | focal length estimate of each image (px) |
+| `stats/focal_sigma/<name>` | Scalars | σ of each image's focal length (px) in the finished model, from the final adjustment's covariance; logged at the model's last step |
 | `stats/num_registered_images` | Scalars | images in the current model |
 | `stats/num_points3D` | Scalars | 3D points in the current model |
 | `stats/mean_reprojection_error` | Scalars | mean reprojection error (px) |
@@ -69,6 +70,7 @@ NEW_IMAGE = "new_image"
 NEW_INLIERS = "new_image/inliers"
 NEW_OUTLIERS = "new_image/outliers"
 FOCAL = "stats/focal"
+FOCAL_SIGMA = "stats/focal_sigma"
 NUM_REGISTERED = "stats/num_registered_images"
 NUM_POINTS = "stats/num_points3D"
 MEAN_ERROR = "stats/mean_reprojection_error"
@@ -109,6 +111,11 @@ def camera_entity(image_name: str) -> str:
 def focal_entity(image_name: str) -> str:
     """The entity path of the focal-length series of the image called ``image_name``."""
     return f"{FOCAL}/{rr.escape_entity_path_part(image_name)}"
+
+
+def focal_sigma_entity(image_name: str) -> str:
+    """The entity path of the focal-σ series of the image called ``image_name``."""
+    return f"{FOCAL_SIGMA}/{rr.escape_entity_path_part(image_name)}"
 
 
 def _default_blueprint() -> rrb.Blueprint:
@@ -214,6 +221,7 @@ class RerunRecorder:
             self._unhighlight(rec)
             self._log_points(rec)
             self._log_stats(rec)
+            self._log_focal_sigmas(rec, event.focal_sigmas)
             self.stream.log(
                 LOG,
                 rr.TextLog(
@@ -223,6 +231,12 @@ class RerunRecorder:
             )
             self._new_model = True
         # PointsFiltered: the next snapshot shows it; a snapshot per filter would double the file.
+
+    def _log_focal_sigmas(self, rec: pycolmap.Reconstruction, sigmas: dict[int, float]) -> None:
+        for image_id in rec.reg_image_ids():
+            image = rec.images[image_id]
+            if image.camera_id in sigmas:
+                self.stream.log(focal_sigma_entity(image.name), rr.Scalars(sigmas[image.camera_id]))
 
     def _on_registered(self, event: ImageRegistered) -> None:
         rec = event.reconstruction

@@ -1,0 +1,111 @@
+"""A stated uncertainty per focal length: σ_f from the covariance of the final adjustment.
+
+The problem is the one a global bundle adjustment of the model solves (every registered
+image, gauge: two camera poses, the intrinsics priors and bounds of :mod:`.priors`), at
+the model's current (adjusted) state. ``pycolmap.estimate_ba_covariance`` marginalises the
+3D points (Schur complement) and the poses, and returns each camera's intrinsics block;
+σ_f is the square root of the focal entry's variance (the mean of the focal entries for
+models with two). The prior residuals are part of the problem, so a focal the images
+leave open is as sure as its prior says and no surer.
+
+The reprojection residuals are in pixels and the covariance takes them as having unit
+variance; the model's actual residual spread is not known in advance, so the covariance is
+scaled by the residuals' variance per coordinate when that is larger than 1 (never smaller:
+below one pixel, feature noise is not the only error there is).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import pycolmap
+import pyceres  # noqa: F401  (registers ceres::Problem with pycolmap's bindings)
+
+from .options import MapperConfig, _ba_options
+from .priors import add_intrinsics_priors
+
+logger = logging.getLogger(__name__)
+
+
+def residual_variance(rec: pycolmap.Reconstruction) -> float:
+    """Mean squared reprojection error per image coordinate (px²) over the model's observations."""
+    total, count = 0.0, 0
+    points3D = rec.points3D
+    for image_id in rec.reg_image_ids():
+        image = rec.images[image_id]
+        idxs = image.get_observation_point2D_idxs()
+        if not idxs:
+            continue
+        points2D = image.points2D
+        xy = np.array([points2D[i].xy for i in idxs])
+        xyz = np.array([points3D[points2D[i].point3D_id].xyz for i in idxs])
+        pose = image.cam_from_world()
+        projected = image.camera.img_from_cam(xyz @ pose.rotation.matrix().T + pose.translation)
+        error = projected - xy
+        good = np.all(np.isfinite(error), axis=1)
+        total += float(np.sum(error[good] ** 2))
+        count += 2 * int(good.sum())
+    return total / count if count else 1.0
+
+
+def focal_sigmas(
+    rec: pycolmap.Reconstruction,
+    config: MapperConfig,
+    database_cache: pycolmap.DatabaseCache | None = None,
+    *,
+    constant_image_ids: set[int] | frozenset[int] = frozenset(),
+) -> dict[int, float]:
+    """σ_f (pixels) of every camera the final adjustment refines, by camera id.
+
+    ``constant_image_ids``: images whose pose and camera are held fixed (``register``: the
+    model's images), so the σ_f of the others is conditional on them. Cameras the problem
+    holds constant, or whose covariance cannot be computed (rank-deficient problem), have
+    no entry.
+    """
+    reg_image_ids = list(rec.reg_image_ids())
+    if len(reg_image_ids) < 2:
+        return {}
+    # estimate_ba_covariance reads the pose of every frame (it fails on unregistered ones):
+    # work on a copy holding only the registered images.
+    rec = pycolmap.Reconstruction(rec)
+    rec.tear_down()
+    options = _ba_options(config, "global")
+    ba_config = pycolmap.BundleAdjustmentConfig()
+    for image_id in reg_image_ids:
+        ba_config.add_image(image_id)
+    variable_cameras = {rec.images[i].camera_id for i in reg_image_ids if i not in constant_image_ids}
+    if constant_image_ids:
+        for image_id in constant_image_ids:
+            if rec.exists_image(image_id) and rec.images[image_id].has_pose:
+                ba_config.set_constant_rig_from_world_pose(rec.images[image_id].frame_id)
+        for camera_id in {rec.images[i].camera_id for i in reg_image_ids} - variable_cameras:
+            ba_config.set_constant_cam_intrinsics(camera_id)
+    else:
+        ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec)
+    priors = add_intrinsics_priors(adjuster.problem, rec, config, options, database_cache)
+    covariance = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), rec, adjuster)
+    if covariance is None:
+        logger.warning("focal uncertainty: the covariance of the final adjustment could not be computed")
+        return {}
+    scale = max(1.0, residual_variance(rec))
+    sigmas: dict[int, float] = {}
+    for camera_id in sorted(variable_cameras):
+        camera = rec.cameras[camera_id]
+        if camera_id not in priors.constant_idxs:
+            continue  # held constant: no covariance
+        constant = priors.constant_idxs[camera_id]
+        tangent = [i for i in range(len(camera.params)) if i not in constant]  # rows of the block
+        idxs = [tangent.index(int(i)) for i in camera.focal_length_idxs() if int(i) in tangent]
+        block = covariance.get_other_params_cov(camera.params)
+        if block is None or not idxs:
+            continue
+        block = np.asarray(block)
+        weights = np.zeros(block.shape[0])
+        weights[idxs] = 1.0 / len(idxs)
+        variance = float(weights @ block @ weights) * scale
+        if variance >= 0 and math.isfinite(variance):
+            sigmas[camera_id] = math.sqrt(variance)
+    return sigmas
