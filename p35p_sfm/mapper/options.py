@@ -68,7 +68,7 @@ class MapperConfig:
     ba_priors: bool = True  # false: no priors, bounds or observability rule (stock behaviour)
     ba_distortion_prior_sigma: float = 0.1  # σ of the zero-mean prior on each distortion parameter
     ba_distortion_min_radius: float = 0.5  # distortion refined once enough observations lie this far out ...
-    ba_distortion_min_observations: int = 100  # ... (fraction of the half-diagonal), at least this many
+    ba_distortion_min_observations: int = 0  # ... (fraction of the half-diagonal), at least this many; 0: always (measured best)
     # Focal length uncertainty (covariance of the final adjustment)
     focal_uncertainty: bool = True  # σ_f per camera from the final global adjustment
     focal_sigma_flag_ratio: float = 0.02  # images with σ_f / f above this are flagged as poorly determined

@@ -13,7 +13,8 @@ its ``.problem`` is a ``pyceres.Problem`` once pyceres is imported. Before it is
   (:func:`distortion_observable`): the camera's observations must reach
   ``ba_distortion_min_radius`` of the half-diagonal away from the principal point, at
   least ``ba_distortion_min_observations`` of them. Checked over every image of the
-  camera (``camera_mode = "single"``: all images share one).
+  camera (``camera_mode = "single"``: all images share one). Off by default (0): on the
+  mixed scenes holding it biased every focal length (docs/benchmarks.md).
 
 All priors of one camera are one residual block (a Python cost function: slow per
 evaluation, but one per camera).
@@ -78,13 +79,29 @@ class IntrinsicsPrior(pyceres.CostFunction):
         return residuals, jacobian
 
     def Evaluate(self, parameters, residuals, jacobians) -> bool:  # noqa: N802 (pyceres' name)
-        params = np.asarray(parameters[0], dtype=np.float64)
-        if np.any(params[self.focal_idxs] <= 0):
+        # Called by Ceres at every evaluation: plain floats, no temporary arrays (numpy's
+        # per-call overhead made this ~50x slower than the arithmetic).
+        params = parameters[0]
+        n = self.num_params
+        row = 0
+        jac = None if jacobians is None else jacobians[0]
+        if jac is not None:
+            jac.fill(0.0)
+        if any(not float(params[i]) > 0 for i in self.focal_idxs):
             return False
-        r, jac = self.residuals_and_jacobian(params)
-        residuals[:] = r
-        if jacobians is not None and jacobians[0] is not None:
-            jacobians[0][:] = jac.ravel()
+        if self.prior_log_focal is not None:
+            focal = sum(float(params[i]) for i in self.focal_idxs) / len(self.focal_idxs)
+            residuals[0] = (math.log(focal) - self.prior_log_focal) / self.focal_sigma
+            if jac is not None:
+                value = 1.0 / (len(self.focal_idxs) * focal * self.focal_sigma)
+                for idx in self.focal_idxs:
+                    jac[idx] = value
+            row = 1
+        for idx in self.extra_idxs:
+            residuals[row] = float(params[idx]) / self.extra_sigma
+            if jac is not None:
+                jac[row * n + idx] = 1.0 / self.extra_sigma
+            row += 1
         return True
 
 
@@ -102,31 +119,44 @@ class PriorReport:
     manifolds: list[pyceres.Manifold] = field(default_factory=list)
 
 
-def _max_radius_ratio_counts(rec: pycolmap.Reconstruction, camera_id: int, min_radius: float) -> int:
-    """Observations (over the camera's registered images) farther than ``min_radius`` of the
-    half-diagonal from the principal point."""
-    camera = rec.cameras[camera_id]
-    half_diagonal = 0.5 * math.hypot(camera.width, camera.height)
-    centre = np.array([camera.principal_point_x, camera.principal_point_y])
+def _far_observations(
+    rec: pycolmap.Reconstruction, image_ids: list[int], min_radius: float, enough: int
+) -> int:
+    """Observations in ``image_ids`` (images of one camera) farther than ``min_radius`` of the
+    half-diagonal from the principal point; counting stops at ``enough``."""
     count = 0
-    for image_id in rec.reg_image_ids():
+    for image_id in image_ids:
         image = rec.images[image_id]
-        if image.camera_id != camera_id:
-            continue
+        camera = image.camera
+        half_diagonal = 0.5 * math.hypot(camera.width, camera.height)
+        centre = np.array([camera.principal_point_x, camera.principal_point_y])
         points2D = image.points2D
         xy = np.array([points2D[i].xy for i in image.get_observation_point2D_idxs()]).reshape(-1, 2)
         count += int(np.count_nonzero(np.linalg.norm(xy - centre, axis=1) >= min_radius * half_diagonal))
+        if count >= enough:
+            break
     return count
 
 
-def distortion_observable(rec: pycolmap.Reconstruction, camera_id: int, config: MapperConfig) -> bool:
+def _images_by_camera(rec: pycolmap.Reconstruction) -> dict[int, list[int]]:
+    images: dict[int, list[int]] = {}
+    for image_id in rec.reg_image_ids():
+        images.setdefault(rec.images[image_id].camera_id, []).append(image_id)
+    return images
+
+
+def distortion_observable(
+    rec: pycolmap.Reconstruction, camera_id: int, config: MapperConfig, image_ids: list[int] | None = None
+) -> bool:
     """Whether the camera's observations determine its distortion: at least
-    ``ba_distortion_min_observations`` of them (over all its registered images) lie farther than
-    ``ba_distortion_min_radius`` of the half-diagonal from the principal point."""
-    if config.ba_distortion_min_observations <= 0:
+    ``ba_distortion_min_observations`` of them (over all its registered images, or ``image_ids``)
+    lie farther than ``ba_distortion_min_radius`` of the half-diagonal from the principal point."""
+    enough = config.ba_distortion_min_observations
+    if enough <= 0:
         return True
-    count = _max_radius_ratio_counts(rec, camera_id, config.ba_distortion_min_radius)
-    return count >= config.ba_distortion_min_observations
+    if image_ids is None:
+        image_ids = _images_by_camera(rec).get(camera_id, [])
+    return _far_observations(rec, image_ids, config.ba_distortion_min_radius, enough) >= enough
 
 
 def _distortion_idxs(camera: pycolmap.Camera) -> list[int]:
@@ -169,6 +199,7 @@ def add_intrinsics_priors(
     constant. Values outside the bounds are clipped into them first.
     """
     report = PriorReport()
+    images_by_camera: dict[int, list[int]] | None = None
     for camera_id, camera in rec.cameras.items():
         params = camera.params
         if not problem.has_parameter_block(params) or problem.is_parameter_block_constant(params):
@@ -179,7 +210,9 @@ def add_intrinsics_priors(
             continue
         focal_idxs = [int(i) for i in camera.focal_length_idxs()]
         extra = [i for i in _distortion_idxs(camera) if i not in constant]
-        if extra and not distortion_observable(rec, camera_id, config):
+        if extra and images_by_camera is None:
+            images_by_camera = _images_by_camera(rec)
+        if extra and not distortion_observable(rec, camera_id, config, images_by_camera.get(camera_id, [])):
             values = np.array(params)
             values[extra] = 0.0
             camera.params = values
