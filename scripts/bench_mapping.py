@@ -69,7 +69,7 @@ import numpy as np
 import pycolmap
 
 from p35p_sfm.evaluate import evaluate_model, load_ground_truth
-from p35p_sfm.events import Observer
+from p35p_sfm.events import ModelFinished, Observer
 from p35p_sfm.features import FeaturesConfig, extract_features
 from p35p_sfm.io import atomic_path, write_json_atomic
 from p35p_sfm.mapper import MapperConfig, run_mapper
@@ -113,11 +113,28 @@ def build_database(
     return {"features_s": middle - start, "matching_s": time.perf_counter() - middle}
 
 
+#: ``--set KEY=VALUE`` overrides of our mapper's config (MapperConfig fields), parsed.
+MAPPER_OVERRIDES: dict[str, Any] = {}
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` (``mapper.`` prefix optional) → a MapperConfig field and its typed value."""
+    key, _, value = text.partition("=")
+    key = key.removeprefix("mapper.")
+    fields = {f.name: f for f in dataclasses.fields(MapperConfig)}
+    if key not in fields or not value:
+        raise argparse.ArgumentTypeError(f"not a mapper setting: {text!r}")
+    default = getattr(MapperConfig(), key)
+    if isinstance(default, bool):
+        return key, value.lower() in ("1", "true", "yes")
+    return key, type(default)(value)
+
+
 def run_ours(
     database: Path, num_threads: int, seed: int = 0, observers: Sequence[Observer] = ()
 ) -> tuple[list[pycolmap.Reconstruction], float, float]:
-    """Our mapper on ``database``: models (largest first), wall and CPU seconds."""
-    config = MapperConfig(num_threads=num_threads, extract_colors=False, seed=seed)
+    """Our mapper on ``database`` (with :data:`MAPPER_OVERRIDES`): models (largest first), wall and CPU seconds."""
+    config = MapperConfig(num_threads=num_threads, extract_colors=False, seed=seed, **MAPPER_OVERRIDES)
     wall, cpu = time.perf_counter(), time.process_time()
     models = run_mapper(database, None, config, observers)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
@@ -146,11 +163,11 @@ def run_pycolmap(
 
 
 def run_mapper_named(
-    method: str, database: Path, image_dir: Path, work: Path, num_threads: int
+    method: str, database: Path, image_dir: Path, work: Path, num_threads: int, observers: Sequence[Observer] = ()
 ) -> tuple[list[pycolmap.Reconstruction], float, float]:
     """One of :data:`MAPPERS` on ``database``: models (largest first), wall and CPU seconds."""
     if method == "ours":
-        return run_ours(database, num_threads)
+        return run_ours(database, num_threads, observers=observers)
     return run_pycolmap(method, database, image_dir, work / f"{method}_sparse", num_threads)
 
 
@@ -181,6 +198,34 @@ def measure(
     row["num_points3D"] = models[0].num_points3D()
     row["mean_reprojection_error"] = float(models[0].compute_mean_reprojection_error())
     return row
+
+
+def focal_sigma_coverage(
+    model: pycolmap.Reconstruction, truth: pycolmap.Reconstruction, sigmas: dict[int, float]
+) -> dict[str, Any]:
+    """Whether each image's stated σ_f covers its focal error: ``focal_sigma_covered`` (images with
+    |f − f_gt| ≤ 3 σ_f), ``focal_sigma_count`` (images with a σ_f and a ground truth),
+    ``focal_sigma_ratio_max`` (largest σ_f / f), ``focal_flagged`` (σ_f / f above the flag level)."""
+    truth_focal = {image.name: image.camera.mean_focal_length() for image in truth.images.values() if image.has_pose}
+    flag = MapperConfig(**MAPPER_OVERRIDES).focal_sigma_flag_ratio
+    covered = count = 0
+    ratios, flagged, per_image = [], [], {}
+    for image in model.images.values():
+        if not image.has_pose or image.camera_id not in sigmas or image.name not in truth_focal:
+            continue
+        focal, sigma = image.camera.mean_focal_length(), sigmas[image.camera_id]
+        error = abs(focal - truth_focal[image.name])
+        count += 1
+        covered += error <= 3 * sigma
+        ratios.append(sigma / focal)
+        per_image[image.name] = {"sigma": sigma, "error": error}
+        if sigma / focal > flag:
+            flagged.append(image.name)
+    return {
+        "focal_sigma_covered": covered, "focal_sigma_count": count,
+        "focal_sigma_ratio_max": max(ratios) if ratios else None, "focal_flagged": flagged,
+        "focal_sigmas": per_image,
+    }
 
 
 def focal_lengths(model: pycolmap.Reconstruction) -> dict[str, float]:
@@ -217,8 +262,15 @@ def bench_scene(
     for repeat in range(args.repeats):
         shift = repeat % len(methods)
         for method in methods[shift:] + methods[:shift]:
-            models, wall, cpu = run_mapper_named(method, work / f"{method}.db", image_dir, work, args.num_threads)
+            finished: list[ModelFinished] = []
+            observers = [lambda e: finished.append(e) if isinstance(e, ModelFinished) else None]
+            models, wall, cpu = run_mapper_named(
+                method, work / f"{method}.db", image_dir, work, args.num_threads, observers
+            )
             runs[method].append(measure(models, truth, num_images) | {"wall_s": wall, "cpu_s": cpu})
+            if method == "ours" and models and truth is not None:
+                sigmas = next((e.focal_sigmas for e in finished if e.reconstruction is models[0]), {})
+                runs[method][-1] |= focal_sigma_coverage(models[0], truth, sigmas)
             if models:
                 last[method] = models[0]
                 model_dir = work / f"{method}_model"
@@ -302,7 +354,9 @@ def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
         if key == "focal_lengths":
             continue
         values = [run.get(key) for run in runs]
-        if any(v is None for v in values):
+        if any(isinstance(v, (list, dict)) for v in values):  # per-image details: those of the last run
+            summary[key] = values[-1]
+        elif any(v is None for v in values):
             summary[key] = None
         elif key.startswith("num_"):
             summary[key] = min(values)
@@ -478,8 +532,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="mixed and far variants: one row per seed (default 0 1 2)")
     parser.add_argument("--mappers", nargs="+", choices=MAPPERS, default=list(MAPPERS),
                         help="mappers to run (default: all three)")
+    parser.add_argument("--set", dest="overrides", action="append", type=parse_override, default=[],
+                        metavar="KEY=VALUE", help="our mapper's settings, e.g. --set ba_priors=false (repeatable)")
+    parser.add_argument("--tag", default="", help="report name suffix: bench_mapping_<size>_<tag>.json")
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
+    MAPPER_OVERRIDES.update(dict(args.overrides))
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
     pycolmap.logging.minloglevel = 2
 
@@ -503,7 +561,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"no scene found in {data} (set P35P_DATA to the datasets folder)", file=sys.stderr)
         return 1
     print(format_table(report))
-    path = args.out / f"bench_mapping_{args.max_image_size}.json"
+    report["mapper_overrides"] = MAPPER_OVERRIDES
+    path = args.out / f"bench_mapping_{args.max_image_size}{'_' + args.tag if args.tag else ''}.json"
     write_json_atomic(path, report)
     print(f"wrote {path}")
     return 0
