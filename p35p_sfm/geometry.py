@@ -29,6 +29,7 @@ __all__ = [
     "estimate_pose_focal",
     "camera_from_estimate",
     "focal_bounds_from_field_of_view",
+    "relative_focal_sigma",
 ]
 
 
@@ -274,3 +275,52 @@ def camera_from_estimate(
     camera.principal_point_x, camera.principal_point_y = estimate.principal_point
     camera.has_prior_focal_length = False
     return camera
+
+
+def relative_focal_sigma(
+    points2D: np.ndarray,
+    points3D: np.ndarray,
+    cam_from_world: pycolmap.Rigid3d,
+    focal_length: float,
+    principal_point: Sequence[float] = (0.0, 0.0),
+) -> float:
+    """σ_f / f of a pose + focal fit on its inliers: the Gauss-Newton covariance of the 7 unknowns.
+
+    The residuals are the reprojection errors of ``points2D`` (pixels) under the pinhole camera
+    ``(cam_from_world, focal_length, principal_point)``; their variance is estimated from the
+    fit itself (``Σ r² / (2N − 7)``). Far, narrow-field views and inliers bunched near the
+    principal point give a large value: the focal trades against the distance there.
+    Infinite when fewer than 5 points lie in front of the camera or the normal matrix is singular.
+    """
+    x = _as_float64(points2D, "points2D") - np.asarray(_principal_point(principal_point))
+    world = _as_float64(points3D, "points3D")
+    cam = world @ cam_from_world.rotation.matrix().T + cam_from_world.translation
+    front = cam[:, 2] > 1e-12
+    x, cam = x[front], cam[front]
+    n = len(cam)
+    if n < 5:
+        return math.inf
+    f = float(focal_length)
+    inv_z = 1.0 / cam[:, 2]
+    u, v = cam[:, 0] * inv_z, cam[:, 1] * inv_z
+    residuals = np.concatenate([f * u - x[:, 0], f * v - x[:, 1]])
+    # d(projection)/d(camera point): f/z [[1, 0, -u], [0, 1, -v]]; camera point = exp(ω) R X + t.
+    du = f * inv_z[:, None] * np.column_stack([np.ones(n), np.zeros(n), -u])
+    dv = f * inv_z[:, None] * np.column_stack([np.zeros(n), np.ones(n), -v])
+
+    def d_rotation(d: np.ndarray) -> np.ndarray:  # d · (-[p]×) for each row, p = camera point (≈ R X)
+        return np.cross(cam, d)
+
+    jacobian = np.zeros((2 * n, 7))
+    jacobian[:n, :3], jacobian[n:, :3] = d_rotation(du), d_rotation(dv)
+    jacobian[:n, 3:6], jacobian[n:, 3:6] = du, dv
+    jacobian[:n, 6], jacobian[n:, 6] = u, v
+    # Scale the focal column to relative units (f · ∂/∂f): the result is σ_f / f directly.
+    jacobian[:, 6] *= f
+    variance = float(residuals @ residuals) / max(2 * n - 7, 1)
+    try:
+        covariance = np.linalg.inv(jacobian.T @ jacobian)
+    except np.linalg.LinAlgError:
+        return math.inf
+    value = variance * covariance[6, 6]
+    return math.sqrt(value) if np.isfinite(value) and value >= 0 else math.inf

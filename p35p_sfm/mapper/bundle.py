@@ -81,8 +81,10 @@ def _adjust_local_bundle_once(
         for i in image_ids:
             camera_id = rec.images[i].camera_id
             in_bundle[camera_id] = in_bundle.get(camera_id, 0) + 1
+        # ... and so do weak focal lengths (P3.5P with a large σ_f) until a re-estimate confirms them.
+        weak = session.weak_focal_camera_ids()
         for camera_id, count in in_bundle.items():
-            if count < per_camera.get(camera_id, 0):
+            if count < per_camera.get(camera_id, 0) or camera_id in weak:
                 ba_config.set_constant_cam_intrinsics(camera_id)
         frames_in_bundle: dict[int, int] = {}
         for frame_id in frame_ids:

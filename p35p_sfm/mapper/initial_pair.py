@@ -180,6 +180,69 @@ def _grid_search(cost, dims: int, low: float, high: float, steps: int) -> tuple[
 _PLANAR_INLIER_RATIO = 0.8
 
 
+@dataclass
+class _TwoViewModels:
+    """F and H of a pair's verified matches (principal-point-centred pixels)."""
+
+    matches: np.ndarray  # (N, 2) point2D indices
+    x1: np.ndarray
+    x2: np.ndarray
+    fundamental: dict
+    homography: dict | None
+
+    @property
+    def homography_ratio(self) -> float:
+        """H inliers / F inliers: near 1 when one plane explains the matches."""
+        if self.homography is None:
+            return 0.0
+        return self.homography["num_inliers"] / max(self.fundamental["num_inliers"], 1)
+
+
+def _two_view_models(session: MappingSession, image_id1: int, image_id2: int) -> _TwoViewModels | None:
+    """F and H of a pair (cached per session); None when F has fewer inliers than a registration needs."""
+    key = (image_id1, image_id2)
+    if key in session.two_view_models:
+        return session.two_view_models[key]
+    config = session.config
+    matches = session.correspondence_graph.extract_matches_between_images(image_id1, image_id2)
+    x1 = _centred_keypoints(session, image_id1)[matches[:, 0]]
+    x2 = _centred_keypoints(session, image_id2)[matches[:, 1]]
+    # The matches are verified already (inlier ratio near 1): pycolmap's default of at least
+    # 1000 trials would cost more than the rest of the fit. Capped: the homography of a
+    # non-planar pair finds few inliers and would use every trial.
+    ransac = pycolmap.RANSACOptions(
+        max_error=config.init_max_error, random_seed=config.seed, min_num_trials=100, max_num_trials=2000
+    )
+    fundamental = pycolmap.estimate_fundamental_matrix(x1, x2, ransac)
+    models = None
+    if fundamental is not None and fundamental["num_inliers"] >= config.abs_pose_min_num_inliers:
+        homography = pycolmap.estimate_homography_matrix(x1, x2, ransac)
+        models = _TwoViewModels(matches, x1, x2, fundamental, homography)
+    session.two_view_models[key] = models
+    return models
+
+
+def pair_fixes_focals(session: MappingSession, image_id1: int, image_id2: int) -> bool:
+    """Whether the pair's geometry can fix its untrusted focal lengths.
+
+    Two unknown focal lengths (distinct cameras) need a pair that is not dominated
+    by one plane: H inliers below ``init_max_homography_ratio`` × F inliers (as
+    COLMAP's two-view classification tells planar from general). A pair with a
+    trusted focal, or one shared camera, needs no more than the third view.
+    """
+    rec = session.reconstruction
+    camera1 = rec.cameras[rec.images[image_id1].camera_id]
+    camera2 = rec.cameras[rec.images[image_id2].camera_id]
+    if camera1.camera_id == camera2.camera_id:
+        return True
+    if _focal_is_trusted(session, camera1) or _focal_is_trusted(session, camera2):
+        return True
+    models = _two_view_models(session, image_id1, image_id2)
+    if models is None:
+        return True  # no F to judge by: calibration fails anyway and the registration decides
+    return models.homography_ratio < session.config.init_max_homography_ratio
+
+
 def calibrate_initial_pair(
     session: MappingSession, image_id1: int, image_id2: int
 ) -> tuple[float, float, pycolmap.Rigid3d] | None:
@@ -211,22 +274,13 @@ def calibrate_initial_pair(
     free2 = not _focal_is_trusted(session, camera2)
     if not (free1 or free2):
         return None
-    matches = session.correspondence_graph.extract_matches_between_images(image_id1, image_id2)
-    x1 = _centred_keypoints(session, image_id1)[matches[:, 0]]
-    x2 = _centred_keypoints(session, image_id2)[matches[:, 1]]
-    # The matches are verified already (inlier ratio near 1): pycolmap's default of at least
-    # 1000 trials would cost more than the rest of the fit. Capped: the homography of a
-    # non-planar pair finds few inliers and would use every trial.
-    ransac = pycolmap.RANSACOptions(
-        max_error=config.init_max_error, random_seed=config.seed, min_num_trials=100, max_num_trials=2000
-    )
-    fundamental = pycolmap.estimate_fundamental_matrix(x1, x2, ransac)
-    if fundamental is None or fundamental["num_inliers"] < config.abs_pose_min_num_inliers:
+    models = _two_view_models(session, image_id1, image_id2)
+    if models is None:
         return None
-    homography = pycolmap.estimate_homography_matrix(x1, x2, ransac)
-    planar = homography is not None and homography["num_inliers"] >= _PLANAR_INLIER_RATIO * fundamental["num_inliers"]
+    fundamental, homography = models.fundamental, models.homography
+    planar = models.homography_ratio >= _PLANAR_INLIER_RATIO
     inliers = np.asarray((homography if planar else fundamental)["inlier_mask"], dtype=bool)
-    matches, x1, x2 = matches[inliers], x1[inliers], x2[inliers]
+    matches, x1, x2 = models.matches[inliers], models.x1[inliers], models.x2[inliers]
     # A plane leaves one more focal free after three views: it takes a fourth to judge.
     views = _scoring_views(session, image_id1, image_id2, matches[:, 0], count=2)
     if not views or (planar and len(views) < 2):
@@ -299,16 +353,27 @@ def calibrate_initial_pair(
 
 
 def _find_initial_pair(session: MappingSession) -> tuple[int, int, pycolmap.Rigid3d] | None:
-    """The next untried initial pair, relaxing the requirements when none is left."""
+    """The next untried initial pair, relaxing the requirements when none is left.
+
+    A pair that cannot fix its two unknown focal lengths (:func:`pair_fixes_focals`)
+    is passed over while another pair is left, relaxed or not.
+    """
     mapper = session.mapper
     options = session.mapper_options
+    check = session.config.init_calibrate_focal
+    planar: tuple[int, int, pycolmap.Rigid3d] | None = None  # the first planar pair: the last resort
     while True:
         found = mapper.find_initial_image_pair(options, -1, -1)  # -1: let the mapper choose
         if found is not None:
             (image_id1, image_id2), cam2_from_cam1 = found
-            return image_id1, image_id2, cam2_from_cam1
+            if not check or pair_fixes_focals(session, image_id1, image_id2):
+                return image_id1, image_id2, cam2_from_cam1
+            # The mapper does not offer a pair twice: keep it in case no better one is left.
+            logger.info("initial pair %d + %d: planar, cannot fix two focal lengths", image_id1, image_id2)
+            planar = planar or (image_id1, image_id2, cam2_from_cam1)
+            continue
         if session.init_relaxations >= session.config.init_num_relaxations:
-            return None
+            return planar
         # Like stock COLMAP: halve the minimum inliers, then the minimum angle, in turn.
         session.init_relaxations += 1
         if session.init_relaxations % 2 == 1:

@@ -29,6 +29,9 @@ class MapperConfig:
     init_focal_search_min_ratio: float = 0.35  # search range, multiples of max(width, height)
     init_focal_search_max_ratio: float = 6.0
     init_focal_search_steps: int = 15
+    # A pair of two unknown focal lengths whose homography explains this share of its fundamental
+    # matrix's inliers lies on one plane, which cannot fix both: used only when no other pair is left.
+    init_max_homography_ratio: float = 0.8
     # Registration of the next images
     abs_pose_max_error: float = 8.0  # pixels, RANSAC inlier threshold
     abs_pose_min_num_inliers: int = 30
@@ -42,6 +45,11 @@ class MapperConfig:
     min_focal_ratio: float = 0.1  # plausible focal range, multiples of max(width, height)
     max_focal_ratio: float = 10.0
     max_extra_param: float = 1.0  # larger distortion parameters mark a camera as bogus
+    # Focal lengths committed on evidence: a P3.5P focal with σ_f / f above this (Gauss-Newton
+    # covariance of the pose + focal fit) is weak: held in local BA until a re-estimate is sure.
+    focal_weak_sigma: float = 0.02
+    focal_revisit: bool = True  # re-estimate focal lengths (P3.5P on the grown model) before global BA
+    focal_revisit_min_change: float = 0.03  # relative change (and > 3 σ) that resets a focal length
     # Triangulation
     tri_min_angle: float = 1.5  # degrees
     tri_create_max_angle_error: float = 2.0  # degrees
@@ -88,6 +96,7 @@ class MapperConfig:
             "max_reg_trials", "ba_local_max_num_iterations", "ba_local_max_refinements",
             "ba_global_max_num_iterations", "ba_global_max_refinements", "max_num_models",
             "filter_max_reproj_error", "exif_focal_sigma", "init_max_reg_trials", "init_num_trials",
+            "init_max_homography_ratio", "focal_weak_sigma", "focal_revisit_min_change",
         )
         for name in positive:
             if not getattr(self, name) > 0:

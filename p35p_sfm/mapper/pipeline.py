@@ -13,10 +13,17 @@ from ..events import ModelFinished, Observer
 from .bundle import _GrowthSchedule, adjust_local_bundle, refine_globally
 from .initial_pair import InitOutcome, _initialize
 from .options import MapperConfig
-from .registration import register_image
+from .registration import register_image, revisit_focals
 from .session import MappingSession, read_keypoints
 
 logger = logging.getLogger(__name__)
+
+
+def _refine_globally(session: MappingSession) -> None:
+    """Global refinement, preceded by the focal re-estimates (``focal_revisit``) it continues from."""
+    if session.config.focal_revisit:
+        revisit_focals(session)
+    refine_globally(session)
 
 
 def _grow_model(session: MappingSession) -> None:
@@ -52,7 +59,7 @@ def _grow_model(session: MappingSession) -> None:
             if refined_since_last_registration:
                 break
             # A global refinement may rescue the failed images: retry them once after it.
-            refine_globally(session)
+            _refine_globally(session)
             schedule.mark(rec)
             refined_since_last_registration = True
             epoch += 1
@@ -69,7 +76,7 @@ def _grow_model(session: MappingSession) -> None:
         # (robust, then plain, with the same merging, completion and filtering): the global
         # refinement waits until the model outgrows the bundle.
         if schedule.due(rec) and local.num_images < rec.num_reg_images():
-            refine_globally(session)
+            _refine_globally(session)
             schedule.mark(rec)
             refined_since_last_registration = True
 

@@ -17,7 +17,7 @@ import numpy as np
 import pycolmap
 
 from ..events import ImageRegistered
-from ..geometry import RansacOptions, estimate_pose_focal
+from ..geometry import RansacOptions, estimate_pose_focal, relative_focal_sigma
 from .options import MapperConfig
 from .session import MappingSession
 
@@ -38,6 +38,7 @@ class RegistrationResult:
     num_correspondences: int = 0
     num_inliers: int = 0
     focal_length: float = math.nan
+    focal_sigma: float = math.nan  # σ_f / f of a P3.5P focal (Gauss-Newton, on the inliers)
     points2D: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (N, 2) pixels of the 2D-3D matches
     points3D: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (N, 3) their 3D points, as matched
     inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (N,)
@@ -178,6 +179,16 @@ def _estimate_with_unknown_focal(
     return estimate.cam_from_world, np.asarray(estimate.inlier_mask, dtype=bool)
 
 
+def _focal_sigma_of(
+    camera: pycolmap.Camera, points2D: np.ndarray, points3D: np.ndarray, cam_from_world: pycolmap.Rigid3d
+) -> float:
+    """σ_f / f of ``camera``'s focal from a pose fit on these inliers (distortion ignored)."""
+    return relative_focal_sigma(
+        points2D, points3D, cam_from_world, camera.mean_focal_length(),
+        (camera.principal_point_x, camera.principal_point_y),
+    )
+
+
 def _estimate_with_known_focal(
     session: MappingSession,
     camera: pycolmap.Camera,
@@ -265,6 +276,10 @@ def register_image(
             result.num_inliers, result.inlier_mask = int(inlier_mask.sum()), inlier_mask
             result.focal_length = camera.mean_focal_length()
             if result.num_inliers >= min_inliers:
+                if estimate:
+                    result.focal_sigma = _focal_sigma_of(
+                        camera, points2D[inlier_mask], points3D[inlier_mask], cam_from_world
+                    )
                 break
             reasons.append(f"{result.estimator}: {result.num_inliers} inliers < {min_inliers:.0f}")
         else:
@@ -276,13 +291,16 @@ def register_image(
 
     rec.frames[image.frame_id].set_cam_from_world(image.camera_id, cam_from_world)
     session.observation_manager.register_frame(image.frame_id)
+    if math.isfinite(result.focal_sigma) or result.estimator == "p35p":
+        session.focal_sigma[image_id] = result.focal_sigma if math.isfinite(result.focal_sigma) else math.inf
     _continue_tracks(session, image_id, point2D_idxs[inlier_mask], point3D_ids[inlier_mask])
     session.mapper.triangulate_image(session.triangulation_options, image_id)
     result.registered = True
     _notify_registered(session, result)
     logger.info(
-        "registered %s (%s, %d/%d inliers, focal %.1f): %d images, %d points",
+        "registered %s (%s, %d/%d inliers, focal %.1f ± %.1f %%): %d images, %d points",
         image.name, result.estimator, result.num_inliers, len(inlier_mask), result.focal_length,
+        100 * result.focal_sigma,
         rec.num_reg_images(), rec.num_points3D(),
     )
     return result
@@ -301,3 +319,74 @@ def _continue_tracks(session: MappingSession, image_id: int, point2D_idxs: np.nd
         used3D.add(point3D_id)
         manager.add_observation(point3D_id, pycolmap.TrackElement(image_id, point2D_idx))
         triangulator.add_modified_point3D(point3D_id)
+
+
+#: Fewest observations (each on a track seen by two other images) a focal re-estimate needs.
+_REVISIT_MIN_TRACK_LENGTH = 3
+
+
+def revisit_focals(session: MappingSession) -> list[int]:
+    """Re-estimate P3.5P focal lengths against the grown model; reset those that disagree.
+
+    For every registered image whose focal came from P3.5P (its camera not shared
+    with another registered image), P3.5P runs again on its
+    observations of points that two other images also see (so fixed mostly by
+    evidence other than its own), undistorted with the camera's current radial
+    term. Where the re-estimate is sure (σ_f / f at most ``focal_weak_sigma``)
+    and moves the focal by more than ``focal_revisit_min_change`` and 3 σ, the
+    camera takes it and the frame its pose: the next bundle adjustment continues
+    from there. Every re-estimate also updates the image's σ_f / f, so weak
+    images are released from being held once the model around them is sure.
+
+    Returns:
+        The ids of the images whose focal length was reset.
+    """
+    config = session.config
+    rec = session.reconstruction
+    per_camera: dict[int, int] = {}
+    for i in rec.reg_image_ids():
+        per_camera[rec.images[i].camera_id] = per_camera.get(rec.images[i].camera_id, 0) + 1
+    points3D = rec.points3D
+    reset = []
+    for image_id in sorted(session.focal_sigma):
+        image = rec.images[image_id]
+        if not image.has_pose or per_camera.get(image.camera_id, 0) != 1:
+            continue
+        camera = rec.cameras[image.camera_id]
+        idxs, xyz = [], []
+        for idx, point2D in enumerate(image.points2D):
+            if point2D.has_point3D():
+                point = points3D[point2D.point3D_id]
+                if point.track.length() >= _REVISIT_MIN_TRACK_LENGTH:
+                    idxs.append(idx)
+                    xyz.append(point.xyz)
+        if len(idxs) < config.abs_pose_min_num_inliers:
+            continue
+        focal = camera.mean_focal_length()
+        centre = np.array([camera.principal_point_x, camera.principal_point_y])
+        # Undistorted pixels at the current focal: P3.5P is a pinhole model.
+        normalised = camera.cam_from_img(session.keypoints(image_id)[np.array(idxs)])
+        undistorted = focal * normalised + centre
+        xyz = np.array(xyz)
+        options = _ransac_options(config, camera, config.seed * 1_000_003 + image_id)
+        estimate = estimate_pose_focal(undistorted, xyz, centre, max_error=config.abs_pose_max_error, options=options)
+        if estimate is None or estimate.num_inliers < config.abs_pose_min_num_inliers:
+            continue
+        inliers = np.asarray(estimate.inlier_mask, dtype=bool)
+        sigma = relative_focal_sigma(
+            undistorted[inliers], xyz[inliers], estimate.cam_from_world, estimate.focal_length, centre
+        )
+        change = estimate.focal_length / focal - 1.0
+        if sigma <= config.focal_weak_sigma and abs(change) > max(config.focal_revisit_min_change, 3 * sigma):
+            params = np.array(camera.params, dtype=np.float64)
+            params[list(camera.focal_length_idxs())] = estimate.focal_length
+            camera.params = params
+            rec.frames[image.frame_id].set_cam_from_world(image.camera_id, estimate.cam_from_world)
+            reset.append(image_id)
+            logger.info(
+                "focal of %s reset %.1f -> %.1f (%+.1f %%, sigma %.1f %%, %d/%d inliers)",
+                image.name, focal, estimate.focal_length, 100 * change, 100 * sigma, estimate.num_inliers, len(idxs),
+            )
+        session.focal_sigma[image_id] = sigma
+    return reset
+

@@ -41,12 +41,17 @@ class MappingSession:
         self.mapper_frame_ids: set[int] = set()
         #: How often the initial-pair requirements have been relaxed.
         self.init_relaxations = 0
+        #: σ_f / f of the focal each P3.5P-registered image got (or its last re-estimate).
+        self.focal_sigma: dict[int, float] = {}
+        #: Two-view models (F, H, inliers) of the initial pairs looked at, per (image1, image2).
+        self.two_view_models: dict[tuple[int, int], object] = {}
 
     # -- model lifetime
     def begin_model(self, reconstruction: pycolmap.Reconstruction) -> None:
         """Attach ``reconstruction`` (empty, or an existing model) and load the database into it."""
         self.mapper.begin_reconstruction(reconstruction)
         self._reconstruction = reconstruction
+        self.focal_sigma = {}
 
     def end_model(self, discard: bool = False) -> None:
         """Detach the current model; ``discard=True`` de-registers all its frames first."""
@@ -61,6 +66,14 @@ class MappingSession:
         self.mapper.end_reconstruction(discard)
         self._reconstruction = None
         self.mapper_frame_ids = set()
+
+    def weak_focal_camera_ids(self) -> set[int]:
+        """Cameras of images whose focal is not yet sure (σ_f / f above ``config.focal_weak_sigma``)."""
+        rec = self.reconstruction
+        limit = self.config.focal_weak_sigma
+        return {
+            rec.images[i].camera_id for i, sigma in self.focal_sigma.items() if sigma > limit and i in rec.images
+        }
 
     # -- views of pycolmap's state
     @property
