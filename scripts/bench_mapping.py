@@ -62,6 +62,7 @@ import shutil
 import statistics
 import sys
 import time
+import tomllib
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
@@ -113,11 +114,15 @@ def build_database(
     return {"features_s": middle - start, "matching_s": time.perf_counter() - middle}
 
 
+#: ``--ours-set`` overrides of our mapper's config (key -> value), for A/B runs of its options.
+OURS_OVERRIDES: dict[str, Any] = {}
+
+
 def run_ours(
     database: Path, num_threads: int, seed: int = 0, observers: Sequence[Observer] = ()
 ) -> tuple[list[pycolmap.Reconstruction], float, float]:
     """Our mapper on ``database``: models (largest first), wall and CPU seconds."""
-    config = MapperConfig(num_threads=num_threads, extract_colors=False, seed=seed)
+    config = MapperConfig(num_threads=num_threads, extract_colors=False, seed=seed, **OURS_OVERRIDES)
     wall, cpu = time.perf_counter(), time.process_time()
     models = run_mapper(database, None, config, observers)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
@@ -478,8 +483,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="mixed and far variants: one row per seed (default 0 1 2)")
     parser.add_argument("--mappers", nargs="+", choices=MAPPERS, default=list(MAPPERS),
                         help="mappers to run (default: all three)")
+    parser.add_argument("--ours-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a [mapper] key of our mapper (TOML value), e.g. focal_revisit=false")
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
+    for item in args.ours_set:
+        key, _, value = item.partition("=")
+        OURS_OVERRIDES[key.strip()] = tomllib.loads(f"v = {value.strip()}")["v"]
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
     pycolmap.logging.minloglevel = 2
 
@@ -487,7 +497,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     work = args.out / str(args.max_image_size)
     report: dict[str, Any] = {
         "max_image_size": args.max_image_size, "num_threads": args.num_threads, "repeats": args.repeats,
-        "pycolmap": pycolmap.__version__, "data": str(data), "scenes": {},
+        "pycolmap": pycolmap.__version__, "data": str(data), "ours_overrides": OURS_OVERRIDES, "scenes": {},
     }
     for scene in args.scenes:
         name = FOUNTAIN if scene.startswith("fountain") else SACRE_COEUR if scene == "sacre-coeur" else LUND_DOOR
