@@ -9,6 +9,7 @@ the image's other matches are triangulated.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -346,29 +347,35 @@ def revisit_focals(session: MappingSession) -> list[int]:
     per_camera: dict[int, int] = {}
     for i in rec.reg_image_ids():
         per_camera[rec.images[i].camera_id] = per_camera.get(rec.images[i].camera_id, 0) + 1
-    points3D = rec.points3D
+    # One pass over the points: those that two other images see too, with their positions.
+    well_seen = {
+        point3D_id: point.xyz
+        for point3D_id, point in rec.points3D.items()
+        if point.track.length() >= _REVISIT_MIN_TRACK_LENGTH
+    }
     reset = []
     for image_id in sorted(session.focal_sigma):
         image = rec.images[image_id]
         if not image.has_pose or per_camera.get(image.camera_id, 0) != 1:
             continue
         camera = rec.cameras[image.camera_id]
-        idxs, xyz = [], []
-        for idx, point2D in enumerate(image.points2D):
-            if point2D.has_point3D():
-                point = points3D[point2D.point3D_id]
-                if point.track.length() >= _REVISIT_MIN_TRACK_LENGTH:
-                    idxs.append(idx)
-                    xyz.append(point.xyz)
+        observed = np.asarray(image.get_observation_point2D_idxs(), dtype=np.int64)
+        point3D_ids = _point3D_ids_at(image, observed).tolist()
+        keep = [k for k, point3D_id in enumerate(point3D_ids) if point3D_id in well_seen]
+        idxs = observed[keep]
+        xyz = [well_seen[point3D_ids[k]] for k in keep]
         if len(idxs) < config.abs_pose_min_num_inliers:
             continue
         focal = camera.mean_focal_length()
         centre = np.array([camera.principal_point_x, camera.principal_point_y])
         # Undistorted pixels at the current focal: P3.5P is a pinhole model.
-        normalised = camera.cam_from_img(session.keypoints(image_id)[np.array(idxs)])
+        normalised = camera.cam_from_img(session.keypoints(image_id)[idxs])
         undistorted = focal * normalised + centre
         xyz = np.array(xyz)
-        options = _ransac_options(config, camera, config.seed * 1_000_003 + image_id)
+        # The observations passed bundle adjustment and filtering: nearly all are inliers.
+        options = dataclasses.replace(
+            _ransac_options(config, camera, config.seed * 1_000_003 + image_id), max_iterations=200
+        )
         estimate = estimate_pose_focal(undistorted, xyz, centre, max_error=config.abs_pose_max_error, options=options)
         if estimate is None or estimate.num_inliers < config.abs_pose_min_num_inliers:
             continue
