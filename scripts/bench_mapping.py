@@ -545,7 +545,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     work = args.out / str(args.max_image_size)
     report: dict[str, Any] = {
         "max_image_size": args.max_image_size, "num_threads": args.num_threads, "repeats": args.repeats,
-        "pycolmap": pycolmap.__version__, "data": str(data), "scenes": {},
+        "pycolmap": pycolmap.__version__, "data": str(data), "ours_overrides": MAPPER_OVERRIDES, "scenes": {},
     }
     for scene in args.scenes:
         name = FOUNTAIN if scene.startswith("fountain") else SACRE_COEUR if scene == "sacre-coeur" else LUND_DOOR
