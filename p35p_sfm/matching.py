@@ -1,16 +1,22 @@
 """Feature matching: SIFT matches and their geometric verification for image pairs in the database.
 
-All pairs are matched for small sets, neighbours in name order for large or video-like ones.
-Pairs already matched and verified are kept; when all of them are, the step does nothing.
+Which pairs: all of them for small sets; beyond ``exhaustive_max_images``, the most similar
+images of each image by vocabulary-tree retrieval (a vocabulary trained on the collection's own
+descriptors, or a given one), or neighbours in name order when the images are evidently a
+sequence (video frames) or sequential matching is asked for. Pairs already matched and verified
+are kept; when all of them are, the step does nothing.
 """
 
 from __future__ import annotations
 
 import logging
+import re
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Sequence
 
+import numpy as np
 import pycolmap
 
 from .errors import PipelineError
@@ -23,75 +29,274 @@ logger = logging.getLogger(__name__)
 class MatchingConfig:
     """Settings of matching (config section ``[matching]``)."""
 
-    method: Literal["auto", "exhaustive", "sequential"] = "auto"
-    exhaustive_max_images: int = 100  # "auto" matches all pairs up to this many images, else sequential
+    method: Literal["auto", "exhaustive", "sequential", "vocabtree"] = "auto"
+    exhaustive_max_images: int = 100  # "auto" matches all pairs up to this many images
     sequential_overlap: int = 10  # sequential: each image is matched with this many successors
     sequential_quadratic_overlap: bool = True  # sequential: also successors at distances 2^k
+    vocabtree_num_images: int = 30  # vocabtree: each image is matched with this many most similar ones
+    vocabtree_num_visual_words: int = 4096  # vocabulary trained on the collection (at most)
+    vocabtree_path: str = ""  # a vocabulary file (pycolmap VisualIndex) to use instead; "": train one
     num_threads: int = -1  # -1: all cores
+    seed: int = 0  # RANSAC seed of the geometric verification (repeatable per pair); -1: random
 
     def __post_init__(self) -> None:
-        for name in ("exhaustive_max_images", "sequential_overlap"):
+        for name in ("exhaustive_max_images", "sequential_overlap", "vocabtree_num_images"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.vocabtree_num_visual_words < 16:
+            raise ValueError(f"vocabtree_num_visual_words must be at least 16, got {self.vocabtree_num_visual_words}")
         if self.num_threads == 0 or self.num_threads < -1:
             raise ValueError(f"num_threads must be -1 (all cores) or at least 1, got {self.num_threads}")
+        if self.seed < -1:
+            raise ValueError(f"seed must be -1 (random) or 0 or more, got {self.seed}")
 
 
-def matching_method(config: MatchingConfig, num_images: int) -> Literal["exhaustive", "sequential"]:
-    """The method ``config`` asks for, with "auto" resolved for ``num_images`` images."""
+Method = Literal["exhaustive", "sequential", "vocabtree"]
+
+
+def matching_method(
+    config: MatchingConfig, names: Sequence[str] | int, times: Sequence[str | None] | None = None
+) -> Method:
+    """The method ``config`` asks for, with "auto" resolved for the images ``names``.
+
+    "auto": exhaustive up to ``config.exhaustive_max_images`` images; beyond, sequential when the
+    images are evidently a sequence (:func:`looks_like_sequence`, with their EXIF ``times`` in
+    name order if known), else vocabulary-tree retrieval. An image count alone never gives
+    sequential.
+    """
     if config.method != "auto":
         return config.method
-    return "exhaustive" if num_images <= config.exhaustive_max_images else "sequential"
+    num_images = names if isinstance(names, int) else len(names)
+    if num_images <= config.exhaustive_max_images:
+        return "exhaustive"
+    if not isinstance(names, int) and looks_like_sequence(names, times):
+        return "sequential"
+    return "vocabtree"
 
 
-def match_features(database_path: Path, config: MatchingConfig) -> None:
+_FRAME_NUMBER = re.compile(r"^(.*?)(\d+)(\D*)$")
+
+
+def looks_like_sequence(names: Sequence[str], times: Sequence[str | None] | None = None) -> bool:
+    """Whether ``names`` look like the frames of one video: one prefix and suffix around a frame
+    number that grows by the same step from name to name (in name order), and — where EXIF
+    times are known (``times``, aligned with ``names``) — times that never go back.
+
+    Photos from phones (``IMG_0412.jpg``, ``PXL_…``; gaps in the numbers, several prefixes) and
+    random names are not a sequence.
+    """
+    ordered = sorted(range(len(names)), key=lambda k: names[k])
+    parts = [_FRAME_NUMBER.match(Path(names[k]).as_posix()) for k in ordered]
+    if len(names) < 3 or any(part is None for part in parts):
+        return False
+    if len({(part.group(1), part.group(3)) for part in parts}) != 1:
+        return False
+    steps = np.diff([int(part.group(2)) for part in parts])
+    if steps[0] <= 0 or np.any(steps != steps[0]):
+        return False
+    if times is not None:
+        known = [times[k] for k in ordered if times[k]]
+        if any(later < earlier for earlier, later in zip(known, known[1:])):
+            return False
+    return True
+
+
+def exif_times(image_dir: Path, names: Sequence[str]) -> list[str | None]:
+    """The EXIF DateTimeOriginal (else DateTime) of each image, ``None`` where unknown.
+
+    Read with Pillow when it is installed; without it every time is unknown.
+    """
+    try:
+        from PIL import Image
+    except ImportError:
+        return [None] * len(names)
+    times: list[str | None] = []
+    for name in names:
+        try:
+            with Image.open(Path(image_dir) / name) as image:
+                exif = image.getexif()
+                value = exif.get_ifd(0x8769).get(0x9003) or exif.get(0x0132)
+        except Exception:  # noqa: BLE001 - unreadable or no EXIF: unknown
+            value = None
+        times.append(str(value) if value else None)
+    return times
+
+
+def train_visual_index(
+    descriptors: Sequence[np.ndarray], num_visual_words: int, num_threads: int, path: Path, seed: int = 0
+) -> pycolmap.VisualIndex:
+    """Train a vocabulary (pycolmap ``VisualIndex``) on SIFT ``descriptors`` (one array per image),
+    write it to ``path`` and return it.
+
+    About 50 training descriptors per word, at most ``num_visual_words`` words: enough for
+    k-means, whose time grows with both; a fixed subsample (``seed``) keeps it repeatable.
+    """
+    rng = np.random.default_rng(seed)
+    training = np.concatenate([d[d.any(axis=1)] for d in descriptors]).astype(np.float32)
+    num_words = max(16, min(num_visual_words, len(training) // 50))
+    if len(training) > 50 * num_words:
+        training = training[rng.choice(len(training), 50 * num_words, replace=False)]
+    index = pycolmap.VisualIndex.create(128, 64)
+    build = pycolmap.VisualIndex.BuildOptions()
+    build.num_visual_words = num_words
+    build.num_iterations = 10
+    build.num_rounds = 1
+    build.num_threads = num_threads
+    index.build(build, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, training))
+    index.write(path)
+    logger.info("visual index of %d words trained on %d descriptors", index.num_visual_words(), len(training))
+    return index
+
+
+def match_features(database_path: Path, config: MatchingConfig, image_dir: Path | None = None) -> None:
     """Match and geometrically verify the image pairs of the database at ``database_path`` (CPU).
 
+    ``image_dir`` (the photos) lets "auto" read EXIF times to tell a video from a collection.
     Does nothing when every pair the method would produce is already matched and verified.
     Raises PipelineError when the database is missing or has fewer than two images with features.
     """
     database_path = Path(database_path)
-    if not database_path.is_file():
-        raise PipelineError(f"database not found: {database_path} (extract features first)")
-    num_with_features = sum(count > 0 for count in keypoint_counts(database_path).values())
-    if num_with_features < 2:
-        raise PipelineError(
-            f"{database_path} has {num_with_features} image(s) with features: matching needs two or more"
-        )
-    with pycolmap.Database.open(database_path) as db:
-        method = matching_method(config, db.num_images())
-        pairing = _pairing_options(config, method)
-        generator = (
-            pycolmap.ExhaustivePairGenerator(pairing, db)
-            if method == "exhaustive"
-            else pycolmap.SequentialPairGenerator(pairing, db)
-        )
-        pairs = generator.all_pairs()
-        missing = sum(not (db.exists_matches(*pair) and db.exists_two_view_geometry(*pair)) for pair in pairs)
-    if not missing:
-        logger.info("all %d image pairs already matched in %s", len(pairs), database_path)
-        return
-
-    logger.info("matching %d of %d image pairs (%s)", missing, len(pairs), method)
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = config.num_threads
-    matching.use_gpu = False
-    match = pycolmap.match_exhaustive if method == "exhaustive" else pycolmap.match_sequential
-    # pycolmap itself skips the pairs already in the database, so only the missing ones are matched.
-    match(database_path, matching, pairing, pycolmap.TwoViewGeometryOptions(), device=pycolmap.Device.cpu)
-
+    with tempfile.TemporaryDirectory(prefix="p35p-matching-") as scratch:
+        method, pairing, missing = plan_missing_pairs(database_path, config, Path(scratch), image_dir)
+        if not missing:
+            return
+        match = {
+            "exhaustive": pycolmap.match_exhaustive,
+            "sequential": pycolmap.match_sequential,
+            "vocabtree": pycolmap.match_vocabtree,
+        }[method]
+        # pycolmap itself skips the pairs already in the database, so only the missing ones are matched.
+        match(database_path, feature_matching_options(config), pairing, two_view_geometry_options(config),
+              device=pycolmap.Device.cpu)
     with pycolmap.Database.open(database_path) as db:
         if db.num_verified_image_pairs() == 0:
             logger.warning("no image pair of %s passed geometric verification", database_path)
 
 
-def _pairing_options(
-    config: MatchingConfig, method: Literal["exhaustive", "sequential"]
-) -> pycolmap.ExhaustivePairingOptions | pycolmap.SequentialPairingOptions:
+def feature_matching_options(config: MatchingConfig) -> pycolmap.FeatureMatchingOptions:
+    """pycolmap's matching options for ``config``, on the CPU."""
+    options = pycolmap.FeatureMatchingOptions()
+    options.num_threads = config.num_threads
+    options.use_gpu = False
+    return options
+
+
+def two_view_geometry_options(config: MatchingConfig) -> pycolmap.TwoViewGeometryOptions:
+    """pycolmap's verification options for ``config``: its RANSAC seeded, so that a pair verifies
+    the same way whichever process or batch it is matched in."""
+    options = pycolmap.TwoViewGeometryOptions()
+    options.ransac.random_seed = config.seed
+    return options
+
+
+Pairing = pycolmap.ExhaustivePairingOptions | pycolmap.SequentialPairingOptions | pycolmap.VocabTreePairingOptions
+
+
+def plan_pairs(
+    database_path: Path, config: MatchingConfig, scratch_dir: Path, image_dir: Path | None = None
+) -> tuple[Method, Pairing, list[tuple[int, int]]]:
+    """The method, its pycolmap pairing options and the image id pairs it matches in the database.
+
+    A vocabulary trained on the collection is written to ``scratch_dir`` (the pairing options
+    point to it). Raises PipelineError when the database is missing or has fewer than two images
+    with features.
+    """
+    database_path = Path(database_path)
+    if not database_path.is_file():
+        raise PipelineError(f"database not found: {database_path} (extract features first)")
+    counts = keypoint_counts(database_path)
+    with_features = sorted(name for name, count in counts.items() if count > 0)
+    if len(with_features) < 2:
+        raise PipelineError(
+            f"{database_path} has {len(with_features)} image(s) with features: matching needs two or more"
+        )
+    times = exif_times(image_dir, with_features) if image_dir is not None else None
+    method = matching_method(config, with_features, times)
+    pairing = _pairing_options(config, method, database_path, scratch_dir)
+    with pycolmap.Database.open(database_path) as db:
+        generator = {
+            "exhaustive": pycolmap.ExhaustivePairGenerator,
+            "sequential": pycolmap.SequentialPairGenerator,
+            "vocabtree": pycolmap.VocabTreePairGenerator,
+        }[method](pairing, db)
+        pairs = sorted({(min(a, b), max(a, b)) for a, b in generator.all_pairs() if a != b})
+    return method, pairing, pairs
+
+
+def plan_missing_pairs(
+    database_path: Path, config: MatchingConfig, scratch_dir: Path, image_dir: Path | None = None
+) -> tuple[Method, Pairing, list[tuple[int, int]]]:
+    """:func:`plan_pairs`, keeping only the pairs whose matches or two-view geometry the database
+    lacks (logged)."""
+    method, pairing, pairs = plan_pairs(database_path, config, scratch_dir, image_dir)
+    with pycolmap.Database.open(database_path) as db:
+        missing = [pair for pair in pairs if not (db.exists_matches(*pair) and db.exists_two_view_geometry(*pair))]
+    if missing:
+        logger.info("matching %d of %d image pairs (%s)", len(missing), len(pairs), method)
+    else:
+        logger.info("all %d image pairs already matched in %s", len(pairs), database_path)
+    return method, pairing, missing
+
+
+def _pairing_options(config: MatchingConfig, method: Method, database_path: Path, scratch_dir: Path) -> Pairing:
     if method == "exhaustive":
         return pycolmap.ExhaustivePairingOptions()
+    if method == "vocabtree":
+        options = pycolmap.VocabTreePairingOptions()
+        options.num_images = config.vocabtree_num_images + 1  # the image itself is its best match
+        options.num_threads = config.num_threads
+        if config.vocabtree_path:
+            options.vocab_tree_path = config.vocabtree_path
+        else:
+            with pycolmap.Database.open(database_path) as db:
+                descriptors = [
+                    db.read_descriptors(image.image_id).data
+                    for image in db.read_all_images()
+                    if db.exists_descriptors(image.image_id)
+                ]
+            path = Path(scratch_dir) / "vocabulary.bin"
+            train_visual_index(descriptors, config.vocabtree_num_visual_words, config.num_threads, path)
+            options.vocab_tree_path = str(path)
+        return options
     options = pycolmap.SequentialPairingOptions()
     options.overlap = config.sequential_overlap
     options.quadratic_overlap = config.sequential_quadratic_overlap
     options.num_threads = config.num_threads
     return options
+
+
+def match_pairs(working: Path, pairs: Sequence[tuple[str, str]], matching: MatchingConfig, scratch_dir: Path) -> None:
+    """Match and verify the given image pairs (by name) on the CPU."""
+    # pycolmap reads the pair list as whitespace-separated names: images whose names hold
+    # whitespace are renamed in the working database while it matches, then named back.
+    spaced = {name for pair in pairs for name in pair if any(c.isspace() for c in name)}
+    images: dict[str, pycolmap.Image] = {}
+    aliases: dict[str, str] = {}
+    if spaced:
+        with pycolmap.Database.open(working) as db:
+            images = {image.name: image for image in db.read_all_images()}
+            aliases = {name: f"p35p-alias-{images[name].image_id}" for name in spaced}
+            _rename_images(db, images, aliases)
+    pairs_path = scratch_dir / "pairs.txt"
+    pairs_path.write_text("".join(f"{aliases.get(a, a)} {aliases.get(b, b)}\n" for a, b in pairs))
+    try:
+        pycolmap.match_image_pairs(
+            working,
+            feature_matching_options(matching),
+            pycolmap.ImportedPairingOptions(match_list_path=pairs_path),
+            two_view_geometry_options(matching),
+            device=pycolmap.Device.cpu,
+        )
+    finally:
+        if aliases:
+            with pycolmap.Database.open(working) as db:
+                _rename_images(db, {alias: images[name] for name, alias in aliases.items()},
+                               {alias: name for name, alias in aliases.items()})
+
+
+def _rename_images(db: pycolmap.Database, images: dict[str, pycolmap.Image], new_names: dict[str, str]) -> None:
+    """Give the database images ``images[old]`` the names ``new_names[old]``."""
+    for old, new in new_names.items():
+        image = images[old]
+        image.name = new
+        db.update_image(image)

@@ -15,6 +15,9 @@ new camera. Two products:
 - :func:`render_planar_lattice_images`: textured PNG images of points on a
   jittered lattice on one tilted plane, laid out so the rendered patches hardly
   overlap (the planar registration test and benchmark).
+- :func:`render_strip_images`: an unordered collection along a long textured wall,
+  each image overlapping only its neighbourhood, under random names (retrieval
+  matching and the scaling benchmark); :func:`overlapping_pairs` gives its true pairs.
 
 All return the ground-truth :class:`pycolmap.Reconstruction`.
 """
@@ -464,3 +467,92 @@ def render_planar_lattice_images(
     directory.mkdir(parents=True, exist_ok=True)
     pycolmap.synthesize_images(pycolmap.SyntheticImageOptions(), rec, directory)
     return rec
+
+
+def render_strip_images(
+    directory: Path,
+    *,
+    num_images: int = 30,
+    width: int = 640,
+    height: int = 480,
+    points_per_image: int = 250,
+    overlap: float = 4.0,
+    focal_range: tuple[float, float] = (0.6, 2.0),
+    relief: float = 0.4,
+    seed: int = 0,
+    render: bool = True,
+) -> pycolmap.Reconstruction:
+    """Images along a long textured wall, in random order under random names; return the ground truth.
+
+    The wall is the strip 0 <= x <= L, 0 <= z <= 3 of the plane y = 0, with 3D relief of up to
+    ``relief`` in y (not planar). Camera k looks at the wall from y < 0 at x = k * step and
+    sees a window about 3 wide; the windows of neighbouring cameras overlap, each image
+    sharing points with the ``overlap`` nearest cameras on each side and with no others. Each
+    camera has its own SIMPLE_RADIAL camera (no distortion) whose focal length is drawn
+    log-uniformly from ``focal_range`` times the default guess ``1.2 * max(w, h)`` (the
+    camera stands where its window has the same size), a random yaw, pitch and roll of a few
+    degrees. Names are random (``<8 hex digits>.png``), image ids follow the shuffled order.
+    With ``render`` the images are drawn into ``directory`` (pycolmap's ``synthesize_images``).
+    """
+    rng = np.random.default_rng(seed)
+    window = 3.0  # wall width each camera sees
+    step = window / (overlap + 1.0)
+    length = step * (num_images - 1) + window
+    density = points_per_image / (window * 3.0 * 0.8)
+    num_points = int(density * length * 3.0)
+    xyz = np.stack(
+        [rng.uniform(0, length, num_points), rng.uniform(-relief, relief, num_points), rng.uniform(0, 3.0, num_points)],
+        axis=1,
+    )
+    order = rng.permutation(num_images)
+    names = sorted({rng.bytes(4).hex() for _ in range(num_images * 2)})
+    names = [f"{name}.png" for name in rng.permutation(names)[:num_images]]
+    prior = DEFAULT_PRIOR_FACTOR * max(width, height)
+    factors = np.exp(rng.uniform(np.log(focal_range[0]), np.log(focal_range[1]), num_images))
+    rec = pycolmap.Reconstruction()
+    observations: dict[int, list[tuple[int, int]]] = {}
+    for image_id, position in enumerate(order, start=1):
+        focal = factors[image_id - 1] * prior
+        camera = pycolmap.Camera.create_from_model_name(image_id, "SIMPLE_RADIAL", focal, width, height)
+        rec.add_camera_with_trivial_rig(camera)
+        target = np.array([window / 2 + position * step, 0.0, 1.5])
+        distance = focal * window * 0.9 / width
+        yaw, pitch = rng.uniform(-0.08, 0.08, 2)
+        centre = target + distance * np.array([np.sin(yaw), -np.cos(yaw), np.sin(pitch)])
+        cam_from_world = _look_at(centre, target, rng.uniform(-0.1, 0.1))
+        rotation = cam_from_world.rotation.matrix()
+        in_cam = xyz @ rotation.T + cam_from_world.translation
+        projected = focal * in_cam[:, :2] / in_cam[:, 2:] + np.array([width / 2, height / 2])
+        inside = np.flatnonzero(
+            (in_cam[:, 2] > 0) & np.all((projected >= 8) & (projected < np.array([width, height]) - 8), axis=1)
+        )
+        image = pycolmap.Image(
+            name=names[image_id - 1], keypoints=projected[inside], camera_id=image_id, image_id=image_id
+        )
+        rec.add_image_with_trivial_frame(image, cam_from_world)
+        for point2D_idx, point_index in enumerate(inside):
+            observations.setdefault(int(point_index), []).append((image_id, point2D_idx))
+    for point_index, elements in observations.items():
+        if len(elements) >= 2:
+            rec.add_point3D(xyz[point_index], pycolmap.Track([pycolmap.TrackElement(i, j) for i, j in elements]))
+    if render:
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        pycolmap.synthesize_images(pycolmap.SyntheticImageOptions(), rec, directory)
+    return rec
+
+
+def overlapping_pairs(rec: pycolmap.Reconstruction, min_shared: int = 15) -> set[tuple[str, str]]:
+    """Name pairs (sorted) of the ground truth's images that see at least ``min_shared`` common points."""
+    shared: dict[tuple[int, int], int] = {}
+    for point in rec.points3D.values():
+        ids = sorted({element.image_id for element in point.track.elements})
+        for a in range(len(ids)):
+            for b in range(a + 1, len(ids)):
+                shared[ids[a], ids[b]] = shared.get((ids[a], ids[b]), 0) + 1
+    names = {image_id: image.name for image_id, image in rec.images.items()}
+    return {
+        tuple(sorted((names[a], names[b])))  # type: ignore[misc]
+        for (a, b), count in shared.items()
+        if count >= min_shared
+    }

@@ -71,7 +71,7 @@ def test_extract_then_match_and_nothing_is_redone(
     assert num_verified >= 10
 
     # A second run finds everything in place and calls no pycolmap step at all.
-    for step in ("import_images", "extract_features", "match_exhaustive", "match_sequential"):
+    for step in ("import_images", "extract_features", "match_exhaustive", "match_sequential", "match_vocabtree"):
         monkeypatch.setattr(pycolmap, step, refuse)
     assert extract_features(rendered, database, FEATURES) == names
     match_features(database, MATCHING)
@@ -188,13 +188,14 @@ def test_exif_focal_is_a_prior_unless_disabled(rendered: Path, tmp_path: Path) -
     assert [camera.focal_length for camera in cameras] == pytest.approx([default_focal] * 2)
 
 
-def test_auto_matching_turns_sequential_for_large_sets(rendered: Path, tmp_path: Path) -> None:
+def test_auto_matching_turns_sequential_for_video_frames(rendered: Path, tmp_path: Path) -> None:
     database = tmp_path / "database.db"
-    extract_features(rendered, database, FEATURES)
+    names = extract_features(rendered, database, FEATURES)  # image000001.png, image000002.png, ...
     config = MatchingConfig(exhaustive_max_images=5, sequential_overlap=1, sequential_quadratic_overlap=False)
-    assert matching.matching_method(config, 6) == "sequential"
-    assert matching.matching_method(config, 5) == "exhaustive"
-    match_features(database, config)
+    assert matching.matching_method(config, names) == "sequential"
+    assert matching.matching_method(config, names[:5]) == "exhaustive"
+    assert matching.matching_method(config, 6) == "vocabtree"  # a count alone is no sequence
+    match_features(database, config, rendered)
     with pycolmap.Database.open(database) as db:
         ids = {image.name: image.image_id for image in db.read_all_images()}
         order = [ids[name] for name in sorted(ids)]

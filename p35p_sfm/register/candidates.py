@@ -1,5 +1,5 @@
-"""Which model images each new image is matched against (all, or the most similar by retrieval),
-and the matching with geometric verification of those pairs."""
+"""Which model images each new image is matched against (all, or the most similar by retrieval);
+the matching with geometric verification of those pairs is ``matching.match_pairs``."""
 
 from __future__ import annotations
 
@@ -7,10 +7,9 @@ import logging
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
 import pycolmap
 
-from ..matching import MatchingConfig
+from ..matching import match_pairs, train_visual_index
 from .results import RegisterConfig
 
 logger = logging.getLogger(__name__)
@@ -25,24 +24,10 @@ def retrieve_candidates(
     scratch_dir: Path,
 ) -> dict[int, list[int]]:
     """The most similar model images of each new image, by a visual index trained on the model."""
-    rng = np.random.default_rng(0)
     with pycolmap.Database.open(working) as db:
         per_image = [db.read_descriptors(i).data for i in model_ids]
-    training = np.concatenate([d[d.any(axis=1)] for d in per_image]).astype(np.float32)
-    # About 50 training descriptors per word: enough for k-means, whose time grows with both.
-    num_words = max(16, min(config.retrieval_num_visual_words, len(training) // 50))
-    if len(training) > 50 * num_words:
-        training = training[rng.choice(len(training), 50 * num_words, replace=False)]
-    index = pycolmap.VisualIndex.create(128, 64)
-    build = pycolmap.VisualIndex.BuildOptions()
-    build.num_visual_words = num_words
-    build.num_iterations = 10
-    build.num_rounds = 1
-    build.num_threads = num_threads
-    index.build(build, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, training))
     index_path = scratch_dir / "visual_index.bin"
-    index.write(index_path)
-    logger.info("visual index of %d words trained on %d model descriptors", index.num_visual_words(), len(training))
+    train_visual_index(per_image, config.retrieval_num_visual_words, num_threads, index_path)
 
     options = pycolmap.VocabTreePairingOptions()
     options.vocab_tree_path = index_path
@@ -63,41 +48,4 @@ def retrieve_candidates(
     return candidates
 
 
-def match_pairs(working: Path, pairs: Sequence[tuple[str, str]], matching: MatchingConfig, scratch_dir: Path) -> None:
-    """Match and verify the given image pairs (by name) on the CPU."""
-    # pycolmap reads the pair list as whitespace-separated names: images whose names hold
-    # whitespace are renamed in the working database while it matches, then named back.
-    spaced = {name for pair in pairs for name in pair if any(c.isspace() for c in name)}
-    images: dict[str, pycolmap.Image] = {}
-    aliases: dict[str, str] = {}
-    if spaced:
-        with pycolmap.Database.open(working) as db:
-            images = {image.name: image for image in db.read_all_images()}
-            aliases = {name: f"p35p-alias-{images[name].image_id}" for name in spaced}
-            _rename_images(db, images, aliases)
-    pairs_path = scratch_dir / "pairs.txt"
-    pairs_path.write_text("".join(f"{aliases.get(a, a)} {aliases.get(b, b)}\n" for a, b in pairs))
-    options = pycolmap.FeatureMatchingOptions()
-    options.num_threads = matching.num_threads
-    options.use_gpu = False
-    try:
-        pycolmap.match_image_pairs(
-            working,
-            options,
-            pycolmap.ImportedPairingOptions(match_list_path=pairs_path),
-            pycolmap.TwoViewGeometryOptions(),
-            device=pycolmap.Device.cpu,
-        )
-    finally:
-        if aliases:
-            with pycolmap.Database.open(working) as db:
-                _rename_images(db, {alias: images[name] for name, alias in aliases.items()},
-                               {alias: name for name, alias in aliases.items()})
-
-
-def _rename_images(db: pycolmap.Database, images: dict[str, pycolmap.Image], new_names: dict[str, str]) -> None:
-    """Give the database images ``images[old]`` the names ``new_names[old]``."""
-    for old, new in new_names.items():
-        image = images[old]
-        image.name = new
-        db.update_image(image)
+__all__ = ["match_pairs", "retrieve_candidates"]
