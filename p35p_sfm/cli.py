@@ -121,6 +121,14 @@ def _with_shortcuts(args: argparse.Namespace) -> Config:
     return config_from_args(args)
 
 
+def _parallel_config(args: argparse.Namespace) -> Config:
+    """The config with the fan-out flags (--backend, --ray-address, --workers) as overrides."""
+    for flag, key in (("backend", "backend"), ("ray_address", "address"), ("workers", "workers")):
+        if getattr(args, flag, None) is not None:
+            args.overrides.append(f"parallel.{key}={getattr(args, flag)}")
+    return _with_shortcuts(args)
+
+
 def _observers(config: Config, image_dir: Path | None, num_images: int) -> list:
     observers: list = [RegistrationProgress(num_images)]
     if config.rerun.path:
@@ -146,7 +154,7 @@ def _reconstruct_command(args: argparse.Namespace) -> None:
     from .features import list_images
     from .reconstruct import format_summary, reconstruct
 
-    config = _with_shortcuts(args)
+    config = _parallel_config(args)
     image_dir = Path(args.image_dir)
     database = Path(args.database or Path(args.output_dir) / "database.db")
     # The same candidate list feature extraction starts from: the bar's total.
@@ -216,19 +224,22 @@ def _demo_command(args: argparse.Namespace) -> None:
 
 
 def _features_command(args: argparse.Namespace) -> None:
-    from .features import extract_features
+    from .parallel import extract_features_parallel
 
-    config = config_from_args(args)
-    names = extract_features(args.image_dir, args.database, config.features, progress=_feature_progress())
+    config = _parallel_config(args)
+    names = extract_features_parallel(
+        args.image_dir, args.database, config.features, config.parallel, progress=_feature_progress()
+    )
     print(f"{len(names)} images with features in {args.database}")
 
 
 def _matching_command(args: argparse.Namespace) -> None:
     import pycolmap
 
-    from .matching import match_features
+    from .parallel import match_features_parallel
 
-    match_features(args.database, config_from_args(args).matching)
+    config = _parallel_config(args)
+    match_features_parallel(args.database, config.matching, config.parallel, args.image_dir)
     with pycolmap.Database.open(args.database) as db:
         print(f"{db.num_verified_image_pairs()} verified image pairs in {args.database}")
 
@@ -348,8 +359,15 @@ def build_parser() -> argparse.ArgumentParser:
     feat.add_argument("database", type=Path, help="COLMAP database to create or extend")
     match = sub.add_parser("matching", help="this step alone: match and verify the pairs of a database")
     match.add_argument("database", type=Path, help="COLMAP database with features")
+    match.add_argument("--image-dir", type=Path, help="the images (their EXIF times help tell a video from a collection)")
     for p in (feat, match):
         add_config_arguments(p)
+    for p in (rec, feat, match):
+        group = p.add_argument_group("fan-out (shortcuts for --set parallel.KEY=VALUE)")
+        group.add_argument("--backend", choices=("local", "ray"), help="run features and matching here or as Ray tasks")
+        group.add_argument("--ray-address", metavar="ADDR",
+                           help='Ray cluster to join ("auto" or host:port); default: an embedded Ray on this machine')
+        group.add_argument("--workers", type=int, metavar="N", help="Ray tasks running at a time")
     return parser
 
 

@@ -23,6 +23,7 @@ from .export import ExportConfig
 from .features import FeaturesConfig
 from .mapper import MapperConfig
 from .matching import MatchingConfig
+from .parallel import ParallelConfig
 from .register import RegisterConfig
 from .viz.options import RerunConfig
 
@@ -39,6 +40,7 @@ class Config:
     register: RegisterConfig = field(default_factory=RegisterConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
     rerun: RerunConfig = field(default_factory=RerunConfig)
+    parallel: ParallelConfig = field(default_factory=ParallelConfig)
 
 
 def sections() -> dict[str, type]:

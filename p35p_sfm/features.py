@@ -49,6 +49,11 @@ _CAMERA_MODES = {"per_image": pycolmap.CameraMode.PER_IMAGE, "single": pycolmap.
 Progress = Callable[[int, int], None]
 """Called as ``progress(done, total)`` while images are processed."""
 
+Extractor = Callable[[Path, Path, "FeaturesConfig", list[str], "Progress | None"], None]
+"""Fills the keypoints and descriptors of the named images, already imported into the database:
+called as ``extractor(image_dir, database_path, config, names, progress)``. The default runs
+pycolmap in this process; ``parallel`` fans the images out as tasks."""
+
 
 def extract_features(
     image_dir: Path,
@@ -57,6 +62,7 @@ def extract_features(
     image_names: Sequence[str] | None = None,
     *,
     progress: Progress | None = None,
+    extractor: Extractor | None = None,
 ) -> list[str]:
     """Import images into the database at ``database_path`` and extract SIFT features on the CPU.
 
@@ -65,6 +71,8 @@ def extract_features(
     (empty, corrupt, truncated, not an image, smaller than ``config.min_image_size``) are skipped
     with a warning. With ``config.use_exif_focal`` false, every camera in the database loses its
     focal prior (re-enabling it later needs a fresh database).
+
+    ``extractor`` does the extraction of the imported images (default: :func:`extract_in_database`).
 
     Returns the sorted names of all images in the database that have features.
     Raises PipelineError when the folder is missing or no image in it yields features.
@@ -85,7 +93,8 @@ def extract_features(
         logger.info("reusing features of %d images in %s", len(candidates) - len(todo), database_path)
 
     if usable:
-        _import_and_extract(image_dir, database_path, config, usable, progress)
+        import_images(image_dir, database_path, config, usable)
+        (extractor or extract_in_database)(image_dir, database_path, config, usable, progress)
     if not config.use_exif_focal:
         _drop_focal_priors(database_path)
 
@@ -100,16 +109,16 @@ def extract_features(
     return sorted(name for name, count in counts.items() if count > 0)
 
 
-def _import_and_extract(
-    image_dir: Path,
-    database_path: Path,
-    config: FeaturesConfig,
-    names: list[str],
-    progress: Progress | None,
-) -> None:
+def import_images(image_dir: Path, database_path: Path, config: FeaturesConfig, names: list[str]) -> None:
+    """Add the named images (and their cameras) to the database, creating it if needed; no features."""
     database_path.parent.mkdir(parents=True, exist_ok=True)
     pycolmap.Database.open(database_path).close()  # import_images needs the file to exist
-    camera_mode = _CAMERA_MODES[config.camera_mode]
+    pycolmap.import_images(
+        database_path, image_dir, _CAMERA_MODES[config.camera_mode], names, _reader_options(database_path, config)
+    )
+
+
+def _reader_options(database_path: Path, config: FeaturesConfig) -> pycolmap.ImageReaderOptions:
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = config.camera_model
     if config.camera_mode == "single":
@@ -118,8 +127,19 @@ def _import_and_extract(
             cameras = db.read_all_cameras()
         if cameras:
             reader.existing_camera_id = cameras[0].camera_id
-    pycolmap.import_images(database_path, image_dir, camera_mode, names, reader)
+    return reader
 
+
+def extract_in_database(
+    image_dir: Path,
+    database_path: Path,
+    config: FeaturesConfig,
+    names: list[str],
+    progress: Progress | None = None,
+) -> None:
+    """SIFT features of the named images (imported already) into the database, in this process."""
+    camera_mode = _CAMERA_MODES[config.camera_mode]
+    reader = _reader_options(database_path, config)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = config.max_image_size
     extraction.num_threads = config.num_threads

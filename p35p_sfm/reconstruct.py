@@ -27,10 +27,10 @@ from .config import Config
 from .errors import PipelineError
 from .events import Event, ImageRegistered, Observer
 from .export import write_model_set
-from .features import Progress, extract_features, keypoint_counts, list_images
+from .features import Progress, keypoint_counts, list_images
 from .io import atomic_outputs, json_text, recover_interrupted
 from .mapper import run_mapper
-from .matching import match_features
+from .parallel import extract_features_parallel, match_features_parallel
 
 logger = logging.getLogger(__name__)
 
@@ -135,7 +135,7 @@ def reconstruct(
     timings: dict[str, float] = {}
     try:
         start = time.perf_counter()
-        names = extract_features(image_dir, database_path, config.features, progress=progress)
+        names = extract_features_parallel(image_dir, database_path, config.features, config.parallel, progress=progress)
         timings["features"] = time.perf_counter() - start
     except BaseException:
         # Leave no half-made output directory behind, unless it holds features worth reusing
@@ -147,7 +147,7 @@ def reconstruct(
         raise PipelineError(f"need at least 2 images with features in {image_dir}, found {len(names)}")
 
     start = time.perf_counter()
-    match_features(database_path, config.matching)
+    match_features_parallel(database_path, config.matching, config.parallel, image_dir)
     timings["matching"] = time.perf_counter() - start
 
     log = RegistrationLog()

@@ -36,6 +36,7 @@ LAYERS: dict[str, tuple[int, int]] = {
     "register.candidates": (2, 1),
     "register.pipeline": (2, 2),
     "register": (2, 3),
+    "parallel": (2, 0),
     "config": (3, 0),
     "reconstruct": (4, 0),
     "evaluate": (5, 0),

@@ -1,0 +1,225 @@
+"""Fan-out of feature extraction and matching on Ray, local by default (config section ``[parallel]``).
+
+The steps' work is cut into shards: feature extraction into shards of images, matching and
+geometric verification into shards of image pairs. With ``backend = "ray"`` each shard is a Ray
+task that works on a scratch database of its own (a temporary directory on its worker) and
+returns the database rows it produced; the driver alone writes the one ``database.db``, each
+shard's rows in one SQLite transaction, so a shard lands whole or not at all. A task that raises
+or whose worker dies is retried (Ray's ``max_retries``). What the database holds is never redone:
+an interrupted run goes on from it, as the local path does.
+
+With ``backend = "local"`` the steps run as they always did, in this process. Ray is imported
+only here, inside the functions that need it.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import sqlite3
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Literal, Sequence
+
+from .features import FeaturesConfig, Progress, extract_features, extract_in_database, import_images
+from .matching import MatchingConfig, match_features, match_pairs, plan_missing_pairs
+
+logger = logging.getLogger(__name__)
+
+Rows = dict[str, list[dict[str, Any]]]
+"""Database rows by table name, each row a dict of column → value (blobs as bytes)."""
+
+
+@dataclass(frozen=True)
+class ParallelConfig:
+    """Settings of the fan-out (config section ``[parallel]``)."""
+
+    backend: Literal["local", "ray"] = "local"
+    address: str = ""  # ray: "" starts an embedded Ray on this machine; "auto" or host:port joins a cluster
+    workers: int = 2  # ray: tasks running at a time (each uses one CPU)
+    images_per_task: int = 8  # ray: images per feature-extraction task
+    pairs_per_task: int = 100  # ray: image pairs per matching task
+    max_retries: int = 3  # ray: retries of a task that failed or whose worker died
+
+    def __post_init__(self) -> None:
+        minimum = {"workers": 1, "images_per_task": 1, "pairs_per_task": 1, "max_retries": 0}
+        wrong = [f"{name} must be at least {low}, got {getattr(self, name)}"
+                 for name, low in minimum.items() if getattr(self, name) < low]
+        if wrong:
+            raise ValueError("; ".join(wrong))
+
+
+def extract_features_parallel(
+    image_dir: Path,
+    database_path: Path,
+    features: FeaturesConfig,
+    parallel: ParallelConfig,
+    image_names: Sequence[str] | None = None,
+    *,
+    progress: Progress | None = None,
+    task: Callable[..., Rows] | None = None,
+) -> list[str]:
+    """:func:`features.extract_features`, its extraction fanned out as ``parallel`` says.
+
+    ``task`` replaces the shard function (:func:`extract_shard`; for tests).
+    """
+    if parallel.backend == "local":
+        return extract_features(image_dir, database_path, features, image_names, progress=progress)
+
+    def extractor(image_dir: Path, database_path: Path, config: FeaturesConfig, names: list[str],
+                  progress: Progress | None) -> None:
+        with sqlite3.connect(database_path) as db:
+            ids = dict(db.execute("SELECT name, image_id FROM images"))
+        shards = [names[k : k + parallel.images_per_task] for k in range(0, len(names), parallel.images_per_task)]
+        done = 0
+        if progress is not None:
+            progress(0, len(names))
+
+        def land(k: int, rows: Rows) -> None:
+            nonlocal done
+            for row in (*rows["keypoints"], *rows["descriptors"]):
+                row["image_id"] = ids[row.pop("name")]
+            write_rows(database_path, rows)
+            done += len(shards[k])
+            if progress is not None:
+                progress(done, len(names))
+
+        single_threaded = FeaturesConfig(**{**features.__dict__, "num_threads": 1})
+        run_tasks(task or extract_shard, [(image_dir, shard, single_threaded) for shard in shards], parallel, land)
+
+    return extract_features(image_dir, database_path, features, image_names, progress=progress, extractor=extractor)
+
+
+def match_features_parallel(
+    database_path: Path,
+    matching: MatchingConfig,
+    parallel: ParallelConfig,
+    image_dir: Path | None = None,
+    *,
+    task: Callable[..., Rows] | None = None,
+) -> None:
+    """:func:`matching.match_features`, matching and verification fanned out as ``parallel`` says.
+
+    The pairs are those the local path matches; each task matches its pairs on a copy of the
+    database's features (a snapshot beside the database, so on the cluster's shared filesystem).
+    ``task`` replaces the shard function (:func:`match_shard`; for tests).
+    """
+    if parallel.backend == "local":
+        match_features(database_path, matching, image_dir)
+        return
+    database_path = Path(database_path)
+    with tempfile.TemporaryDirectory(prefix="p35p-matching-") as scratch:
+        _, _, missing = plan_missing_pairs(database_path, matching, Path(scratch), image_dir)
+    if not missing:
+        return
+    logger.info("%d matching task(s) on Ray", -(-len(missing) // parallel.pairs_per_task))
+    with sqlite3.connect(database_path) as db:
+        names = dict(db.execute("SELECT image_id, name FROM images"))
+    snapshot = database_path.with_name(database_path.name + ".features-snapshot")
+    _features_snapshot(database_path, snapshot)
+    try:
+        shards = [
+            [(names[a], names[b]) for a, b in missing[k : k + parallel.pairs_per_task]]
+            for k in range(0, len(missing), parallel.pairs_per_task)
+        ]
+        single_threaded = MatchingConfig(**{**matching.__dict__, "num_threads": 1})
+        run_tasks(task or match_shard, [(snapshot, shard, single_threaded) for shard in shards], parallel,
+                  lambda k, rows: write_rows(database_path, rows))
+    finally:
+        snapshot.unlink(missing_ok=True)
+
+
+def extract_shard(image_dir: Path, names: Sequence[str], config: FeaturesConfig) -> Rows:
+    """The work of one feature task: the keypoint and descriptor rows of the named images.
+
+    The images are imported into a scratch database and extracted there; rows carry the image
+    ``name`` in place of the scratch database's image id.
+    """
+    with tempfile.TemporaryDirectory(prefix="p35p-features-") as scratch:
+        database = Path(scratch) / "shard.db"
+        import_images(Path(image_dir), database, config, list(names))
+        extract_in_database(Path(image_dir), database, config, list(names))
+        with sqlite3.connect(database) as db:
+            db.row_factory = sqlite3.Row
+            return {
+                table: [
+                    dict(row)
+                    for row in db.execute(
+                        f"SELECT images.name AS name, {table}.* FROM {table} JOIN images USING (image_id)"
+                    )
+                ]
+                for table in ("keypoints", "descriptors")
+            }
+
+
+def match_shard(snapshot: Path, pairs: Sequence[tuple[str, str]], config: MatchingConfig) -> Rows:
+    """The work of one matching task: the match and two-view geometry rows of ``pairs`` (names),
+    matched and verified on a scratch copy of the features snapshot."""
+    with tempfile.TemporaryDirectory(prefix="p35p-matching-") as scratch:
+        database = Path(scratch) / "shard.db"
+        shutil.copyfile(snapshot, database)
+        match_pairs(database, pairs, config, Path(scratch))
+        with sqlite3.connect(database) as db:
+            db.row_factory = sqlite3.Row
+            return {table: [dict(row) for row in db.execute(f"SELECT * FROM {table}")]
+                    for table in ("matches", "two_view_geometries")}
+
+
+def write_rows(database_path: Path, rows: Rows) -> None:
+    """Insert (or replace) ``rows`` into the database in one transaction: all of them or none."""
+    db = sqlite3.connect(database_path, timeout=60)
+    try:
+        with db:  # commits on success, rolls back on any error
+            for table, table_rows in rows.items():
+                for row in table_rows:
+                    columns = ", ".join(row)
+                    marks = ", ".join("?" * len(row))
+                    db.execute(f"INSERT OR REPLACE INTO {table} ({columns}) VALUES ({marks})", tuple(row.values()))
+    finally:
+        db.close()
+
+
+def _features_snapshot(database_path: Path, snapshot: Path) -> None:
+    """A copy of the database without its matches: what the matching tasks start from."""
+    snapshot.unlink(missing_ok=True)
+    source, target = sqlite3.connect(database_path), sqlite3.connect(snapshot)
+    try:
+        source.backup(target)
+        with target:
+            target.execute("DELETE FROM matches")
+            target.execute("DELETE FROM two_view_geometries")
+    finally:
+        source.close()
+        target.close()
+
+
+def run_tasks(
+    function: Callable[..., Any],
+    arguments: Sequence[tuple[Any, ...]],
+    parallel: ParallelConfig,
+    on_result: Callable[[int, Any], None],
+) -> None:
+    """Run ``function(*arguments[k])`` as Ray tasks, at most ``parallel.workers`` at a time, and
+    call ``on_result(k, result)`` in this process as each finishes (in the order they finish).
+
+    A task that raises or whose worker dies is retried up to ``parallel.max_retries`` times; a
+    task that still fails raises here, after the results that came before it were handed on.
+    """
+    import ray
+
+    if not ray.is_initialized():
+        if parallel.address:
+            ray.init(address=parallel.address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=parallel.workers, include_dashboard=False, log_to_driver=False)
+    remote = ray.remote(num_cpus=1, max_retries=parallel.max_retries, retry_exceptions=True)(function)
+    queue = list(enumerate(arguments))
+    running: dict[Any, int] = {}
+    while queue or running:
+        while queue and len(running) < parallel.workers:
+            k, args = queue.pop(0)
+            running[remote.remote(*args)] = k
+        done, _ = ray.wait(list(running), num_returns=1)
+        for ref in done:
+            on_result(running.pop(ref), ray.get(ref))

@@ -1,0 +1,160 @@
+"""Unordered collections: retrieval matching chosen by "auto", and the Ray fan-out of features
+and matching (same database as the local path; a worker killed mid-shard costs nothing)."""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+import sys
+from pathlib import Path
+
+import pytest
+
+from p35p_sfm import matching, parallel
+from p35p_sfm.config import Config
+from p35p_sfm.features import FeaturesConfig
+from p35p_sfm.mapper import MapperConfig
+from p35p_sfm.matching import MatchingConfig, looks_like_sequence
+from p35p_sfm.parallel import ParallelConfig, extract_features_parallel, match_features_parallel
+from p35p_sfm.reconstruct import reconstruct
+from p35p_sfm.synthetic import overlapping_pairs, render_strip_images
+
+FEATURES = FeaturesConfig(num_threads=2)
+RAY = ParallelConfig(backend="ray", workers=2, images_per_task=3, pairs_per_task=6)
+
+
+def test_only_video_frames_look_like_a_sequence() -> None:
+    frames = [f"video/frame_{k:05d}.jpg" for k in range(0, 60, 2)]
+    assert looks_like_sequence(frames)
+    assert looks_like_sequence(frames, ["2024:01:01 10:00:%02d" % (k // 2) for k in range(30)])
+    assert not looks_like_sequence(frames, ["2024:01:01 10:00:%02d" % ((29 - k) // 2) for k in range(30)])
+    assert not looks_like_sequence([f"IMG_{k:04d}.JPG" for k in (412, 413, 415, 420, 433)])  # gaps: photos
+    assert not looks_like_sequence([f"IMG_{k:04d}.JPG" for k in range(5)] + [f"PXL_{k:04d}.jpg" for k in range(5)])
+    assert not looks_like_sequence(["3fa1c2d0.png", "77b0e912.png", "a0c43f11.png", "e1d2c3b4.png"])
+
+
+@pytest.fixture(scope="module")
+def strip(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
+    """14 rendered 480×360 images along a wall under random names, each overlapping ±3 neighbours."""
+    folder = tmp_path_factory.mktemp("strip")
+    truth = render_strip_images(folder, num_images=14, width=480, height=360, points_per_image=200, overlap=3,
+                                seed=3)
+    return folder, truth
+
+
+def test_auto_retrieves_pairs_of_shuffled_names_and_every_image_registers(strip, tmp_path: Path) -> None:
+    folder, truth = strip
+    config = Config(
+        features=FEATURES,
+        matching=MatchingConfig(exhaustive_max_images=8, vocabtree_num_images=6, num_threads=2),
+        mapper=MapperConfig(num_threads=2),
+    )
+    summary = reconstruct(folder, tmp_path / "out", config)
+    database = tmp_path / "out" / "database.db"
+    with sqlite3.connect(database) as db:
+        names = sorted(name for (name,) in db.execute("SELECT name FROM images"))
+        assert matching.matching_method(config.matching, names) == "vocabtree"
+        ids = dict(db.execute("SELECT image_id, name FROM images"))
+        matched = {tuple(sorted((ids[p // 2147483647], ids[p % 2147483647])))
+                   for (p,) in db.execute("SELECT pair_id FROM matches")}
+    true_pairs = overlapping_pairs(truth)
+    found = len(true_pairs & matched) / len(true_pairs)
+    print(f"true overlapping pairs found by retrieval: {found:.0%} ({len(matched)} pairs matched)")
+    assert len(matched) < 14 * 13 / 2  # not exhaustive
+    assert len(summary.models) == 1 and summary.num_registered == 14
+    # Neighbours that share many points are found; the misses are the far ends of the overlap.
+    strong = overlapping_pairs(truth, min_shared=60)
+    assert len(strong & matched) / len(strong) >= 0.85
+    assert found >= 0.7
+
+
+def _table(database: Path, table: str, key: str) -> dict:
+    """Rows of ``table`` keyed by image name(s) instead of ids (sorted, comparable)."""
+    with sqlite3.connect(database) as db:
+        ids = dict(db.execute("SELECT image_id, name FROM images"))
+        rows = db.execute(f"SELECT * FROM {table}").fetchall()
+        columns = [c[1] for c in db.execute(f"PRAGMA table_info({table})")]
+    out = {}
+    for row in rows:
+        record = dict(zip(columns, row))
+        value = record.pop(key)
+        name = ids[value] if key == "image_id" else (ids[value // 2147483647], ids[value % 2147483647])
+        out[name] = record
+    return out
+
+
+def _content(database: Path) -> dict:
+    return {
+        "keypoints": _table(database, "keypoints", "image_id"),
+        "descriptors": _table(database, "descriptors", "image_id"),
+        "matches": _table(database, "matches", "pair_id"),
+        "two_view_geometries": _table(database, "two_view_geometries", "pair_id"),
+    }
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # Tasks defined in this test module travel by value (the workers cannot import it).
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def small(strip) -> Path:
+    return strip[0]
+
+
+def test_ray_gives_the_local_database(small: Path, tmp_path: Path, ray_cluster) -> None:
+    config = MatchingConfig(method="exhaustive", num_threads=2)
+    local, remote = tmp_path / "local.db", tmp_path / "ray.db"
+    names = sorted(p.name for p in small.iterdir())[:8]
+    extract_features_parallel(small, local, FEATURES, ParallelConfig(), image_names=names)
+    match_features_parallel(local, config, ParallelConfig())
+    extract_features_parallel(small, remote, FEATURES, RAY, image_names=names)
+    match_features_parallel(remote, config, RAY)
+    expected, got = _content(local), _content(remote)
+    assert len(expected["keypoints"]) == 8 and len(expected["matches"]) == 28
+    for table in expected:
+        assert got[table].keys() == expected[table].keys(), table
+        assert got[table] == expected[table], table
+
+
+def _crash_once(marker: Path, work, *args):
+    """The shard's work, but the worker process dies the first time (no exception: os._exit)."""
+    if not marker.exists():
+        marker.write_text("crashed")
+        os._exit(1)
+    return work(*args)
+
+
+def _extract_crashing(image_dir, names, config):
+    return _crash_once(Path(str(image_dir) + ".crashed-features"), parallel.extract_shard, image_dir, names, config)
+
+
+def _match_crashing(snapshot, pairs, config):
+    return _crash_once(Path(str(snapshot) + ".crashed"), parallel.match_shard, snapshot, pairs, config)
+
+
+def test_a_killed_worker_is_retried_with_nothing_lost_or_doubled(small: Path, tmp_path: Path, ray_cluster) -> None:
+    names = sorted(p.name for p in small.iterdir())[:6]
+    images = tmp_path / "images"
+    images.mkdir()
+    for name in names:
+        (images / name).write_bytes((small / name).read_bytes())
+    config = MatchingConfig(method="exhaustive", num_threads=2)
+    reference = tmp_path / "reference.db"
+    extract_features_parallel(images, reference, FEATURES, RAY)
+    match_features_parallel(reference, config, RAY)
+
+    database = tmp_path / "database.db"
+    extract_features_parallel(images, database, FEATURES, RAY, task=_extract_crashing)
+    match_features_parallel(database, config, RAY, task=_match_crashing)
+    assert Path(str(images) + ".crashed-features").exists()
+    assert (tmp_path / "database.db.features-snapshot.crashed").exists()
+    assert _content(database) == _content(reference)
+    with sqlite3.connect(database) as db:
+        assert db.execute("SELECT COUNT(*) FROM keypoints").fetchone() == (6,)
+        assert db.execute("SELECT COUNT(*) FROM matches").fetchone() == (15,)
