@@ -538,6 +538,7 @@ def render_strip_images(
     if render:
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
+        pycolmap.set_random_seed(seed)  # the patches' textures: the same images every time
         pycolmap.synthesize_images(pycolmap.SyntheticImageOptions(), rec, directory)
     return rec
 

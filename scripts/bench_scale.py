@@ -1,0 +1,243 @@
+#!/usr/bin/env python
+"""The cost curve on rendered unordered scenes: ours (local, and Ray) against stock pycolmap.
+
+Scenes: ``synthetic.render_strip_images`` — cameras along a long textured wall, random file
+names, each image overlapping only its neighbourhood, focal 0.6–2× the default guess. Each stage
+of each variant runs in a child process of its own; the peak memory is the largest resident set
+of that child and all its descendants (Ray's workers too), sampled every 0.1 s.
+
+    .venv/bin/python scripts/bench_scale.py --sizes 100 300 --out build/bench_scale
+
+Variants: ``ours`` (``p35p-sfm features|matching|reconstruct``, matching "auto"), ``ours-ray``
+(the same with ``--backend ray --workers 2``: features and matching; its mapping is the local
+code on the same database, checked equal), ``stock-exhaustive`` and ``stock-vocabtree``
+(pycolmap's ``extract_features``, ``match_exhaustive`` or ``match_vocabtree`` with a vocabulary
+trained on the collection the same way, ``incremental_mapping``). Results go to
+``OUT/results.json`` (one record per size, variant and stage) and a table on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+STOCK_FEATURES = """
+import pycolmap, sys
+db, images = sys.argv[1], sys.argv[2]
+pycolmap.Database.open(db).close()
+options = pycolmap.FeatureExtractionOptions(); options.use_gpu = False
+pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.PER_IMAGE, extraction_options=options,
+                          device=pycolmap.Device.cpu)
+"""
+
+STOCK_MATCHING = """
+import pycolmap, sys, tempfile
+from pathlib import Path
+db, method = sys.argv[1], sys.argv[2]
+options = pycolmap.FeatureMatchingOptions(); options.use_gpu = False
+if method == "exhaustive":
+    pycolmap.match_exhaustive(db, options, device=pycolmap.Device.cpu)
+else:
+    from p35p_sfm.matching import train_visual_index
+    with pycolmap.Database.open(db) as d:
+        descriptors = [d.read_descriptors(i.image_id).data for i in d.read_all_images()]
+    scratch = tempfile.mkdtemp()
+    train_visual_index(descriptors, 4096, -1, Path(scratch) / "vocab.bin")
+    pairing = pycolmap.VocabTreePairingOptions(); pairing.vocab_tree_path = str(Path(scratch) / "vocab.bin")
+    pairing.num_images = 31  # as ours: 30 neighbours per image (pycolmap's default, 100, is all pairs here)
+    pycolmap.match_vocabtree(db, options, pairing, device=pycolmap.Device.cpu)
+"""
+
+STOCK_MAPPING = """
+import json, pycolmap, sys
+from pathlib import Path
+db, images, out = sys.argv[1], sys.argv[2], Path(sys.argv[3])
+out.mkdir(parents=True, exist_ok=True)
+models = pycolmap.incremental_mapping(db, images, out)
+sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
+(out / "models.json").write_text(json.dumps(sizes))
+"""
+
+
+def _tree_rss(pid: int) -> int:
+    import psutil
+
+    try:
+        root = psutil.Process(pid)
+        total = root.memory_info().rss
+        for child in root.children(recursive=True):
+            try:
+                total += child.memory_info().rss
+            except psutil.Error:
+                pass
+        return total
+    except psutil.Error:
+        return 0
+
+
+def run_stage(command: list[str], log: Path) -> tuple[float, float]:
+    """Seconds and peak resident memory (MB, the process tree) of ``command``."""
+    start = time.perf_counter()
+    with log.open("w") as out:
+        process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
+        peak = 0
+        stop = threading.Event()
+
+        def sample() -> None:
+            nonlocal peak
+            while not stop.is_set():
+                peak = max(peak, _tree_rss(process.pid))
+                time.sleep(0.1)
+
+        thread = threading.Thread(target=sample, daemon=True)
+        thread.start()
+        code = process.wait()
+        stop.set()
+        thread.join()
+    seconds = time.perf_counter() - start
+    if code != 0:
+        raise RuntimeError(f"{' '.join(command)} failed ({code}); see {log}")
+    return seconds, peak / 2**20
+
+
+def pair_stats(database: Path, truth_pairs: set[tuple[str, str]]) -> dict:
+    import sqlite3
+
+    with sqlite3.connect(database) as db:
+        ids = dict(db.execute("SELECT image_id, name FROM images"))
+        matched = {tuple(sorted((ids[p // 2147483647], ids[p % 2147483647])))
+                   for (p,) in db.execute("SELECT pair_id FROM matches")}
+        verified = db.execute("SELECT COUNT(*) FROM two_view_geometries WHERE rows > 0").fetchone()[0]
+    return {
+        "pairs_matched": len(matched),
+        "pairs_verified": int(verified),
+        "true_pairs": len(truth_pairs),
+        "true_pairs_found": len(truth_pairs & matched) / max(1, len(truth_pairs)),
+    }
+
+
+def bench_size(n: int, variants: list[str], out: Path, seed: int, width: int, height: int,
+               ours_set: list[str]) -> list[dict]:
+    from p35p_sfm.synthetic import overlapping_pairs, render_strip_images
+
+    scene = out / f"scene{n}"
+    images = scene / "images"
+    shutil.rmtree(images, ignore_errors=True)
+    (scene / "stock-features.db").unlink(missing_ok=True)
+    truth = render_strip_images(images, num_images=n, width=width, height=height, seed=seed)
+    truth_pairs = overlapping_pairs(truth)
+    python = sys.executable
+    cli = [str(Path(python).parent / "p35p-sfm")]  # the installed command (not the checkout)
+    records = []
+    for variant in variants:
+        work = scene / variant
+        if work.exists():
+            shutil.rmtree(work)
+        work.mkdir(parents=True)
+        db = work / "database.db"
+        stages: dict[str, tuple[float, float]] = {}
+        registered, models = None, None
+        if variant.startswith("ours"):
+            extra = ["--backend", "ray", "--workers", "2"] if variant == "ours-ray" else []
+            extra += [arg for item in ours_set for arg in ("--set", item)]
+            stages["features"] = run_stage([*cli, "features", str(images), str(db), *extra], work / "features.log")
+            stages["matching"] = run_stage([*cli, "matching", str(db), "--image-dir", str(images), *extra],
+                                           work / "matching.log")
+            if variant == "ours":
+                stages["mapping"] = run_stage(
+                    [*cli, "reconstruct", str(images), str(work / "out"), "--database", str(db),
+                     "--set", "export.write_ply=false", *extra],
+                    work / "mapping.log",
+                )
+                summary = json.loads((work / "out" / "summary.json").read_text())
+                registered = summary["num_registered"]
+                models = [m["num_registered"] for m in summary["models"]]
+                stages["mapping_only"] = (summary["timings"]["mapping"], stages["mapping"][1])
+        else:
+            method = variant.removeprefix("stock-")
+            script = work / "stage.py"
+            shared = scene / "stock-features.db"  # both stock variants start from one extraction
+            if shared.exists():
+                shutil.copyfile(shared, db)
+                stages["features"] = tuple(json.loads((scene / "stock-features.json").read_text()))
+            for stage, code, args in (
+                ("features", STOCK_FEATURES, [str(db), str(images)]),
+                ("matching", STOCK_MATCHING, [str(db), method]),
+                ("mapping", STOCK_MAPPING, [str(db), str(images), str(work / "sparse")]),
+            ):
+                if stage in stages:
+                    continue
+                script.write_text(textwrap.dedent(code))
+                stages[stage] = run_stage([python, str(script), *args], work / f"{stage}.log")
+                if stage == "features":
+                    shutil.copyfile(db, shared)
+                    (scene / "stock-features.json").write_text(json.dumps(stages[stage]))
+            models = json.loads((work / "sparse" / "models.json").read_text())
+            registered = models[0] if models else 0
+        record = {
+            "num_images": n,
+            "variant": variant,
+            "settings": ours_set if variant.startswith("ours") else [],
+            "stages": {k: {"seconds": round(s, 2), "peak_mb": round(m, 1)} for k, (s, m) in stages.items()},
+            "total_seconds": round(sum(s for k, (s, _) in stages.items() if k != "mapping_only"), 2),
+            "largest_model": registered if variant.startswith("stock") else (max(models) if models else None),
+            "registered": registered,
+            "models": models,
+            **pair_stats(db, truth_pairs),
+        }
+        print(json.dumps(record), flush=True)
+        records.append(record)
+        (out / "results.json").write_text(json.dumps(_load(out) + [record], indent=1))
+    return records
+
+
+def _load(out: Path) -> list[dict]:
+    path = out / "results.json"
+    return json.loads(path.read_text()) if path.exists() else []
+
+
+def growth(records: list[dict]) -> dict[str, dict[str, float]]:
+    """Fitted exponent b of seconds ≈ a·N^b per variant and stage (least squares in log-log)."""
+    fits: dict[str, dict[str, float]] = {}
+    for variant in sorted({r["variant"] for r in records}):
+        rows = sorted((r for r in records if r["variant"] == variant), key=lambda r: r["num_images"])
+        if len({r["num_images"] for r in rows}) < 2:
+            continue
+        for stage in rows[0]["stages"]:
+            xs = [math.log(r["num_images"]) for r in rows if stage in r["stages"]]
+            ys = [math.log(max(1e-3, r["stages"][stage]["seconds"])) for r in rows if stage in r["stages"]]
+            fits.setdefault(variant, {})[stage] = round(float(np.polyfit(xs, ys, 1)[0]), 2)
+    return fits
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[100, 300])
+    parser.add_argument("--variants", nargs="+", default=["ours", "ours-ray", "stock-exhaustive", "stock-vocabtree"])
+    parser.add_argument("--out", type=Path, default=Path("build/bench_scale"))
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--height", type=int, default=480)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--ours-set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="settings for our variants, e.g. matching.exhaustive_max_images=30")
+    parser.add_argument("--fit-only", action="store_true", help="only print the fitted growth of OUT/results.json")
+    args = parser.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    if not args.fit_only:
+        for n in args.sizes:
+            bench_size(n, args.variants, args.out, args.seed, args.width, args.height, args.ours_set)
+    print(json.dumps({"growth_exponents": growth(_load(args.out))}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
