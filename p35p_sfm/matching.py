@@ -142,6 +142,7 @@ def train_visual_index(
     build.num_iterations = 10
     build.num_rounds = 1
     build.num_threads = num_threads
+    pycolmap.set_random_seed(seed)  # k-means' initial centres
     index.build(build, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, training))
     index.write(path)
     logger.info("visual index of %d words trained on %d descriptors", index.num_visual_words(), len(training))
@@ -195,7 +196,8 @@ Pairing = pycolmap.ExhaustivePairingOptions | pycolmap.SequentialPairingOptions 
 def plan_pairs(
     database_path: Path, config: MatchingConfig, scratch_dir: Path, image_dir: Path | None = None
 ) -> tuple[Method, Pairing, list[tuple[int, int]]]:
-    """The method, its pycolmap pairing options and the image id pairs it matches in the database.
+    """The method, its pycolmap pairing options and the image id pairs it matches in the database
+    (each pair once, in the order and orientation pycolmap matches it).
 
     A vocabulary trained on the collection is written to ``scratch_dir`` (the pairing options
     point to it). Raises PipelineError when the database is missing or has fewer than two images
@@ -219,7 +221,9 @@ def plan_pairs(
             "sequential": pycolmap.SequentialPairGenerator,
             "vocabtree": pycolmap.VocabTreePairGenerator,
         }[method](pairing, db)
-        pairs = sorted({(min(a, b), max(a, b)) for a, b in generator.all_pairs() if a != b})
+        # Each pair once, in the orientation pycolmap's matcher first meets it: a pair's matches
+        # (their order) and so its verification depend on which image is the first.
+        pairs = list({(min(a, b), max(a, b)): (a, b) for a, b in reversed(generator.all_pairs()) if a != b}.values())
     return method, pairing, pairs
 
 

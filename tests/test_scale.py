@@ -108,6 +108,8 @@ def small(strip) -> Path:
 
 
 def test_ray_gives_the_local_database(small: Path, tmp_path: Path, ray_cluster) -> None:
+    # Exhaustive pairs: with retrieval the pairs are the same (seeded vocabulary) but pycolmap's
+    # matcher meets some of them the other way round, which reorders their matches (docs/scaling.md).
     config = MatchingConfig(method="exhaustive", num_threads=2)
     local, remote = tmp_path / "local.db", tmp_path / "ray.db"
     names = sorted(p.name for p in small.iterdir())[:8]
