@@ -22,17 +22,20 @@ from typing import Any
 __version__ = "0.1.0"
 
 # Public name -> the module defining it.
-_EXPORTS = {name: ".geometry" for name in (
-    "P35PBatchSolutions",
-    "P35PSolution",
-    "PoseFocalEstimate",
-    "RansacOptions",
-    "camera_from_estimate",
-    "estimate_pose_focal",
-    "focal_bounds_from_field_of_view",
-    "solve_p35p",
-    "solve_p35p_batch",
-)}
+_EXPORTS = {
+    name: ".geometry"
+    for name in (
+        "P35PBatchSolutions",
+        "P35PSolution",
+        "PoseFocalEstimate",
+        "RansacOptions",
+        "camera_from_estimate",
+        "estimate_pose_focal",
+        "focal_bounds_from_field_of_view",
+        "solve_p35p",
+        "solve_p35p_batch",
+    )
+}
 _EXPORTS.update({"register_images": ".register", "run_mapper": ".mapper", "reconstruct": ".reconstruct"})
 
 __all__ = sorted(_EXPORTS)

@@ -16,8 +16,8 @@ import logging
 import signal
 import sys
 import threading
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 from tqdm import tqdm
 
@@ -162,8 +162,12 @@ def _reconstruct_command(args: argparse.Namespace) -> None:
     observers = _observers(config, image_dir, num_images)
     try:
         summary = reconstruct(
-            args.image_dir, args.output_dir, config, database_path=args.database,
-            observers=observers, progress=_feature_progress(),
+            args.image_dir,
+            args.output_dir,
+            config,
+            database_path=args.database,
+            observers=observers,
+            progress=_feature_progress(),
         )
     except BaseException as error:
         _close(observers, error)
@@ -179,10 +183,17 @@ def _register_command(args: argparse.Namespace) -> None:
     observers = _observers(config, None, len(expand_images(args.images)))
     try:
         result = register_into(
-            args.model_dir, args.images, args.output,
-            database_path=args.database, model_image_dir=args.model_images,
-            config=config.register, features=config.features, matching=config.matching,
-            mapper=config.mapper, export=config.export, observers=observers,
+            args.model_dir,
+            args.images,
+            args.output,
+            database_path=args.database,
+            model_image_dir=args.model_images,
+            config=config.register,
+            features=config.features,
+            matching=config.matching,
+            mapper=config.mapper,
+            export=config.export,
+            observers=observers,
         )
     except BaseException as error:
         _close(observers, error)
@@ -283,11 +294,16 @@ def _view_command(args: argparse.Namespace) -> None:
         if missing:
             logger.warning(
                 "%d of %d model images are not in %s (e.g. %s): their cameras are shown without a picture",
-                len(missing), len(names), args.images, missing[0],
+                len(missing),
+                len(names),
+                args.images,
+                missing[0],
             )
     config = RerunConfig(max_points=args.max_points, image_max_size=args.image_max_size, spawn=args.spawn)
     written = record_model(reconstruction, args.images, args.rrd, config)
-    logger.info("wrote %s (%d images, %d points)", written, reconstruction.num_reg_images(), reconstruction.num_points3D())
+    logger.info(
+        "wrote %s (%d images, %d points)", written, reconstruction.num_reg_images(), reconstruction.num_points3D()
+    )
 
 
 _COMMANDS: dict[str, Callable[[argparse.Namespace], None]] = {
@@ -305,7 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``p35p-sfm`` argument parser, one sub-command per entry of ``_COMMANDS``."""
     from .viz.options import RerunConfig
 
-    parser = argparse.ArgumentParser(prog="p35p-sfm", description="Structure from motion for photos of unknown focal length.")
+    parser = argparse.ArgumentParser(
+        prog="p35p-sfm", description="Structure from motion for photos of unknown focal length."
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     rec = sub.add_parser("reconstruct", help="images → COLMAP models (P3.5P registration)")
@@ -316,9 +334,13 @@ def build_parser() -> argparse.ArgumentParser:
     reg = sub.add_parser("register", help="place new photos of unknown focal into an existing model")
     reg.add_argument("model_dir", type=Path, help="COLMAP model directory, binary or text (only read)")
     reg.add_argument("images", type=Path, nargs="+", help="new images (a folder stands for its files)")
-    reg.add_argument("--output", "-o", type=Path, required=True, help="output folder (sparse/0, register.json, database.db)")
+    reg.add_argument(
+        "--output", "-o", type=Path, required=True, help="output folder (sparse/0, register.json, database.db)"
+    )
     reg.add_argument("--database", type=Path, help="the model's feature/match database (only read)")
-    reg.add_argument("--model-images", type=Path, metavar="DIR", help="the model's images, for features the database lacks")
+    reg.add_argument(
+        "--model-images", type=Path, metavar="DIR", help="the model's images, for features the database lacks"
+    )
 
     demo = sub.add_parser("demo", help="reconstruct a built-in synthetic scene and evaluate it")
     demo.add_argument("output_dir", type=Path, nargs="?", default=Path("demo-output"))
@@ -332,9 +354,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("evaluate", help="evaluate a model against ground truth")
     ev.add_argument("model_dir", type=Path, help="COLMAP model directory (e.g. OUT/sparse/0)")
-    ev.add_argument("--ground-truth", type=Path, required=True, help="COLMAP model or Strecha gt_dense_cameras/ directory")
     ev.add_argument(
-        "--reference-points", type=Path, metavar="PLY",
+        "--ground-truth", type=Path, required=True, help="COLMAP model or Strecha gt_dense_cameras/ directory"
+    )
+    ev.add_argument(
+        "--reference-points",
+        type=Path,
+        metavar="PLY",
         help="reference point cloud in the ground-truth frame: adds accuracy / completeness / Chamfer",
     )
     ev.add_argument("--picture", type=Path, metavar="PNG", help="draw camera centres and focal errors here")
@@ -345,11 +371,17 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("--rrd", type=Path, required=True, metavar="FILE.rrd", help="recording to write")
     view.add_argument("--images", type=Path, metavar="DIR", help="image directory (pictures in the recording)")
     view.add_argument(
-        "--max-points", type=int, default=RerunConfig.max_points, metavar="N",
+        "--max-points",
+        type=int,
+        default=RerunConfig.max_points,
+        metavar="N",
         help="3D points kept, a random subset beyond (default %(default)s)",
     )
     view.add_argument(
-        "--image-max-size", type=int, default=RerunConfig.image_max_size, metavar="PX",
+        "--image-max-size",
+        type=int,
+        default=RerunConfig.image_max_size,
+        metavar="PX",
         help="longest side of the image copies, 0: full size (default %(default)s)",
     )
     view.add_argument("--spawn", action="store_true", help="also open a rerun viewer")
@@ -359,14 +391,19 @@ def build_parser() -> argparse.ArgumentParser:
     feat.add_argument("database", type=Path, help="COLMAP database to create or extend")
     match = sub.add_parser("matching", help="this step alone: match and verify the pairs of a database")
     match.add_argument("database", type=Path, help="COLMAP database with features")
-    match.add_argument("--image-dir", type=Path, help="the images (their EXIF times help tell a video from a collection)")
+    match.add_argument(
+        "--image-dir", type=Path, help="the images (their EXIF times help tell a video from a collection)"
+    )
     for p in (feat, match):
         add_config_arguments(p)
     for p in (rec, feat, match):
         group = p.add_argument_group("fan-out (shortcuts for --set parallel.KEY=VALUE)")
         group.add_argument("--backend", choices=("local", "ray"), help="run features and matching here or as Ray tasks")
-        group.add_argument("--ray-address", metavar="ADDR",
-                           help='Ray cluster to join ("auto" or host:port); default: an embedded Ray on this machine')
+        group.add_argument(
+            "--ray-address",
+            metavar="ADDR",
+            help='Ray cluster to join ("auto" or host:port); default: an embedded Ray on this machine',
+        )
         group.add_argument("--workers", type=int, metavar="N", help="Ray tasks running at a time")
     return parser
 

@@ -189,7 +189,9 @@ def pose_errors(
     matrix = truth_from_model.matrix()
     scaled_rotation = matrix[:, :3]
     rotation_in_truth = cam_from_world.rotation.matrix() @ (scaled_rotation / truth_from_model.scale).T
-    centre_in_truth = scaled_rotation @ (-cam_from_world.rotation.matrix().T @ cam_from_world.translation) + matrix[:, 3]
+    centre_in_truth = (
+        scaled_rotation @ (-cam_from_world.rotation.matrix().T @ cam_from_world.translation) + matrix[:, 3]
+    )
     delta = rotation_in_truth @ truth.cam_from_world().rotation.matrix().T
     angle = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(delta) - 1) / 2))))
     return angle, float(np.linalg.norm(centre_in_truth - truth.projection_center()))
@@ -203,9 +205,7 @@ def _pair_rotation_errors(model: list[pycolmap.Image], truth: list[pycolmap.Imag
     """
     if not model:
         return np.zeros((0, 0))
-    d = np.stack(
-        [_rotation(m).T @ _rotation(t) for m, t in zip(model, truth)]
-    ).reshape(len(model), 9)
+    d = np.stack([_rotation(m).T @ _rotation(t) for m, t in zip(model, truth)]).reshape(len(model), 9)
     return np.degrees(np.arccos(np.clip((d @ d.T - 1.0) / 2.0, -1.0, 1.0)))
 
 
@@ -283,7 +283,9 @@ def _read_strecha_camera(file: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return K, u @ vt, C, int(width), int(height)
 
 
-def point_cloud_errors(model: pycolmap.Reconstruction, evaluation: Evaluation, reference: np.ndarray) -> dict[str, float]:
+def point_cloud_errors(
+    model: pycolmap.Reconstruction, evaluation: Evaluation, reference: np.ndarray
+) -> dict[str, float]:
     """Accuracy / completeness / Chamfer distance of the model's points, mapped into the
     ground-truth frame by ``evaluation.sim3``, against ``reference`` points (N, 3), in
     ground-truth units."""

@@ -7,8 +7,9 @@ event; a run with no observers is the plain library call.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Literal, Union
+from typing import Literal
 
 import numpy as np
 import pycolmap
@@ -51,7 +52,7 @@ class ModelFinished:
     focal_sigmas: dict[int, float] = field(default_factory=dict)
 
 
-Event = Union[ImageRegistered, BundleAdjusted, PointsFiltered, ModelFinished]
+Event = ImageRegistered | BundleAdjusted | PointsFiltered | ModelFinished
 Observer = Callable[[Event], None]
 
 

@@ -9,10 +9,10 @@ tool works on a machine where it cannot load (it needs the Debian library
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
-from typing import Sequence
 
 import numpy as np
 import pycolmap
@@ -86,18 +86,13 @@ def write_point_cloud(
     config = config or ExportConfig()
     o3d = _open3d()
     if config.nb_neighbors < 1 or config.std_ratio <= 0:
-        raise ValueError(
-            "need nb_neighbors >= 1 and std_ratio > 0, "
-            f"got {config.nb_neighbors} and {config.std_ratio}"
-        )
+        raise ValueError(f"need nb_neighbors >= 1 and std_ratio > 0, got {config.nb_neighbors} and {config.std_ratio}")
     path = Path(path)
     xyz, rgb = reconstruction_points(reconstruction)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
     cloud.colors = o3d.utility.Vector3dVector(rgb / 255.0)
     if config.remove_outliers and len(xyz) > 0:
-        cloud, _ = cloud.remove_statistical_outlier(
-            nb_neighbors=config.nb_neighbors, std_ratio=config.std_ratio
-        )
+        cloud, _ = cloud.remove_statistical_outlier(nb_neighbors=config.nb_neighbors, std_ratio=config.std_ratio)
     with atomic_path(path) as tmp:
         if len(cloud.points) == 0:
             tmp.write_text(_EMPTY_PLY)

@@ -11,8 +11,9 @@ Camera convention (as pycolmap's SIMPLE_PINHOLE):
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import pycolmap
@@ -53,9 +54,7 @@ def _principal_point(principal_point: Sequence[float]) -> tuple[float, float]:
         cx, cy = principal_point
         return float(cx), float(cy)
     except (TypeError, ValueError):
-        raise ValueError(
-            f"principal_point must be two numbers (cx, cy), got {np.shape(principal_point)}"
-        ) from None
+        raise ValueError(f"principal_point must be two numbers (cx, cy), got {np.shape(principal_point)}") from None
 
 
 def _rigid3d(R: np.ndarray, t: np.ndarray) -> pycolmap.Rigid3d:
@@ -66,9 +65,7 @@ def _rigid3d(R: np.ndarray, t: np.ndarray) -> pycolmap.Rigid3d:
 # ``residual`` (pixels, the error of the filtering coordinate). A native class, so that one
 # minimal solve from Python costs one call; ``cam_from_world`` is added here.
 P35PSolution = _core.P35PSolution
-P35PSolution.cam_from_world = property(
-    lambda self: _rigid3d(self.R, self.t), doc="The pose as a ``pycolmap.Rigid3d``."
-)
+P35PSolution.cam_from_world = property(lambda self: _rigid3d(self.R, self.t), doc="The pose as a ``pycolmap.Rigid3d``.")
 
 
 def solve_p35p(
@@ -186,17 +183,17 @@ class RansacOptions:
         return native
 
 
-def focal_bounds_from_field_of_view(
-    size: float, min_fov_deg: float, max_fov_deg: float
-) -> tuple[float, float]:
+def focal_bounds_from_field_of_view(size: float, min_fov_deg: float, max_fov_deg: float) -> tuple[float, float]:
     """Focal bounds (pixels) for a field of view range across an image dimension of ``size`` pixels.
 
     A wider field of view means a shorter focal, so ``max_fov_deg`` gives ``min_focal``.
     """
     if not 0 < min_fov_deg < max_fov_deg < 180:
         raise ValueError(f"need 0 < min_fov < max_fov < 180 degrees, got {min_fov_deg}, {max_fov_deg}")
+
     def focal(fov: float) -> float:
         return 0.5 * size / math.tan(math.radians(fov) / 2)
+
     return focal(max_fov_deg), focal(min_fov_deg)
 
 

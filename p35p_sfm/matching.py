@@ -12,9 +12,10 @@ from __future__ import annotations
 import logging
 import re
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 import pycolmap
@@ -167,8 +168,13 @@ def match_features(database_path: Path, config: MatchingConfig, image_dir: Path 
             "vocabtree": pycolmap.match_vocabtree,
         }[method]
         # pycolmap itself skips the pairs already in the database, so only the missing ones are matched.
-        match(database_path, feature_matching_options(config), pairing, two_view_geometry_options(config),
-              device=pycolmap.Device.cpu)
+        match(
+            database_path,
+            feature_matching_options(config),
+            pairing,
+            two_view_geometry_options(config),
+            device=pycolmap.Device.cpu,
+        )
     with pycolmap.Database.open(database_path) as db:
         if db.num_verified_image_pairs() == 0:
             logger.warning("no image pair of %s passed geometric verification", database_path)
@@ -294,8 +300,11 @@ def match_pairs(working: Path, pairs: Sequence[tuple[str, str]], matching: Match
     finally:
         if aliases:
             with pycolmap.Database.open(working) as db:
-                _rename_images(db, {alias: images[name] for name, alias in aliases.items()},
-                               {alias: name for name, alias in aliases.items()})
+                _rename_images(
+                    db,
+                    {alias: images[name] for name, alias in aliases.items()},
+                    {alias: name for name, alias in aliases.items()},
+                )
 
 
 def _rename_images(db: pycolmap.Database, images: dict[str, pycolmap.Image], new_names: dict[str, str]) -> None:

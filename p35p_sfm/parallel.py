@@ -18,9 +18,10 @@ import logging
 import shutil
 import sqlite3
 import tempfile
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Literal, Sequence
+from typing import Any, Literal
 
 from .features import FeaturesConfig, Progress, extract_features, extract_in_database, import_images
 from .matching import MatchingConfig, match_features, match_pairs, plan_missing_pairs
@@ -44,8 +45,11 @@ class ParallelConfig:
 
     def __post_init__(self) -> None:
         minimum = {"workers": 1, "images_per_task": 1, "pairs_per_task": 1, "max_retries": 0}
-        wrong = [f"{name} must be at least {low}, got {getattr(self, name)}"
-                 for name, low in minimum.items() if getattr(self, name) < low]
+        wrong = [
+            f"{name} must be at least {low}, got {getattr(self, name)}"
+            for name, low in minimum.items()
+            if getattr(self, name) < low
+        ]
         if wrong:
             raise ValueError("; ".join(wrong))
 
@@ -67,8 +71,9 @@ def extract_features_parallel(
     if parallel.backend == "local":
         return extract_features(image_dir, database_path, features, image_names, progress=progress)
 
-    def extractor(image_dir: Path, database_path: Path, config: FeaturesConfig, names: list[str],
-                  progress: Progress | None) -> None:
+    def extractor(
+        image_dir: Path, database_path: Path, config: FeaturesConfig, names: list[str], progress: Progress | None
+    ) -> None:
         with sqlite3.connect(database_path) as db:
             ids = dict(db.execute("SELECT name, image_id FROM images"))
         shards = [names[k : k + parallel.images_per_task] for k in range(0, len(names), parallel.images_per_task)]
@@ -124,8 +129,12 @@ def match_features_parallel(
             for k in range(0, len(missing), parallel.pairs_per_task)
         ]
         single_threaded = MatchingConfig(**{**matching.__dict__, "num_threads": 1})
-        run_tasks(task or match_shard, [(snapshot, shard, single_threaded) for shard in shards], parallel,
-                  lambda k, rows: write_rows(database_path, rows))
+        run_tasks(
+            task or match_shard,
+            [(snapshot, shard, single_threaded) for shard in shards],
+            parallel,
+            lambda k, rows: write_rows(database_path, rows),
+        )
     finally:
         snapshot.unlink(missing_ok=True)
 
@@ -162,8 +171,10 @@ def match_shard(snapshot: Path, pairs: Sequence[tuple[str, str]], config: Matchi
         match_pairs(database, pairs, config, Path(scratch))
         with sqlite3.connect(database) as db:
             db.row_factory = sqlite3.Row
-            return {table: [dict(row) for row in db.execute(f"SELECT * FROM {table}")]
-                    for table in ("matches", "two_view_geometries")}
+            return {
+                table: [dict(row) for row in db.execute(f"SELECT * FROM {table}")]
+                for table in ("matches", "two_view_geometries")
+            }
 
 
 def write_rows(database_path: Path, rows: Rows) -> None:

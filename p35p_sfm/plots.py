@@ -60,10 +60,7 @@ def plot_evaluation(
     top_view = canvas[_TITLE_HEIGHT:, :half]
     _draw_top_view(top_view, truth, estimated, names, gt_from_model)
     focal = canvas[_TITLE_HEIGHT:, half:]
-    errors = {
-        n: 100.0 * (_focal(model, estimated[n]) / _focal(ground_truth, truth[n]) - 1.0)
-        for n in matched
-    }
+    errors = {n: 100.0 * (_focal(model, estimated[n]) / _focal(ground_truth, truth[n]) - 1.0) for n in matched}
     _draw_focal_errors(focal, names, errors)
 
     return write_png(Path(path), canvas[:, :, ::-1])  # not cv2.imencode: see write_png
@@ -81,9 +78,9 @@ def _draw_top_view(
     matched = np.array([n in estimated for n in names])
     found = [estimated[n] for n in names if n in estimated]
     aligned = np.array([gt_from_model * im.projection_center() for im in found]).reshape(-1, 3)
-    aligned_directions = np.array(
-        [gt_from_model.rotation.matrix() @ im.viewing_direction() for im in found]
-    ).reshape(-1, 3)
+    aligned_directions = np.array([gt_from_model.rotation.matrix() @ im.viewing_direction() for im in found]).reshape(
+        -1, 3
+    )
     center_errors = np.linalg.norm(aligned - centers[matched], axis=1)
 
     mean = centers.mean(axis=0)
@@ -116,12 +113,10 @@ def _draw_top_view(
     for xy, model_xy in zip(truth_2d[matched], model_2d):
         cv2.line(panel, to_pixel(xy), to_pixel(model_xy), _ERROR, 1, cv2.LINE_AA)
     for xy, direction in zip(truth_2d[matched], directions[matched] @ plane):
-        cv2.line(panel, to_pixel(xy), to_pixel(xy + tick * _unit(direction)), _TRUTH, 1,
-                 cv2.LINE_AA)
+        cv2.line(panel, to_pixel(xy), to_pixel(xy + tick * _unit(direction)), _TRUTH, 1, cv2.LINE_AA)
         cv2.circle(panel, to_pixel(xy), 6, _TRUTH, 2, cv2.LINE_AA)
     for xy, direction in zip(model_2d, aligned_directions @ plane):
-        cv2.line(panel, to_pixel(xy), to_pixel(xy + tick * _unit(direction)), _MODEL, 2,
-                 cv2.LINE_AA)
+        cv2.line(panel, to_pixel(xy), to_pixel(xy + tick * _unit(direction)), _MODEL, 2, cv2.LINE_AA)
         cv2.circle(panel, to_pixel(xy), 4, _MODEL, -1, cv2.LINE_AA)
 
     _scale_bar(panel, (box[0] + 10, box[3] - 15), pixels_per_unit, extent)
@@ -134,8 +129,9 @@ def _draw_top_view(
     _cross(panel, (box[0] + 418, y + 27), _GREY)
     _text(panel, "not registered", (box[0] + 430, y + 33))
     if len(center_errors):
-        summary = (f"centre error: median {np.median(center_errors):.3g}, "
-                   f"max {center_errors.max():.3g} (ground-truth units)")
+        summary = (
+            f"centre error: median {np.median(center_errors):.3g}, max {center_errors.max():.3g} (ground-truth units)"
+        )
         _text(panel, summary, (box[0], y + 60))
 
 
@@ -164,19 +160,22 @@ def _draw_focal_errors(panel: np.ndarray, names: list[str], errors: dict[str, fl
         middle = round(box[0] + (i + 0.5) * slot)
         if n in errors:
             row = to_row(errors[n])
-            cv2.rectangle(panel, (middle - bar_width // 2, min(row, zero)),
-                          (middle - bar_width // 2 + bar_width - 1, max(row, zero)), _BAR, -1)
+            cv2.rectangle(
+                panel,
+                (middle - bar_width // 2, min(row, zero)),
+                (middle - bar_width // 2 + bar_width - 1, max(row, zero)),
+                _BAR,
+                -1,
+            )
         else:
             _cross(panel, (middle, zero), _GREY)
         if i % label_every == 0:
             _vertical_text(panel, _short(n), (middle, box[3] + 8), label_height)
     y = height - 50
-    _text(panel, "focal length error per image (estimate / truth - 1)", (box[0], y), scale=0.7,
-          thickness=2)
+    _text(panel, "focal length error per image (estimate / truth - 1)", (box[0], y), scale=0.7, thickness=2)
     if errors:
         values = np.abs(list(errors.values()))
-        _text(panel, f"|error|: median {np.median(values):.3g}%, max {values.max():.3g}%",
-              (box[0], y + 30))
+        _text(panel, f"|error|: median {np.median(values):.3g}%, max {values.max():.3g}%", (box[0], y + 30))
 
 
 def _focal(rec: pycolmap.Reconstruction, image: pycolmap.Image) -> float:
@@ -195,8 +194,7 @@ def _nice_step(span: float, ticks: int = 6) -> float:
     return next(m * power for m in (1, 2, 5, 10) if m * power >= raw)
 
 
-def _scale_bar(panel: np.ndarray, origin: tuple[int, int], pixels_per_unit: float,
-               extent: float) -> None:
+def _scale_bar(panel: np.ndarray, origin: tuple[int, int], pixels_per_unit: float, extent: float) -> None:
     length = _nice_step(extent, ticks=5)
     x, y = origin
     end = x + round(length * pixels_per_unit)
@@ -210,8 +208,7 @@ def _cross(panel: np.ndarray, center: tuple[int, int], color: tuple[int, int, in
     cv2.drawMarker(panel, center, color, cv2.MARKER_TILTED_CROSS, 12, 2)
 
 
-def _text(panel: np.ndarray, text: str, origin: tuple[int, int], *, scale: float = 0.5,
-          thickness: int = 1) -> None:
+def _text(panel: np.ndarray, text: str, origin: tuple[int, int], *, scale: float = 0.5, thickness: int = 1) -> None:
     cv2.putText(panel, text, origin, _FONT, scale, _BLACK, thickness, cv2.LINE_AA)
 
 
@@ -222,7 +219,7 @@ def _text_width(text: str, scale: float = 0.5) -> int:
 def _short(name: str, length: int = 16) -> str:
     """The end of the file stem: the part that tells images of one camera apart."""
     stem = Path(name).stem
-    return stem if len(stem) <= length else ".." + stem[-(length - 2):]
+    return stem if len(stem) <= length else ".." + stem[-(length - 2) :]
 
 
 def _vertical_text(panel: np.ndarray, text: str, top_center: tuple[int, int], length: int) -> None:

@@ -17,9 +17,10 @@ from __future__ import annotations
 import logging
 import shutil
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import pycolmap
 
@@ -103,17 +104,19 @@ def _model_report(model: pycolmap.Reconstruction, log: RegistrationLog, flag_rat
         camera = model.cameras[image.camera_id]
         stats = log.by_name.get(image.name)
         focal = float(camera.mean_focal_length())
-        images.append({
-            "name": image.name,
-            "camera_model": camera.model.name,
-            "focal_length": focal,
-            **focal_uncertainty_fields(focal, log.focal_sigma.get(image.name), flag_ratio),
-            "extra_params": [float(camera.params[i]) for i in camera.extra_params_idxs()],
-            "width": camera.width,
-            "height": camera.height,
-            "num_observations": image.num_points3D,
-            **({} if stats is None else asdict(stats)),
-        })
+        images.append(
+            {
+                "name": image.name,
+                "camera_model": camera.model.name,
+                "focal_length": focal,
+                **focal_uncertainty_fields(focal, log.focal_sigma.get(image.name), flag_ratio),
+                "extra_params": [float(camera.params[i]) for i in camera.extra_params_idxs()],
+                "width": camera.width,
+                "height": camera.height,
+                "num_observations": image.num_points3D,
+                **({} if stats is None else asdict(stats)),
+            }
+        )
     return {
         "num_registered": model.num_reg_images(),
         "num_points3D": model.num_points3D(),
@@ -206,7 +209,7 @@ def _has_features(database_path: Path, output_dir: Path) -> bool:
         if not database_path.is_file() or output_dir.resolve() not in database_path.resolve().parents:
             return False
         return any(count > 0 for count in keypoint_counts(database_path).values())
-    except Exception:  # unreadable: nothing to keep
+    except Exception:  # noqa: BLE001 - a database that cannot be read in any way holds nothing to keep
         return False
 
 
@@ -228,7 +231,8 @@ def format_summary(summary: ReconstructionSummary) -> str:
             ratio_text = f"{100 * ratio:6.2f}%" if ratio is not None else f"{'-':>7}"
             lines.append(
                 f"  {image['name'][:28]:<28} {image['focal_length']:9.1f} {sigma_text} {ratio_text} "
-                f"{image.get('estimator', '-'):>12} {inliers:>9}" + ("  ! focal poorly determined" if image.get("focal_flagged") else "")
+                f"{image.get('estimator', '-'):>12} {inliers:>9}"
+                + ("  ! focal poorly determined" if image.get("focal_flagged") else "")
             )
         if model.get("focal_flagged"):
             lines.append(

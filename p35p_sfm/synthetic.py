@@ -26,8 +26,8 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pycolmap
@@ -81,9 +81,7 @@ def _project(
     return uv * f + np.array([cx, cy]), depth
 
 
-def _set_focal_and_frame(
-    rec: pycolmap.Reconstruction, image: pycolmap.Image, focal: float, xyz: np.ndarray
-) -> None:
+def _set_focal_and_frame(rec: pycolmap.Reconstruction, image: pycolmap.Image, focal: float, xyz: np.ndarray) -> None:
     """Give ``image`` its focal and dolly it until its points fill about the same part of the frame.
 
     Without the dolly a long focal would push the scene out of the frame and a
@@ -214,9 +212,7 @@ def _scene_matches(
 ) -> tuple[np.ndarray, int]:
     """True matches between two images plus random wrong ones; returns (matches, num_true)."""
     image1, image2 = rec.images[image_id1], rec.images[image_id2]
-    by_point = {
-        p.point3D_id: idx for idx, p in enumerate(image2.points2D) if p.has_point3D()
-    }
+    by_point = {p.point3D_id: idx for idx, p in enumerate(image2.points2D) if p.has_point3D()}
     true = np.array(
         [
             (idx, by_point[p.point3D_id])

@@ -62,8 +62,9 @@ import shutil
 import statistics
 import sys
 import time
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import pycolmap
@@ -92,8 +93,17 @@ from p35p_sfm.testing.datasets import (
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = (
-    "fountain", "fountain-cropped", "lund-door", "lund-door-noexif", "lund-door-cropped", "lund-door-zoomed",
-    "fountain-mixed", "lund-door-mixed", "fountain-far", "lund-door-far", "sacre-coeur",
+    "fountain",
+    "fountain-cropped",
+    "lund-door",
+    "lund-door-noexif",
+    "lund-door-cropped",
+    "lund-door-zoomed",
+    "fountain-mixed",
+    "lund-door-mixed",
+    "fountain-far",
+    "lund-door-far",
+    "sacre-coeur",
 )
 MAPPERS = ("ours", "stock", "global")
 
@@ -222,8 +232,10 @@ def focal_sigma_coverage(
         if sigma / focal > flag:
             flagged.append(image.name)
     return {
-        "focal_sigma_covered": covered, "focal_sigma_count": count,
-        "focal_sigma_ratio_max": max(ratios) if ratios else None, "focal_flagged": flagged,
+        "focal_sigma_covered": covered,
+        "focal_sigma_count": count,
+        "focal_sigma_ratio_max": max(ratios) if ratios else None,
+        "focal_flagged": flagged,
         "focal_sigmas": per_image,
     }
 
@@ -263,7 +275,7 @@ def bench_scene(
         shift = repeat % len(methods)
         for method in methods[shift:] + methods[:shift]:
             finished: list[ModelFinished] = []
-            observers = [lambda e: finished.append(e) if isinstance(e, ModelFinished) else None]
+            observers = [lambda e, finished=finished: finished.append(e) if isinstance(e, ModelFinished) else None]
             models, wall, cpu = run_mapper_named(
                 method, work / f"{method}.db", image_dir, work, args.num_threads, observers
             )
@@ -303,6 +315,7 @@ def compare_models(
     taking ``stock`` as the reference, and ``center_difference_*`` with ``ours`` mapped onto
     ``stock``, in units of the median distance of ``stock``'s cameras from their centroid.
     """
+
     def observations(model: pycolmap.Reconstruction) -> set[tuple[str, int]]:
         return {
             (image.name, int(idx))
@@ -334,11 +347,13 @@ def compare_models(
         sim3 = evaluate_model(model, truth).sim3
         if sim3 is None:
             return result
-        aligned.append({
-            image.name: sim3.matrix()[:, :3] @ image.projection_center() + sim3.matrix()[:, 3]
-            for image in model.images.values()
-            if image.has_pose
-        })
+        aligned.append(
+            {
+                image.name: sim3.matrix()[:, :3] @ image.projection_center() + sim3.matrix()[:, 3]
+                for image in model.images.values()
+                if image.has_pose
+            }
+        )
     names = sorted(aligned[0].keys() & aligned[1].keys())
     distances = [float(np.linalg.norm(aligned[0][n] - aligned[1][n])) for n in names]
     if distances:
@@ -413,7 +428,9 @@ def format_table(report: dict[str, Any], *, legend: bool = True) -> str:
             )
         for key, name in (("ratio", "ours/stock"), ("ratio_global", "global/stock")):
             if key in row:
-                lines.append(f"{'':<20} {name:<{len(header) - 35}} {row[key]['wall_s']:>6.2f} {row[key]['cpu_s']:>6.2f}")
+                lines.append(
+                    f"{'':<20} {name:<{len(header) - 35}} {row[key]['wall_s']:>6.2f} {row[key]['cpu_s']:>6.2f}"
+                )
         for key, name in (("agreement", "ours"), ("agreement_global", "global")):
             agreement = row.get(key)
             if not agreement:
@@ -521,19 +538,43 @@ def prepare_warped(
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--max-image-size", type=int, default=1600, help="longest side SIFT sees (default 1600)")
-    parser.add_argument("--out", type=Path, default=ROOT / "build" / "bench_mapping",
-                        help="working and output folder (default build/bench_mapping)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=ROOT / "build" / "bench_mapping",
+        help="working and output folder (default build/bench_mapping)",
+    )
     parser.add_argument("--num-threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=1, help="mapping runs per mapper; times are medians")
     parser.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES))
-    parser.add_argument("--fractions", nargs="+", type=float, default=[0.3], metavar="F",
-                        help="lund-door-cropped/-zoomed: share of each side kept (default 0.3)")
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], metavar="N",
-                        help="mixed and far variants: one row per seed (default 0 1 2)")
-    parser.add_argument("--mappers", nargs="+", choices=MAPPERS, default=list(MAPPERS),
-                        help="mappers to run (default: all three)")
-    parser.add_argument("--set", dest="overrides", action="append", type=parse_override, default=[],
-                        metavar="KEY=VALUE", help="our mapper's settings, e.g. --set ba_priors=false (repeatable)")
+    parser.add_argument(
+        "--fractions",
+        nargs="+",
+        type=float,
+        default=[0.3],
+        metavar="F",
+        help="lund-door-cropped/-zoomed: share of each side kept (default 0.3)",
+    )
+    parser.add_argument(
+        "--seeds",
+        nargs="+",
+        type=int,
+        default=[0, 1, 2],
+        metavar="N",
+        help="mixed and far variants: one row per seed (default 0 1 2)",
+    )
+    parser.add_argument(
+        "--mappers", nargs="+", choices=MAPPERS, default=list(MAPPERS), help="mappers to run (default: all three)"
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        type=parse_override,
+        default=[],
+        metavar="KEY=VALUE",
+        help="our mapper's settings, e.g. --set ba_priors=false (repeatable)",
+    )
     parser.add_argument("--tag", default="", help="report name suffix: bench_mapping_<size>_<tag>.json")
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
@@ -544,8 +585,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     data = data_root(Path(__file__).resolve().parents[1])
     work = args.out / str(args.max_image_size)
     report: dict[str, Any] = {
-        "max_image_size": args.max_image_size, "num_threads": args.num_threads, "repeats": args.repeats,
-        "pycolmap": pycolmap.__version__, "data": str(data), "ours_overrides": MAPPER_OVERRIDES, "scenes": {},
+        "max_image_size": args.max_image_size,
+        "num_threads": args.num_threads,
+        "repeats": args.repeats,
+        "pycolmap": pycolmap.__version__,
+        "data": str(data),
+        "ours_overrides": MAPPER_OVERRIDES,
+        "scenes": {},
     }
     for scene in args.scenes:
         name = FOUNTAIN if scene.startswith("fountain") else SACRE_COEUR if scene == "sacre-coeur" else LUND_DOOR

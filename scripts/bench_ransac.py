@@ -41,7 +41,10 @@ SCENES = {  # name -> (scene kind, 3D noise of the plane relative to the extent)
 def run_ours(problem: PoseFocalProblem, seed: int):
     start = time.perf_counter()
     est = estimate_pose_focal(
-        problem.points2D, problem.points3D, problem.principal_point, max_error=MAX_ERROR,
+        problem.points2D,
+        problem.points3D,
+        problem.principal_point,
+        max_error=MAX_ERROR,
         options=RansacOptions(seed=seed),
     )
     elapsed = time.perf_counter() - start
@@ -82,8 +85,12 @@ def run_oracle(problem: PoseFocalProblem, seed: int):
     options.refine_focal_length = True
     start = time.perf_counter()
     result = pycolmap.refine_absolute_pose(
-        pycolmap.Rigid3d(pycolmap.Rotation3d(problem.R), problem.t), problem.points2D, problem.points3D,
-        problem.is_inlier, camera, options,
+        pycolmap.Rigid3d(pycolmap.Rotation3d(problem.R), problem.t),
+        problem.points2D,
+        problem.points3D,
+        problem.is_inlier,
+        camera,
+        options,
     )
     elapsed = time.perf_counter() - start
     if result is None:
@@ -103,8 +110,9 @@ def run_cell(num_points: int, outliers: float, noise: float, scene: str, trials:
     kind, plane_noise = SCENES[scene]
     rng = np.random.default_rng([seed, num_points, int(outliers * 100), int(noise * 10), list(SCENES).index(scene)])
     problems = [
-        make_pose_focal_problem(rng, num_points, outlier_ratio=outliers, noise_px=noise, scene=kind,
-                                plane_noise=plane_noise)
+        make_pose_focal_problem(
+            rng, num_points, outlier_ratio=outliers, noise_px=noise, scene=kind, plane_noise=plane_noise
+        )
         for _ in range(trials)
     ]
     rows = []
@@ -123,24 +131,34 @@ def run_cell(num_points: int, outliers: float, noise: float, scene: str, trials:
             ok.append(fe < 0.01 and re < 0.5)
             if per_iteration is not None:
                 hyp.append(per_iteration)
-        rows.append({
-            "N": num_points, "outliers": outliers, "noise_px": noise, "scene": scene, "method": method,
-            "success": float(np.mean(ok)),
-            "median_focal_error": float(np.median(focal_err)) if focal_err else None,
-            "median_rotation_error_deg": float(np.median(rot_err)) if rot_err else None,
-            "median_time_ms": float(np.median(times) * 1e3),
-            "hypotheses_per_iteration": float(np.mean(hyp)) if hyp else None,
-        })
+        rows.append(
+            {
+                "N": num_points,
+                "outliers": outliers,
+                "noise_px": noise,
+                "scene": scene,
+                "method": method,
+                "success": float(np.mean(ok)),
+                "median_focal_error": float(np.median(focal_err)) if focal_err else None,
+                "median_rotation_error_deg": float(np.median(rot_err)) if rot_err else None,
+                "median_time_ms": float(np.median(times) * 1e3),
+                "hypotheses_per_iteration": float(np.mean(hyp)) if hyp else None,
+            }
+        )
     return rows
 
 
 def format_table(rows: list[dict]) -> str:
-    header = (f"{'scene':<17}{'N':>5}{'out':>5}{'σ':>5}  {'method':<17}{'success':>8}"
-              f"{'focal err':>10}{'rot err°':>9}{'ms':>8}{'hyp/it':>7}")
+    header = (
+        f"{'scene':<17}{'N':>5}{'out':>5}{'σ':>5}  {'method':<17}{'success':>8}"
+        f"{'focal err':>10}{'rot err°':>9}{'ms':>8}{'hyp/it':>7}"
+    )
     lines = [header]
     for r in rows:
+
         def f(v, spec):
             return format(v, spec) if v is not None else "-"
+
         lines.append(
             f"{r['scene']:<17}{r['N']:>5}{r['outliers']:>5.1f}{r['noise_px']:>5.1f}  {r['method']:<17}"
             f"{r['success']:>8.1%}{f(r['median_focal_error'] and 100 * r['median_focal_error'], '9.3f')}%"
@@ -152,6 +170,7 @@ def format_table(rows: list[dict]) -> str:
 
 def plot(rows: list[dict], path: Path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -160,8 +179,11 @@ def plot(rows: list[dict], path: Path) -> None:
         for method in METHODS:
             if method == "oracle":
                 continue
-            pts = sorted((r["outliers"], r["success"]) for r in rows
-                         if r["scene"] == scene and r["method"] == method and r["N"] == 100 and r["noise_px"] == 1.0)
+            pts = sorted(
+                (r["outliers"], r["success"])
+                for r in rows
+                if r["scene"] == scene and r["method"] == method and r["N"] == 100 and r["noise_px"] == 1.0
+            )
             if pts:
                 ax.plot(*zip(*pts), marker="o", label=method)
         ax.set_title(f"{scene} (N=100, σ=1 px)")
@@ -182,8 +204,11 @@ def summarize(rows: list[dict]) -> dict:
     below_oracle = [m["oracle"]["success"] - m["ours"]["success"] for m in by_cell.values()]
     target_cells = [m["ours"]["success"] for (s, n, o, sig), m in by_cell.items() if n == 100 and o <= 0.5 and sig <= 1]
     ratio = [m["ours"]["median_time_ms"] / m["pycolmap-refined"]["median_time_ms"] for m in by_cell.values()]
-    general_ratio = [m["ours"]["median_time_ms"] / m["pycolmap-refined"]["median_time_ms"]
-                     for (s, *_), m in by_cell.items() if s == "general"]
+    general_ratio = [
+        m["ours"]["median_time_ms"] / m["pycolmap-refined"]["median_time_ms"]
+        for (s, *_), m in by_cell.items()
+        if s == "general"
+    ]
     return {
         "cells": len(by_cell),
         "cells_where_ours_below_pycolmap_refined": [list(k) for k in worse_than_refined],
@@ -211,8 +236,13 @@ def main(argv: list[str] | None = None) -> None:
     summary = summarize(rows)
     print(json.dumps(summary, indent=2))
     plot(rows, args.out / "bench_ransac_success.png")
-    report = {"date": date.today().isoformat(), "trials_per_cell": args.trials, "max_error_px": MAX_ERROR,
-              "summary": summary, "rows": rows}
+    report = {
+        "date": date.today().isoformat(),
+        "trials_per_cell": args.trials,
+        "max_error_px": MAX_ERROR,
+        "summary": summary,
+        "rows": rows,
+    }
     (args.out / "bench_ransac.json").write_text(json.dumps(report, indent=2))
 
 

@@ -25,8 +25,9 @@ import logging
 import math
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import pycolmap
@@ -109,7 +110,8 @@ def real_scene(
         _report_failure(result.images[0])
         measured["register"]["seconds"] = seconds
         measured |= {
-            "scene": name, "model_num_images": model.num_reg_images(),
+            "scene": name,
+            "model_num_images": model.num_reg_images(),
             "model_centre_error_median": own.summary()["center_error_median"],
         }
         rows.append(measured)
@@ -138,8 +140,14 @@ def planar(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
             kept.replace(database)
         start = time.perf_counter()
         result = register_images(
-            model, database if database.exists() else None, [image_dir / image.name],
-            model_image_dir=image_dir, features=features, matching=matching, mapper=mapper, database_out=kept,
+            model,
+            database if database.exists() else None,
+            [image_dir / image.name],
+            model_image_dir=image_dir,
+            features=features,
+            matching=matching,
+            mapper=mapper,
+            database_out=kept,
         )
         seconds = time.perf_counter() - start
         measured = measure_registration(result.images[0], result.reconstruction, truth, pycolmap.Sim3d(), mapper)
@@ -199,18 +207,23 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
                     entry[f"{key}_median"] = float(np.median(values))
                     entry[f"{key}_max"] = float(np.max(values))
             summary[scene][method] = entry
-        summary[scene]["model_centre_error_median"] = float(np.median([r["model_centre_error_median"] for r in scene_rows]))
+        summary[scene]["model_centre_error_median"] = float(
+            np.median([r["model_centre_error_median"] for r in scene_rows])
+        )
     return summary
 
 
 def _format_summary(summary: dict[str, Any]) -> str:
-    lines = ["", f"{'scene':<9} {'method':<9} {'success':>8} {'rot° med/max':>14} {'centre med/max':>18} "
-             f"{'focal % med/max':>16} {'ms med':>8}"]
+    lines = [
+        "",
+        f"{'scene':<9} {'method':<9} {'success':>8} {'rot° med/max':>14} {'centre med/max':>18} "
+        f"{'focal % med/max':>16} {'ms med':>8}",
+    ]
     for scene, entry in summary.items():
         for method in METHODS:
             e = entry[method]
 
-            def pair(key: str, scale: float = 1.0, spec: str = ".3f") -> str:
+            def pair(key: str, scale: float = 1.0, spec: str = ".3f", e: dict = e) -> str:
                 if f"{key}_median" not in e:
                     return "-"
                 return f"{scale * e[key + '_median']:{spec}}/{scale * e[key + '_max']:{spec}}"
@@ -226,7 +239,9 @@ def _format_summary(summary: dict[str, Any]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True, help="output folder (bench_register.json, work files)")
-    parser.add_argument("--scenes", nargs="+", default=["fountain", "lund", "planar"], choices=["fountain", "lund", "planar"])
+    parser.add_argument(
+        "--scenes", nargs="+", default=["fountain", "lund", "planar"], choices=["fountain", "lund", "planar"]
+    )
     parser.add_argument("--max-image-size", type=int, default=400, help="SIFT resolution for the real scenes")
     parser.add_argument("--max-image-size-planar", type=int, default=1024, help="SIFT resolution for the planar scene")
     parser.add_argument("--limit", type=int, default=None, help="leave out only the first N images of each scene")

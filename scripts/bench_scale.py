@@ -115,8 +115,10 @@ def pair_stats(database: Path, truth_pairs: set[tuple[str, str]]) -> dict:
 
     with sqlite3.connect(database) as db:
         ids = dict(db.execute("SELECT image_id, name FROM images"))
-        matched = {tuple(sorted((ids[p // 2147483647], ids[p % 2147483647])))
-                   for (p,) in db.execute("SELECT pair_id FROM matches")}
+        matched = {
+            tuple(sorted((ids[p // 2147483647], ids[p % 2147483647])))
+            for (p,) in db.execute("SELECT pair_id FROM matches")
+        }
         verified = db.execute("SELECT COUNT(*) FROM two_view_geometries WHERE rows > 0").fetchone()[0]
     return {
         "pairs_matched": len(matched),
@@ -126,8 +128,9 @@ def pair_stats(database: Path, truth_pairs: set[tuple[str, str]]) -> dict:
     }
 
 
-def bench_size(n: int, variants: list[str], out: Path, seed: int, width: int, height: int,
-               ours_set: list[str]) -> list[dict]:
+def bench_size(
+    n: int, variants: list[str], out: Path, seed: int, width: int, height: int, ours_set: list[str]
+) -> list[dict]:
     from p35p_sfm.synthetic import overlapping_pairs, render_strip_images
 
     scene = out / f"scene{n}"
@@ -151,12 +154,22 @@ def bench_size(n: int, variants: list[str], out: Path, seed: int, width: int, he
             extra = ["--backend", "ray", "--workers", "2"] if variant == "ours-ray" else []
             extra += [arg for item in ours_set for arg in ("--set", item)]
             stages["features"] = run_stage([*cli, "features", str(images), str(db), *extra], work / "features.log")
-            stages["matching"] = run_stage([*cli, "matching", str(db), "--image-dir", str(images), *extra],
-                                           work / "matching.log")
+            stages["matching"] = run_stage(
+                [*cli, "matching", str(db), "--image-dir", str(images), *extra], work / "matching.log"
+            )
             if variant == "ours":
                 stages["mapping"] = run_stage(
-                    [*cli, "reconstruct", str(images), str(work / "out"), "--database", str(db),
-                     "--set", "export.write_ply=false", *extra],
+                    [
+                        *cli,
+                        "reconstruct",
+                        str(images),
+                        str(work / "out"),
+                        "--database",
+                        str(db),
+                        "--set",
+                        "export.write_ply=false",
+                        *extra,
+                    ],
                     work / "mapping.log",
                 )
                 summary = json.loads((work / "out" / "summary.json").read_text())
@@ -228,8 +241,13 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--ours-set", nargs="*", default=[], metavar="KEY=VALUE",
-                        help="settings for our variants, e.g. matching.exhaustive_max_images=30")
+    parser.add_argument(
+        "--ours-set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="settings for our variants, e.g. matching.exhaustive_max_images=30",
+    )
     parser.add_argument("--fit-only", action="store_true", help="only print the fitted growth of OUT/results.json")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)

@@ -64,28 +64,48 @@ def run(runs: int, repeats: int) -> dict:
         theirs = log_delta(pl_focals, problems.focal)
         histograms[scene] = {"p35p": ours, "poselib.p4pf": theirs}
         assert len(py_out) == runs
-        rows.append({
-            "scene": scene, "solver": "p35p (ours)",
-            "native_us_per_solve": batch_time * 1e6, "python_us_per_call": py_time * 1e6,
-            "success_1e-8": float(np.mean(ours < -8)), "success_1e-6": float(np.mean(ours < -6)),
-            "mean_solutions_filtered": len(batch.focal) / runs,
-            "mean_solutions_unfiltered": len(unfiltered.focal) / runs,
-        })
-        rows.append({
-            "scene": scene, "solver": "poselib.p4pf (filter on)",
-            "native_us_per_solve": None, "python_us_per_call": pl_time * 1e6,
-            "success_1e-8": float(np.mean(theirs < -8)), "success_1e-6": float(np.mean(theirs < -6)),
-            "mean_solutions_filtered": sum(len(f) for f in pl_focals) / runs,
-            "mean_solutions_unfiltered": None,
-        })
+        rows.append(
+            {
+                "scene": scene,
+                "solver": "p35p (ours)",
+                "native_us_per_solve": batch_time * 1e6,
+                "python_us_per_call": py_time * 1e6,
+                "success_1e-8": float(np.mean(ours < -8)),
+                "success_1e-6": float(np.mean(ours < -6)),
+                "mean_solutions_filtered": len(batch.focal) / runs,
+                "mean_solutions_unfiltered": len(unfiltered.focal) / runs,
+            }
+        )
+        rows.append(
+            {
+                "scene": scene,
+                "solver": "poselib.p4pf (filter on)",
+                "native_us_per_solve": None,
+                "python_us_per_call": pl_time * 1e6,
+                "success_1e-8": float(np.mean(theirs < -8)),
+                "success_1e-6": float(np.mean(theirs < -6)),
+                "mean_solutions_filtered": sum(len(f) for f in pl_focals) / runs,
+                "mean_solutions_unfiltered": None,
+            }
+        )
     return {"rows": rows, "histograms": histograms}
 
 
 def print_table(rows: list[dict]) -> None:
-    cols = ["scene", "solver", "native_us_per_solve", "python_us_per_call", "success_1e-8",
-            "success_1e-6", "mean_solutions_filtered", "mean_solutions_unfiltered"]
+    cols = [
+        "scene",
+        "solver",
+        "native_us_per_solve",
+        "python_us_per_call",
+        "success_1e-8",
+        "success_1e-6",
+        "mean_solutions_filtered",
+        "mean_solutions_unfiltered",
+    ]
+
     def fmt(v):
         return "-" if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)
+
     widths = [max(len(c), *(len(fmt(r[c])) for r in rows)) for c in cols]
     print("  ".join(c.ljust(w) for c, w in zip(cols, widths)))
     for r in rows:
@@ -94,6 +114,7 @@ def print_table(rows: list[dict]) -> None:
 
 def plot(histograms: dict, path: Path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -126,8 +147,13 @@ def main(argv: list[str] | None = None) -> None:
     ratios = {s: by_scene[s]["python_us_per_call"] / pl[s]["python_us_per_call"] for s in by_scene}
     print("python per-call time ratio ours / poselib.p4pf:", {s: round(v, 3) for s, v in ratios.items()})
     plot(result["histograms"], args.out / "bench_solver_log_delta.png")
-    report = {"date": date.today().isoformat(), "machine": platform.processor() or platform.machine(),
-              "runs": args.runs, "rows": result["rows"], "python_time_ratio_vs_poselib": ratios}
+    report = {
+        "date": date.today().isoformat(),
+        "machine": platform.processor() or platform.machine(),
+        "runs": args.runs,
+        "rows": result["rows"],
+        "python_time_ratio_vs_poselib": ratios,
+    }
     (args.out / "bench_solver.json").write_text(json.dumps(report, indent=2))
     print(json.dumps(report))
 

@@ -43,8 +43,8 @@ import tempfile
 import time
 import warnings
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -57,11 +57,24 @@ KINDS = {"solver": 1, "estimator": 2}
 SOLVER_CONFIGS = [(f, h) for f in (True, False) for h in ("x", "y")]
 # Outcomes that fail the run; the rest of the counters are figures.
 FAILURES = (
-    "crash", "hang", "worker_error", "unexpected_exception", "accepted_nonfinite", "nan_output",
-    "bad_rotation", "bad_focal", "bad_index", "filter_violation", "bad_shape", "inlier_violation", "degenerate_model",
+    "crash",
+    "hang",
+    "worker_error",
+    "unexpected_exception",
+    "accepted_nonfinite",
+    "nan_output",
+    "bad_rotation",
+    "bad_focal",
+    "bad_index",
+    "filter_violation",
+    "bad_shape",
+    "inlier_violation",
+    "degenerate_model",
 )
-NOT_APPLICABLE = {"solver": {"bad_shape", "inlier_violation", "degenerate_model"},
-                  "estimator": {"bad_index", "filter_violation"}}
+NOT_APPLICABLE = {
+    "solver": {"bad_shape", "inlier_violation", "degenerate_model"},
+    "estimator": {"bad_index", "filter_violation"},
+}
 MAX_EXAMPLES = 3  # failure examples kept per batch and failure kind
 PRINTED_EXAMPLES = 10
 
@@ -219,16 +232,26 @@ def s_nonfinite(rng, n):
     x, X, focal = s_general(rng, n)
     bad = np.flatnonzero(rng.random(n) < 0.3)
     sprinkle_nonfinite(rng, x, bad[: len(bad) // 2])
-    sprinkle_nonfinite(rng, X, bad[len(bad) // 2:])
+    sprinkle_nonfinite(rng, X, bad[len(bad) // 2 :])
     return x, X, focal
 
 
 SOLVER_FAMILIES: list[tuple[str, Callable]] = [
-    ("general", s_general), ("coplanar", s_coplanar), ("magnitudes", s_magnitudes),
-    ("far-offset", s_far_offset), ("focal-extremes", s_focal_extremes), ("near-planar", s_near_planar),
-    ("near-collinear", s_near_collinear), ("repeated", s_repeated), ("identical", s_identical),
-    ("behind", s_behind), ("mixed-depth", s_mixed_depth), ("random-box", s_random_box),
-    ("extreme", s_extreme), ("lattice", s_lattice), ("nonfinite", s_nonfinite),
+    ("general", s_general),
+    ("coplanar", s_coplanar),
+    ("magnitudes", s_magnitudes),
+    ("far-offset", s_far_offset),
+    ("focal-extremes", s_focal_extremes),
+    ("near-planar", s_near_planar),
+    ("near-collinear", s_near_collinear),
+    ("repeated", s_repeated),
+    ("identical", s_identical),
+    ("behind", s_behind),
+    ("mixed-depth", s_mixed_depth),
+    ("random-box", s_random_box),
+    ("extreme", s_extreme),
+    ("lattice", s_lattice),
+    ("nonfinite", s_nonfinite),
 ]
 
 
@@ -252,8 +275,12 @@ def random_options(rng, focal_scale: float = 1000.0) -> RansacOptions:
     """Half the time usual options (so that models are found and checked), else valid options
     anywhere in their range; iterations capped so that garbage input stays affordable."""
     if rng.random() < 0.5:
-        return RansacOptions(max_iterations=int(rng.integers(100, 2000)), seed=int(rng.integers(0, 2**63)),
-                             local_optimization=bool(rng.integers(2)), final_refinement=bool(rng.integers(2)))
+        return RansacOptions(
+            max_iterations=int(rng.integers(100, 2000)),
+            seed=int(rng.integers(0, 2**63)),
+            local_optimization=bool(rng.integers(2)),
+            final_refinement=bool(rng.integers(2)),
+        )
     max_iterations = 10000 if rng.random() < 0.03 else int(log_uniform(rng, 1, 3000))
     lo = 0.0 if rng.random() < 0.5 else focal_scale * log_uniform(rng, 1e-3, 2)
     hi = math.inf if rng.random() < 0.5 else lo + focal_scale * log_uniform(rng, 1e-3, 1e3)
@@ -276,9 +303,14 @@ def random_options(rng, focal_scale: float = 1000.0) -> RansacOptions:
 def problem_case(rng, scene: str, n: int | None = None, outlier_ratio: float | None = None) -> EstimatorCase:
     outlier_ratio = float(rng.uniform(0, 0.9)) if outlier_ratio is None else outlier_ratio
     p = make_pose_focal_problem(
-        rng, n or num_points(rng), outlier_ratio=outlier_ratio, noise_px=float(rng.uniform(0, 1.5)),
-        scene=scene, plane_noise=float(10.0 ** rng.uniform(-9, -1)),
-        fov_deg=(1.0, 170.0), tilt_deg=tuple(np.sort(rng.uniform(0, 80, size=2))),
+        rng,
+        n or num_points(rng),
+        outlier_ratio=outlier_ratio,
+        noise_px=float(rng.uniform(0, 1.5)),
+        scene=scene,
+        plane_noise=float(10.0 ** rng.uniform(-9, -1)),
+        fov_deg=(1.0, 170.0),
+        tilt_deg=tuple(np.sort(rng.uniform(0, 80, size=2))),
     )
     max_error = float(log_uniform(rng, 0.05, 50)) if rng.random() < 0.5 else 4.0
     return EstimatorCase(p.points2D, p.points3D, p.principal_point, max_error, random_options(rng, p.focal))
@@ -301,8 +333,9 @@ def e_magnitudes(rng):
     c = problem_case(rng, "general")
     a, b = 10.0 ** rng.uniform(-12, 12), 10.0 ** rng.uniform(-6, 6)
     o = c.options
-    o = RansacOptions(**{**o.__dict__, "min_focal": o.min_focal * b, "max_focal": o.max_focal * b,
-                         "focal_prior": o.focal_prior * b})
+    o = RansacOptions(
+        **{**o.__dict__, "min_focal": o.min_focal * b, "max_focal": o.max_focal * b, "focal_prior": o.focal_prior * b}
+    )
     pp = (c.principal_point[0] * b, c.principal_point[1] * b)
     return EstimatorCase(c.points2D * b, c.points3D * a, pp, c.max_error * b, o)
 
@@ -363,14 +396,20 @@ def e_behind(rng):
     """The scene mirrored through the camera centre: same projections, every point behind."""
     p = make_pose_focal_problem(rng, num_points(rng), noise_px=float(rng.uniform(0, 2)))
     behind = 2 * (-p.R.T @ p.t) - p.points3D
-    return EstimatorCase(p.points2D, behind, p.principal_point, float(log_uniform(rng, 0.05, 50)),
-                         random_options(rng, p.focal))
+    return EstimatorCase(
+        p.points2D, behind, p.principal_point, float(log_uniform(rng, 0.05, 50)), random_options(rng, p.focal)
+    )
 
 
 def e_extreme(rng):
     n = num_points(rng)
-    return EstimatorCase(extreme_values(rng, (n, 2)), extreme_values(rng, (n, 3)), (0.0, 0.0),
-                         float(log_uniform(rng, 0.05, 50)), random_options(rng))
+    return EstimatorCase(
+        extreme_values(rng, (n, 2)),
+        extreme_values(rng, (n, 3)),
+        (0.0, 0.0),
+        float(log_uniform(rng, 0.05, 50)),
+        random_options(rng),
+    )
 
 
 def e_lattice(rng):
@@ -388,10 +427,19 @@ def e_nonfinite(rng):
 
 
 ESTIMATOR_FAMILIES: list[tuple[str, Callable]] = [
-    ("general", e_general), ("planar", e_planar), ("near-planar", e_near_planar), ("magnitudes", e_magnitudes),
-    ("minimal", e_minimal), ("garbage", e_garbage), ("near-collinear", e_near_collinear),
-    ("identical", e_identical), ("repeated", e_repeated), ("behind", e_behind), ("extreme", e_extreme),
-    ("lattice", e_lattice), ("nonfinite", e_nonfinite),
+    ("general", e_general),
+    ("planar", e_planar),
+    ("near-planar", e_near_planar),
+    ("magnitudes", e_magnitudes),
+    ("minimal", e_minimal),
+    ("garbage", e_garbage),
+    ("near-collinear", e_near_collinear),
+    ("identical", e_identical),
+    ("repeated", e_repeated),
+    ("behind", e_behind),
+    ("extreme", e_extreme),
+    ("lattice", e_lattice),
+    ("nonfinite", e_nonfinite),
 ]
 FAMILIES = {"solver": SOLVER_FAMILIES, "estimator": ESTIMATOR_FAMILIES}
 
@@ -414,8 +462,10 @@ class BatchResult:
     def __init__(self, plan: Plan, kind: str, batch: int) -> None:
         families = FAMILIES[kind]
         self.kind, self.family, self.batch = kind, families[batch % len(families)][0], batch
-        self.replay = (f"scripts/fuzz_native.py --seed {plan.seed} --solver-batch {plan.solver_batch} "
-                       f"--estimator-batch {plan.estimator_batch} --replay {kind}:{batch}")
+        self.replay = (
+            f"scripts/fuzz_native.py --seed {plan.seed} --solver-batch {plan.solver_batch} "
+            f"--estimator-batch {plan.estimator_batch} --replay {kind}:{batch}"
+        )
         self.counts: Counter = Counter()
         self.exceptions: Counter = Counter()
         self.examples: list[dict] = []
@@ -432,8 +482,14 @@ class BatchResult:
         self.exceptions[f"{'expected' if expected else 'UNEXPECTED'} {type(error).__name__}: {message}"] += 1
 
     def to_json(self) -> dict:
-        return {"kind": self.kind, "family": self.family, "batch": self.batch, "counts": dict(self.counts),
-                "exceptions": dict(self.exceptions), "examples": self.examples}
+        return {
+            "kind": self.kind,
+            "family": self.family,
+            "batch": self.batch,
+            "counts": dict(self.counts),
+            "exceptions": dict(self.exceptions),
+            "examples": self.examples,
+        }
 
 
 def check_solutions(res: BatchResult, out, x, X, truth, filtered: bool, config: str, problems: np.ndarray) -> None:
@@ -450,14 +506,21 @@ def check_solutions(res: BatchResult, out, x, X, truth, filtered: bool, config: 
     for k in np.flatnonzero(defect > 1e-6):
         res.fail("bad_rotation", config=config, problem=int(problems[out.problem_index[k]]), defect=float(defect[k]))
     index = out.problem_index
-    if m and (np.any(np.diff(index) < 0) or index.min() < 0 or index.max() >= n
-              or np.bincount(index, minlength=n).max() > 10):
+    if m and (
+        np.any(np.diff(index) < 0) or index.min() < 0 or index.max() >= n or np.bincount(index, minlength=n).max() > 10
+    ):
         res.fail("bad_index", config=config)
         return
     if filtered:
         for k in np.flatnonzero(finite & ~(out.residual <= 0.01 * out.focal)):
-            res.fail("filter_violation", config=config, problem=int(problems[index[k]]), what="residual",
-                     residual=float(out.residual[k]), focal=float(out.focal[k]))
+            res.fail(
+                "filter_violation",
+                config=config,
+                problem=int(problems[index[k]]),
+                what="residual",
+                residual=float(out.residual[k]),
+                focal=float(out.focal[k]),
+            )
         with np.errstate(all="ignore"):
             RX = np.einsum("mij,mkj->mki", out.R, X[index])
             depth = RX[..., 2] + out.t[:, None, 2]
@@ -465,8 +528,13 @@ def check_solutions(res: BatchResult, out, x, X, truth, filtered: bool, config: 
             scale = np.abs(RX).max(axis=(1, 2)) + np.abs(out.t).max(axis=1)
             behind = np.any(depth < -1e-9 * scale[:, None], axis=1)
         for k in np.flatnonzero(finite & behind):
-            res.fail("filter_violation", config=config, problem=int(problems[index[k]]), what="depth",
-                     depths=depth[k].tolist())
+            res.fail(
+                "filter_violation",
+                config=config,
+                problem=int(problems[index[k]]),
+                what="depth",
+                depths=depth[k].tolist(),
+            )
     elif truth is not None:
         with np.errstate(all="ignore"):
             hit = np.abs(out.focal / truth[index] - 1) < 1e-6
@@ -525,9 +593,16 @@ def check_estimate(res: BatchResult, case: EstimatorCase, call: int, estimate) -
         return
     res.counts["estimates"] += 1
     for v in estimate_violations(
-        estimate.R, estimate.t, estimate.focal, estimate.inlier_mask, estimate.num_inliers,
-        points2D=case.points2D, points3D=case.points3D, principal_point=case.principal_point,
-        max_error=case.max_error, options=case.options,
+        estimate.R,
+        estimate.t,
+        estimate.focal,
+        estimate.inlier_mask,
+        estimate.num_inliers,
+        points2D=case.points2D,
+        points3D=case.points3D,
+        principal_point=case.principal_point,
+        max_error=case.max_error,
+        options=case.options,
     ):
         res.fail(v.kind, problem=call, **v.detail)
 
@@ -544,9 +619,13 @@ def run_estimator_batch(res: BatchResult, rng: np.random.Generator, size: int, o
         cx, cy = case.principal_point
         start = time.perf_counter()
         try:
-            estimate = _core.estimate_pose_focal(np.ascontiguousarray(case.points2D),
-                                                 np.ascontiguousarray(case.points3D), cx, cy,
-                                                 case.options.to_native(case.max_error))
+            estimate = _core.estimate_pose_focal(
+                np.ascontiguousarray(case.points2D),
+                np.ascontiguousarray(case.points3D),
+                cx,
+                cy,
+                case.options.to_native(case.max_error),
+            )
         except ValueError as error:
             res.exception(error, expected=not finite)
             if finite:
@@ -580,7 +659,8 @@ def run_batch(plan: Plan, kind: str, batch: int, only: int | None = None) -> Bat
 
 def all_tasks(plan: Plan) -> list[tuple[str, int]]:
     return [("solver", b) for b in range(plan.solver_batches)] + [
-        ("estimator", b) for b in range(plan.estimator_batches)]
+        ("estimator", b) for b in range(plan.estimator_batches)
+    ]
 
 
 def worker(plan: Plan, first_task: int) -> None:
@@ -599,10 +679,22 @@ def drive(plan: Plan, args: argparse.Namespace) -> dict:
     started = time.perf_counter()
     while len(results) < len(tasks):
         results_before = len(results)
-        command = [sys.executable, os.path.abspath(__file__), "--worker", str(len(results)), "--seed", str(plan.seed),
-                   "--solver-batch", str(plan.solver_batch), "--estimator-batch", str(plan.estimator_batch),
-                   "--cases", str(plan.solver_batches * plan.solver_batch),
-                   "--estimator-calls", str(plan.estimator_batches * plan.estimator_batch)]
+        command = [
+            sys.executable,
+            os.path.abspath(__file__),
+            "--worker",
+            str(len(results)),
+            "--seed",
+            str(plan.seed),
+            "--solver-batch",
+            str(plan.solver_batch),
+            "--estimator-batch",
+            str(plan.estimator_batch),
+            "--cases",
+            str(plan.solver_batches * plan.solver_batch),
+            "--estimator-calls",
+            str(plan.estimator_batches * plan.estimator_batch),
+        ]
         with tempfile.TemporaryFile() as stderr:
             proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=stderr, bufsize=0)
             current, hung, pending = None, False, b""
@@ -625,8 +717,10 @@ def drive(plan: Plan, args: argparse.Namespace) -> dict:
                             results.append(json.loads(line[4:]))
                             current = None
                             if not args.quiet and len(results) % 20 == 0:
-                                print(f"  {len(results)}/{len(tasks)} batches, {time.perf_counter() - started:.0f} s",
-                                      file=sys.stderr)
+                                print(
+                                    f"  {len(results)}/{len(tasks)} batches, {time.perf_counter() - started:.0f} s",
+                                    file=sys.stderr,
+                                )
             proc.stdout.close()
             returncode = proc.wait()
             if current is None and returncode == 0 and not hung:
@@ -658,8 +752,10 @@ def summarize(plan: Plan, results: list[dict], seconds: float) -> dict:
             counts["max_ms"] = max_ms
         exceptions.update(r["exceptions"])
         examples.extend(r["examples"])
-    totals = {k: sum((Counter({c: v for c, v in fam.items() if c != "max_ms"}) for fam in table[k].values()),
-                     Counter()) for k in table}
+    totals = {
+        k: sum((Counter({c: v for c, v in fam.items() if c != "max_ms"}) for fam in table[k].values()), Counter())
+        for k in table
+    }
     for k in table:
         totals[k]["max_ms"] = max(fam.get("max_ms", 0) for fam in table[k].values())
     return {
@@ -676,11 +772,20 @@ def summarize(plan: Plan, results: list[dict], seconds: float) -> dict:
 
 def print_report(summary: dict) -> None:
     columns = ["inputs", "solves", "solutions", "truth_found", "estimates", "no_model", "max_ms", *FAILURES]
-    short = {"unexpected_exception": "unexp_exc", "accepted_nonfinite": "acc_nonfin", "filter_violation": "filter_viol",
-             "inlier_violation": "inlier_viol", "truth_found": "truth%", "degenerate_model": "degen_model"}
+    short = {
+        "unexpected_exception": "unexp_exc",
+        "accepted_nonfinite": "acc_nonfin",
+        "filter_violation": "filter_viol",
+        "inlier_violation": "inlier_viol",
+        "truth_found": "truth%",
+        "degenerate_model": "degen_model",
+    }
     for kind, families in summary["families"].items():
-        used = [c for c in columns if (any(c in fam for fam in families.values()) or c in FAILURES)
-                and c not in NOT_APPLICABLE[kind]]
+        used = [
+            c
+            for c in columns
+            if (any(c in fam for fam in families.values()) or c in FAILURES) and c not in NOT_APPLICABLE[kind]
+        ]
         names = [short.get(c, c) for c in used]
         widths = [max(len(n) + 2, 9) for n in names]
         print(f"\n{kind}:")
@@ -689,7 +794,9 @@ def print_report(summary: dict) -> None:
             cells = []
             for c in used:
                 if c == "truth_found":
-                    cells.append(f"{100 * fam['truth_found'] / fam['truth_known']:.3f}" if fam.get("truth_known") else "-")
+                    cells.append(
+                        f"{100 * fam['truth_found'] / fam['truth_known']:.3f}" if fam.get("truth_known") else "-"
+                    )
                 else:
                     cells.append(str(fam.get(c, 0)))
             print(f"  {name:<15}" + "".join(f"{v:>{w}}" for v, w in zip(cells, widths)))

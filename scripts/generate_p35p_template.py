@@ -20,6 +20,7 @@ Derivation (paper Sec. 4):
 
 Usage: generate_p35p_template.py [--output PATH] [--check]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -71,11 +72,13 @@ def grevlex_key(m: tuple[int, int]) -> tuple[int, int]:
 
 
 def rotation_rho() -> sp.Matrix:
-    return sp.Matrix([
-        [1 + qx**2 - qy**2, 2 * qx * qy, 2 * qy],
-        [2 * qx * qy, 1 - qx**2 + qy**2, -2 * qx],
-        [-2 * qy, 2 * qx, 1 - qx**2 - qy**2],
-    ])
+    return sp.Matrix(
+        [
+            [1 + qx**2 - qy**2, 2 * qx * qy, 2 * qy],
+            [2 * qx * qy, 1 - qx**2 + qy**2, -2 * qx],
+            [-2 * qy, 2 * qx, 1 - qx**2 - qy**2],
+        ]
+    )
 
 
 def quadruple_constraint(rot: sp.Matrix, i: int, j: int, k: int) -> sp.Expr:
@@ -92,13 +95,13 @@ def derive_f_params() -> list[list[sp.Expr]]:
     """The 13 structured parameters of each row of F, as expressions in the data."""
     rot = rotation_rho()
     rows = []
-    for (i, j, k) in QUADS:
+    for i, j, k in QUADS:
         g = sp.Poly(quadruple_constraint(rot, i, j, k), fc, fs)
         entries = [g.coeff_monomial(fc), g.coeff_monomial(fs), g.coeff_monomial(1)]
         params: list[sp.Expr] = []
         for col, entry in enumerate(entries):
             p = sp.Poly(entry, qx, qy)
-            c = {m: p.coeff_monomial(qx**m[0] * qy**m[1]) for m in monomials(2)}
+            c = {m: p.coeff_monomial(qx ** m[0] * qy ** m[1]) for m in monomials(2)}
             if col < 2:
                 vals = [c[(0, 0)], c[(1, 0)], c[(0, 1)], c[(2, 0)], c[(1, 1)]]
                 basis = BASIS_FCFS
@@ -122,7 +125,7 @@ def derive_degeneracy_rows() -> list[list[sp.Expr]]:
     a, b = sp.symbols("a b")
     rot = sp.Matrix([[a, b, 0], [b, -a, 0], [0, 0, 1]])
     rows = []
-    for (i, j, k) in QUADS:
+    for i, j, k in QUADS:
         g = sp.Poly(quadruple_constraint(rot, i, j, k).subs({fc: 1, fs: 0}), a, b)
         rows.append([g.coeff_monomial(a), g.coeff_monomial(b), g.coeff_monomial(1)])
     return rows
@@ -146,6 +149,7 @@ def coeff_array(expr: sp.Expr, degree: int) -> list[sp.Expr]:
 
 def derive_minor2():
     """2x2 minor of columns (fc, fs) of rows a, b: a quartic (15 coefficients)."""
+
     def row_symbols(name):
         r = [sp.Symbol(f"{name}[{n}]") for n in range(ROW_PARAMS)]
         r[6], r[7] = r[2], -r[1]  # see derive_f_params
@@ -166,7 +170,7 @@ def derive_minor3():
     total = 0
     for i, sign in enumerate((1, -1, 1)):
         const_entry = sum(cs[i][n] * BASIS_CONST[n] for n in range(3))
-        m2 = sum(ms[i][n] * qx**e[0] * qy**e[1] for n, e in enumerate(quartic))
+        m2 = sum(ms[i][n] * qx ** e[0] * qy ** e[1] for n, e in enumerate(quartic))
         total += sign * const_entry * m2
     return coeff_array(total, 6)
 
@@ -192,10 +196,8 @@ def derive_pencil_determinant():
         return [p.coeff_monomial(lam**e) for e in range(degree + 1)]
 
     pairs = [(a, b) for a in range(4) for b in range(a + 1, 4)]
-    m2 = {pr: coeffs(entry(pr[0], 2) * entry(pr[1], 3) - entry(pr[0], 3) * entry(pr[1], 2), 3)
-          for pr in pairs}
-    m2_sym = {pr: sum(sp.Symbol(f"m2[{n}][{e}]") * lam**e for e in range(4))
-              for n, pr in enumerate(pairs)}
+    m2 = {pr: coeffs(entry(pr[0], 2) * entry(pr[1], 3) - entry(pr[0], 3) * entry(pr[1], 2), 3) for pr in pairs}
+    m2_sym = {pr: sum(sp.Symbol(f"m2[{n}][{e}]") * lam**e for e in range(4)) for n, pr in enumerate(pairs)}
     triples = [tuple(r for r in range(4) if r != d) for d in range(4)]
     m3 = {}
     for tr in triples:
@@ -205,7 +207,7 @@ def derive_pencil_determinant():
             expr += sign * entry(tr[i], 1) * m2_sym[rest]
         m3[tr] = coeffs(expr, 6)
     det = 0
-    for d, tr in enumerate(triples):
+    for d in range(len(triples)):
         m3_sym = sum(sp.Symbol(f"m3[{d}][{e}]") * lam**e for e in range(7))
         det += (-1) ** d * entry(d, 0) * m3_sym
     return pairs, m2, triples, m3, coeffs(det, 10)
@@ -252,7 +254,7 @@ def reduced_generators(minors, base):
     top forms cancel: degree <= 5."""
     circle3 = sp.Poly(sp.expand((qx**2 + qy**2) ** 3), qx, qy)
     for m in minors:
-        for (ea, eb) in monomials(6)[TOP:]:
+        for ea, eb in monomials(6)[TOP:]:
             assert m[mono_index(ea, eb)] == m[TOP] * circle3.coeff_monomial(qx**ea * qy**eb)
     out = []
     for k in range(4):
@@ -294,8 +296,7 @@ def template_structure(minors):
     20-row template of the 4 minors works too, but is larger)."""
     all_monos = monomials(7)
     rows = template_rows(minors, 0)
-    used = sorted({all_monos[c] for r in rows for c, v in enumerate(r) if v != 0},
-                  key=grevlex_key, reverse=True)
+    used = sorted({all_monos[c] for r in rows for c, v in enumerate(r) if v != 0}, key=grevlex_key, reverse=True)
     high = [m for m in used if sum(m) >= 5]
     quartics = QUARTICS
     basis = sorted([m for m in used if sum(m) <= 3], key=grevlex_key, reverse=True)
@@ -326,6 +327,7 @@ def template_structure(minors):
 
 # --- C++ emission -----------------------------------------------------------------
 
+
 def cpp(expr: sp.Expr) -> str:
     return sp.ccode(expr, standard="c99")
 
@@ -333,7 +335,7 @@ def cpp(expr: sp.Expr) -> str:
 def emit_assignments(lhs: list[str], exprs: list[sp.Expr], indent: str, prefix: str) -> list[str]:
     repl, reduced = sp.cse(exprs, symbols=sp.numbered_symbols(prefix), order="canonical")
     lines = [f"{indent}const double {s} = {cpp(e)};" for s, e in repl]
-    lines += [f"{indent}{l} = {cpp(e)};" for l, e in zip(lhs, reduced)]
+    lines += [f"{indent}{target} = {cpp(e)};" for target, e in zip(lhs, reduced)]
     return lines
 
 
@@ -422,8 +424,10 @@ def generate() -> str:
     for drop in range(4):
         r = [k for k in range(4) if k != drop]
         m = [pair_index[(r[1], r[2])], pair_index[(r[0], r[2])], pair_index[(r[0], r[1])]]
-        w(f"  minor3(p[{r[0]}] + 10, p[{r[1]}] + 10, p[{r[2]}] + 10, "
-          f"m2[{m[0]}], m2[{m[1]}], m2[{m[2]}], minors[{drop}]);")
+        w(
+            f"  minor3(p[{r[0]}] + 10, p[{r[1]}] + 10, p[{r[2]}] + 10, "
+            f"m2[{m[0]}], m2[{m[1]}], m2[{m[2]}], minors[{drop}]);"
+        )
     w("}")
     w("")
     n_elim = len(columns) - len(quartics) - len(basis)
@@ -436,7 +440,7 @@ def generate() -> str:
     w("// columns and are dropped.")
     w(f"constexpr int kTemplateColumns[{len(columns)}][2] = {{")
     for n in range(0, len(columns), 6):
-        w("    " + " ".join("{%d, %d}," % m for m in columns[n:n + 6]))
+        w("    " + " ".join("{%d, %d}," % m for m in columns[n : n + 6]))
     w("};")
     w("// Standard monomials = the last 10 template columns, the action-matrix basis.")
     w("constexpr int kBasis[10][2] = {" + ", ".join("{%d, %d}" % m for m in basis) + "};")
@@ -458,8 +462,7 @@ def generate() -> str:
     w("  }")
     w("}")
     w("")
-    w("// Rows: the base minor times {" + ", ".join(mono_str(m) for m in BASE_MULTIPLIERS) +
-      "}, then quintic j times")
+    w("// Rows: the base minor times {" + ", ".join(mono_str(m) for m in BASE_MULTIPLIERS) + "}, then quintic j times")
     w("// {" + ", ".join(mono_str(m) for m in MULTIPLIERS) + "} (row 2 + 5j + s); entries in dropped columns are")
     w("// left out.")
     w("// Rows padded to an even length (the padding stays zero) for vectorised row")
@@ -471,7 +474,7 @@ def generate() -> str:
     w("                          TemplateMatrix& T) {")
     w("  // Whole-vector zero stores, fully unrolled (T.setZero() compiles to a scalar")
     w("  // loop, memset to rep stos with its start-up cost).")
-    w("  static_assert(kTemplateRows * kTemplateStride % 4 == 0, \"whole vectors\");")
+    w('  static_assert(kTemplateRows * kTemplateStride % 4 == 0, "whole vectors");')
     w("  typedef double Zero4 __attribute__((vector_size(32), aligned(8), may_alias));")
     w("  Zero4* zero = reinterpret_cast<Zero4*>(T.data());")
     w("#pragma GCC unroll 128")
@@ -520,8 +523,7 @@ def generate() -> str:
     pairs2, m2, triples, m3, det = derive_pencil_determinant()
     w("// det M(qx): coefficients c[0..10] ascending; c[10] = 1.")
     w("inline void pencil_determinant(const double M[4][4][5], double c[11]) {")
-    w("  double m2[6][4];  // 2x2 minors of columns 2, 3; rows " +
-      ", ".join(f"({a},{b})" for a, b in pairs2))
+    w("  double m2[6][4];  // 2x2 minors of columns 2, 3; rows " + ", ".join(f"({a},{b})" for a, b in pairs2))
     lhs = [f"m2[{n}][{e}]" for n in range(6) for e in range(4)]
     out.extend(emit_assignments(lhs, [e for pr in pairs2 for e in m2[pr]], "  ", "t"))
     w("  double m3[4][7];  // 3x3 minors of columns 1..3; minor d omits row d")
@@ -539,16 +541,19 @@ def generate() -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
-    parser.add_argument("--check", action="store_true",
-                        help="exit non-zero if the output file differs from what would be written")
+    parser.add_argument(
+        "--check", action="store_true", help="exit non-zero if the output file differs from what would be written"
+    )
     args = parser.parse_args()
     text = generate()
     if args.check:
         current = args.output.read_text() if args.output.exists() else ""
         if current != text:
-            sys.stdout.writelines(difflib.unified_diff(
-                current.splitlines(True), text.splitlines(True),
-                str(args.output), "generated", n=1))
+            sys.stdout.writelines(
+                difflib.unified_diff(
+                    current.splitlines(True), text.splitlines(True), str(args.output), "generated", n=1
+                )
+            )
             print(f"{args.output} is out of date; rerun {Path(__file__).name}", file=sys.stderr)
             return 1
         return 0

@@ -28,8 +28,8 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
@@ -267,8 +267,11 @@ def test_huge_image_is_downscaled_for_sift(scene: Path, previous_run: Path, tmp_
     assert keypoints[:, 0].max() > 6000  # full-size pixel coordinates
     if entry:
         # Registered: its focal is the sixth image's times 18.75, in full-size pixels.
-        sixth = next(i for i in json.loads((previous_run / "summary.json").read_text())["models"][0]["images"]
-                     if i["name"] == src[5].name)
+        sixth = next(
+            i
+            for i in json.loads((previous_run / "summary.json").read_text())["models"][0]["images"]
+            if i["name"] == src[5].name
+        )
         assert abs(entry[0]["focal_length"] / (18.75 * sixth["focal_length"]) - 1) < 0.05
 
 
@@ -331,10 +334,14 @@ def test_register_never_replaces_a_model_or_a_reconstruction(previous_run: Path,
         assert _hashes(model, out) == before, case
 
 
-def test_text_model_works_for_evaluate_and_view(broken_models: dict[str, Path], previous_run: Path, tmp_path: Path) -> None:
+def test_text_model_works_for_evaluate_and_view(
+    broken_models: dict[str, Path], previous_run: Path, tmp_path: Path
+) -> None:
     text = broken_models["text"]
     report = tmp_path / "eval.json"
-    assert main(["evaluate", str(text), "--ground-truth", str(previous_run / "sparse" / "0"), "--json", str(report)]) == 0
+    assert (
+        main(["evaluate", str(text), "--ground-truth", str(previous_run / "sparse" / "0"), "--json", str(report)]) == 0
+    )
     evaluation = json.loads(report.read_text())
     assert evaluation["num_registered"] == 6 and evaluation["rotation_error_deg_max"] < 0.01
     assert main(["view", str(text), "--rrd", str(tmp_path / "text.rrd")]) == 0
@@ -394,8 +401,18 @@ def test_register_command_from_a_text_model_with_bad_new_images(
     (bad / "truncated.jpg").write_bytes(jpeg[: len(jpeg) // 2])
     (bad / "empty.jpg").write_bytes(b"")
     stray = _render(tmp_path / "other_scene", 1, seed=2)[0]
-    argv = ["register", str(text), str(new), str(bad), str(stray), "--output", str(tmp_path / "out"),
-            "--model-images", str(scene), *SETTINGS]
+    argv = [
+        "register",
+        str(text),
+        str(new),
+        str(bad),
+        str(stray),
+        "--output",
+        str(tmp_path / "out"),
+        "--model-images",
+        str(scene),
+        *SETTINGS,
+    ]
     with _logged() as records:
         assert main(argv) == 0
     report = {image["name"]: image for image in json.loads((tmp_path / "out" / "register.json").read_text())["images"]}
@@ -539,7 +556,11 @@ def _env() -> dict[str, str]:
 
 def _run_cli(argv: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "p35p_sfm.cli", *argv], env=_env(), capture_output=True, text=True, timeout=timeout,
+        [sys.executable, "-m", "p35p_sfm.cli", *argv],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
         cwd=PACKAGE_PARENT,
     )
 
@@ -552,7 +573,11 @@ def _interrupt_at(stage: str, signum: int, argv: list[str], work: Path) -> subpr
     marker.unlink(missing_ok=True)
     env = {**_env(), "P35P_TEST_PAUSE_AT": stage, "P35P_TEST_MARKER": str(marker)}
     proc = subprocess.Popen(
-        [sys.executable, str(driver), *argv], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [sys.executable, str(driver), *argv],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
         cwd=PACKAGE_PARENT,
     )
     try:
@@ -574,13 +599,16 @@ def _interrupt_at(stage: str, signum: int, argv: list[str], work: Path) -> subpr
 
 
 def _stale_temporaries(out: Path) -> list[str]:
-    return sorted(p.name for p in out.iterdir() if p.name.startswith(".") and (".tmp" in p.name or p.name.endswith(".old")))
+    return sorted(
+        p.name for p in out.iterdir() if p.name.startswith(".") and (".tmp" in p.name or p.name.endswith(".old"))
+    )
 
 
 def _images_with_features(database: Path) -> int:
     with pycolmap.Database.open(database) as db:
-        return sum(db.exists_keypoints(i.image_id) and db.num_keypoints_for_image(i.image_id) > 0
-                   for i in db.read_all_images())
+        return sum(
+            db.exists_keypoints(i.image_id) and db.num_keypoints_for_image(i.image_id) > 0 for i in db.read_all_images()
+        )
 
 
 @pytest.mark.parametrize(
@@ -658,7 +686,10 @@ def test_ctrl_c_inside_native_feature_extraction(scene: Path, previous_run: Path
     previous = _hashes(out / "sparse", out / "summary.json", out / "run.rrd")
     argv = ["reconstruct", str(scene), str(out), *SETTINGS, "--rerun", str(out / "run.rrd")]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "p35p_sfm.cli", *argv], env=_env(), cwd=PACKAGE_PARENT, stdout=subprocess.PIPE,
+        [sys.executable, "-m", "p35p_sfm.cli", *argv],
+        env=_env(),
+        cwd=PACKAGE_PARENT,
+        stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
@@ -690,7 +721,10 @@ def test_sigkill_inside_native_feature_extraction_then_resume(scene: Path, tmp_p
     out = tmp_path / "out"
     argv = ["reconstruct", str(scene), str(out), *SETTINGS]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "p35p_sfm.cli", *argv], env=_env(), cwd=PACKAGE_PARENT, stdout=subprocess.DEVNULL,
+        [sys.executable, "-m", "p35p_sfm.cli", *argv],
+        env=_env(),
+        cwd=PACKAGE_PARENT,
+        stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
     try:
@@ -771,11 +805,13 @@ def test_every_output_goes_through_atomic_writes() -> None:
                 found.add((path.name, code))
     # Each remaining write is into a path handed out by atomic_path / atomic_outputs.
     into_temporaries = {
-        (name, code) for name, code in found
+        (name, code)
+        for name, code in found
         if re.search(r"\b(tmp|outputs\.path\(|model_dir)\b", code) or "write_point_cloud(model, model_dir" in code
     }
     unexplained = {
-        (name, code) for name, code in found - into_temporaries
+        (name, code)
+        for name, code in found - into_temporaries
         if not any(name == module and code.startswith(start) for module, start in allowed)
     }
     assert unexplained == set(), sorted(unexplained)

@@ -16,8 +16,13 @@ def truth_as_estimate(scale: float = 1.0) -> tuple[dict, dict]:
     """The true camera of a noise-free problem as an estimate (all points inliers); world scaled by ``scale``."""
     p = make_pose_focal_problem(np.random.default_rng(3), 30)
     estimate = dict(R=p.R, t=p.t * scale, focal=p.focal, inlier_mask=np.ones(30, bool), num_inliers=30)
-    problem = dict(points2D=p.points2D, points3D=p.points3D * scale, principal_point=p.principal_point,
-                   max_error=1.0, options=OPTIONS)
+    problem = dict(
+        points2D=p.points2D,
+        points3D=p.points3D * scale,
+        principal_point=p.principal_point,
+        max_error=1.0,
+        options=OPTIONS,
+    )
     return estimate, problem
 
 

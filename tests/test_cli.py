@@ -15,8 +15,12 @@ from p35p_sfm.cli import main
 @pytest.fixture(scope="module")
 def demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("demo")
-    assert main(["demo", str(out), "--num-images", "6", "--rerun", str(out / "run.rrd"),
-                 "--set", "features.num_threads=2"]) == 0
+    assert (
+        main(
+            ["demo", str(out), "--num-images", "6", "--rerun", str(out / "run.rrd"), "--set", "features.num_threads=2"]
+        )
+        == 0
+    )
     return out
 
 
@@ -56,8 +60,21 @@ def test_evaluate_with_reference_points_and_json(demo_dir: Path, tmp_path: Path,
     reference = tmp_path / "reference.ply"
     o3d.io.write_point_cloud(str(reference), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz)))
     report = tmp_path / "eval.json"
-    assert main(["evaluate", str(demo_dir / "sparse" / "0"), "--ground-truth", str(demo_dir / "ground_truth"),
-                 "--reference-points", str(reference), "--json", str(report)]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                str(demo_dir / "sparse" / "0"),
+                "--ground-truth",
+                str(demo_dir / "ground_truth"),
+                "--reference-points",
+                str(reference),
+                "--json",
+                str(report),
+            ]
+        )
+        == 0
+    )
     data = json.loads(report.read_text())
     extent = np.linalg.norm(xyz.max(axis=0) - xyz.min(axis=0))
     assert data["point_cloud"]["accuracy_median"] < 0.01 * extent

@@ -31,8 +31,12 @@ def oracle_succeeded(problem: PoseFocalProblem) -> bool:
     options = pycolmap.AbsolutePoseRefinementOptions()
     options.refine_focal_length = True
     result = pycolmap.refine_absolute_pose(
-        pycolmap.Rigid3d(pycolmap.Rotation3d(problem.R), problem.t), problem.points2D, problem.points3D,
-        problem.is_inlier, camera, options,
+        pycolmap.Rigid3d(pycolmap.Rotation3d(problem.R), problem.t),
+        problem.points2D,
+        problem.points3D,
+        problem.is_inlier,
+        camera,
+        options,
     )
     return (
         result is not None
@@ -62,8 +66,10 @@ def test_accuracy_and_inlier_mask(scene: str, num_points: int, outliers: float, 
             true_positive = np.sum(found & problem.is_inlier)
             precision.append(true_positive / max(found.sum(), 1))
             recall.append(true_positive / problem.is_inlier.sum())
-    print(f"{scene} N={num_points} outliers={outliers} σ={noise}: ours {ours}/{TRIALS}, oracle {oracle}/{TRIALS}, "
-          f"precision {np.mean(precision):.3f}, recall {np.mean(recall):.3f}")
+    print(
+        f"{scene} N={num_points} outliers={outliers} σ={noise}: ours {ours}/{TRIALS}, oracle {oracle}/{TRIALS}, "
+        f"precision {np.mean(precision):.3f}, recall {np.mean(recall):.3f}"
+    )
     if scene == "general" or num_points == 200 or noise == 0:
         assert ours >= 0.99 * TRIALS
     # Few noisy points on a plane do not always pin the focal to 1 %, for anyone: there
@@ -96,7 +102,9 @@ def test_result_types_and_camera_helper() -> None:
     assert (camera.principal_point_x, camera.principal_point_y) == problem.principal_point
     pinhole = camera_from_estimate(estimate, 1920, 1080, model="SIMPLE_PINHOLE")
     xyz = problem.points3D[problem.is_inlier]
-    projected = pinhole.img_from_cam((xyz @ estimate.cam_from_world.rotation.matrix().T) + estimate.cam_from_world.translation)
+    projected = pinhole.img_from_cam(
+        (xyz @ estimate.cam_from_world.rotation.matrix().T) + estimate.cam_from_world.translation
+    )
     assert np.median(np.linalg.norm(projected - problem.points2D[problem.is_inlier], axis=1)) < 1.5
     with pytest.raises(ValueError, match="model"):
         camera_from_estimate(estimate, 1920, 1080, model="OPENCV")
@@ -113,7 +121,9 @@ def test_focal_bounds_reject_and_prior() -> None:
     fov_lo, fov_hi = focal_bounds_from_field_of_view(1920, 30, 90)
     assert fov_lo < problem.focal < fov_hi
     est = estimate_pose_focal(
-        problem.points2D, problem.points3D, problem.principal_point,
+        problem.points2D,
+        problem.points3D,
+        problem.principal_point,
         options=RansacOptions(min_focal=fov_lo, max_focal=fov_hi, focal_prior=problem.focal, focal_prior_sigma=0.01),
     )
     assert abs(est.focal_length - problem.focal) / problem.focal < 0.005
@@ -192,5 +202,8 @@ def test_degenerate_scenes_give_none_not_nan() -> None:
     behind = (-Xc - problem.t) @ problem.R  # mirror through the camera centre
     estimate = estimate_pose_focal(problem.points2D, behind, problem.principal_point)
     if estimate is not None:
-        depth = behind[estimate.inlier_mask] @ estimate.cam_from_world.rotation.matrix().T + estimate.cam_from_world.translation
+        depth = (
+            behind[estimate.inlier_mask] @ estimate.cam_from_world.rotation.matrix().T
+            + estimate.cam_from_world.translation
+        )
         assert np.all(depth[:, 2] > 0)

@@ -68,8 +68,7 @@ def test_empty_model_gives_a_readable_empty_ply(tmp_path: Path) -> None:
 def test_distances_of_shifted_and_partial_clouds() -> None:
     grid = np.stack(np.meshgrid(*[np.arange(10.0)] * 3), axis=-1).reshape(-1, 3)  # spacing 1
     shifted = point_cloud_distance(grid, grid + [0.1, 0.0, 0.0])
-    for key in ("accuracy_mean", "accuracy_median", "completeness_mean", "completeness_median",
-                "chamfer"):
+    for key in ("accuracy_mean", "accuracy_median", "completeness_mean", "completeness_median", "chamfer"):
         assert shifted[key] == pytest.approx(0.1)
     # Half the reference reconstructed, exactly: perfectly accurate, incomplete.
     half = grid[grid[:, 0] < 5]

@@ -101,9 +101,7 @@ def test_only_new_images_are_extracted_and_matched(
     assert database_counts(database)[1] == 15
 
 
-def test_bad_files_are_skipped_with_a_warning(
-    rendered: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
-) -> None:
+def test_bad_files_are_skipped_with_a_warning(rendered: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     images = tmp_path / "images"
     good = copy_images(rendered, images, 3)
     png = (images / good[0]).read_bytes()

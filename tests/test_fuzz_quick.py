@@ -13,7 +13,9 @@ SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "fuzz_native.py"
 def test_fuzz_native_quick() -> None:
     result = subprocess.run(
         [sys.executable, str(SCRIPT), "--quick", "--quiet", "--seed", "0"],
-        capture_output=True, text=True, timeout=900,  # the driver reports hangs itself after 60 s
+        capture_output=True,
+        text=True,
+        timeout=900,  # the driver reports hangs itself after 60 s
     )
     # On failure the driver's table, failure examples and replay commands are the message.
     assert result.returncode == 0, result.stdout[-6000:] + result.stderr[-3000:]

@@ -129,8 +129,17 @@ def test_solve_p35p_batch_any_input_is_rejected_or_valid(points2D, points3D, fil
         assert_valid_camera(R, t, focal)
 
 
-@pytest.mark.parametrize("bad", [dict(half="z"), dict(epsilon=0.0), dict(epsilon=-1.0), dict(epsilon=math.nan),
-                                 dict(epsilon=math.inf), dict(principal_point=(0.0, math.nan))])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(half="z"),
+        dict(epsilon=0.0),
+        dict(epsilon=-1.0),
+        dict(epsilon=math.nan),
+        dict(epsilon=math.inf),
+        dict(principal_point=(0.0, math.nan)),
+    ],
+)
 def test_solve_p35p_rejects_bad_options(bad: dict) -> None:
     p = make_minimal_problems(np.random.default_rng(0), 1)
     with pytest.raises(ValueError):
@@ -233,8 +242,12 @@ def ransac_options(draw) -> RansacOptions:
 def test_estimate_pose_focal_any_input_is_rejected_or_valid(
     n, extra, values2D, values3D, data, principal_point, max_error, options
 ) -> None:
-    elements = {"any": st.one_of(FINITE, ANY_FLOAT), "finite": FINITE,
-                "image": st.floats(0, 2000), "unit": st.floats(-1, 1)}
+    elements = {
+        "any": st.one_of(FINITE, ANY_FLOAT),
+        "finite": FINITE,
+        "image": st.floats(0, 2000),
+        "unit": st.floats(-1, 1),
+    }
     points2D = data.draw(hnp.arrays(np.float64, (n, 2), elements=elements[values2D]), "points2D")
     points3D = data.draw(hnp.arrays(np.float64, (max(n + extra, 0), 3), elements=elements[values3D]), "points3D")
     estimate = call(estimate_pose_focal, points2D, points3D, principal_point, max_error=max_error, options=options)
@@ -336,7 +349,9 @@ def test_estimate_pose_focal_all_points_behind_the_camera(seed, n, noise) -> Non
     world_exponent=st.integers(-9, 9),
     options=ransac_options(),
 )
-def test_estimate_pose_focal_on_random_problems_is_valid(seed, n, scene, outlier_ratio, world_exponent, options) -> None:
+def test_estimate_pose_focal_on_random_problems_is_valid(
+    seed, n, scene, outlier_ratio, world_exponent, options
+) -> None:
     print(f"seed={seed}")
     p = make_pose_focal_problem(np.random.default_rng(seed), n, scene=scene, outlier_ratio=outlier_ratio, noise_px=1.0)
     X = p.points3D * 10.0**world_exponent

@@ -45,7 +45,8 @@ def _assert_ran(proc: subprocess.CompletedProcess) -> None:
 
 def test_evaluation_picture(scene: dict[str, Path], tmp_path: Path) -> None:
     picture = tmp_path / "evaluation.png"
-    proc = _run_after_pycolmap(f"""
+    proc = _run_after_pycolmap(
+        f"""
         import cv2  # loaded after pycolmap: its PNG writer would abort; ours does not use it
         from p35p_sfm.evaluate import evaluate_model
         from p35p_sfm.io import load_model
@@ -53,35 +54,44 @@ def test_evaluation_picture(scene: dict[str, Path], tmp_path: Path) -> None:
         model, truth = load_model({str(scene["out"] / "sparse" / "0")!r}), load_model({str(scene["out"] / "ground_truth")!r})
         plot_evaluation(model, truth, evaluate_model(model, truth).sim3, {str(picture)!r})
         assert cv2.imread({str(picture)!r}).shape == (820, 1600, 3)
-    """, tmp_path)
+    """,
+        tmp_path,
+    )
     _assert_ran(proc)
 
 
 def test_rerun_recording_with_images(scene: dict[str, Path], tmp_path: Path) -> None:
     recording = tmp_path / "model.rrd"
-    proc = _run_after_pycolmap(f"""
+    proc = _run_after_pycolmap(
+        f"""
         from p35p_sfm.io import load_model
         from p35p_sfm.viz import record_model
         record_model(load_model({str(scene["out"] / "sparse" / "0")!r}), {str(scene["out"] / "images")!r}, {str(recording)!r})
-    """, tmp_path)
+    """,
+        tmp_path,
+    )
     _assert_ran(proc)
     assert recording.stat().st_size > 10_000
 
 
 def test_ply_export(scene: dict[str, Path], tmp_path: Path) -> None:
     ply = tmp_path / "points.ply"
-    proc = _run_after_pycolmap(f"""
+    proc = _run_after_pycolmap(
+        f"""
         from p35p_sfm.export import write_point_cloud
         from p35p_sfm.io import load_model
         write_point_cloud(load_model({str(scene["out"] / "sparse" / "0")!r}), {str(ply)!r})
-    """, tmp_path)
+    """,
+        tmp_path,
+    )
     _assert_ran(proc)
     assert ply.stat().st_size > 1_000
 
 
 def test_reconstruct_through_the_python_api(scene: dict[str, Path], tmp_path: Path) -> None:
     out = tmp_path / "out"
-    proc = _run_after_pycolmap(f"""
+    proc = _run_after_pycolmap(
+        f"""
         import dataclasses
         from p35p_sfm.config import Config
         from p35p_sfm.reconstruct import reconstruct
@@ -89,20 +99,25 @@ def test_reconstruct_through_the_python_api(scene: dict[str, Path], tmp_path: Pa
         config = dataclasses.replace(config, features=dataclasses.replace(config.features, num_threads=2))
         summary = reconstruct({str(scene["out"] / "images")!r}, {str(out)!r}, config)
         assert summary.num_registered == 6, summary.num_registered
-    """, tmp_path)
+    """,
+        tmp_path,
+    )
     _assert_ran(proc)
     assert (out / "sparse" / "0" / "points.ply").is_file() and (out / "summary.json").is_file()
 
 
 def test_register_through_the_python_api(scene: dict[str, Path], tmp_path: Path) -> None:
     out = tmp_path / "registered"
-    proc = _run_after_pycolmap(f"""
+    proc = _run_after_pycolmap(
+        f"""
         from p35p_sfm.register import register_into
         result = register_into(
             {str(scene["partial"])!r}, [{str(scene["left_out"])!r}], {str(out)!r},
             database_path={str(scene["out"] / "database.db")!r},
         )
         assert result.num_registered == 1, result.format_table()
-    """, tmp_path)
+    """,
+        tmp_path,
+    )
     _assert_ran(proc)
     assert (out / "register.json").is_file() and (out / "sparse" / "0" / "points.ply").is_file()

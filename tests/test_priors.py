@@ -59,7 +59,9 @@ def test_prior_derivatives_match_numeric_ones(params, focal_idxs, extra_idxs, pr
 
 def _map(database: Path, config: MapperConfig) -> tuple[pycolmap.Reconstruction, dict[int, float]]:
     finished: list[ModelFinished] = []
-    models = run_mapper(database, None, config, [lambda e: finished.append(e) if isinstance(e, ModelFinished) else None])
+    models = run_mapper(
+        database, None, config, [lambda e: finished.append(e) if isinstance(e, ModelFinished) else None]
+    )
     assert models
     return models[0], finished[0].focal_sigmas
 
@@ -69,8 +71,10 @@ def test_distortion_is_held_until_observable(tmp_path: Path) -> None:
     synthesize_scene_database(database, num_images=6, focal_range=(0.7, 1.5), seed=3)
     held, _ = _map(database, MapperConfig(ba_distortion_min_observations=10**6, focal_uncertainty=False))
     assert all(camera.params[3] == 0.0 for camera in held.cameras.values() if held.images)
-    assert not any(distortion_observable(held, camera_id, MapperConfig(ba_distortion_min_observations=10**6))
-                   for camera_id in held.cameras)
+    assert not any(
+        distortion_observable(held, camera_id, MapperConfig(ba_distortion_min_observations=10**6))
+        for camera_id in held.cameras
+    )
     free, _ = _map(database, MapperConfig(ba_distortion_min_observations=0, focal_uncertainty=False))
     registered = {free.images[i].camera_id for i in free.reg_image_ids()}
     assert any(free.cameras[c].params[3] != 0.0 for c in registered)

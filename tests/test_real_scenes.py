@@ -79,8 +79,9 @@ def _map_both(
     shutil.copyfile(database, work / "stock.db")
     events: list = []
     start = time.perf_counter()
-    models = run_mapper(work / "ours.db", None, MapperConfig(num_threads=THREADS, extract_colors=False, seed=0),
-                        [events.append])
+    models = run_mapper(
+        work / "ours.db", None, MapperConfig(num_threads=THREADS, extract_colors=False, seed=0), [events.append]
+    )
     ours_wall = time.perf_counter() - start
     ours = sorted(models, key=lambda m: -m.num_reg_images())
     options = pycolmap.IncrementalPipelineOptions()
@@ -108,8 +109,9 @@ def _map_both(
 
 @pytest.fixture(scope="module")
 def fountain(fountain_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
-    return _map_both("fountain-P11", fountain_dir / "images", load_ground_truth(fountain_dir),
-                     tmp_path_factory.mktemp("fountain"))
+    return _map_both(
+        "fountain-P11", fountain_dir / "images", load_ground_truth(fountain_dir), tmp_path_factory.mktemp("fountain")
+    )
 
 
 @pytest.fixture(scope="module")
@@ -183,8 +185,12 @@ def zoomed(lund_door_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Sim
         load_ground_truth(lund_door_dir / "colmap_ground_truth"), names, fraction=ZOOM_FRACTION, zoom=True
     )
     return _map_both(
-        "lund-door zoomed 3.3x", work / "images", truth, work,
-        allow_stock_failure=True, centre_unit="e-3 (reference units)",
+        "lund-door zoomed 3.3x",
+        work / "images",
+        truth,
+        work,
+        allow_stock_failure=True,
+        centre_unit="e-3 (reference units)",
     )
 
 

@@ -37,7 +37,9 @@ MATCHING = MatchingConfig(num_threads=2)
 MAPPER = MapperConfig(num_threads=2)
 
 
-def _reconstruct(image_dir: Path, names: list[str], work: Path, features: FeaturesConfig) -> tuple[pycolmap.Reconstruction, Path]:
+def _reconstruct(
+    image_dir: Path, names: list[str], work: Path, features: FeaturesConfig
+) -> tuple[pycolmap.Reconstruction, Path]:
     database = work / "database.db"
     extract_features(image_dir, database, features, names)
     match_features(database, MATCHING)
@@ -82,31 +84,50 @@ def fountain(fountain_dir: Path, lund_door_dir: Path, tmp_path_factory: pytest.T
     height, width = picture.shape[:2]
     crop = work / "new" / "0005_crop.jpg"
     crop.parent.mkdir()
-    cv2.imwrite(str(crop), picture[height // 4 : height // 4 + height // 2, width // 4 : width // 4 + width // 2],
-                [cv2.IMWRITE_JPEG_QUALITY, 95])
+    cv2.imwrite(
+        str(crop),
+        picture[height // 4 : height // 4 + height // 2, width // 4 : width // 4 + width // 2],
+        [cv2.IMWRITE_JPEG_QUALITY, 95],
+    )
 
     before = _hashes(model_dir, database)
     loaded = load_model(model_dir)
     events: list = []
     out = work / "out"
     result = register_images(
-        loaded, database, [fountain_dir / "images" / LEFT_OUT, crop, lund_door_dir / "images" / "DSC_0001.JPG"],
-        features=FEATURES, matching=MATCHING, mapper=MAPPER, database_out=out / "database.db",
+        loaded,
+        database,
+        [fountain_dir / "images" / LEFT_OUT, crop, lund_door_dir / "images" / "DSC_0001.JPG"],
+        features=FEATURES,
+        matching=MATCHING,
+        mapper=MAPPER,
+        database_out=out / "database.db",
         observers=[events.append],
     )
     write_outputs(result, out)
     print(result.format_table())
     return SimpleNamespace(
-        model=model, model_dir=model_dir, database=database, loaded=loaded, truth=load_ground_truth(fountain_dir),
-        result=result, events=events, out=out, before=before, after=_hashes(model_dir, database), crop=crop,
+        model=model,
+        model_dir=model_dir,
+        database=database,
+        loaded=loaded,
+        truth=load_ground_truth(fountain_dir),
+        result=result,
+        events=events,
+        out=out,
+        before=before,
+        after=_hashes(model_dir, database),
+        crop=crop,
     )
 
 
 def test_fountain_leave_one_out_recovers_pose_and_focal(fountain) -> None:
     own = evaluate_model(fountain.model, fountain.truth).summary()
     rotation, centre, focal = _errors(fountain.model, fountain.result, fountain.truth, LEFT_OUT)
-    print(f"\n{LEFT_OUT}: rotation {rotation:.3f}°, centre {1000 * centre:.1f} mm "
-          f"(model's own median {1000 * own['center_error_median']:.1f} mm), focal {100 * focal:.2f} %")
+    print(
+        f"\n{LEFT_OUT}: rotation {rotation:.3f}°, centre {1000 * centre:.1f} mm "
+        f"(model's own median {1000 * own['center_error_median']:.1f} mm), focal {100 * focal:.2f} %"
+    )
     row = fountain.result.images[0]
     assert row.estimator == "p35p"
     assert row.num_inliers >= 0.8 * row.num_correspondences
@@ -173,8 +194,13 @@ def test_retrieval_picks_the_candidates_of_a_large_model(fountain, fountain_dir:
     # Lowering the threshold makes the 10-image model "large".
     config = RegisterConfig(retrieval_min_images=5, retrieval_num_images=4)
     result = register_images(
-        fountain.loaded, fountain.database, [fountain_dir / "images" / LEFT_OUT], config=config,
-        features=FEATURES, matching=MATCHING, mapper=MAPPER,
+        fountain.loaded,
+        fountain.database,
+        [fountain_dir / "images" / LEFT_OUT],
+        config=config,
+        features=FEATURES,
+        matching=MATCHING,
+        mapper=MAPPER,
     )
     row = result.images[0]
     assert row.registered, row.reason
@@ -189,8 +215,16 @@ def test_command_line(fountain, fountain_dir: Path, tmp_path: Path) -> None:
 
     out = tmp_path / "cli"
     overrides = ["features.max_image_size=400", "features.num_threads=2", "matching.num_threads=2"]
-    argv = ["register", str(fountain.model_dir), str(fountain_dir / "images" / LEFT_OUT), "--output", str(out),
-            "--database", str(fountain.database), *[a for o in overrides for a in ("--set", o)]]
+    argv = [
+        "register",
+        str(fountain.model_dir),
+        str(fountain_dir / "images" / LEFT_OUT),
+        "--output",
+        str(out),
+        "--database",
+        str(fountain.database),
+        *[a for o in overrides for a in ("--set", o)],
+    ]
     assert main(argv) == 0
     assert load_model(out / "sparse" / "0").num_reg_images() == 11
     assert _hashes(fountain.model_dir, fountain.database) == fountain.before
@@ -213,12 +247,16 @@ def test_synthetic_leave_one_out(tmp_path: Path) -> None:
     left_out = truth.images[next(i for i, f in factors.items() if f == 1.7)].name
     features = FeaturesConfig(max_image_size=800, num_threads=2)
     model, database = _reconstruct(image_dir, [n for n in names if n != left_out], tmp_path, features)
-    result = register_images(model, database, [image_dir / left_out], features=features, matching=MATCHING, mapper=MAPPER)
+    result = register_images(
+        model, database, [image_dir / left_out], features=features, matching=MATCHING, mapper=MAPPER
+    )
     print(result.format_table())
     own = evaluate_model(model, truth).summary()
     rotation, centre, focal = _errors(model, result, truth, left_out)
-    print(f"{left_out}: rotation {rotation:.3f}°, centre {centre:.4f} (model's own median "
-          f"{own['center_error_median']:.4f}), focal {100 * focal:.2f} %")
+    print(
+        f"{left_out}: rotation {rotation:.3f}°, centre {centre:.4f} (model's own median "
+        f"{own['center_error_median']:.4f}), focal {100 * focal:.2f} %"
+    )
     assert rotation < 0.5
     assert centre < 2 * own["center_error_median"]
     assert focal < 0.01
@@ -238,8 +276,13 @@ def test_planar_scene_registers_with_the_right_focal(tmp_path: Path) -> None:
         model.deregister_frame(model.find_image_with_name(name).frame_id)
     features = FeaturesConfig(max_image_size=800, num_threads=2)
     result = register_images(
-        model, None, [image_dir / n for n in new], model_image_dir=image_dir, features=features,
-        matching=MATCHING, mapper=MAPPER,
+        model,
+        None,
+        [image_dir / n for n in new],
+        model_image_dir=image_dir,
+        features=features,
+        matching=MATCHING,
+        mapper=MAPPER,
     )
     print(result.format_table())
     for row in result.images:
@@ -249,9 +292,11 @@ def test_planar_scene_registers_with_the_right_focal(tmp_path: Path) -> None:
             if "rotation_error_deg" not in cell:
                 print(f"{row.name} {method:<8} fail")
                 continue
-            print(f"{row.name} {method:<8} {cell['num_inliers']}{'' if cell['success'] else '!'}/"
-                  f"{measured['num_correspondences']} inliers, rotation {cell['rotation_error_deg']:.3f}°, "
-                  f"centre {cell['centre_error']:.4g}, focal {100 * cell['focal_error']:.3g} %")
+            print(
+                f"{row.name} {method:<8} {cell['num_inliers']}{'' if cell['success'] else '!'}/"
+                f"{measured['num_correspondences']} inliers, rotation {cell['rotation_error_deg']:.3f}°, "
+                f"centre {cell['centre_error']:.4g}, focal {100 * cell['focal_error']:.3g} %"
+            )
         assert row.registered, row.reason
         assert measured["register"]["focal_error"] < 0.01
         assert measured["register"]["rotation_error_deg"] < 0.2

@@ -69,9 +69,7 @@ def read_recording(path: Path) -> dict[str, list[tuple[int | None, dict]]]:
             if field.metadata and field.metadata.get(b"rerun:kind") == b"data"
         }
         steps = (
-            batch.column(rrec.TIMELINE).to_pylist()
-            if rrec.TIMELINE in batch.schema.names
-            else [None] * batch.num_rows
+            batch.column(rrec.TIMELINE).to_pylist() if rrec.TIMELINE in batch.schema.names else [None] * batch.num_rows
         )
         for row, step in enumerate(steps):
             rows[entity].append((step, {name: values[row] for name, values in data.items()}))
@@ -83,20 +81,17 @@ def read_recording(path: Path) -> dict[str, list[tuple[int | None, dict]]]:
 def camera_first_steps(rows: dict) -> dict[str, int]:
     """First step at which each camera entity logged its pose."""
     steps = {}
-    for entity, entity_rows in rows.items():
+    for entity in rows:
         if entity.rsplit("/", 1)[0] == "/" + rrec.CAMERAS:
             steps[entity] = min(step for step, _ in values(rows, entity, "Transform3D:translation"))
     return steps
 
 
 def values(rows: dict, entity: str, component: str) -> list[tuple[int, object]]:
-    return [(step, data[component]) for step, data in rows[entity]
-            if data.get(component) is not None]
+    return [(step, data[component]) for step, data in rows[entity] if data.get(component) is not None]
 
 
-def with_pose(
-    rec: pycolmap.Reconstruction, image_id: int, cam_from_world: pycolmap.Rigid3d
-) -> pycolmap.Reconstruction:
+def with_pose(rec: pycolmap.Reconstruction, image_id: int, cam_from_world: pycolmap.Rigid3d) -> pycolmap.Reconstruction:
     """A copy of ``rec`` where ``image_id`` has the pose ``cam_from_world``."""
     copy = pycolmap.Reconstruction(rec)
     image = copy.images[image_id]
@@ -139,8 +134,17 @@ def test_incremental_recording(scene, tmp_path: Path) -> None:
     rows = read_recording(path)
 
     names = [rec.images[i].name for i in sorted(rec.images)]
-    expected = {rrec.WORLD, rrec.POINTS, rrec.NEW_IMAGE, rrec.NEW_INLIERS, rrec.NEW_OUTLIERS,
-                rrec.NUM_REGISTERED, rrec.NUM_POINTS, rrec.MEAN_ERROR, rrec.LOG}
+    expected = {
+        rrec.WORLD,
+        rrec.POINTS,
+        rrec.NEW_IMAGE,
+        rrec.NEW_INLIERS,
+        rrec.NEW_OUTLIERS,
+        rrec.NUM_REGISTERED,
+        rrec.NUM_POINTS,
+        rrec.MEAN_ERROR,
+        rrec.LOG,
+    }
     expected |= {rrec.camera_entity(n) for n in names} | {rrec.focal_entity(n) for n in names}
     expected |= {rrec.camera_entity(n) + "/image" for n in names}
     assert expected <= {e.lstrip("/") for e in rows}
@@ -158,8 +162,8 @@ def test_incremental_recording(scene, tmp_path: Path) -> None:
     # One camera pose against the model.
     image = models[-1].images[sorted(rec.images)[6]]
     entity = "/" + rrec.camera_entity(image.name)
-    (_, translation), = values(rows, entity, "Transform3D:translation")
-    (_, quaternion), = values(rows, entity, "Transform3D:quaternion")
+    ((_, translation),) = values(rows, entity, "Transform3D:translation")
+    ((_, quaternion),) = values(rows, entity, "Transform3D:quaternion")
     np.testing.assert_allclose(translation[0], image.cam_from_world().translation, atol=1e-5)
     np.testing.assert_allclose(quaternion[0], image.cam_from_world().rotation.quat, atol=1e-6)
     (step, K), *_ = values(rows, entity + "/image", "Pinhole:image_from_camera")
@@ -211,7 +215,7 @@ def test_record_model_and_cli(scene, tmp_path: Path) -> None:
     rows = read_recording(path)
     appear = camera_first_steps(rows)
     assert sorted(appear.values()) == list(range(1, rec.num_reg_images() + 1))
-    (step, xyz), = values(rows, "/" + rrec.POINTS, "Points3D:positions")
+    ((step, xyz),) = values(rows, "/" + rrec.POINTS, "Points3D:positions")
     assert step == 1 and len(xyz) == 120
 
     model_dir = tmp_path / "sparse"

@@ -37,8 +37,7 @@ def test_only_video_frames_look_like_a_sequence() -> None:
 def strip(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
     """14 rendered 480×360 images along a wall under random names, each overlapping ±3 neighbours."""
     folder = tmp_path_factory.mktemp("strip")
-    truth = render_strip_images(folder, num_images=14, width=480, height=360, points_per_image=200, overlap=3,
-                                seed=3)
+    truth = render_strip_images(folder, num_images=14, width=480, height=360, points_per_image=200, overlap=3, seed=3)
     return folder, truth
 
 
@@ -55,8 +54,10 @@ def test_auto_retrieves_pairs_of_shuffled_names_and_every_image_registers(strip,
         names = sorted(name for (name,) in db.execute("SELECT name FROM images"))
         assert matching.matching_method(config.matching, names) == "vocabtree"
         ids = dict(db.execute("SELECT image_id, name FROM images"))
-        matched = {tuple(sorted((ids[p // 2147483647], ids[p % 2147483647])))
-                   for (p,) in db.execute("SELECT pair_id FROM matches")}
+        matched = {
+            tuple(sorted((ids[p // 2147483647], ids[p % 2147483647])))
+            for (p,) in db.execute("SELECT pair_id FROM matches")
+        }
     true_pairs = overlapping_pairs(truth)
     found = len(true_pairs & matched) / len(true_pairs)
     print(f"true overlapping pairs found by retrieval: {found:.0%} ({len(matched)} pairs matched)")

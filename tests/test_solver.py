@@ -36,8 +36,10 @@ def test_noise_free_accuracy_and_solution_counts(coplanar: bool, half: str) -> N
     success = np.mean(best_focal_errors(problems, filtered) < 1e-8)
     mean_unfiltered = len(unfiltered.focal) / RUNS
     mean_filtered = len(filtered.focal) / RUNS
-    print(f"coplanar={coplanar} half={half}: success {success:.2%}, "
-          f"solutions {mean_unfiltered:.3f} unfiltered / {mean_filtered:.3f} filtered")
+    print(
+        f"coplanar={coplanar} half={half}: success {success:.2%}, "
+        f"solutions {mean_unfiltered:.3f} unfiltered / {mean_filtered:.3f} filtered"
+    )
     assert success >= 0.995
     assert mean_unfiltered <= 10
     assert mean_filtered <= 1.3

@@ -89,7 +89,7 @@ def _relative_pose(E: np.ndarray, n1: np.ndarray, n2: np.ndarray) -> tuple[np.nd
     return candidates[int(np.argmax(in_front))]
 
 
-def _view_cost(config: MapperConfig, view: "_ScoringView", points3D: np.ndarray) -> float:
+def _view_cost(config: MapperConfig, view: _ScoringView, points3D: np.ndarray) -> float:
     """How badly an image fits a triangulated pair: mean truncated squared error (MSAC), pixels².
 
     The image is registered into ``points3D`` by P3.5P; points the pair could
@@ -344,7 +344,12 @@ def calibrate_initial_pair(
     f1, f2 = focals(coords)
     logger.info(
         "initial pair focal lengths %.1f, %.1f (x max(w,h): %.2f, %.2f)%s, judged by images %s",
-        f1, f2, f1 / size1, f2 / size2, " on a plane" if planar else "", [v.image_id for v in views],
+        f1,
+        f2,
+        f1 / size1,
+        f2 / size2,
+        " on a plane" if planar else "",
+        [v.image_id for v in views],
     )
     return f1, f2, pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), translation)
 
@@ -383,7 +388,8 @@ def _find_initial_pair(session: MappingSession) -> tuple[int, int, pycolmap.Rigi
         mapper.reset_initialization_stats()
         logger.info(
             "relaxing the initial pair: min inliers %d, min angle %.1f°",
-            options.init_min_num_inliers, options.init_min_tri_angle,
+            options.init_min_num_inliers,
+            options.init_min_tri_angle,
         )
 
 

@@ -76,7 +76,9 @@ class MapperConfig:
     ba_priors: bool = True  # false: no priors, bounds or observability rule (stock behaviour)
     ba_distortion_prior_sigma: float = 0.1  # σ of the zero-mean prior on each distortion parameter
     ba_distortion_min_radius: float = 0.5  # distortion refined once enough observations lie this far out ...
-    ba_distortion_min_observations: int = 0  # ... (fraction of the half-diagonal), at least this many; 0: always (measured best)
+    ba_distortion_min_observations: int = (
+        0  # ... (fraction of the half-diagonal), at least this many; 0: always (measured best)
+    )
     # Focal length uncertainty (covariance of the final adjustment)
     focal_uncertainty: bool = True  # σ_f per camera from the final global adjustment
     focal_sigma_flag_ratio: float = 0.02  # images with σ_f / f above this are flagged as poorly determined
@@ -100,12 +102,25 @@ class MapperConfig:
                 f"need 0 < min_focal_ratio < max_focal_ratio, got {self.min_focal_ratio}, {self.max_focal_ratio}"
             )
         positive = (
-            "init_min_num_inliers", "init_max_error", "abs_pose_max_error", "abs_pose_min_num_inliers",
-            "max_reg_trials", "ba_local_max_num_iterations", "ba_local_max_refinements",
-            "ba_global_max_num_iterations", "ba_global_max_refinements", "max_num_models",
-            "filter_max_reproj_error", "exif_focal_sigma", "init_max_reg_trials", "init_num_trials",
-            "ba_distortion_prior_sigma", "focal_sigma_flag_ratio",
-            "init_max_homography_ratio", "focal_weak_sigma", "focal_revisit_min_change",
+            "init_min_num_inliers",
+            "init_max_error",
+            "abs_pose_max_error",
+            "abs_pose_min_num_inliers",
+            "max_reg_trials",
+            "ba_local_max_num_iterations",
+            "ba_local_max_refinements",
+            "ba_global_max_num_iterations",
+            "ba_global_max_refinements",
+            "max_num_models",
+            "filter_max_reproj_error",
+            "exif_focal_sigma",
+            "init_max_reg_trials",
+            "init_num_trials",
+            "ba_distortion_prior_sigma",
+            "focal_sigma_flag_ratio",
+            "init_max_homography_ratio",
+            "focal_weak_sigma",
+            "focal_revisit_min_change",
         )
         for name in positive:
             if not getattr(self, name) > 0:
@@ -150,7 +165,9 @@ def _mapper_options(config: MapperConfig) -> pycolmap.IncrementalMapperOptions:
     )
 
 
-def _triangulation_options(config: MapperConfig, min_angle: float | None = None) -> pycolmap.IncrementalTriangulatorOptions:
+def _triangulation_options(
+    config: MapperConfig, min_angle: float | None = None
+) -> pycolmap.IncrementalTriangulatorOptions:
     return pycolmap.IncrementalTriangulatorOptions(
         create_max_angle_error=config.tri_create_max_angle_error,
         continue_max_angle_error=config.tri_continue_max_angle_error,

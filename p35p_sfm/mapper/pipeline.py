@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import pycolmap
 
@@ -142,7 +142,9 @@ def run_mapper(
         remaining = _remaining_cache(cache, done, config)
     logger.info(
         "mapping done in %.1f s: %d model(s), %s images registered of %d",
-        time.perf_counter() - start, len(models), "+".join(str(m.num_reg_images()) for m in models),
+        time.perf_counter() - start,
+        len(models),
+        "+".join(str(m.num_reg_images()) for m in models),
         cache.num_images(),
     )
     return models
@@ -155,7 +157,9 @@ def _focal_sigmas(session: MappingSession, rec: pycolmap.Reconstruction) -> dict
     return focal_sigmas(rec, session.config, session.database_cache)
 
 
-def _reconstruct_one(session: MappingSession, image_dir: Path | None, model_index: int) -> pycolmap.Reconstruction | None:
+def _reconstruct_one(
+    session: MappingSession, image_dir: Path | None, model_index: int
+) -> pycolmap.Reconstruction | None:
     """Build one model; discard bad starts and too small models and try another pair.
 
     None when no initial pair is left (or ``init_num_trials`` starts failed).

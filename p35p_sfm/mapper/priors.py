@@ -26,8 +26,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import pycolmap
 import pyceres  # noqa: F401  (registers ceres::Problem with pycolmap's bindings)
+import pycolmap
 
 from .options import MapperConfig
 
@@ -119,9 +119,7 @@ class PriorReport:
     manifolds: list[pyceres.Manifold] = field(default_factory=list)
 
 
-def _far_observations(
-    rec: pycolmap.Reconstruction, image_ids: list[int], min_radius: float, enough: int
-) -> int:
+def _far_observations(rec: pycolmap.Reconstruction, image_ids: list[int], min_radius: float, enough: int) -> int:
     """Observations in ``image_ids`` (images of one camera) farther than ``min_radius`` of the
     half-diagonal from the principal point; counting stops at ``enough``."""
     count = 0
@@ -177,7 +175,9 @@ def _constant_idxs(camera: pycolmap.Camera, options: pycolmap.BundleAdjustmentOp
     return constant
 
 
-def prior_focal_length(camera: pycolmap.Camera, database_camera: pycolmap.Camera | None, config: MapperConfig) -> float | None:
+def prior_focal_length(
+    camera: pycolmap.Camera, database_camera: pycolmap.Camera | None, config: MapperConfig
+) -> float | None:
     """The EXIF focal a camera's log-focal prior is centred on, or None (no prior)."""
     if config.exif_focal != "soft" or database_camera is None or not database_camera.has_prior_focal_length:
         return None

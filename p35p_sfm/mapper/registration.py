@@ -126,7 +126,9 @@ def _focal_is_trusted(session: MappingSession, camera: pycolmap.Camera) -> bool:
     return not _focal_plan(session, camera, _camera_in_model(session, camera))[0]
 
 
-def _ransac_options(config: MapperConfig, camera: pycolmap.Camera, seed: int, focal_prior: float = 0.0) -> RansacOptions:
+def _ransac_options(
+    config: MapperConfig, camera: pycolmap.Camera, seed: int, focal_prior: float = 0.0
+) -> RansacOptions:
     """P3.5P RANSAC options: plausible focal range of ``camera``, iterations capped for the min inlier ratio."""
     size = max(camera.width, camera.height)
     # Enough samples to find a model at the smallest acceptable inlier ratio; more
@@ -185,7 +187,10 @@ def _focal_sigma_of(
 ) -> float:
     """σ_f / f of ``camera``'s focal from a pose fit on these inliers (distortion ignored)."""
     return relative_focal_sigma(
-        points2D, points3D, cam_from_world, camera.mean_focal_length(),
+        points2D,
+        points3D,
+        cam_from_world,
+        camera.mean_focal_length(),
         (camera.principal_point_x, camera.principal_point_y),
     )
 
@@ -222,9 +227,7 @@ def _estimate_with_known_focal(
     return answer["cam_from_world"], np.asarray(answer["inlier_mask"], dtype=bool)
 
 
-def register_image(
-    session: MappingSession, image_id: int, *, estimate_focal: bool | None = None
-) -> RegistrationResult:
+def register_image(session: MappingSession, image_id: int, *, estimate_focal: bool | None = None) -> RegistrationResult:
     """Register one image into the session's model from its 2D-3D correspondences.
 
     The focal length is estimated with P3.5P when the camera's focal is not
@@ -246,9 +249,7 @@ def register_image(
     camera = rec.cameras[image.camera_id]
     in_model = _camera_in_model(session, camera)
     plan = _focal_plan(session, camera, in_model) if estimate_focal is None else [estimate_focal]
-    result = RegistrationResult(
-        image_id=image_id, registered=False, reason="", estimator="p35p" if plan[0] else "p3p"
-    )
+    result = RegistrationResult(image_id=image_id, registered=False, reason="", estimator="p35p" if plan[0] else "p3p")
     if image.has_pose:
         result.reason = "already registered"
         return result
@@ -300,9 +301,14 @@ def register_image(
     _notify_registered(session, result)
     logger.info(
         "registered %s (%s, %d/%d inliers, focal %.1f ± %.1f %%): %d images, %d points",
-        image.name, result.estimator, result.num_inliers, len(inlier_mask), result.focal_length,
+        image.name,
+        result.estimator,
+        result.num_inliers,
+        len(inlier_mask),
+        result.focal_length,
         100 * result.focal_sigma,
-        rec.num_reg_images(), rec.num_points3D(),
+        rec.num_reg_images(),
+        rec.num_points3D(),
     )
     return result
 
@@ -392,8 +398,13 @@ def revisit_focals(session: MappingSession) -> list[int]:
             reset.append(image_id)
             logger.info(
                 "focal of %s reset %.1f -> %.1f (%+.1f %%, sigma %.1f %%, %d/%d inliers)",
-                image.name, focal, estimate.focal_length, 100 * change, 100 * sigma, estimate.num_inliers, len(idxs),
+                image.name,
+                focal,
+                estimate.focal_length,
+                100 * change,
+                100 * sigma,
+                estimate.num_inliers,
+                len(idxs),
             )
         session.focal_sigma[image_id] = sigma
     return reset
-

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import pycolmap
@@ -71,9 +71,7 @@ class MappingSession:
         """Cameras of images whose focal is not yet sure (σ_f / f above ``config.focal_weak_sigma``)."""
         rec = self.reconstruction
         limit = self.config.focal_weak_sigma
-        return {
-            rec.images[i].camera_id for i, sigma in self.focal_sigma.items() if sigma > limit and i in rec.images
-        }
+        return {rec.images[i].camera_id for i, sigma in self.focal_sigma.items() if sigma > limit and i in rec.images}
 
     # -- views of pycolmap's state
     @property

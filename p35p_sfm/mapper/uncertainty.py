@@ -20,8 +20,8 @@ import logging
 import math
 
 import numpy as np
-import pycolmap
 import pyceres  # noqa: F401  (registers ceres::Problem with pycolmap's bindings)
+import pycolmap
 
 from .options import MapperConfig, _ba_options
 from .priors import add_intrinsics_priors

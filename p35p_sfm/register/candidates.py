@@ -4,8 +4,8 @@ the matching with geometric verification of those pairs is ``matching.match_pair
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import pycolmap
 

@@ -7,8 +7,8 @@ import logging
 import shutil
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pycolmap
@@ -48,9 +48,7 @@ def _mean_reprojection_error(rec: pycolmap.Reconstruction, image_id: int) -> flo
     return float(np.mean(np.linalg.norm(projected - xy, axis=1)))
 
 
-def _register_one(
-    session: MappingSession, image_id: int, config: RegisterConfig, result: ImageResult
-) -> None:
+def _register_one(session: MappingSession, image_id: int, config: RegisterConfig, result: ImageResult) -> None:
     """Register one new image (the mapper also triangulates it and tells the observers), adjust it; fills ``result``."""
     rec = session.reconstruction
     mapper = session.config
@@ -130,7 +128,11 @@ def register_images(
         raise PipelineError("the model has no registered images or no 3D points")
     if database_path is not None and not Path(database_path).is_file():
         raise PipelineError(f"database not found: {database_path}")
-    if database_out is not None and database_path is not None and Path(database_out).resolve() == Path(database_path).resolve():
+    if (
+        database_out is not None
+        and database_path is not None
+        and Path(database_out).resolve() == Path(database_path).resolve()
+    ):
         raise PipelineError(f"the working database would overwrite the input database {database_path}")
     if model_image_dir is not None and not Path(model_image_dir).is_dir():
         raise PipelineError(f"model image folder not found: {model_image_dir}")
@@ -211,7 +213,10 @@ def _register_all(
     names = {rec.images[i].name for i in rec.reg_image_ids()} | {result.name for result in todo}
     with pycolmap.Database.open(working) as db:
         cache = pycolmap.DatabaseCache.create(
-            db, pycolmap.DatabaseCacheOptions(min_num_matches=mapper.min_num_matches, image_names=names, load_all_images=True)
+            db,
+            pycolmap.DatabaseCacheOptions(
+                min_num_matches=mapper.min_num_matches, image_names=names, load_all_images=True
+            ),
         )
     session = MappingSession(cache, mapper, observers)
     session.begin_model(rec)
@@ -262,7 +267,9 @@ def write_outputs(result: RegisterResult, output_dir: Path, export: ExportConfig
     ``output_dir/register.json``, atomically and together."""
     output_dir = Path(output_dir)
     with atomic_outputs() as outputs:  # the model and its report appear together
-        write_model_set([result.reconstruction], outputs.path(output_dir / "sparse", directory=True), export or ExportConfig())
+        write_model_set(
+            [result.reconstruction], outputs.path(output_dir / "sparse", directory=True), export or ExportConfig()
+        )
         outputs.path(output_dir / "register.json").write_text(json_text(result.to_json()))
 
 

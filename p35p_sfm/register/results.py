@@ -109,9 +109,12 @@ class RegisterResult:
             sigma = f"{image.focal_sigma:7.1f}" if image.registered and image.focal_sigma is not None else f"{'-':>7}"
             ratio = (
                 f"{100 * image.focal_sigma_ratio:6.2f}%"
-                if image.registered and image.focal_sigma_ratio is not None else f"{'-':>7}"
+                if image.registered and image.focal_sigma_ratio is not None
+                else f"{'-':>7}"
             )
-            error = f"{image.mean_reprojection_error:9.2f}" if image.mean_reprojection_error is not None else f"{'-':>9}"
+            error = (
+                f"{image.mean_reprojection_error:9.2f}" if image.mean_reprojection_error is not None else f"{'-':>9}"
+            )
             reason = image.reason or ("focal poorly determined" if image.focal_flagged else "")
             lines.append(
                 f"{image.name:<{width}}  {'yes' if image.registered else ' no'}  {inliers:>9}  {focal}  {sigma} {ratio}"

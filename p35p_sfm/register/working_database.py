@@ -7,8 +7,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -101,8 +101,12 @@ def _extract_model_features(
     names = [rec.images[i].name for i in image_ids]
     missing = [name for name in names if not (image_dir / name).is_file()]
     if missing:
-        logger.warning("%d model images not found in %s (e.g. %s): they cannot serve as candidates",
-                       len(missing), image_dir, missing[0])
+        logger.warning(
+            "%d model images not found in %s (e.g. %s): they cannot serve as candidates",
+            len(missing),
+            image_dir,
+            missing[0],
+        )
     present = [i for i in image_ids if rec.images[i].name not in missing]
     if not present:
         return {}
@@ -127,8 +131,11 @@ def _extract_model_features(
             result[image_id] = (keypoints, descriptors)
             logger.info(
                 "%s: %d of %d model 2D points (%d of %d with 3D points) got a descriptor",
-                image.name, int(descriptors.any(axis=1).sum()), len(descriptors),
-                int(descriptors[image.get_observation_point2D_idxs()].any(axis=1).sum()), image.num_points3D,
+                image.name,
+                int(descriptors.any(axis=1).sum()),
+                len(descriptors),
+                int(descriptors[image.get_observation_point2D_idxs()].any(axis=1).sum()),
+                image.num_points3D,
             )
     return result
 
@@ -192,16 +199,22 @@ def build_working_database(
             hint = "" if source is None else f" (the database {database_path} does not hold their 2D points)"
             logger.warning(
                 "%d model images have no features%s; pass the model's image folder to extract them",
-                len(missing), hint,
+                len(missing),
+                hint,
             )
         if not found:
-            absent = [rec.images[i].name for i in missing if model_image_dir is not None
-                      and not (Path(model_image_dir) / rec.images[i].name).is_file()]
+            absent = [
+                rec.images[i].name
+                for i in missing
+                if model_image_dir is not None and not (Path(model_image_dir) / rec.images[i].name).is_file()
+            ]
             if source is None and model_image_dir is None:
                 reason = "give the model's database or its image folder"
             elif absent:
-                reason = (f"{len(absent)} of the model's {len(image_ids)} images are not in {model_image_dir} "
-                          f"(e.g. {absent[0]})")
+                reason = (
+                    f"{len(absent)} of the model's {len(image_ids)} images are not in {model_image_dir} "
+                    f"(e.g. {absent[0]})"
+                )
             else:
                 reason = "neither the database nor the image folder provided them"
             raise PipelineError(f"no features for any model image: {reason}")
@@ -227,9 +240,7 @@ def build_working_database(
     return set(found)
 
 
-def import_new_images(
-    paths: Sequence[Path], working: Path, features: FeaturesConfig
-) -> dict[str, int]:
+def import_new_images(paths: Sequence[Path], working: Path, features: FeaturesConfig) -> dict[str, int]:
     """Import and extract the new images (one camera each); name → image id of those with features."""
     by_dir: dict[Path, list[str]] = {}
     for path in paths:

@@ -11,8 +11,9 @@ non-collinear inlier world points (3 points fix only 6 of the 7 unknowns).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -68,8 +69,12 @@ def estimate_violations(
     x = np.asarray(points2D, dtype=np.float64) - np.asarray(principal_point, dtype=np.float64)
     X = np.asarray(points3D, dtype=np.float64)
     if R.shape != (3, 3) or t.shape != (3,) or mask.shape != (len(X),) or mask.dtype != bool:
-        return [Violation("bad_shape", {"R": R.shape, "t": t.shape, "mask": mask.shape, "dtype": str(mask.dtype),
-                                        "points": len(X)})]
+        return [
+            Violation(
+                "bad_shape",
+                {"R": R.shape, "t": t.shape, "mask": mask.shape, "dtype": str(mask.dtype), "points": len(X)},
+            )
+        ]
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and math.isfinite(focal)):
         return [Violation("nan_output", {"R": R.tolist(), "t": t.tolist(), "focal": focal})]
     found = []
@@ -79,9 +84,17 @@ def estimate_violations(
     if not defect <= ROTATION_TOLERANCE:
         found.append(Violation("bad_rotation", {"defect": defect}))
     if int(mask.sum()) != num_inliers or num_inliers < options.min_num_inliers:
-        found.append(Violation("inlier_violation", {"what": "count", "num_inliers": num_inliers,
-                                                    "mask_sum": int(mask.sum()),
-                                                    "min_num_inliers": options.min_num_inliers}))
+        found.append(
+            Violation(
+                "inlier_violation",
+                {
+                    "what": "count",
+                    "num_inliers": num_inliers,
+                    "mask_sum": int(mask.sum()),
+                    "min_num_inliers": options.min_num_inliers,
+                },
+            )
+        )
         return found
     e = _exact_scale(X[mask], t)
     with np.errstate(all="ignore"):
@@ -90,18 +103,33 @@ def estimate_violations(
     # Rounding of the native normalisation: relative to the coordinates' magnitude.
     tolerance = max_error * (1 + 1e-6) + 1e-9 * np.abs(x[mask]).max(initial=1.0)
     if not (np.all(Xc[:, 2] > 0) and np.all(error <= tolerance)):
-        found.append(Violation("inlier_violation", {"what": "depth/error",
-                                                    "min_depth": float(Xc[:, 2].min(initial=math.inf)),
-                                                    "max_error": float(error.max(initial=0)),
-                                                    "threshold": max_error}))
+        found.append(
+            Violation(
+                "inlier_violation",
+                {
+                    "what": "depth/error",
+                    "min_depth": float(Xc[:, 2].min(initial=math.inf)),
+                    "max_error": float(error.max(initial=0)),
+                    "threshold": max_error,
+                },
+            )
+        )
     distinct = np.unique(X[mask], axis=0)
     scaled = np.ldexp(distinct, -_exact_scale(distinct))
     centred = scaled - scaled.mean(axis=0)
     spread = np.linalg.svd(centred, compute_uv=False)
     if len(distinct) < 4 or not spread[1] > COLLINEAR_SPREAD * spread[0]:
-        found.append(Violation("degenerate_model", {"distinct_points": len(distinct),
-                                                    "spread": [float(v) for v in spread],
-                                                    "focal": focal, "num_inliers": num_inliers}))
+        found.append(
+            Violation(
+                "degenerate_model",
+                {
+                    "distinct_points": len(distinct),
+                    "spread": [float(v) for v in spread],
+                    "focal": focal,
+                    "num_inliers": num_inliers,
+                },
+            )
+        )
     return found
 
 
@@ -111,8 +139,15 @@ def assert_valid_estimate(
     """Fails, listing the violations, unless ``estimate`` (of :func:`~p35p_sfm.estimate_pose_focal`) is valid."""
     pose = estimate.cam_from_world
     violations = estimate_violations(
-        pose.rotation.matrix(), np.asarray(pose.translation), estimate.focal_length, estimate.inlier_mask,
-        estimate.num_inliers, points2D=points2D, points3D=points3D, principal_point=estimate.principal_point,
-        max_error=max_error, options=options,
+        pose.rotation.matrix(),
+        np.asarray(pose.translation),
+        estimate.focal_length,
+        estimate.inlier_mask,
+        estimate.num_inliers,
+        points2D=points2D,
+        points3D=points3D,
+        principal_point=estimate.principal_point,
+        max_error=max_error,
+        options=options,
     )
     assert not violations, violations

@@ -32,9 +32,9 @@ from __future__ import annotations
 
 import os
 import shutil
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -48,6 +48,7 @@ DATA_ENV = "P35P_DATA"
 FOUNTAIN = "fountain-P11"
 LUND_DOOR = "lund-door"
 SACRE_COEUR = "sacre-coeur"
+
 
 def data_root(checkout: Path) -> Path:
     """The datasets folder: ``$P35P_DATA`` if set, else ``../shared/datasets`` beside ``checkout``.
@@ -230,11 +231,18 @@ def warped_camera(camera: pycolmap.Camera, warp: Warp, camera_id: int | None = N
         raise ValueError(f"zoom must be positive, got {zoom}")
     cx, cy = camera.principal_point_x, camera.principal_point_y
     width, height = camera.width, camera.height
-    params = [zoom * camera.mean_focal_length(), (cx - width / 2) * zoom + width / 2,
-              (cy - height / 2) * zoom + height / 2, warp.k1]
+    params = [
+        zoom * camera.mean_focal_length(),
+        (cx - width / 2) * zoom + width / 2,
+        (cy - height / 2) * zoom + height / 2,
+        warp.k1,
+    ]
     return pycolmap.Camera(
         camera_id=camera.camera_id if camera_id is None else camera_id,
-        model="SIMPLE_RADIAL", width=width, height=height, params=params,
+        model="SIMPLE_RADIAL",
+        width=width,
+        height=height,
+        params=params,
     )
 
 
@@ -354,7 +362,10 @@ def warped_ground_truth(truth: pycolmap.Reconstruction, warps: Mapping[str, Warp
         else:
             original = image.camera
             camera = pycolmap.Camera(
-                camera_id=index, model=original.model, width=original.width, height=original.height,
+                camera_id=index,
+                model=original.model,
+                width=original.width,
+                height=original.height,
                 params=original.params,
             )
         result.add_camera_with_trivial_rig(camera)

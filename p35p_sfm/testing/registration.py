@@ -24,9 +24,7 @@ def model_without(model: pycolmap.Reconstruction, name: str) -> pycolmap.Reconst
     return model
 
 
-def rerun_estimators(
-    result: ImageResult, width: int, height: int, mapper: MapperConfig
-) -> dict[str, dict[str, Any]]:
+def rerun_estimators(result: ImageResult, width: int, height: int, mapper: MapperConfig) -> dict[str, dict[str, Any]]:
     """Ours and stock pycolmap on the correspondences ``result`` holds, same threshold and trial cap."""
     size = max(width, height)
     centre = (width / 2.0, height / 2.0)
@@ -40,9 +38,14 @@ def rerun_estimators(
         max_focal=mapper.max_focal_ratio * size,
     )
     start = time.perf_counter()
-    ours = estimate_pose_focal(result.points2D, result.points3D, centre, max_error=mapper.abs_pose_max_error, options=options)
+    ours = estimate_pose_focal(
+        result.points2D, result.points3D, centre, max_error=mapper.abs_pose_max_error, options=options
+    )
     seconds = time.perf_counter() - start
-    out["ours"] = {"seconds": seconds, "estimate": None if ours is None else (ours.cam_from_world, ours.focal_length, ours.num_inliers)}
+    out["ours"] = {
+        "seconds": seconds,
+        "estimate": None if ours is None else (ours.cam_from_world, ours.focal_length, ours.num_inliers),
+    }
 
     estimation = pycolmap.AbsolutePoseEstimationOptions()
     estimation.estimate_focal_length = True
@@ -66,7 +69,9 @@ def rerun_estimators(
         seconds = time.perf_counter() - start
         out[method] = {
             "seconds": seconds,
-            "estimate": None if answer is None else (answer["cam_from_world"], camera.mean_focal_length(), answer["num_inliers"]),
+            "estimate": None
+            if answer is None
+            else (answer["cam_from_world"], camera.mean_focal_length(), answer["num_inliers"]),
         }
     return out
 
@@ -105,8 +110,12 @@ def measure_registration(
             return {"success": False, "num_inliers": 0, "seconds": seconds}
         rotation, centre = pose_errors(pose, truth_image, truth_from_model)
         return {
-            "success": inliers >= min_inliers, "num_inliers": inliers, "seconds": seconds,
-            "rotation_error_deg": rotation, "centre_error": centre, "focal_error": abs(focal - truth_focal) / truth_focal,
+            "success": inliers >= min_inliers,
+            "num_inliers": inliers,
+            "seconds": seconds,
+            "rotation_error_deg": rotation,
+            "centre_error": centre,
+            "focal_error": abs(focal - truth_focal) / truth_focal,
         }
 
     if result.registered:

@@ -211,9 +211,7 @@ class RerunRecorder:
             if event.scope == "global":
                 self._log_points(event.reconstruction)
                 self._log_stats(event.reconstruction)
-                self.stream.log(
-                    LOG, rr.TextLog(f"global bundle adjustment: {moved} cameras moved")
-                )
+                self.stream.log(LOG, rr.TextLog(f"global bundle adjustment: {moved} cameras moved"))
         elif isinstance(event, ModelFinished):
             rec = event.reconstruction
             self._sample_pending_colors(rec)
@@ -225,8 +223,7 @@ class RerunRecorder:
             self.stream.log(
                 LOG,
                 rr.TextLog(
-                    f"model {event.model_index} finished: {rec.num_reg_images()} images, "
-                    f"{rec.num_points3D()} points"
+                    f"model {event.model_index} finished: {rec.num_reg_images()} images, {rec.num_points3D()} points"
                 ),
             )
             self._new_model = True
@@ -372,8 +369,12 @@ class RerunRecorder:
         display_scale = self._scale(camera)
         scale = max(display_scale, min(1.0, _COLOR_MAX_SIZE / max(camera.width, camera.height)))
         # Decoding at 1/2, 1/4 or 1/8 size is several times faster for large JPEGs.
-        reduced = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2,
-                   4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+        reduced = {
+            1: cv2.IMREAD_COLOR,
+            2: cv2.IMREAD_REDUCED_COLOR_2,
+            4: cv2.IMREAD_REDUCED_COLOR_4,
+            8: cv2.IMREAD_REDUCED_COLOR_8,
+        }
         factor = max(f for f in reduced if f * scale <= 1.0 or f == 1)
         # COLMAP's keypoints are in the stored pixel order: do not apply EXIF rotation.
         bgr = cv2.imread(str(path), reduced[factor] | cv2.IMREAD_IGNORE_ORIENTATION)
@@ -381,9 +382,7 @@ class RerunRecorder:
             logger.warning("rerun: cannot read image %s", path)
             return None
         bgr = _resize(bgr, camera, scale)
-        ok, jpeg = cv2.imencode(
-            ".jpg", _resize(bgr, camera, display_scale), [cv2.IMWRITE_JPEG_QUALITY, _JPEG_QUALITY]
-        )
+        ok, jpeg = cv2.imencode(".jpg", _resize(bgr, camera, display_scale), [cv2.IMWRITE_JPEG_QUALITY, _JPEG_QUALITY])
         if not ok:
             logger.warning("rerun: cannot encode image %s", path)
             return None
@@ -409,8 +408,10 @@ class RerunRecorder:
             self.stream.log(NEW_IMAGE, rr.Clear(recursive=False))
         xy = np.asarray(event.points2D, dtype=np.float64).reshape(-1, 2) * self._scale(camera)
         mask = np.asarray(event.inlier_mask, dtype=bool)
-        for entity, points, color in ((NEW_INLIERS, xy[mask], _INLIER_COLOR),
-                                      (NEW_OUTLIERS, xy[~mask], _OUTLIER_COLOR)):
+        for entity, points, color in (
+            (NEW_INLIERS, xy[mask], _INLIER_COLOR),
+            (NEW_OUTLIERS, xy[~mask], _OUTLIER_COLOR),
+        ):
             self.stream.log(entity, rr.Points2D(points, colors=color, radii=_MATCH_RADIUS))
         self._newest = image.image_id
 
@@ -419,8 +420,7 @@ class RerunRecorder:
     def _sample_colors(self, image: pycolmap.Image, picture: _Picture) -> None:
         """Remember a colour for every 3D point ``image`` observes that has none yet."""
         observations = [
-            (p.point3D_id, p.xy) for p in image.get_observation_points2D()
-            if p.point3D_id not in self._colors
+            (p.point3D_id, p.xy) for p in image.get_observation_points2D() if p.point3D_id not in self._colors
         ]
         if not observations:
             return
@@ -499,9 +499,7 @@ def record_model(
     ``new_image/inliers``. The whole point cloud is logged once, at step 1, and
     the ``stats/num_*`` series show the whole model. ``path`` replaces ``config.path``.
     """
-    images = sorted(
-        (reconstruction.images[i] for i in reconstruction.reg_image_ids()), key=lambda im: im.name
-    )
+    images = sorted((reconstruction.images[i] for i in reconstruction.reg_image_ids()), key=lambda im: im.name)
     # One point snapshot, not one per image: the model does not change.
     config = replace(config or RerunConfig(), path=Path(path), points_interval=len(images) + 1)
     with RerunRecorder(config, image_dir) as recorder:
