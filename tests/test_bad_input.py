@@ -550,13 +550,21 @@ sys.exit(main(sys.argv[1:]))
 PACKAGE_PARENT = Path(p35p_sfm.__file__).resolve().parents[1]
 
 
+def _interruptible() -> None:
+    """Run in each child before exec: Ctrl-C at its default. A test run started in the background
+    by a non-interactive shell ignores SIGINT, and children inherit an ignored signal, so the
+    CLI under test would never see the Ctrl-C these tests send."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(PACKAGE_PARENT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 
 
 def _run_cli(argv: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "p35p_sfm.cli", *argv],
+        preexec_fn=_interruptible,
+        args=[sys.executable, "-m", "p35p_sfm.cli", *argv],
         env=_env(),
         capture_output=True,
         text=True,
@@ -573,7 +581,8 @@ def _interrupt_at(stage: str, signum: int, argv: list[str], work: Path) -> subpr
     marker.unlink(missing_ok=True)
     env = {**_env(), "P35P_TEST_PAUSE_AT": stage, "P35P_TEST_MARKER": str(marker)}
     proc = subprocess.Popen(
-        [sys.executable, str(driver), *argv],
+        preexec_fn=_interruptible,
+        args=[sys.executable, str(driver), *argv],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -686,7 +695,8 @@ def test_ctrl_c_inside_native_feature_extraction(scene: Path, previous_run: Path
     previous = _hashes(out / "sparse", out / "summary.json", out / "run.rrd")
     argv = ["reconstruct", str(scene), str(out), *SETTINGS, "--rerun", str(out / "run.rrd")]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "p35p_sfm.cli", *argv],
+        preexec_fn=_interruptible,
+        args=[sys.executable, "-m", "p35p_sfm.cli", *argv],
         env=_env(),
         cwd=PACKAGE_PARENT,
         stdout=subprocess.PIPE,
@@ -721,7 +731,8 @@ def test_sigkill_inside_native_feature_extraction_then_resume(scene: Path, tmp_p
     out = tmp_path / "out"
     argv = ["reconstruct", str(scene), str(out), *SETTINGS]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "p35p_sfm.cli", *argv],
+        preexec_fn=_interruptible,
+        args=[sys.executable, "-m", "p35p_sfm.cli", *argv],
         env=_env(),
         cwd=PACKAGE_PARENT,
         stdout=subprocess.DEVNULL,
@@ -757,11 +768,13 @@ def test_ctrl_c_during_the_final_renames_is_held_back(tmp_path: Path, monkeypatc
         return real_rename(self, target)
 
     monkeypatch.setattr(Path, "rename", rename_and_interrupt)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # see _interruptible
     with pytest.raises(KeyboardInterrupt):
         with atomic_outputs() as outputs:
             (outputs.path(tmp_path / "sparse", directory=True) / "new").write_text("new")
             outputs.path(tmp_path / "summary.json").write_text("new")
     monkeypatch.undo()
+    signal.signal(signal.SIGINT, previous)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sparse", "summary.json"]
     assert (tmp_path / "sparse" / "new").read_text() == "new" and (tmp_path / "summary.json").read_text() == "new"
 
@@ -787,8 +800,9 @@ def test_every_output_goes_through_atomic_writes() -> None:
     allowed = {  # (module, how the line starts)
         ("working_database.py", "shutil.copyfile(database_path, copy)"),  # into the scratch directory
         ("working_database.py", "shutil.copyfile(wal, "),  # into the scratch directory
-        ("candidates.py", "index.write(index_path)"),  # scratch directory
-        ("candidates.py", "pairs_path.write_text("),  # scratch directory
+        ("matching.py", "index.write(path)"),  # a vocabulary in the scratch directory
+        ("matching.py", "pairs_path.write_text("),  # scratch directory
+        ("parallel.py", "shutil.copyfile(snapshot, database)"),  # a task's scratch database
         ("cli.py", "tqdm.write("),  # a log line to stderr
     }
     writes = re.compile(
