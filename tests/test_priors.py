@@ -40,9 +40,13 @@ def _numeric_jacobian(cost: IntrinsicsPrior, params: np.ndarray, step: float = 1
 )
 @pytest.mark.parametrize("prior_focal", [None, 2469.0])
 def test_prior_derivatives_match_numeric_ones(params, focal_idxs, extra_idxs, prior_focal) -> None:
-    cost = IntrinsicsPrior(len(params), focal_idxs, prior_focal, 0.1, extra_idxs, 0.05)
+    # Zero-mean distortion priors and, as σ_f's problem adds, a principal point prior off its value.
+    pp_idxs = [len(focal_idxs), len(focal_idxs) + 1]
+    linear = [(i, 0.0, 0.05) for i in extra_idxs] + [(i, params[i] + 3.0, 10.24) for i in pp_idxs]
+    cost = IntrinsicsPrior(len(params), focal_idxs, prior_focal, 0.1, linear)
     residuals, jacobian = cost.residuals_and_jacobian(params)
-    assert residuals.shape == ((prior_focal is not None) + len(extra_idxs),)
+    assert residuals.shape == ((prior_focal is not None) + len(linear),)
+    np.testing.assert_allclose(residuals[-2:], -3.0 / 10.24)
     np.testing.assert_allclose(jacobian, _numeric_jacobian(cost, params), rtol=1e-6, atol=1e-9)
     # What Ceres sees through Evaluate: the same values, the Jacobian row-major.
     out = np.zeros(len(residuals))

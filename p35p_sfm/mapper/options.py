@@ -82,6 +82,7 @@ class MapperConfig:
     # Focal length uncertainty (covariance of the final adjustment)
     focal_uncertainty: bool = True  # σ_f per camera from the final global adjustment
     focal_sigma_flag_ratio: float = 0.02  # images with σ_f / f above this are flagged as poorly determined
+    focal_sigma_principal_point: float = 0.01  # σ of the principal point in σ_f (share of max(w, h)); 0: exact
     # Filtering
     filter_max_reproj_error: float = 4.0  # pixels
     filter_min_tri_angle: float = 1.5  # degrees
@@ -139,6 +140,10 @@ class MapperConfig:
             raise ValueError("num_threads must be -1 (all cores) or positive")
         if self.ba_distortion_min_radius < 0 or self.ba_distortion_min_observations < 0:
             raise ValueError("ba_distortion_min_radius and ba_distortion_min_observations must be non-negative")
+        if not self.focal_sigma_principal_point >= 0:
+            raise ValueError(
+                f"focal_sigma_principal_point must be non-negative, got {self.focal_sigma_principal_point}"
+            )
         if self.seed < 0:
             raise ValueError("seed must be non-negative")
 

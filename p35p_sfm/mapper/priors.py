@@ -23,6 +23,7 @@ evaluation, but one per camera).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,10 +37,11 @@ _NON_ZERO_MEAN_MODELS = {"FOV"}
 
 
 class IntrinsicsPrior(pyceres.CostFunction):
-    """Residuals ``(log f − log f0) / σ_f`` (when ``f0``) and ``k_i / σ_k`` over a camera's params block.
+    """Residuals ``(log f − log f0) / σ_f`` (when ``f0``) and ``(p_i − μ_i) / σ_i`` over a camera's params block.
 
     ``focal_idxs``: the focal entries of the params (their mean is the focal; one entry for
-    the SIMPLE_* models). ``extra_idxs``: the distortion entries with a zero-mean prior.
+    the SIMPLE_* models). ``linear_priors``: ``(index, mean, σ)`` of params entries with a
+    Gaussian prior of their own (distortion: mean 0; the principal point of the σ_f problem).
     """
 
     def __init__(
@@ -48,17 +50,15 @@ class IntrinsicsPrior(pyceres.CostFunction):
         focal_idxs: list[int],
         prior_focal: float | None,
         focal_sigma: float,
-        extra_idxs: list[int],
-        extra_sigma: float,
+        linear_priors: Sequence[tuple[int, float, float]] = (),
     ) -> None:
         super().__init__()
         self.num_params = num_params
         self.focal_idxs = list(focal_idxs)
         self.prior_log_focal = None if prior_focal is None else math.log(prior_focal)
         self.focal_sigma = focal_sigma
-        self.extra_idxs = list(extra_idxs)
-        self.extra_sigma = extra_sigma
-        self.num_residuals = (self.prior_log_focal is not None) + len(self.extra_idxs)
+        self.linear_priors = [(int(i), float(mean), float(sigma)) for i, mean, sigma in linear_priors]
+        self.num_residuals = (self.prior_log_focal is not None) + len(self.linear_priors)
         self.set_num_residuals(self.num_residuals)
         self.set_parameter_block_sizes([num_params])
 
@@ -72,9 +72,9 @@ class IntrinsicsPrior(pyceres.CostFunction):
             for idx in self.focal_idxs:
                 jacobian[0, idx] = 1.0 / (len(self.focal_idxs) * focal * self.focal_sigma)
             row = 1
-        for idx in self.extra_idxs:
-            residuals[row] = params[idx] / self.extra_sigma
-            jacobian[row, idx] = 1.0 / self.extra_sigma
+        for idx, mean, sigma in self.linear_priors:
+            residuals[row] = (params[idx] - mean) / sigma
+            jacobian[row, idx] = 1.0 / sigma
             row += 1
         return residuals, jacobian
 
@@ -97,10 +97,10 @@ class IntrinsicsPrior(pyceres.CostFunction):
                 for idx in self.focal_idxs:
                     jac[idx] = value
             row = 1
-        for idx in self.extra_idxs:
-            residuals[row] = float(params[idx]) / self.extra_sigma
+        for idx, mean, sigma in self.linear_priors:
+            residuals[row] = (float(params[idx]) - mean) / sigma
             if jac is not None:
-                jac[row * n + idx] = 1.0 / self.extra_sigma
+                jac[row * n + idx] = 1.0 / sigma
             row += 1
         return True
 
@@ -257,11 +257,10 @@ def add_intrinsics_priors(
         prior_focal = None
         if not set(focal_idxs) & constant:
             prior_focal = prior_focal_length(camera, database_camera, config)
-        if prior_focal is None and not extra:
+        linear = [(i, 0.0, config.ba_distortion_prior_sigma) for i in extra]
+        if prior_focal is None and not linear:
             continue
-        cost = IntrinsicsPrior(
-            len(params), focal_idxs, prior_focal, config.exif_focal_sigma, extra, config.ba_distortion_prior_sigma
-        )
+        cost = IntrinsicsPrior(len(params), focal_idxs, prior_focal, config.exif_focal_sigma, linear)
         problem.add_residual_block(cost, None, [params])
         report.costs.append(cost)
         report.num_focal_priors += prior_focal is not None

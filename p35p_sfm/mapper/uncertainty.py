@@ -12,6 +12,12 @@ The reprojection residuals are in pixels and the covariance takes them as having
 variance; the model's actual residual spread is not known in advance, so the covariance is
 scaled by the residuals' variance per coordinate when that is larger than 1 (never smaller:
 below one pixel, feature noise is not the only error there is).
+
+The adjustments hold each principal point at the image centre, which the true one is not;
+with the focal fixed to it the covariance would count feature noise alone. σ_f is instead
+taken from the problem in which the principal point is free under a prior centred on its
+value (σ = ``focal_sigma_principal_point``·max(w, h)): the focal's trade-off against it,
+large for a narrow field of view, is then part of the stated uncertainty.
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ import pyceres  # noqa: F401  (registers ceres::Problem with pycolmap's bindings
 import pycolmap
 
 from .options import MapperConfig, _ba_options
-from .priors import add_intrinsics_priors
+from .priors import IntrinsicsPrior, add_intrinsics_priors
 
 logger = logging.getLogger(__name__)
 
@@ -48,6 +54,30 @@ def residual_variance(rec: pycolmap.Reconstruction) -> float:
         total += float(np.sum(error[good] ** 2))
         count += 2 * int(good.sum())
     return total / count if count else 1.0
+
+
+def _add_principal_point_priors(
+    problem: pyceres.Problem, rec: pycolmap.Reconstruction, camera_ids: set[int], sigma_ratio: float
+) -> list[IntrinsicsPrior]:
+    """A prior on each refined camera's principal point, centred on its value, σ = ``sigma_ratio``·max(w, h).
+
+    The adjustments hold the principal point at the image centre; the true one is elsewhere by
+    an unknown amount, and a focal length that trades off against it (a narrow field of view)
+    is less sure than the problem with it fixed says. Returns the cost functions (the problem
+    does not own them).
+    """
+    costs = []
+    for camera_id in sorted(camera_ids):
+        camera = rec.cameras[camera_id]
+        params = camera.params
+        if not problem.has_parameter_block(params) or problem.is_parameter_block_constant(params):
+            continue
+        sigma = sigma_ratio * max(camera.width, camera.height)
+        linear = [(int(i), float(params[i]), sigma) for i in camera.principal_point_idxs()]
+        cost = IntrinsicsPrior(len(params), [int(i) for i in camera.focal_length_idxs()], None, 1.0, linear)
+        problem.add_residual_block(cost, None, [params])
+        costs.append(cost)
+    return costs
 
 
 def focal_sigmas(
@@ -84,13 +114,22 @@ def focal_sigmas(
             ba_config.set_constant_cam_intrinsics(camera_id)
     else:
         ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    # A principal point the adjustments refined is in the covariance already.
+    pp_sigma = 0.0 if config.ba_refine_principal_point else config.focal_sigma_principal_point
+    if pp_sigma > 0:
+        options.refine_principal_point = True
     adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec)
     priors = add_intrinsics_priors(adjuster.problem, rec, config, options, database_cache)
+    scale = max(1.0, residual_variance(rec))
+    if pp_sigma > 0:
+        # σ in the problem such that, after the scaling below, it is σ_pp itself.
+        priors.costs += _add_principal_point_priors(
+            adjuster.problem, rec, variable_cameras, pp_sigma / math.sqrt(scale)
+        )
     covariance = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), rec, adjuster)
     if covariance is None:
         logger.warning("focal uncertainty: the covariance of the final adjustment could not be computed")
         return {}
-    scale = max(1.0, residual_variance(rec))
     sigmas: dict[int, float] = {}
     for camera_id in sorted(variable_cameras):
         camera = rec.cameras[camera_id]
