@@ -159,22 +159,15 @@ def match_features(database_path: Path, config: MatchingConfig, image_dir: Path 
     """
     database_path = Path(database_path)
     with tempfile.TemporaryDirectory(prefix="p35p-matching-") as scratch:
-        method, pairing, missing = plan_missing_pairs(database_path, config, Path(scratch), image_dir)
+        _, missing = plan_missing_pairs(database_path, config, Path(scratch), image_dir)
         if not missing:
             return
-        match = {
-            "exhaustive": pycolmap.match_exhaustive,
-            "sequential": pycolmap.match_sequential,
-            "vocabtree": pycolmap.match_vocabtree,
-        }[method]
-        # pycolmap itself skips the pairs already in the database, so only the missing ones are matched.
-        match(
-            database_path,
-            feature_matching_options(config),
-            pairing,
-            two_view_geometry_options(config),
-            device=pycolmap.Device.cpu,
-        )
+        # The planned pairs in their planned orientation, as the Ray shards match them: a pair's
+        # matches (their order) depend on which image is the first, and pycolmap's own
+        # retrieval matcher meets a few pairs the other way round.
+        with pycolmap.Database.open(database_path) as db:
+            names = {image.image_id: image.name for image in db.read_all_images()}
+        match_pairs(database_path, [(names[a], names[b]) for a, b in missing], config, Path(scratch))
     with pycolmap.Database.open(database_path) as db:
         if db.num_verified_image_pairs() == 0:
             logger.warning("no image pair of %s passed geometric verification", database_path)
@@ -201,12 +194,11 @@ Pairing = pycolmap.ExhaustivePairingOptions | pycolmap.SequentialPairingOptions 
 
 def plan_pairs(
     database_path: Path, config: MatchingConfig, scratch_dir: Path, image_dir: Path | None = None
-) -> tuple[Method, Pairing, list[tuple[int, int]]]:
-    """The method, its pycolmap pairing options and the image id pairs it matches in the database
-    (each pair once, in the order and orientation pycolmap matches it).
+) -> tuple[Method, list[tuple[int, int]]]:
+    """The method and the image id pairs it matches in the database (each pair once, smaller id
+    first, sorted).
 
-    A vocabulary trained on the collection is written to ``scratch_dir`` (the pairing options
-    point to it). Raises PipelineError when the database is missing or has fewer than two images
+    A vocabulary trained on the collection is written to ``scratch_dir``. Raises PipelineError when the database is missing or has fewer than two images
     with features.
     """
     database_path = Path(database_path)
@@ -227,25 +219,24 @@ def plan_pairs(
             "sequential": pycolmap.SequentialPairGenerator,
             "vocabtree": pycolmap.VocabTreePairGenerator,
         }[method](pairing, db)
-        # Each pair once, in the orientation pycolmap's matcher first meets it: a pair's matches
-        # (their order) and so its verification depend on which image is the first.
-        pairs = list({(min(a, b), max(a, b)): (a, b) for a, b in reversed(generator.all_pairs()) if a != b}.values())
-    return method, pairing, pairs
+        # Each pair once, smaller id first, sorted: the generator's own order varies with its threads.
+        pairs = sorted({(min(a, b), max(a, b)) for a, b in generator.all_pairs() if a != b})
+    return method, pairs
 
 
 def plan_missing_pairs(
     database_path: Path, config: MatchingConfig, scratch_dir: Path, image_dir: Path | None = None
-) -> tuple[Method, Pairing, list[tuple[int, int]]]:
+) -> tuple[Method, list[tuple[int, int]]]:
     """:func:`plan_pairs`, keeping only the pairs whose matches or two-view geometry the database
     lacks (logged)."""
-    method, pairing, pairs = plan_pairs(database_path, config, scratch_dir, image_dir)
+    method, pairs = plan_pairs(database_path, config, scratch_dir, image_dir)
     with pycolmap.Database.open(database_path) as db:
         missing = [pair for pair in pairs if not (db.exists_matches(*pair) and db.exists_two_view_geometry(*pair))]
     if missing:
         logger.info("matching %d of %d image pairs (%s)", len(missing), len(pairs), method)
     else:
         logger.info("all %d image pairs already matched in %s", len(pairs), database_path)
-    return method, pairing, missing
+    return method, missing
 
 
 def _pairing_options(config: MatchingConfig, method: Method, database_path: Path, scratch_dir: Path) -> Pairing:
@@ -290,13 +281,22 @@ def match_pairs(working: Path, pairs: Sequence[tuple[str, str]], matching: Match
     pairs_path = scratch_dir / "pairs.txt"
     pairs_path.write_text("".join(f"{aliases.get(a, a)} {aliases.get(b, b)}\n" for a, b in pairs))
     try:
+        # Matched, put in a canonical order, then verified: the order in which pycolmap's matcher
+        # lists a pair's matches, and which image it takes first, depend on what else its batch
+        # held, and the seeded verification samples by position. So a pair verifies the same
+        # way in one local batch as in any Ray shard.
+        options = feature_matching_options(matching)
+        options.skip_geometric_verification = True
         pycolmap.match_image_pairs(
             working,
-            feature_matching_options(matching),
+            options,
             pycolmap.ImportedPairingOptions(match_list_path=pairs_path),
             two_view_geometry_options(matching),
             device=pycolmap.Device.cpu,
         )
+        canonical = _sort_matches(working, [(aliases.get(a, a), aliases.get(b, b)) for a, b in pairs])
+        pairs_path.write_text("".join(f"{a} {b}\n" for a, b in canonical))
+        pycolmap.verify_matches(working, pairs_path, two_view_geometry_options(matching))
     finally:
         if aliases:
             with pycolmap.Database.open(working) as db:
@@ -305,6 +305,25 @@ def match_pairs(working: Path, pairs: Sequence[tuple[str, str]], matching: Match
                     {alias: images[name] for name, alias in aliases.items()},
                     {alias: name for name, alias in aliases.items()},
                 )
+
+
+def _sort_matches(working: Path, pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
+    """Rewrite the matches of ``pairs`` (names) sorted by keypoint index in the image of smaller id;
+    returns the pairs in that orientation."""
+    canonical = []
+    with pycolmap.Database.open(working) as db:
+        ids = {image.name: image.image_id for image in db.read_all_images()}
+        for pair in pairs:
+            a, b = sorted(pair, key=ids.__getitem__)
+            canonical.append((a, b))
+            if not db.exists_matches(ids[a], ids[b]):
+                continue
+            matches = np.asarray(db.read_matches(ids[a], ids[b]))
+            order = np.lexsort((matches[:, 1], matches[:, 0]))
+            if not np.array_equal(order, np.arange(len(order))):
+                db.delete_matches(ids[a], ids[b])
+                db.write_matches(ids[a], ids[b], np.ascontiguousarray(matches[order]))
+    return canonical
 
 
 def _rename_images(db: pycolmap.Database, images: dict[str, pycolmap.Image], new_names: dict[str, str]) -> None:

@@ -115,7 +115,7 @@ def match_features_parallel(
         return
     database_path = Path(database_path)
     with tempfile.TemporaryDirectory(prefix="p35p-matching-") as scratch:
-        _, _, missing = plan_missing_pairs(database_path, matching, Path(scratch), image_dir)
+        _, missing = plan_missing_pairs(database_path, matching, Path(scratch), image_dir)
     if not missing:
         return
     logger.info("%d matching task(s) on Ray", -(-len(missing) // parallel.pairs_per_task))

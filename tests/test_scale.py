@@ -108,10 +108,9 @@ def small(strip) -> Path:
     return strip[0]
 
 
-def test_ray_gives_the_local_database(small: Path, tmp_path: Path, ray_cluster) -> None:
-    # Exhaustive pairs: with retrieval the pairs are the same (seeded vocabulary) but pycolmap's
-    # matcher meets some of them the other way round, which reorders their matches (docs/scaling.md).
-    config = MatchingConfig(method="exhaustive", num_threads=2)
+@pytest.mark.parametrize("method", ["exhaustive", "vocabtree"])
+def test_ray_gives_the_local_database(small: Path, tmp_path: Path, ray_cluster, method: str) -> None:
+    config = MatchingConfig(method=method, vocabtree_num_images=4, num_threads=2)
     local, remote = tmp_path / "local.db", tmp_path / "ray.db"
     names = sorted(p.name for p in small.iterdir())[:8]
     extract_features_parallel(small, local, FEATURES, ParallelConfig(), image_names=names)
@@ -119,7 +118,8 @@ def test_ray_gives_the_local_database(small: Path, tmp_path: Path, ray_cluster) 
     extract_features_parallel(small, remote, FEATURES, RAY, image_names=names)
     match_features_parallel(remote, config, RAY)
     expected, got = _content(local), _content(remote)
-    assert len(expected["keypoints"]) == 8 and len(expected["matches"]) == 28
+    assert len(expected["keypoints"]) == 8
+    assert len(expected["matches"]) == 28 if method == "exhaustive" else 8 <= len(expected["matches"]) < 28
     for table in expected:
         assert got[table].keys() == expected[table].keys(), table
         assert got[table] == expected[table], table
