@@ -56,7 +56,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
 import shutil
 import statistics
@@ -71,24 +70,21 @@ import pycolmap
 
 from p35p_sfm.evaluate import evaluate_model, load_ground_truth
 from p35p_sfm.events import ModelFinished, Observer
-from p35p_sfm.features import FeaturesConfig, extract_features
-from p35p_sfm.io import atomic_path, write_json_atomic
+from p35p_sfm.io import write_json_atomic
 from p35p_sfm.mapper import MapperConfig, run_mapper
-from p35p_sfm.matching import MatchingConfig, match_features
 from p35p_sfm.testing.datasets import (
     FOUNTAIN,
     IMAGE_SUFFIXES,
     LUND_DOOR,
     SACRE_COEUR,
-    Warp,
+    build_database,
     crop_ground_truth,
     data_root,
     far_warps,
     find_scene,
     mixed_warps,
-    warped_ground_truth,
+    prepare_warped,
     write_cropped_images,
-    write_warped_images,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -109,18 +105,6 @@ MAPPERS = ("ours", "stock", "global")
 
 
 # --------------------------------------------------------------------------- running the mappers
-
-
-def build_database(
-    image_dir: Path, database: Path, max_image_size: int, num_threads: int, *, use_exif_focal: bool = True
-) -> dict[str, float]:
-    """Features + exhaustive matching into ``database`` (reused when done already); seconds per step."""
-    features = FeaturesConfig(max_image_size=max_image_size, num_threads=num_threads, use_exif_focal=use_exif_focal)
-    start = time.perf_counter()
-    extract_features(image_dir, database, features)
-    middle = time.perf_counter()
-    match_features(database, MatchingConfig(method="exhaustive", num_threads=num_threads))
-    return {"features_s": middle - start, "matching_s": time.perf_counter() - middle}
 
 
 #: ``--set KEY=VALUE`` overrides of our mapper's config (MapperConfig fields), parsed.
@@ -512,27 +496,6 @@ def bench_variants(
         print(f"{scene} ...", file=sys.stderr, flush=True)
         truth = load_ground_truth(folder / "colmap_ground_truth")
         yield scene, bench_scene(folder / "images", truth, work / scene, args, use_exif_focal=scene == "lund-door")
-
-
-def prepare_warped(
-    source: Path, reference: pycolmap.Reconstruction, warps: dict[str, Warp], work: Path
-) -> pycolmap.Reconstruction:
-    """Images of a mixed or far row in ``work/images`` and its ground truth (also in ``work/ground_truth``).
-
-    The images and the database are kept from an earlier run with the same warps; when the
-    warps differ both are made again (the database would hold the old images' features).
-    """
-    stamp = json.dumps({name: dataclasses.asdict(warp) for name, warp in sorted(warps.items())}, sort_keys=True)
-    stamp_file = work / "warps.json"
-    if stamp_file.is_file() and stamp_file.read_text() == stamp and (work / "images").is_dir():
-        return warped_ground_truth(reference, warps)
-    (work / "database.db").unlink(missing_ok=True)
-    truth = write_warped_images(source, work / "images", reference, warps)
-    with atomic_path(work / "ground_truth", directory=True) as tmp:
-        truth.write_text(tmp)
-    with atomic_path(stamp_file) as tmp:
-        tmp.write_text(stamp)
-    return truth
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -30,8 +30,11 @@ the drawn k1 (the far crops keep the original's k1, so their pixels are a plain 
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import shutil
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +43,9 @@ import cv2
 import numpy as np
 import pycolmap
 
+from ..features import FeaturesConfig, extract_features
 from ..io import atomic_path
+from ..matching import MatchingConfig, match_features
 
 DATA_ENV = "P35P_DATA"
 """Environment variable naming the datasets folder."""
@@ -396,3 +401,41 @@ def write_warped_images(
 
     _rewrite_images(source, target, change)
     return result
+
+
+def prepare_warped(
+    source: Path, reference: pycolmap.Reconstruction, warps: dict[str, Warp], work: Path
+) -> pycolmap.Reconstruction:
+    """Images of a mixed or far variant in ``work/images`` and its ground truth (also in ``work/ground_truth``).
+
+    The images and the database ``work/database.db`` are kept from an earlier call with the
+    same warps; when the warps differ both are made again (the database would hold the old
+    images' features).
+    """
+    stamp = json.dumps({name: dataclasses.asdict(warp) for name, warp in sorted(warps.items())}, sort_keys=True)
+    stamp_file = work / "warps.json"
+    if stamp_file.is_file() and stamp_file.read_text() == stamp and (work / "images").is_dir():
+        return warped_ground_truth(reference, warps)
+    (work / "database.db").unlink(missing_ok=True)
+    truth = write_warped_images(source, work / "images", reference, warps)
+    with atomic_path(work / "ground_truth", directory=True) as tmp:
+        truth.write_text(tmp)
+    with atomic_path(stamp_file) as tmp:
+        tmp.write_text(stamp)
+    return truth
+
+
+# --------------------------------------------------------------------------- databases
+
+
+def build_database(
+    image_dir: Path, database: Path, max_image_size: int, num_threads: int, *, use_exif_focal: bool = True
+) -> dict[str, float]:
+    """Features + exhaustive matching of a scene's images into ``database`` (steps done already are
+    reused), as the benchmarks build it; seconds per step (``features_s``, ``matching_s``)."""
+    features = FeaturesConfig(max_image_size=max_image_size, num_threads=num_threads, use_exif_focal=use_exif_focal)
+    start = time.perf_counter()
+    extract_features(image_dir, database, features)
+    middle = time.perf_counter()
+    match_features(database, MatchingConfig(method="exhaustive", num_threads=num_threads))
+    return {"features_s": middle - start, "matching_s": time.perf_counter() - middle}

@@ -16,12 +16,30 @@ from ..mapper import MapperConfig
 from ..register import ImageResult
 
 
-def model_without(model: pycolmap.Reconstruction, name: str) -> pycolmap.Reconstruction:
-    """A copy of ``model`` in which image ``name`` is not registered (its observations removed)."""
+def model_without(model: pycolmap.Reconstruction, *names: str) -> pycolmap.Reconstruction:
+    """A copy of ``model`` in which the images ``names`` are not registered (their observations
+    removed; pycolmap deletes a point whose track drops below two observations)."""
     model = pycolmap.Reconstruction(model)
-    image = model.find_image_with_name(name)
-    model.deregister_frame(image.frame_id)
+    for name in names:
+        model.deregister_frame(model.find_image_with_name(name).frame_id)
     return model
+
+
+def image_errors(
+    pose: pycolmap.Rigid3d, focal: float, reference: pycolmap.Image, reference_from_model: pycolmap.Sim3d
+) -> dict[str, float]:
+    """Rotation (°), camera-centre (reference units) and relative focal error of one image's estimate.
+
+    ``pose`` is in a model's frame, mapped onto ``reference``'s by ``reference_from_model``
+    (see :func:`p35p_sfm.evaluate.pose_errors`); ``reference`` belongs to a reconstruction.
+    """
+    rotation, centre = pose_errors(pose, reference, reference_from_model)
+    reference_focal = reference.camera.mean_focal_length()
+    return {
+        "rotation_error_deg": rotation,
+        "centre_error": centre,
+        "focal_error": abs(focal - reference_focal) / reference_focal,
+    }
 
 
 def rerun_estimators(result: ImageResult, width: int, height: int, mapper: MapperConfig) -> dict[str, dict[str, Any]]:
@@ -82,12 +100,16 @@ def measure_registration(
     truth: pycolmap.Reconstruction,
     truth_from_model: pycolmap.Sim3d,
     mapper: MapperConfig,
+    *,
+    truth_from_estimates: pycolmap.Sim3d | None = None,
 ) -> dict[str, Any]:
     """Errors against ground truth of one image's registration, and of estimators re-run on its correspondences.
 
     For leave-one-out tests and benchmarks. ``result`` is a row of :func:`register_images`
     and ``output_model`` its reconstruction; ``truth_from_model`` maps the model's frame onto
-    ``truth``'s (see :func:`p35p_sfm.evaluate.pose_errors`). On the very 2D-3D
+    ``truth``'s (see :func:`p35p_sfm.evaluate.pose_errors`); ``truth_from_estimates`` does so for
+    the re-run estimators' poses, in the frame of the model before the image joined (default:
+    ``truth_from_model``). On the very 2D-3D
     correspondences the registration found, our estimator and stock pycolmap (P4Pf, then
     refinement of pose and focal: ``"stock"``; also of the radial distortion: ``"stock+k"``)
     run again with the mapper's inlier threshold and trial cap. Returns ``name``,
@@ -98,35 +120,26 @@ def measure_registration(
     in its ``"register"`` dict instead.
     """
     truth_image = truth.find_image_with_name(result.name)
-    truth_focal = truth.cameras[truth_image.camera_id].mean_focal_length()
     width, height = truth.cameras[truth_image.camera_id].width, truth.cameras[truth_image.camera_id].height
     rows: dict[str, Any] = {"name": result.name, "num_correspondences": result.num_correspondences}
 
     # Success is the mapper's acceptance rule: enough inliers, and a large enough share of them.
     min_inliers = max(mapper.abs_pose_min_num_inliers, mapper.abs_pose_min_inlier_ratio * result.num_correspondences)
 
-    def row(pose: pycolmap.Rigid3d | None, focal: float | None, inliers: int, seconds: float) -> dict[str, Any]:
-        if pose is None:
-            return {"success": False, "num_inliers": 0, "seconds": seconds}
-        rotation, centre = pose_errors(pose, truth_image, truth_from_model)
-        return {
-            "success": inliers >= min_inliers,
-            "num_inliers": inliers,
-            "seconds": seconds,
-            "rotation_error_deg": rotation,
-            "centre_error": centre,
-            "focal_error": abs(focal - truth_focal) / truth_focal,
-        }
-
     if result.registered:
         image = output_model.images[result.image_id]
-        rows["register"] = row(image.cam_from_world(), result.focal_length, result.num_inliers, math.nan)
+        rows["register"] = {"success": result.num_inliers >= min_inliers, "num_inliers": result.num_inliers}
+        rows["register"] |= {"seconds": math.nan} | image_errors(
+            image.cam_from_world(), result.focal_length, truth_image, truth_from_model
+        )
     else:
         rows["register"] = {"success": False, "reason": result.reason, "num_inliers": result.num_inliers}
+    estimates_sim3 = truth_from_model if truth_from_estimates is None else truth_from_estimates
     for method, outcome in rerun_estimators(result, width, height, mapper).items():
         estimate = outcome["estimate"]
-        if estimate is None:
-            rows[method] = row(None, None, 0, outcome["seconds"])
-        else:
-            rows[method] = row(estimate[0], estimate[1], estimate[2], outcome["seconds"])
+        rows[method] = {"success": False, "num_inliers": 0, "seconds": outcome["seconds"]}
+        if estimate is not None:
+            pose, focal, inliers = estimate
+            rows[method] |= {"success": inliers >= min_inliers, "num_inliers": inliers}
+            rows[method] |= image_errors(pose, focal, truth_image, estimates_sim3)
     return rows
