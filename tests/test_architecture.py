@@ -50,6 +50,7 @@ LAYERS: dict[str, tuple[int, int]] = {
     "testing.checks": (6, 0),
     "testing.datasets": (6, 0),
     "testing.registration": (6, 0),
+    "testing.reregistration": (6, 1),
     "cli": (6, 0),
     "": (7, 0),  # the package itself re-exports lazily from every layer
 }
