@@ -3,29 +3,43 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 
 import numpy as np
+import pyceres
 import pycolmap
 import pytest
 
 from p35p_sfm.evaluate import evaluate_model
 from p35p_sfm.events import ModelFinished
 from p35p_sfm.mapper import MapperConfig, run_mapper
-from p35p_sfm.mapper.priors import IntrinsicsPrior, distortion_observable
+from p35p_sfm.mapper.priors import add_intrinsics_priors, distortion_observable, intrinsics_prior
 from p35p_sfm.synthetic import synthesize_scene_database
 
 pycolmap.logging.minloglevel = 2
 
 
-def _numeric_jacobian(cost: IntrinsicsPrior, params: np.ndarray, step: float = 1e-6) -> np.ndarray:
+def _residuals_and_jacobian(cost, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The prior's residuals and Jacobian at ``params``, as Ceres evaluates them."""
+    block = np.array(params, dtype=float)
+    problem = pyceres.Problem()
+    problem.add_residual_block(cost, None, [block])
+    residuals = np.array(problem.evaluate_residuals())
+    crs = problem.evaluate_jacobian()
+    jacobian = np.zeros((crs.num_rows, crs.num_cols))
+    for row in range(crs.num_rows):
+        for k in range(crs.rows[row], crs.rows[row + 1]):
+            jacobian[row, crs.cols[k]] = crs.values[k]
+    return residuals, jacobian
+
+
+def _numeric_jacobian(cost, params: np.ndarray, step: float = 1e-6) -> np.ndarray:
     columns = []
     for k in range(len(params)):
         delta = np.zeros_like(params)
         delta[k] = step * max(1.0, abs(params[k]))
-        plus, _ = cost.residuals_and_jacobian(params + delta)
-        minus, _ = cost.residuals_and_jacobian(params - delta)
+        plus, _ = _residuals_and_jacobian(cost, params + delta)
+        minus, _ = _residuals_and_jacobian(cost, params - delta)
         columns.append((plus - minus) / (2 * delta[k]))
     return np.stack(columns, axis=1)
 
@@ -43,22 +57,19 @@ def test_prior_derivatives_match_numeric_ones(params, focal_idxs, extra_idxs, pr
     # Zero-mean distortion priors and, as σ_f's problem adds, a principal point prior off its value.
     pp_idxs = [len(focal_idxs), len(focal_idxs) + 1]
     linear = [(i, 0.0, 0.05) for i in extra_idxs] + [(i, params[i] + 3.0, 10.24) for i in pp_idxs]
-    cost = IntrinsicsPrior(len(params), focal_idxs, prior_focal, 0.1, linear)
-    residuals, jacobian = cost.residuals_and_jacobian(params)
-    assert residuals.shape == ((prior_focal is not None) + len(linear),)
-    np.testing.assert_allclose(residuals[-2:], -3.0 / 10.24)
+    cost = intrinsics_prior(params, focal_idxs, prior_focal, 0.1, linear)
+    residuals, jacobian = _residuals_and_jacobian(cost, params)
     np.testing.assert_allclose(jacobian, _numeric_jacobian(cost, params), rtol=1e-6, atol=1e-9)
-    # What Ceres sees through Evaluate: the same values, the Jacobian row-major.
-    out = np.zeros(len(residuals))
-    jac = np.zeros(jacobian.size)
-    assert cost.Evaluate([params], out, [jac])
-    np.testing.assert_allclose(out, residuals)
-    np.testing.assert_allclose(jac.reshape(jacobian.shape), jacobian)
-    assert cost.Evaluate([params], out, None)
-    if prior_focal is not None:
-        focal = np.mean(params[focal_idxs])
-        assert residuals[0] == pytest.approx(math.log(focal / prior_focal) / 0.1)
-    assert not cost.Evaluate([np.where(np.arange(len(params)) == focal_idxs[0], -1.0, params)], out, None)
+    np.testing.assert_allclose(residuals[pp_idxs], -3.0 / 10.24)
+    np.testing.assert_allclose(residuals[extra_idxs], params[extra_idxs] / 0.05)
+    for idx in focal_idxs:
+        expected = 0.0 if prior_focal is None else (params[idx] - prior_focal) / (0.1 * prior_focal)
+        assert residuals[idx] == pytest.approx(expected, abs=1e-9)
+    # Moving the block off the prior moves the residuals by the prior's information, open entries not at all.
+    moved, _ = _residuals_and_jacobian(cost, params + 1.0)
+    assert np.all(np.abs(moved[extra_idxs] - residuals[extra_idxs] - 1 / 0.05) < 1e-6)
+    if prior_focal is None:
+        assert np.all(np.abs(moved[focal_idxs]) < 1e-9)
 
 
 def _map(database: Path, config: MapperConfig) -> tuple[pycolmap.Reconstruction, dict[int, float]]:
@@ -129,3 +140,27 @@ def test_soft_exif_focal_off_by_two_still_ends_within_target(tmp_path: Path) -> 
     # Without priors the same run ends no better.
     plain, _ = _map(database, dataclasses.replace(config, ba_priors=False, focal_uncertainty=False))
     assert evaluate_model(plain, truth).num_registered == 8
+
+
+def test_bundle_adjustment_problems_hold_no_python_cost_function(tmp_path: Path) -> None:
+    """pycolmap's solver and covariance keep the GIL while Ceres' worker threads evaluate: a
+    Python-defined residual deadlocks a multi-threaded adjustment (a 100-image model hung so)."""
+    database = tmp_path / "scene.db"
+    truth = synthesize_scene_database(database, num_images=5, seed=4)
+    rec = pycolmap.Reconstruction(truth)
+    config = MapperConfig(exif_focal="soft")
+    options = pycolmap.BundleAdjustmentOptions()
+    ba_config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        ba_config.add_image(image_id)
+    ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec)
+    with pycolmap.Database.open(database) as db:
+        for camera in db.read_all_cameras():
+            camera.has_prior_focal_length = True
+            db.update_camera(camera)
+    with pycolmap.Database.open(database) as db:
+        cache = pycolmap.DatabaseCache.create(db, pycolmap.DatabaseCacheOptions(load_all_images=True))
+    report = add_intrinsics_priors(adjuster.problem, rec, config, options, cache)
+    assert report.num_focal_priors == report.num_distortion_priors == len(rec.cameras) == 5
+    assert all(type(cost) is pyceres.CostFunction for cost in report.costs)  # C++, not a Python subclass

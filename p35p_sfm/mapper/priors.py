@@ -4,7 +4,7 @@ pycolmap builds the bundle adjustment problem (``create_default_ceres_bundle_adj
 its ``.problem`` is a ``pyceres.Problem`` once pyceres is imported. Before it is solved,
 :func:`add_intrinsics_priors` adds, for every camera whose parameters the problem refines:
 
-- a prior on the log focal length, centred on the EXIF focal, for cameras with an EXIF
+- a prior on the focal length (relative σ), centred on the EXIF focal, for cameras with an EXIF
   focal in ``exif_focal = "soft"`` mode (σ = ``exif_focal_sigma``, a relative σ);
 - a zero-mean prior on each distortion parameter (σ = ``ba_distortion_prior_sigma``);
 - bounds: focal length in ``[min_focal_ratio, max_focal_ratio] · max(w, h)``, distortion
@@ -16,8 +16,7 @@ its ``.problem`` is a ``pyceres.Problem`` once pyceres is imported. Before it is
   camera (``camera_mode = "single"``: all images share one). Off by default (0): on the
   mixed scenes holding it biased every focal length (docs/benchmarks.md).
 
-All priors of one camera are one residual block (a Python cost function: slow per
-evaluation, but one per camera).
+All priors of one camera are one residual block (Ceres' ``NormalPrior``).
 """
 
 from __future__ import annotations
@@ -27,7 +26,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-import pyceres  # noqa: F401  (registers ceres::Problem with pycolmap's bindings)
+import pyceres  # also registers ceres::Problem with pycolmap's bindings
 import pycolmap
 
 from .options import MapperConfig
@@ -36,73 +35,38 @@ from .options import MapperConfig
 _NON_ZERO_MEAN_MODELS = {"FOV"}
 
 
-class IntrinsicsPrior(pyceres.CostFunction):
-    """Residuals ``(log f − log f0) / σ_f`` (when ``f0``) and ``(p_i − μ_i) / σ_i`` over a camera's params block.
+#: σ of the params entries a camera's prior leaves open: pyceres' NormalPrior spans the whole
+#: block, and an information of 1e-24 per unit² is none, numerically.
+_OPEN_SIGMA = 1e12
 
-    ``focal_idxs``: the focal entries of the params (their mean is the focal; one entry for
-    the SIMPLE_* models). ``linear_priors``: ``(index, mean, σ)`` of params entries with a
-    Gaussian prior of their own (distortion: mean 0; the principal point of the σ_f problem).
+
+def intrinsics_prior(
+    params: np.ndarray,
+    focal_idxs: Sequence[int],
+    prior_focal: float | None,
+    focal_sigma: float,
+    linear_priors: Sequence[tuple[int, float, float]] = (),
+) -> pyceres.CostFunction:
+    """A Gaussian prior over a camera's params block: residuals ``(p_i − μ_i) / σ_i``, one per entry.
+
+    ``prior_focal``: each focal entry gets mean ``prior_focal`` and σ ``focal_sigma·prior_focal``
+    (a relative σ: the log-focal prior to first order). ``linear_priors``: ``(index, mean, σ)``
+    of other entries (distortion: mean 0; the principal point of the σ_f problem). The rest
+    are open (σ ``_OPEN_SIGMA`` about their current value).
+
+    It is Ceres' C++ ``NormalPrior``, not a Python cost function: pycolmap's solver and its
+    covariance hold the GIL while Ceres' worker threads evaluate, so a Python residual there
+    deadlocks as soon as a worker thread rather than the calling one reaches it (seen on a
+    100-image model).
     """
-
-    def __init__(
-        self,
-        num_params: int,
-        focal_idxs: list[int],
-        prior_focal: float | None,
-        focal_sigma: float,
-        linear_priors: Sequence[tuple[int, float, float]] = (),
-    ) -> None:
-        super().__init__()
-        self.num_params = num_params
-        self.focal_idxs = list(focal_idxs)
-        self.prior_log_focal = None if prior_focal is None else math.log(prior_focal)
-        self.focal_sigma = focal_sigma
-        self.linear_priors = [(int(i), float(mean), float(sigma)) for i, mean, sigma in linear_priors]
-        self.num_residuals = (self.prior_log_focal is not None) + len(self.linear_priors)
-        self.set_num_residuals(self.num_residuals)
-        self.set_parameter_block_sizes([num_params])
-
-    def residuals_and_jacobian(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        residuals = np.zeros(self.num_residuals)
-        jacobian = np.zeros((self.num_residuals, self.num_params))
-        row = 0
-        if self.prior_log_focal is not None:
-            focal = float(np.mean(params[self.focal_idxs]))
-            residuals[0] = (math.log(focal) - self.prior_log_focal) / self.focal_sigma
-            for idx in self.focal_idxs:
-                jacobian[0, idx] = 1.0 / (len(self.focal_idxs) * focal * self.focal_sigma)
-            row = 1
-        for idx, mean, sigma in self.linear_priors:
-            residuals[row] = (params[idx] - mean) / sigma
-            jacobian[row, idx] = 1.0 / sigma
-            row += 1
-        return residuals, jacobian
-
-    def Evaluate(self, parameters, residuals, jacobians) -> bool:  # noqa: N802 (pyceres' name)
-        # Called by Ceres at every evaluation: plain floats, no temporary arrays (numpy's
-        # per-call overhead made this ~50x slower than the arithmetic).
-        params = parameters[0]
-        n = self.num_params
-        row = 0
-        jac = None if jacobians is None else jacobians[0]
-        if jac is not None:
-            jac.fill(0.0)
-        if any(not float(params[i]) > 0 for i in self.focal_idxs):
-            return False
-        if self.prior_log_focal is not None:
-            focal = sum(float(params[i]) for i in self.focal_idxs) / len(self.focal_idxs)
-            residuals[0] = (math.log(focal) - self.prior_log_focal) / self.focal_sigma
-            if jac is not None:
-                value = 1.0 / (len(self.focal_idxs) * focal * self.focal_sigma)
-                for idx in self.focal_idxs:
-                    jac[idx] = value
-            row = 1
-        for idx, mean, sigma in self.linear_priors:
-            residuals[row] = (float(params[idx]) - mean) / sigma
-            if jac is not None:
-                jac[row * n + idx] = 1.0 / sigma
-            row += 1
-        return True
+    mean = np.array(params, dtype=float)
+    sigma = np.full(len(mean), _OPEN_SIGMA)
+    if prior_focal is not None:
+        mean[list(focal_idxs)] = prior_focal
+        sigma[list(focal_idxs)] = focal_sigma * prior_focal
+    for idx, value, spread in linear_priors:
+        mean[idx], sigma[idx] = value, spread
+    return pyceres.factors.NormalPrior(mean, np.diag(sigma**2))
 
 
 @dataclass
@@ -115,7 +79,7 @@ class PriorReport:
     #: Params entries held constant, per camera the problem refines (its tangent space is the rest).
     constant_idxs: dict[int, set[int]] = field(default_factory=dict)
     #: The prior cost functions and manifolds, kept alive while the problem uses them.
-    costs: list[IntrinsicsPrior] = field(default_factory=list)
+    costs: list[pyceres.CostFunction] = field(default_factory=list)
     manifolds: list[pyceres.Manifold] = field(default_factory=list)
 
 
@@ -178,7 +142,7 @@ def _constant_idxs(camera: pycolmap.Camera, options: pycolmap.BundleAdjustmentOp
 def prior_focal_length(
     camera: pycolmap.Camera, database_camera: pycolmap.Camera | None, config: MapperConfig
 ) -> float | None:
-    """The EXIF focal a camera's log-focal prior is centred on, or None (no prior)."""
+    """The EXIF focal a camera's focal prior is centred on, or None (no prior)."""
     if config.exif_focal != "soft" or database_camera is None or not database_camera.has_prior_focal_length:
         return None
     return float(database_camera.mean_focal_length())
@@ -260,7 +224,7 @@ def add_intrinsics_priors(
         linear = [(i, 0.0, config.ba_distortion_prior_sigma) for i in extra]
         if prior_focal is None and not linear:
             continue
-        cost = IntrinsicsPrior(len(params), focal_idxs, prior_focal, config.exif_focal_sigma, linear)
+        cost = intrinsics_prior(np.array(params), focal_idxs, prior_focal, config.exif_focal_sigma, linear)
         problem.add_residual_block(cost, None, [params])
         report.costs.append(cost)
         report.num_focal_priors += prior_focal is not None

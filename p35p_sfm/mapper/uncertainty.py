@@ -26,11 +26,11 @@ import logging
 import math
 
 import numpy as np
-import pyceres  # noqa: F401  (registers ceres::Problem with pycolmap's bindings)
+import pyceres
 import pycolmap
 
 from .options import MapperConfig, _ba_options
-from .priors import IntrinsicsPrior, add_intrinsics_priors
+from .priors import add_intrinsics_priors, intrinsics_prior
 
 logger = logging.getLogger(__name__)
 
@@ -58,7 +58,7 @@ def residual_variance(rec: pycolmap.Reconstruction) -> float:
 
 def _add_principal_point_priors(
     problem: pyceres.Problem, rec: pycolmap.Reconstruction, camera_ids: set[int], sigma_ratio: float
-) -> list[IntrinsicsPrior]:
+) -> list[pyceres.CostFunction]:
     """A prior on each refined camera's principal point, centred on its value, σ = ``sigma_ratio``·max(w, h).
 
     The adjustments hold the principal point at the image centre; the true one is elsewhere by
@@ -74,7 +74,7 @@ def _add_principal_point_priors(
             continue
         sigma = sigma_ratio * max(camera.width, camera.height)
         linear = [(int(i), float(params[i]), sigma) for i in camera.principal_point_idxs()]
-        cost = IntrinsicsPrior(len(params), [int(i) for i in camera.focal_length_idxs()], None, 1.0, linear)
+        cost = intrinsics_prior(np.array(params), [], None, 1.0, linear)
         problem.add_residual_block(cost, None, [params])
         costs.append(cost)
     return costs
