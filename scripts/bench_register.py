@@ -25,7 +25,7 @@ and lund-mixed (``--seeds``) and sacre-coeur: the full model of each scene by ou
 kept in ``OUT/reregister/<size>/<scene>/full_model``, in the ground truth's frame and units; for
 sacre-coeur, which has none, centred with unit median camera distance from the centroid), then
 per draw (``--draws``, seeded 0, 1, ...) ``--fraction`` of its images taken out and registered
-back by ``register`` (focal unknown). Beside it on the same correspondences: our estimator,
+back by ``register`` (focal unknown); with ``--each``, every image alone once instead. Beside it on the same correspondences: our estimator,
 ``estimate_and_refine_absolute_pose`` (P4Pf; "stock", and "stock+k" with the radial term), and
 pycolmap's ``IncrementalMapper`` (``register_next_image``, ``triangulate_image``,
 ``iterative_local_refinement`` with its default options) from ``register``'s working database.
@@ -339,7 +339,7 @@ def full_model(
 def reregister_scene(
     label: str, image_dir: Path, truth: pycolmap.Reconstruction | None, size: int, args: argparse.Namespace
 ) -> dict[str, Any]:
-    """The full model of one scene, then ``args.draws`` draws of the protocol: rows, summary, full-model facts."""
+    """The full model of one scene, then the draws of the protocol: rows, summary, full-model facts."""
     work = args.out / "reregister" / str(size) / label
     full, database = full_model(image_dir, truth, work, size, args)
     features = FeaturesConfig(max_image_size=size, num_threads=args.num_threads, use_exif_focal=False)
@@ -355,8 +355,11 @@ def reregister_scene(
     if truth is not None:
         scene["full_vs_truth"] = evaluate_model(full, truth).summary()
     rows = []
-    for draw_seed in range(args.draws):
-        removed = draw_removed(full, args.fraction, draw_seed)
+    if args.each:
+        draws = [[image.name] for image in sorted(full.images.values(), key=lambda i: i.name) if image.has_pose]
+    else:
+        draws = [draw_removed(full, args.fraction, draw_seed) for draw_seed in range(args.draws)]
+    for draw_seed, removed in enumerate(draws):
         draw = reregister(
             full,
             database,
@@ -477,6 +480,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--draws", type=int, default=3, help="reregister: random draws per scene (seeds 0, 1, ...)")
     parser.add_argument("--fraction", type=float, default=0.25, help="reregister: share of the images taken out")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0], help="reregister: seeds of the mixed variants")
+    parser.add_argument(
+        "--each",
+        action="store_true",
+        help="reregister: every registered image taken out alone, once (leave-one-out against the full model)",
+    )
     args = parser.parse_args(argv)
     loo_scenes = ("fountain", "lund", "planar")
     if args.scenes is None:
