@@ -154,6 +154,10 @@ class RansacOptions:
     filter_epsilon: float = _NATIVE_DEFAULTS.filter_epsilon  # P3.5P filter threshold (times focal)
     local_optimization: bool = _NATIVE_DEFAULTS.local_optimization
     final_refinement: bool = _NATIVE_DEFAULTS.final_refinement
+    # The final refinement fits the points within this many max_error (robust loss of scale
+    # max_error): true inliers beyond max_error, e.g. of triangulated points, pin the focal too.
+    # The inlier mask stays that of max_error.
+    refinement_error_factor: float = _NATIVE_DEFAULTS.refinement_error_factor
     # Pixels; hypotheses outside [min_focal, max_focal] are rejected early.
     min_focal: float = _NATIVE_DEFAULTS.min_focal
     max_focal: float = _NATIVE_DEFAULTS.max_focal

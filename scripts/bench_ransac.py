@@ -12,6 +12,7 @@ Success: focal within 1 % and rotation within 0.5°. Prints a table, writes JSON
 and a plot (success vs outlier ratio at N=100, σ=1 px).
 
     .venv/bin/python scripts/bench_ransac.py [--trials 20] [--quick] [--out build/bench]
+        [--scenes S ...] [--sizes N ...] [--outliers R ...] [--noises σ ...] [--ours-set KEY=VALUE ...]
 """
 
 from __future__ import annotations
@@ -30,22 +31,28 @@ from p35p_sfm import RansacOptions, estimate_pose_focal
 from p35p_sfm.testing.problems import PoseFocalProblem, make_pose_focal_problem, rotation_error_deg
 
 MAX_ERROR = 4.0  # pixels, the inlier threshold of every method
-SCENES = {  # name -> (scene kind, 3D noise of the plane relative to the extent)
-    "general": ("general", 0.0),
-    "planar": ("planar", 0.0),
-    "near-planar-1e-4": ("near-planar", 1e-4),
-    "near-planar-1e-3": ("near-planar", 1e-3),
+# name -> make_pose_focal_problem's scene arguments. near-planar: a relief of 1e-4 / 1e-3 of
+# the extent, seen where it is; triangulated-planar: a plane seen exactly, its 3D points off by
+# 1e-3 of the extent (a facade's triangulated structure), with planes tilted 15°–40° as in the
+# other scenes or 0°–40° (nearer head-on: the focal is less determined, for everyone).
+SCENES = {
+    "general": dict(scene="general"),
+    "planar": dict(scene="planar"),
+    "near-planar-1e-4": dict(scene="near-planar", plane_noise=1e-4),
+    "near-planar-1e-3": dict(scene="near-planar", plane_noise=1e-3),
+    "triangulated-planar-1e-3": dict(scene="triangulated-planar", plane_noise=1e-3),
+    "triangulated-planar-1e-3-tilt0": dict(scene="triangulated-planar", plane_noise=1e-3, tilt_deg=(0.0, 40.0)),
 }
 
 
-def run_ours(problem: PoseFocalProblem, seed: int):
+def run_ours(problem: PoseFocalProblem, seed: int, options: dict):
     start = time.perf_counter()
     est = estimate_pose_focal(
         problem.points2D,
         problem.points3D,
         problem.principal_point,
         max_error=MAX_ERROR,
-        options=RansacOptions(seed=seed),
+        options=RansacOptions(seed=seed, **options),
     )
     elapsed = time.perf_counter() - start
     if est is None:
@@ -98,25 +105,22 @@ def run_oracle(problem: PoseFocalProblem, seed: int):
     return elapsed, result["cam_from_world"].rotation.matrix(), camera.mean_focal_length(), None
 
 
-METHODS = {
-    "ours": run_ours,
-    "pycolmap": lambda p, s: run_pycolmap(p, False, s),
-    "pycolmap-refined": lambda p, s: run_pycolmap(p, True, s),
-    "oracle": run_oracle,
-}
-
-
-def run_cell(num_points: int, outliers: float, noise: float, scene: str, trials: int, seed: int) -> list[dict]:
-    kind, plane_noise = SCENES[scene]
+def run_cell(
+    num_points: int, outliers: float, noise: float, scene: str, trials: int, seed: int, ours_options: dict
+) -> list[dict]:
     rng = np.random.default_rng([seed, num_points, int(outliers * 100), int(noise * 10), list(SCENES).index(scene)])
     problems = [
-        make_pose_focal_problem(
-            rng, num_points, outlier_ratio=outliers, noise_px=noise, scene=kind, plane_noise=plane_noise
-        )
+        make_pose_focal_problem(rng, num_points, outlier_ratio=outliers, noise_px=noise, **SCENES[scene])
         for _ in range(trials)
     ]
+    runs = {
+        "ours": lambda p, s: run_ours(p, s, ours_options),
+        "pycolmap": lambda p, s: run_pycolmap(p, False, s),
+        "pycolmap-refined": lambda p, s: run_pycolmap(p, True, s),
+        "oracle": run_oracle,
+    }
     rows = []
-    for method, run in METHODS.items():
+    for method, run in runs.items():
         times, focal_err, rot_err, hyp, ok = [], [], [], [], []
         for k, problem in enumerate(problems):
             elapsed, R, focal, per_iteration = run(problem, seed + k)
@@ -150,7 +154,7 @@ def run_cell(num_points: int, outliers: float, noise: float, scene: str, trials:
 
 def format_table(rows: list[dict]) -> str:
     header = (
-        f"{'scene':<17}{'N':>5}{'out':>5}{'σ':>5}  {'method':<17}{'success':>8}"
+        f"{'scene':<31}{'N':>5}{'out':>5}{'σ':>5}  {'method':<17}{'success':>8}"
         f"{'focal err':>10}{'rot err°':>9}{'ms':>8}{'hyp/it':>7}"
     )
     lines = [header]
@@ -160,7 +164,7 @@ def format_table(rows: list[dict]) -> str:
             return format(v, spec) if v is not None else "-"
 
         lines.append(
-            f"{r['scene']:<17}{r['N']:>5}{r['outliers']:>5.1f}{r['noise_px']:>5.1f}  {r['method']:<17}"
+            f"{r['scene']:<31}{r['N']:>5}{r['outliers']:>5.1f}{r['noise_px']:>5.1f}  {r['method']:<17}"
             f"{r['success']:>8.1%}{f(r['median_focal_error'] and 100 * r['median_focal_error'], '9.3f')}%"
             f"{f(r['median_rotation_error_deg'], '9.3f')}{r['median_time_ms']:>8.3f}"
             f"{f(r['hypotheses_per_iteration'], '7.2f')}"
@@ -168,15 +172,16 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def plot(rows: list[dict], path: Path) -> None:
+def plot(rows: list[dict], scenes: list[str], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(SCENES), figsize=(4 * len(SCENES), 3.6), sharey=True)
-    for ax, scene in zip(axes, SCENES):
-        for method in METHODS:
+    fig, axes = plt.subplots(1, len(scenes), figsize=(4 * len(scenes), 3.6), sharey=True, squeeze=False)
+    axes = axes[0]
+    for ax, scene in zip(axes, scenes):
+        for method in dict.fromkeys(r["method"] for r in rows):
             if method == "oracle":
                 continue
             pts = sorted(
@@ -225,20 +230,31 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--quick", action="store_true", help="N=100 only, σ ∈ {0, 1}")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("build/bench"))
+    parser.add_argument("--scenes", nargs="+", choices=list(SCENES), default=list(SCENES))
+    parser.add_argument("--sizes", nargs="+", type=int, help="numbers of matches (default 50 100 1000)")
+    parser.add_argument("--outliers", nargs="+", type=float, default=[0.0, 0.3, 0.5, 0.7])
+    parser.add_argument("--noises", nargs="+", type=float, help="pixel noise σ (default 0 0.5 1 2)")
+    parser.add_argument(
+        "--ours-set", nargs="+", default=[], metavar="KEY=VALUE", help="RansacOptions of ours (A/B runs)"
+    )
     args = parser.parse_args(argv)
     pycolmap.logging.minloglevel = 2
     args.out.mkdir(parents=True, exist_ok=True)
     sizes, noises = ([100], [0.0, 1.0]) if args.quick else ([50, 100, 1000], [0.0, 0.5, 1.0, 2.0])
+    sizes, noises = args.sizes or sizes, args.noises or noises
+    ours_options = dict(item.split("=", 1) for item in args.ours_set)
+    ours_options = {key: json.loads(value) for key, value in ours_options.items()}
     rows = []
-    for scene, n, outliers, noise in itertools.product(SCENES, sizes, [0.0, 0.3, 0.5, 0.7], noises):
-        rows += run_cell(n, outliers, noise, scene, args.trials, args.seed)
+    for scene, n, outliers, noise in itertools.product(args.scenes, sizes, args.outliers, noises):
+        rows += run_cell(n, outliers, noise, scene, args.trials, args.seed, ours_options)
     print(format_table(rows))
     summary = summarize(rows)
     print(json.dumps(summary, indent=2))
-    plot(rows, args.out / "bench_ransac_success.png")
+    plot(rows, args.scenes, args.out / "bench_ransac_success.png")
     report = {
         "date": date.today().isoformat(),
         "trials_per_cell": args.trials,
+        "ours_options": ours_options,
         "max_error_px": MAX_ERROR,
         "summary": summary,
         "rows": rows,

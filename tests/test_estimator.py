@@ -10,6 +10,7 @@ import pycolmap
 import pytest
 
 from p35p_sfm import RansacOptions, _core, camera_from_estimate, estimate_pose_focal, focal_bounds_from_field_of_view
+from p35p_sfm.testing.checks import assert_valid_estimate
 from p35p_sfm.testing.problems import PoseFocalProblem, make_pose_focal_problem, rotation_error_deg
 
 TRIALS = 60
@@ -76,6 +77,33 @@ def test_accuracy_and_inlier_mask(scene: str, num_points: int, outliers: float, 
     # the bar is the refinement from the truth.
     assert ours >= oracle - 0.03 * TRIALS
     assert np.mean(precision) >= 0.95 and np.mean(recall) >= 0.95
+
+
+@pytest.mark.parametrize("tilt_deg", [(15.0, 40.0), (0.0, 40.0)])
+def test_triangulated_plane_at_half_outliers_follows_the_oracle(tilt_deg: tuple[float, float]) -> None:
+    """A facade's triangulated points (3D error 1e-3 of the extent, 1 px, 50 % outliers): true
+    inliers fall beyond max_error, and the final refinement must still use them. With the
+    refinement on the max_error inliers only (refinement_error_factor = 1, the estimator
+    before 2026-12-18) ours was 52/200 against the oracle's 91/200 at 15°–40° and 54/200
+    against 72/200 at 0°–40°."""
+    trials, max_error = 200, 4.0
+    rng = np.random.default_rng([15, int(tilt_deg[0])])
+    ours = oracle = 0
+    for k in range(trials):
+        problem = make_pose_focal_problem(
+            rng, 100, outlier_ratio=0.5, noise_px=1.0, scene="triangulated-planar", plane_noise=1e-3, tilt_deg=tilt_deg
+        )
+        options = RansacOptions(seed=k)
+        estimate = estimate_pose_focal(
+            problem.points2D, problem.points3D, problem.principal_point, max_error=max_error, options=options
+        )
+        if estimate is not None:
+            # The inlier mask keeps its meaning: every inlier within max_error.
+            assert_valid_estimate(estimate, problem.points2D, problem.points3D, max_error, options)
+        ours += succeeded(estimate, problem)
+        oracle += oracle_succeeded(problem)
+    print(f"triangulated plane, tilt {tilt_deg}: ours {ours}/{trials}, oracle {oracle}/{trials}")
+    assert ours >= oracle - 0.03 * trials
 
 
 def test_seed_makes_runs_reproducible() -> None:
@@ -146,7 +174,14 @@ def test_malformed_input_raises(points2D, points3D, message: str) -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [dict(min_focal=2000, max_focal=1000), dict(confidence=1.5), dict(min_num_inliers=2), dict(focal_prior=-1)],
+    [
+        dict(min_focal=2000, max_focal=1000),
+        dict(confidence=1.5),
+        dict(min_num_inliers=2),
+        dict(focal_prior=-1),
+        dict(refinement_error_factor=0.5),
+        dict(refinement_error_factor=float("inf")),
+    ],
 )
 def test_invalid_options_raise(kwargs) -> None:
     with pytest.raises(ValueError):

@@ -316,6 +316,7 @@ NB_MODULE(_core, m) {
       .def_rw("filter_epsilon", &p35p::RansacOptions::filter_epsilon)
       .def_rw("local_optimization", &p35p::RansacOptions::local_optimization)
       .def_rw("final_refinement", &p35p::RansacOptions::final_refinement)
+      .def_rw("refinement_error_factor", &p35p::RansacOptions::refinement_error_factor)
       .def_rw("min_focal", &p35p::RansacOptions::min_focal)
       .def_rw("max_focal", &p35p::RansacOptions::max_focal)
       .def_rw("focal_prior", &p35p::RansacOptions::focal_prior)

@@ -15,7 +15,7 @@ from typing import Literal
 
 import numpy as np
 
-Scene = Literal["general", "planar", "near-planar"]
+Scene = Literal["general", "planar", "near-planar", "triangulated-planar"]
 
 
 def random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -108,7 +108,10 @@ def make_pose_focal_problem(
     plane at depth ~6 whose normal is tilted from the optical axis by an angle in
     ``tilt_deg`` (a plane seen head-on does not determine the focal length at all:
     its image only fixes focal/distance). ``near-planar``: the same plane with 3D
-    noise of ``plane_noise`` times the scene extent.
+    noise of ``plane_noise`` times the scene extent, the points seen where they are
+    (a relief on the plane). ``triangulated-planar``: the points seen on the plane,
+    their 3D coordinates off by that noise (a facade's triangulated structure: the
+    3D error is not in the image).
     """
     fov = np.radians(rng.uniform(*fov_deg))
     focal = 0.5 * width / np.tan(fov / 2)
@@ -126,10 +129,15 @@ def make_pose_focal_problem(
         normal = np.array([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)])
         depth = 6.0 / (rays @ normal)
     X_cam = rays * depth[:, None]
-    if scene == "near-planar":
+    structure_error = np.zeros_like(X_cam)
+    if scene in ("near-planar", "triangulated-planar"):
         extent = np.linalg.norm(X_cam.max(axis=0) - X_cam.min(axis=0))
-        X_cam = X_cam + rng.normal(scale=plane_noise * extent, size=X_cam.shape)
+        structure_error = rng.normal(scale=plane_noise * extent, size=X_cam.shape)
+    if scene == "near-planar":
+        X_cam = X_cam + structure_error
     points2D = focal * X_cam[:, :2] / X_cam[:, 2:3] + [cx, cy]
+    if scene == "triangulated-planar":
+        X_cam = X_cam + structure_error
     points2D = points2D + rng.normal(scale=noise_px, size=points2D.shape)
     is_inlier = np.ones(num_points, dtype=bool)
     num_outliers = int(round(outlier_ratio * num_points))

@@ -25,6 +25,11 @@ struct RansacOptions {
   double filter_epsilon = 0.01;    // P3.5P filter threshold (times focal)
   bool local_optimization = true;  // LM refinement when a new best model appears
   bool final_refinement = true;    // LM on all inliers at the end
+  // The final refinement fits the points within this multiple of max_error
+  // (with a robust loss of scale max_error): where the 3D points carry errors
+  // (triangulated structure), true inliers fall beyond max_error and still pin
+  // the focal. The returned inliers are those within max_error. 1 = max_error.
+  double refinement_error_factor = 3.0;
   // Plausibility bounds on the focal length (pixels); hypotheses outside are
   // rejected before scoring. 0 / inf mean unbounded.
   double min_focal = 0.0;

@@ -20,16 +20,19 @@ namespace {
 // LO: rounds of (collect inliers, robust LM on them) while the MSAC score
 // improves and the inlier set changes. LO uses Cauchy: the inliers of a raw
 // minimal model still hold outliers near the threshold. The final refinement
-// uses Huber, i.e. least squares on the (now clean) inliers with bounded
-// influence, which lands closest to the least-squares optimum. Inside RANSAC a
-// loose cost tolerance suffices (LO only ranks models); the final refinement
-// converges tighter (docs/benchmarks.md: what the tolerances cost).
-constexpr int kLoRounds = 3;
-constexpr int kLoIterations = 10;
-constexpr double kLoTolerance = 1e-6;
-constexpr int kFinalRounds = 3;
-constexpr int kFinalIterations = 25;
-constexpr double kFinalTolerance = 1e-10;
+// uses Huber on the points within refinement_error_factor * max_error: least
+// squares with bounded influence, which lands closest to the least-squares
+// optimum (Cauchy there lost 1-4 points of success on triangulated planes,
+// docs/benchmarks.md). Inside RANSAC a loose cost tolerance suffices (LO only
+// ranks models); the final refinement converges tighter.
+struct RefineStage {
+  int rounds;
+  int iterations;
+  double tolerance;
+  RobustLoss loss;
+};
+constexpr RefineStage kLocalOptimization{3, 10, 1e-6, RobustLoss::kCauchy};
+constexpr RefineStage kFinalRefinement{3, 25, 1e-10, RobustLoss::kHuber};
 // LM on fewer points is barely over-determined (2 residuals each, 7 unknowns).
 constexpr int kMinRefineInliers = 6;
 // 3D point sets whose second covariance eigenvalue is below this fraction of
@@ -131,19 +134,21 @@ class Estimator {
     return du * du + dv * dv;
   }
 
-  // MSAC score: squared reprojection errors truncated at tau^2 (points behind
-  // the camera cost tau^2). Stops once above `bound`, since such a model cannot
-  // become the best; the result then only tells it exceeds the bound.
-  double score(const CameraPoseFocal& cam, double bound, int* num_inliers) const {
+  // MSAC score: squared reprojection errors truncated at threshold2 (points
+  // behind the camera cost threshold2), counting the points below it. Stops
+  // once above `bound`, since such a model cannot become the best; the result
+  // then only tells it exceeds the bound.
+  double score(const CameraPoseFocal& cam, double threshold2, double bound,
+               int* num_inliers) const {
     double s = 0.0;
     int inl = 0;
     for (int i = 0; i < n_; ++i) {
       const double e2 = squared_error(cam, i);
-      if (e2 < tau2_) {
+      if (e2 < threshold2) {
         s += e2;
         ++inl;
       } else {
-        s += tau2_;
+        s += threshold2;
       }
       if (s > bound) break;
     }
@@ -151,10 +156,10 @@ class Estimator {
     return s;
   }
 
-  void collect_inliers(const CameraPoseFocal& cam, std::vector<int>* idx) const {
+  void collect_inliers(const CameraPoseFocal& cam, double threshold2, std::vector<int>* idx) const {
     idx->clear();
     for (int i = 0; i < n_; ++i)
-      if (squared_error(cam, i) < tau2_) idx->push_back(i);
+      if (squared_error(cam, i) < threshold2) idx->push_back(i);
   }
 
   bool all_inliers(const CameraPoseFocal& cam, const std::array<int, 4>& sample) const {
@@ -171,17 +176,19 @@ class Estimator {
     refine_.prior_residual_scale = residual_scale;
   }
 
-  // Rounds of (collect inliers, LM with `loss` on them); a round is kept only
-  // if it lowers the MSAC score, else the loop stops.
-  void optimize(int rounds, int iterations, double tolerance, RobustLoss loss, CameraPoseFocal* cam,
+  // Rounds of (collect the points within threshold2, LM with the stage's loss
+  // of scale tau on them); a round is kept only if it lowers the MSAC score
+  // truncated at threshold2 (`best_score`, with `best_inliers` the points
+  // below it), else the loop stops.
+  void optimize(const RefineStage& stage, double threshold2, CameraPoseFocal* cam,
                 double* best_score, int* best_inliers) {
-    refine_.loss = loss;
+    refine_.loss = stage.loss;
     refine_.loss_scale = tau_;
-    refine_.max_iterations = iterations;
-    refine_.function_tolerance = tolerance;
+    refine_.max_iterations = stage.iterations;
+    refine_.function_tolerance = stage.tolerance;
     previous_.clear();
-    for (int r = 0; r < rounds; ++r) {
-      collect_inliers(*cam, &inliers_);
+    for (int r = 0; r < stage.rounds; ++r) {
+      collect_inliers(*cam, threshold2, &inliers_);
       if (static_cast<int>(inliers_.size()) < kMinRefineInliers) return;
       // Same set as the last round: LM would restart at its own optimum.
       if (inliers_ == previous_) return;
@@ -191,13 +198,15 @@ class Estimator {
       if (!refine_pose_focal(x_, X_, &set, refine_, &trial)) return;
       if (!is_finite(trial) || !focal_ok(trial.focal)) return;
       int inl = 0;
-      const double s = score(trial, std::numeric_limits<double>::infinity(), &inl);
+      const double s = score(trial, threshold2, std::numeric_limits<double>::infinity(), &inl);
       if (!(s < *best_score)) return;
       *cam = trial;
       *best_score = s;
       *best_inliers = inl;
     }
   }
+
+  double tau2() const { return tau2_; }
 
  private:
   const std::vector<Eigen::Vector2d>& x_;
@@ -242,6 +251,8 @@ std::string check_options(const RansacOptions& o) {
            std::to_string(o.min_iterations) + ", " + std::to_string(o.max_iterations);
   if (o.min_num_inliers < 4)
     return "min_num_inliers must be >= 4, got " + std::to_string(o.min_num_inliers);
+  if (!(o.refinement_error_factor >= 1.0) || !std::isfinite(o.refinement_error_factor))
+    return "refinement_error_factor must be >= 1 and finite" + got(o.refinement_error_factor);
   if (!(o.filter_epsilon > 0.0) || !std::isfinite(o.filter_epsilon))
     return "filter_epsilon must be positive and finite" + got(o.filter_epsilon);
   if (!(o.min_focal >= 0.0 && o.min_focal < o.max_focal))
@@ -345,15 +356,14 @@ bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
       if (!is_finite(sol) || !est.focal_ok(sol.focal)) continue;
       ++hypotheses;
       int inl = 0;
-      const double sc = est.score(sol, best_score, &inl);
+      const double sc = est.score(sol, est.tau2(), best_score, &inl);
       if (!(sc < best_score)) continue;
       best = sol;
       best_score = sc;
       best_inliers = inl;
       best_refined = false;
       if (options.local_optimization && inl >= lo_min_inliers) {
-        est.optimize(kLoRounds, kLoIterations, kLoTolerance, RobustLoss::kCauchy, &best,
-                     &best_score, &best_inliers);
+        est.optimize(kLocalOptimization, est.tau2(), &best, &best_score, &best_inliers);
         best_refined = true;
       }
       required = required_iterations(best_inliers, n, options);
@@ -363,11 +373,16 @@ bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
   estimate->num_hypotheses = hypotheses;
   if (best_inliers < options.min_num_inliers || best_inliers < 4) return false;
 
-  if (options.final_refinement)
-    est.optimize(kFinalRounds, kFinalIterations, kFinalTolerance, RobustLoss::kHuber, &best,
-                 &best_score, &best_inliers);
+  if (options.final_refinement) {
+    const double wide2 =
+        options.refinement_error_factor * options.refinement_error_factor * est.tau2();
+    int wide_inliers = 0;
+    double wide_score =
+        est.score(best, wide2, std::numeric_limits<double>::infinity(), &wide_inliers);
+    est.optimize(kFinalRefinement, wide2, &best, &wide_score, &wide_inliers);
+  }
   std::vector<int> inl;
-  est.collect_inliers(best, &inl);
+  est.collect_inliers(best, est.tau2(), &inl);
   if (static_cast<int>(inl.size()) < options.min_num_inliers ||
       is_degenerate_point_set(Xn, &inl, noise / d))
     return false;
