@@ -160,8 +160,8 @@ def format_table(rows: list[dict]) -> str:
     lines = [header]
     for r in rows:
 
-        def f(v, spec):
-            return format(v, spec) if v is not None else "-"
+        def f(v, spec):  # "-" for a missing value, in the column's width
+            return format(v, spec) if v is not None else "-".rjust(int(spec.split(".")[0]))
 
         lines.append(
             f"{r['scene']:<31}{r['N']:>5}{r['outliers']:>5.1f}{r['noise_px']:>5.1f}  {r['method']:<17}"
