@@ -28,7 +28,8 @@ struct RansacOptions {
   // The final refinement fits the points within this multiple of max_error
   // (with a robust loss of scale max_error): where the 3D points carry errors
   // (triangulated structure), true inliers fall beyond max_error and still pin
-  // the focal. The returned inliers are those within max_error. 1 = max_error.
+  // the focal. The returned inliers are those within max_error. 1 = max_error;
+  // 3 chosen by measurement (docs/benchmarks.md, triangulated planes).
   double refinement_error_factor = 3.0;
   // Plausibility bounds on the focal length (pixels); hypotheses outside are
   // rejected before scoring. 0 / inf mean unbounded.
