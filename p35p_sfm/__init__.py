@@ -27,6 +27,7 @@ _EXPORTS = {
     for name in (
         "P35PBatchSolutions",
         "P35PSolution",
+        "P35PStatus",
         "PoseFocalEstimate",
         "RansacOptions",
         "camera_from_estimate",
@@ -34,6 +35,7 @@ _EXPORTS = {
         "focal_bounds_from_field_of_view",
         "solve_p35p",
         "solve_p35p_batch",
+        "p35p_status",
     )
 }
 _EXPORTS.update({"register_images": ".register", "run_mapper": ".mapper", "reconstruct": ".reconstruct"})

@@ -22,10 +22,12 @@ from . import _core
 
 __all__ = [
     "P35PSolution",
+    "P35PStatus",
     "P35PBatchSolutions",
     "RansacOptions",
     "PoseFocalEstimate",
     "solve_p35p",
+    "p35p_status",
     "solve_p35p_batch",
     "estimate_pose_focal",
     "camera_from_estimate",
@@ -99,6 +101,27 @@ def solve_p35p(
     # One native call: it reads float64 arrays in place and hands other inputs
     # to _as_float64 / _principal_point below.
     return _core.solve_p35p(points2D, points3D, principal_point, filter, epsilon, half)
+
+
+# How a solve ended: ``ok``, ``non_finite``, ``degenerate`` (collinear or repeated points),
+# ``template_failed``, ``focal_unobservable`` (coplanar points seen head-on: the focal trades
+# off against the depth, no solutions are returned). A native enum.
+P35PStatus = _core.P35PStatus
+
+
+def p35p_status(
+    points2D: np.ndarray, points3D: np.ndarray, principal_point: Sequence[float] = (0.0, 0.0), *, half: str = "x"
+) -> P35PStatus:
+    """Why :func:`solve_p35p` on these points gives the solutions it gives (the filter aside).
+
+    ``P35PStatus.focal_unobservable``: the 4 points are coplanar and their image is (up to
+    rounding) an affine image of the plane, i.e. the plane is seen head-on; the focal length
+    is then not determined by the input and the solver returns no solution.
+
+    Raises:
+        ValueError: as :func:`solve_p35p`.
+    """
+    return _core.solve_p35p_with_status(points2D, points3D, principal_point, True, 0.01, half)[1]
 
 
 class P35PBatchSolutions(NamedTuple):

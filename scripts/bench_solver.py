@@ -2,7 +2,8 @@
 """Benchmark the P3.5P solver against PoseLib's P4Pf on the paper's synthetic problems.
 
 Same problems for every solver, one run. Prints a table, writes JSON and a
-PNG of the log10 relative focal error histograms (the paper's Fig. 2).
+PNG of the log10 relative focal error histograms (the paper's Fig. 2), then a
+table of coplanar problems by the plane's tilt from head-on (issue #15).
 
     .venv/bin/python scripts/bench_solver.py [--runs 4000] [--out build/bench]
 """
@@ -18,8 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from p35p_sfm import solve_p35p, solve_p35p_batch
-from p35p_sfm.testing.problems import make_minimal_problems
+from p35p_sfm import P35PStatus, p35p_status, solve_p35p, solve_p35p_batch
+from p35p_sfm.testing.problems import make_minimal_problems, make_tilted_plane_problems
+
+TILT_BUCKETS = [(0, 1), (1, 2), (2, 5), (5, 10), (10, 20), (20, 40), (40, 60)]
 
 
 def per_call_seconds(fn, problems, repeats: int) -> tuple[float, list]:
@@ -91,17 +94,39 @@ def run(runs: int, repeats: int) -> dict:
     return {"rows": rows, "histograms": histograms}
 
 
+def tilt_rows(runs: int) -> list[dict]:
+    """Noise-free coplanar problems per tilt bucket: ours and PoseLib's P4Pf on the same problems."""
+    import poselib
+
+    rows = []
+    for lo, hi in TILT_BUCKETS:
+        problems = make_tilted_plane_problems(np.random.default_rng(15 + lo), runs, (lo, hi))
+        batch = solve_p35p_batch(problems.points2D, problems.points3D)
+        ours = log_delta([batch.focal[batch.problem_index == k] for k in range(runs)], problems.focal)
+        strict = solve_p35p_batch(problems.points2D, problems.points3D, epsilon=1e-3)
+        unobservable = sum(
+            p35p_status(x, X) == P35PStatus.focal_unobservable for x, X in zip(problems.points2D, problems.points3D)
+        )
+        pl_focals = [poselib.p4pf(x, X, True)[1] for x, X in zip(problems.points2D, problems.points3D)]
+        theirs = log_delta(pl_focals, problems.focal)
+        rows.append(
+            {
+                "tilt_deg": f"{lo}-{hi}",
+                "success_1e-8": float(np.mean(ours < -8)),
+                "success_1e-4": float(np.mean(ours < -4)),
+                "mean_solutions_filtered": len(batch.focal) / runs,
+                "mean_solutions_eps_1e-3": len(strict.focal) / runs,
+                "unobservable": unobservable / runs,
+                "poselib_success_1e-8": float(np.mean(theirs < -8)),
+                "poselib_success_1e-4": float(np.mean(theirs < -4)),
+                "poselib_mean_solutions": sum(len(f) for f in pl_focals) / runs,
+            }
+        )
+    return rows
+
+
 def print_table(rows: list[dict]) -> None:
-    cols = [
-        "scene",
-        "solver",
-        "native_us_per_solve",
-        "python_us_per_call",
-        "success_1e-8",
-        "success_1e-6",
-        "mean_solutions_filtered",
-        "mean_solutions_unfiltered",
-    ]
+    cols = list(rows[0])
 
     def fmt(v):
         return "-" if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)
@@ -147,12 +172,16 @@ def main(argv: list[str] | None = None) -> None:
     ratios = {s: by_scene[s]["python_us_per_call"] / pl[s]["python_us_per_call"] for s in by_scene}
     print("python per-call time ratio ours / poselib.p4pf:", {s: round(v, 3) for s, v in ratios.items()})
     plot(result["histograms"], args.out / "bench_solver_log_delta.png")
+    tilts = tilt_rows(args.runs)
+    print(f"coplanar problems by tilt from head-on, {args.runs} per bucket, noise-free:")
+    print_table(tilts)
     report = {
         "date": date.today().isoformat(),
         "machine": platform.processor() or platform.machine(),
         "runs": args.runs,
         "rows": result["rows"],
         "python_time_ratio_vs_poselib": ratios,
+        "tilt_rows": tilts,
     }
     (args.out / "bench_solver.json").write_text(json.dumps(report, indent=2))
     print(json.dumps(report))

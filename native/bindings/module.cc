@@ -180,9 +180,9 @@ std::pair<double, double> load_principal_point(nb::handle obj) {
 
 // One solve from Python, in one call: the arrays are read in place when they
 // are C-contiguous float64 (numpy's default), converted otherwise.
-std::vector<p35p::CameraPoseFocal> solve_one(nb::handle points2D, nb::handle points3D,
-                                             nb::handle principal_point, nb::handle filter,
-                                             double epsilon, const std::string& half) {
+std::pair<std::vector<p35p::CameraPoseFocal>, p35p::P35PStatus> solve_one_with_status(
+    nb::handle points2D, nb::handle points3D, nb::handle principal_point, nb::handle filter,
+    double epsilon, const std::string& half) {
   Float64Buffer x2, x3;
   nb::object holder2, holder3;
   load_points(points2D, "points2D", 4, 2, &x2, &holder2);
@@ -197,8 +197,15 @@ std::vector<p35p::CameraPoseFocal> solve_one(nb::handle points2D, nb::handle poi
   std::array<Eigen::Vector3d, 4> X;
   load_problem(x2.data(), x3.data(), cx, cy, &x, &X);
   std::vector<p35p::CameraPoseFocal> solutions;
-  p35p::solve_p35p(x, X, options, &solutions);
-  return solutions;
+  p35p::P35PStatus status;
+  p35p::solve_p35p(x, X, options, &solutions, &status);
+  return {std::move(solutions), status};
+}
+
+std::vector<p35p::CameraPoseFocal> solve_one(nb::handle points2D, nb::handle points3D,
+                                             nb::handle principal_point, nb::handle filter,
+                                             double epsilon, const std::string& half) {
+  return solve_one_with_status(points2D, points3D, principal_point, filter, epsilon, half).first;
 }
 
 template <int Rows, int Cols>
@@ -368,6 +375,16 @@ NB_MODULE(_core, m) {
         return std::string(text);
       });
 
+  nb::enum_<p35p::P35PStatus>(m, "P35PStatus", "How a P3.5P solve ended.")
+      .value("ok", p35p::P35PStatus::kOk)
+      .value("non_finite", p35p::P35PStatus::kNonFinite)
+      .value("degenerate", p35p::P35PStatus::kDegenerate)
+      .value("template_failed", p35p::P35PStatus::kTemplateFailed)
+      .value("focal_unobservable", p35p::P35PStatus::kFocalUnobservable);
+
+  m.def("solve_p35p_with_status", &solve_one_with_status, "points2D"_a.none(), "points3D"_a.none(),
+        "principal_point"_a.none(), "filter"_a.none(), "epsilon"_a, "half"_a,
+        "Solve one P3.5P problem; (solutions, P35PStatus).");
   m.def("solve_p35p", &solve_one, "points2D"_a.none(), "points3D"_a.none(),
         "principal_point"_a.none(), "filter"_a.none(), "epsilon"_a, "half"_a,
         "Solve one P3.5P problem; the solutions as P35PSolution objects.");

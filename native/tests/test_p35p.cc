@@ -306,6 +306,42 @@ void test_degenerate_inputs() {
   check(finite, "random inputs give finite outputs");
 }
 
+// A plane seen head-on (tilt 0): the focal trades off against the depth, so
+// the solver reports kFocalUnobservable and returns nothing; the same plane
+// tilted by 10 degrees is solved.
+void test_head_on_plane() {
+  std::mt19937_64 rng(15);
+  std::uniform_real_distribution<double> u(-2.0, 2.0);
+  bool unobservable = true, tilted_solved = true;
+  for (int run = 0; run < 100; ++run) {
+    for (const double tilt_deg : {0.0, 10.0}) {
+      const Eigen::Matrix3d tilt =
+          Eigen::AngleAxisd(tilt_deg * M_PI / 180.0, Eigen::Vector3d::UnitX()).toRotationMatrix();
+      const double focal = 800.0;
+      const Eigen::Matrix3d Q = random_rotation(rng);
+      Instance inst;
+      inst.focal = focal;
+      for (int i = 0; i < 4; ++i) {
+        const Eigen::Vector3d Xc =
+            tilt * Eigen::Vector3d(u(rng), u(rng), 0.0) + Eigen::Vector3d(0, 0, 6);
+        inst.x[i] = focal * Xc.head<2>() / Xc(2);
+        inst.X[i] = Q * Xc;
+      }
+      std::vector<CameraPoseFocal> sols;
+      P35PStatus status;
+      p35p::solve_p35p(inst.x, inst.X, P35POptions(), &sols, &status);
+      if (tilt_deg == 0.0) {
+        unobservable = unobservable && status == P35PStatus::kFocalUnobservable && sols.empty();
+      } else {
+        tilted_solved =
+            tilted_solved && status == P35PStatus::kOk && best_focal_error(sols, focal) < 1e-8;
+      }
+    }
+  }
+  check(unobservable, "head-on plane: kFocalUnobservable, no solutions");
+  check(tilted_solved, "plane tilted 10 degrees: solved to 1e-8");
+}
+
 }  // namespace
 
 int main() {
@@ -317,6 +353,7 @@ int main() {
   test_noise();
   test_common_world_z();
   test_degenerate_inputs();
+  test_head_on_plane();
   std::printf(g_failures ? "%d check(s) FAILED\n" : "all checks passed\n", g_failures);
   return g_failures ? 1 : 0;
 }

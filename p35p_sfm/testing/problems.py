@@ -76,6 +76,41 @@ def make_minimal_problems(
     return MinimalProblems(points2D, X_world, R, t, focal)
 
 
+def make_tilted_plane_problems(
+    rng: np.random.Generator,
+    n: int,
+    tilt_deg: tuple[float, float],
+    *,
+    focal_range: tuple[float, float] = (200.0, 2000.0),
+) -> MinimalProblems:
+    """Noise-free minimal problems on a plane whose tilt is uniform in ``tilt_deg``.
+
+    The tilt is the angle between the plane's normal and the camera's optical axis (0: the
+    plane seen head-on, where the focal is not observable). As Sec. 5.2 of the paper: points
+    uniform in [-2,2]×[-2,2] at a common depth in [4, 8], then the plane turned about its
+    centroid by the tilt, about a random axis perpendicular to the optical axis.
+    """
+    lo, hi = tilt_deg
+    if not 0.0 <= lo <= hi < 90.0:
+        raise ValueError(f"tilt_deg must satisfy 0 <= low <= high < 90, got {tilt_deg}")
+    X_cam = rng.uniform([-2, -2, 4], [2, 2, 8], size=(n, 4, 3))
+    X_cam[:, :, 2] = X_cam[:, :1, 2]
+    centroid = X_cam.mean(axis=1, keepdims=True)
+    tilt = np.radians(rng.uniform(lo, hi, size=n))
+    azimuth = rng.uniform(0, 2 * np.pi, size=n)
+    axis = np.stack([np.cos(azimuth), np.sin(azimuth), np.zeros(n)], axis=1)
+    # Rodrigues' formula for the rotation by `tilt` about `axis`.
+    K = np.zeros((n, 3, 3))
+    K[:, 0, 2], K[:, 1, 2] = axis[:, 1], -axis[:, 0]
+    K[:, 2, 0], K[:, 2, 1] = -axis[:, 1], axis[:, 0]
+    turn = np.eye(3) + np.sin(tilt)[:, None, None] * K + (1 - np.cos(tilt))[:, None, None] * (K @ K)
+    X_cam = np.einsum("nij,nkj->nki", turn, X_cam - centroid) + centroid
+    focal = rng.uniform(*focal_range, size=n)
+    points2D = focal[:, None, None] * X_cam[:, :, :2] / X_cam[:, :, 2:3]
+    X_world, R, t = _to_world(rng, X_cam)
+    return MinimalProblems(points2D, X_world, R, t, focal)
+
+
 @dataclass
 class PoseFocalProblem:
     """Many 2D-3D matches of one camera, with noise and outliers, and the truth."""

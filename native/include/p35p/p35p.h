@@ -30,6 +30,9 @@ enum class P35PStatus {
   kNonFinite,       // NaN or inf in the input
   kDegenerate,      // rank(D) <= 1 (Sec. 4.4): collinear / repeated points etc.
   kTemplateFailed,  // elimination template rank-deficient even after the auxiliary rotation
+  // Coplanar points seen (nearly) head-on: the focal trades off against the
+  // depth and is not determined by the input; no solutions are returned.
+  kFocalUnobservable,
 };
 
 const char* to_string(P35PStatus status);

@@ -340,7 +340,10 @@ bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
     // at best reproduce it (LO already fit those points): count it as an
     // iteration but skip the solver, which dominates the run time.
     if (best_refined && est.all_inliers(best, sample)) continue;
-    solve_p35p(xs, Xs, so, &solutions);
+    P35PStatus status;
+    solve_p35p(xs, Xs, so, &solutions, &status);
+    // A sample that does not determine the focal (a plane seen head-on) gives no model.
+    if (status != P35PStatus::kOk) continue;
     for (const CameraPoseFocal& sol : solutions) {
       if (!is_finite(sol) || !est.focal_ok(sol.focal)) continue;
       ++hypotheses;

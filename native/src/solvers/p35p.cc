@@ -37,6 +37,7 @@ const char* to_string(P35PStatus status) {
     case P35PStatus::kNonFinite: return "non-finite input";
     case P35PStatus::kDegenerate: return "degenerate configuration";
     case P35PStatus::kTemplateFailed: return "elimination template rank-deficient";
+    case P35PStatus::kFocalUnobservable: return "focal length unobservable (plane seen head-on)";
   }
   return "unknown";
 }
@@ -124,6 +125,55 @@ bool world_points_degenerate(const Eigen::Vector3d Xn[4], double tolerance) {
     }
   }
   return !(max_area > tolerance);
+}
+
+// --- planes seen head-on -----------------------------------------------------------
+
+// World points farther than this from their plane (normalised units) are not
+// coplanar; below kCoplanar they are coplanar up to rounding.
+constexpr double kNearPlanar = 1e-3;
+constexpr double kCoplanar = 1e-9;
+
+// How far the image of a plane is from an affine image of it: the residual of
+// the least-squares affine map from the 4 points' plane coordinates to their
+// image points, relative to the spread of the image points (both normalised).
+// It is first order in the perspective part of the plane's homography, i.e.
+// in sin(tilt) * extent / depth: 0 for a plane seen head-on (or from far
+// away), where the focal trades off against the depth. Returns -1 when the
+// points are not (nearly) coplanar; *distance = their largest distance from
+// the plane.
+double plane_perspective(const Eigen::Vector3d Xn[4], const double x[4], const double y[4],
+                         double* distance) {
+  // The plane through the triple of largest area.
+  Eigen::Vector3d normal = Eigen::Vector3d::Zero();
+  int origin = 0;
+  for (int a = 0; a < 4; ++a) {
+    for (int b = a + 1; b < 4; ++b) {
+      for (int c = b + 1; c < 4; ++c) {
+        const Eigen::Vector3d n = (Xn[b] - Xn[a]).cross(Xn[c] - Xn[a]);
+        if (n.squaredNorm() > normal.squaredNorm()) {
+          normal = n;
+          origin = a;
+        }
+      }
+    }
+  }
+  normal.normalize();
+  *distance = 0.0;
+  for (int i = 0; i < 4; ++i) {
+    *distance = std::max(*distance, std::abs(normal.dot(Xn[i] - Xn[origin])));
+  }
+  if (!(*distance <= kNearPlanar)) return -1.0;
+  const Eigen::Vector3d e1 = normal.unitOrthogonal(), e2 = normal.cross(e1);
+  Eigen::Matrix<double, 4, 3> A;
+  Eigen::Matrix<double, 4, 2> b;
+  for (int i = 0; i < 4; ++i) {
+    A.row(i) << e1.dot(Xn[i]), e2.dot(Xn[i]), 1.0;
+    b.row(i) << x[i], y[i];
+  }
+  const Eigen::Matrix<double, 3, 2> affine = (A.transpose() * A).ldlt().solve(A.transpose() * b);
+  const Eigen::Matrix<double, 4, 2> centred = b.rowwise() - b.colwise().mean();
+  return (b - A * affine).norm() / centred.norm();
 }
 
 // --- elimination template ----------------------------------------------------------
@@ -451,9 +501,11 @@ Candidate candidate_of(const CameraFit<double>& cam) {
 
 // --- polishing and filter ----------------------------------------------------------
 
-// Newton iterations when polishing a root, and the relative step below which
-// it has converged.
+// Newton iterations when polishing a root (more for the cluster roots of
+// planes seen nearly head-on, which start farther off), and the relative step
+// below which it has converged.
 constexpr int kPolishIterations = 3;
+constexpr int kClusterPolishIterations = 12;
 constexpr double kPolishConverged = 1e-9;
 // Largest error of the 7 used coordinates (normalised image units, ~1e-12
 // for converged roots) for a candidate to count as a solution.
@@ -514,15 +566,18 @@ void quadruple_residual(const double fp[4][generated::kRowParams], const Eigen::
 
 // Newton on the quadruple constraints: sharpens a root found through the
 // univariate polynomial, whose coefficients limit accuracy when roots cluster.
-// A step that increases the residual is not taken.
-void polish(const double fp[4][generated::kRowParams], Eigen::Vector4d* z) {
-  Eigen::Vector4d r, step;
+// monotone: a step that increases the residual ends the polishing; otherwise
+// (cluster roots, whose first steps may overshoot before Newton settles) the
+// steps go on and the point of least residual is kept.
+void polish(const double fp[4][generated::kRowParams], int iterations, bool monotone,
+            Eigen::Vector4d* z) {
+  Eigen::Vector4d current = *z, r, step;
   Eigen::Matrix4d J;
-  quadruple_residual(fp, *z, &r, &J);
-  double norm = r.squaredNorm();
-  for (int it = 0; it < kPolishIterations && norm > 0.0; ++it) {
+  quadruple_residual(fp, current, &r, &J);
+  double norm = r.squaredNorm(), best = norm;
+  for (int it = 0; it < iterations && norm > 0.0; ++it) {
     if (!solve4(J, r, &step)) return;
-    const Eigen::Vector4d next = *z - step;
+    const Eigen::Vector4d next = current - step;
     if (step.squaredNorm() <= kPolishConverged * kPolishConverged * (1.0 + next.squaredNorm())) {
       *z = next;  // quadratic convergence: the next step would be below rounding
       return;
@@ -531,11 +586,15 @@ void polish(const double fp[4][generated::kRowParams], Eigen::Vector4d* z) {
     Eigen::Matrix4d J_next;
     quadruple_residual(fp, next, &r_next, &J_next);
     const double norm_next = r_next.squaredNorm();
-    if (!(norm_next < norm)) return;
-    *z = next;
+    if (monotone && !(norm_next < norm)) return;
+    current = next;
     r = r_next;
     J = J_next;
     norm = norm_next;
+    if (norm < best) {
+      best = norm;
+      *z = current;
+    }
   }
 }
 
@@ -544,16 +603,19 @@ void polish(const double fp[4][generated::kRowParams], Eigen::Vector4d* z) {
 // constraints, z and cam updated), unless the filter is sure to reject them.
 // Then the filter in the working frame (its decision is made again in the
 // input frame on the survivors; the margin covers the rounding of the
-// transform).
+// transform). cluster: the root may be far from converged (a cluster root,
+// see solve_working_frame): no early rejection, longer polishing.
 bool accept_root(const Problem& p, const double fp[4][generated::kRowParams], bool filter,
-                 double epsilon, double z[4], CameraFit<double>* cam) {
-  if (!(cam->used_error < kAccurate)) {
-    if (filter && cam->used_error < kPrefilterConsistency &&
+                 double epsilon, bool cluster, double z[4], CameraFit<double>* cam) {
+  // Cluster roots are always polished: there the focal is ill-conditioned and
+  // a fit of the 7 coordinates to kAccurate can still leave it 1e-8 off.
+  if (cluster || !(cam->used_error < kAccurate)) {
+    if (filter && !cluster && cam->used_error < kPrefilterConsistency &&
         !(cam->filter_error <= 2.0 * epsilon * cam->focal)) {
       return false;
     }
     Eigen::Vector4d polished(z[0], z[1], z[2], z[3]);
-    polish(fp, &polished);
+    polish(fp, cluster ? kClusterPolishIterations : kPolishIterations, !cluster, &polished);
     for (int j = 0; j < 4; ++j) z[j] = polished(j);
     if (!recover_camera(p, z, cam) || !(cam->used_error < kConsistency)) return false;
   }
@@ -562,18 +624,74 @@ bool accept_root(const Problem& p, const double fp[4][generated::kRowParams], bo
 
 // --- one working frame -------------------------------------------------------------
 
+// Planes seen nearly head-on (diagnosis of issue #15): at zero tilt the focal
+// trades off against the depth, F(qx, qy) drops to rank 1 at the true
+// rotation and the true root becomes a 4-fold root of det M(qx). Near it the
+// true root sits in a cluster of 4 whose spread shrinks with the tilt. The
+// coefficients of det M(qx) are accurate to rounding (checked against a
+// quad-precision elimination of the same problems), but rounding alone moves
+// a 4-fold cluster by about eps^(1/4) ~ 1e-4: its roots come out 1e-5..1e-3
+// off, or as complex pairs and are lost to the real-root search. From 1e-3
+// off, Newton on the quadruple constraints still converges to the true root.
+// So for such inputs (cluster = true) the real roots of p' whose p is nearly
+// zero (a complex pair a +- bi with small b: p(a) ~ -p''(a) b^2 / 2) are
+// tried as well, every root is polished longer, and duplicates are dropped.
+//
+// A root of p' is tried when the pair's estimated b is below this (relative
+// to max(1, |a|)).
+constexpr double kClusterPairWidth = 1e-2;
+// Planes whose perspective measure (plane_perspective) is below this get the
+// cluster treatment.
+constexpr double kClusterPerspective = 0.02;
+// Coplanar points with a perspective measure below this: the focal is not
+// determined (kFocalUnobservable).
+constexpr double kUnobservablePerspective = 1e-5;
+// Polished roots closer than this (relative) are one solution.
+constexpr double kSameRoot = 1e-7;
+
+// The real roots of p' (p monic of degree 10) next to which p has a complex
+// pair with small imaginary part or a nearly double real root, appended to
+// roots[*count, ...) (at most 20 in all).
+void add_cluster_roots(const double p[11], double roots[20], int* count) {
+  // x p'(x) / 10: monic of degree 10, its roots those of p' and 0.
+  double xdp[11];
+  xdp[0] = 0.0;
+  for (int i = 1; i <= 10; ++i) xdp[i] = i * p[i] * 0.1;
+  double stationary[10];
+  const int num_stationary = math::real_roots_degree10(xdp, stationary);
+  double d2[9];  // p'' / 2
+  for (int i = 0; i < 9; ++i) d2[i] = 0.5 * (i + 2) * (i + 1) * p[i + 2];
+  const int num_real = *count;
+  for (int k = 0; k < num_stationary && *count < 20; ++k) {
+    const double a = stationary[k];
+    const double scale = std::max(1.0, std::abs(a));
+    const double pa = math::horner(p, 10, a), half_d2 = math::horner(d2, 8, a);
+    // b^2 ~ |p(a) / (p''(a) / 2)|.
+    if (!(std::abs(pa) <=
+          kClusterPairWidth * kClusterPairWidth * scale * scale * std::abs(half_d2))) {
+      continue;
+    }
+    bool known = false;
+    for (int r = 0; r < num_real && !known; ++r) {
+      known = std::abs(roots[r] - a) <= kSameRoot * scale;
+    }
+    if (!known) roots[(*count)++] = a;
+  }
+}
+
 // One working-frame problem, along the paper's steps: action matrix, its
 // eigenvalues qx as the real roots of det M(qx), per root the unknowns and the
 // camera, polishing and the filter. filter, epsilon: the P3.5P filter
-// (options.filter, options.epsilon). Writes the candidates (at most 10) to
+// (options.filter, options.epsilon); cluster: the input is a plane seen
+// nearly head-on (see above). Writes the candidates (at most 10) to
 // out[0, *count).
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
 // All the arithmetic of a solve, inlined (flatten): AVX2/FMA where the CPU
 // has it (chosen at load time), baseline x86-64 otherwise.
 __attribute__((target_clones("arch=x86-64-v3", "default"), flatten))
 #endif
-AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon, Candidate out[10],
-                                  int* count) {
+AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon, bool cluster,
+                                  Candidate out[10], int* count) {
   *count = 0;
   double fp[4][generated::kRowParams];
   double M[4][4][5];
@@ -582,8 +700,10 @@ AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon,
     return AttemptResult::kRankDeficient;
   }
 
-  double roots[10];
-  const int num_roots = math::real_roots_degree10(charpoly, roots);
+  double roots[20];
+  int num_roots = math::real_roots_degree10(charpoly, roots);
+  if (cluster) add_cluster_roots(charpoly, roots, &num_roots);
+  double accepted[10][4];  // polished (fc, fs, qx, qy) of the candidates
   // The roots kLanes at a time through (fc, fs, qx, qy) to cameras, then the
   // accuracy and filter decisions root by root.
   for (int first = 0; first < num_roots; first += kLanes) {
@@ -600,12 +720,36 @@ AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon,
       if (!usable[l]) continue;
       CameraFit<double> cam = lane_of(cameras, l);
       double zl[4] = {z[0][l], z[1][l], z[2][l], z[3][l]};
-      if (accept_root(p, fp, filter, epsilon, zl, &cam) && *count < 10) {
-        out[(*count)++] = candidate_of(cam);
+      if (!accept_root(p, fp, filter, epsilon, cluster, zl, &cam) || *count >= 10) continue;
+      bool duplicate = false;
+      for (int c = 0; c < *count && cluster && !duplicate; ++c) {
+        double diff = 0.0, size = 1.0;
+        for (int j = 0; j < 4; ++j) {
+          diff = std::max(diff, std::abs(zl[j] - accepted[c][j]));
+          size = std::max(size, std::abs(zl[j]));
+        }
+        duplicate = diff <= kSameRoot * size;
       }
+      if (duplicate) continue;
+      std::memcpy(accepted[*count], zl, sizeof zl);
+      out[(*count)++] = candidate_of(cam);
     }
   }
   return AttemptResult::kSolved;
+}
+
+// Whether cam is (up to rounding) one of solutions[0, end).
+bool same_camera_as_any(const CameraPoseFocal& cam, const std::vector<CameraPoseFocal>& solutions,
+                        int end) {
+  for (int k = 0; k < end; ++k) {
+    const CameraPoseFocal& other = solutions[k];
+    if (std::abs(cam.focal - other.focal) <= kSameRoot * cam.focal &&
+        (cam.R - other.R).norm() <= kSameRoot &&
+        (cam.t - other.t).norm() <= kSameRoot * std::max(cam.t.norm(), other.t.norm())) {
+      return true;
+    }
+  }
+  return false;
 }
 
 Eigen::Matrix3d axis_rotation(int axis, double angle) {
@@ -671,6 +815,14 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
     *status = P35PStatus::kDegenerate;
     return 0;
   }
+  double plane_distance;
+  const double perspective = plane_perspective(Xn, base.x, base.y, &plane_distance);
+  if (perspective >= 0.0 && perspective < kUnobservablePerspective &&
+      plane_distance <= kCoplanar + tolerance) {
+    *status = P35PStatus::kFocalUnobservable;
+    return 0;
+  }
+  const bool cluster = perspective >= 0.0 && perspective < kClusterPerspective;
 
   // Auxiliary world rotations (Sec. 4.4): the first frame whose D is not
   // (nearly) rank 2 is solved; the next is tried if its template turns out
@@ -690,6 +842,11 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
   bool tried[kNumAux] = {false, false, false, false};
   bool any_usable = false;
   int evaluated = 0;
+  // A plane seen nearly head-on is solved in two frames: a cluster root lost
+  // in one (its spread in qx depends on the frame) is usually found in the
+  // other. Solutions of the second frame found by the first are dropped.
+  const int frames_wanted = cluster ? 2 : 1;
+  int solved_frames = 0, first_solution = 0;
   for (int attempt = 0; attempt < kNumAux; ++attempt) {
     // Next frame: the first untried one whose D has rank 3, else the best
     // untried one (frames are set up and measured only when needed).
@@ -724,7 +881,7 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
     Candidate candidates[10];
     int num_candidates = 0;
     const AttemptResult result = solve_working_frame(frames[pick], options.filter, options.epsilon,
-                                                     candidates, &num_candidates);
+                                                     cluster, candidates, &num_candidates);
     for (int k = 0; k < num_candidates; ++k) {
       const Candidate& c = candidates[k];
       CameraPoseFocal cam;
@@ -744,12 +901,14 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
         for (int i = 0; i < 4; ++i) in_front = in_front && (cam.R * X[i] + cam.t)(2) > 0.0;
         if (!in_front) continue;
       }
-      solutions->push_back(cam);
+      if (!same_camera_as_any(cam, *solutions, first_solution)) solutions->push_back(cam);
     }
-    if (result == AttemptResult::kSolved) {
-      *status = P35PStatus::kOk;
-      return static_cast<int>(solutions->size());
-    }
+    if (result == AttemptResult::kSolved && ++solved_frames == frames_wanted) break;
+    first_solution = static_cast<int>(solutions->size());
+  }
+  if (solved_frames > 0) {
+    *status = P35PStatus::kOk;
+    return static_cast<int>(solutions->size());
   }
   // rank(D) <= 1 in every frame: unsolvable (Sec. 4.4).
   *status = any_usable ? P35PStatus::kTemplateFailed : P35PStatus::kDegenerate;
