@@ -506,6 +506,7 @@ Candidate candidate_of(const CameraFit<double>& cam) {
 // below which it has converged.
 constexpr int kPolishIterations = 3;
 constexpr int kClusterPolishIterations = 12;
+constexpr int kPolishPatience = 3;
 constexpr double kPolishConverged = 1e-9;
 // Largest error of the 7 used coordinates (normalised image units, ~1e-12
 // for converged roots) for a candidate to count as a solution.
@@ -568,14 +569,16 @@ void quadruple_residual(const double fp[4][generated::kRowParams], const Eigen::
 // univariate polynomial, whose coefficients limit accuracy when roots cluster.
 // monotone: a step that increases the residual ends the polishing; otherwise
 // (cluster roots, whose first steps may overshoot before Newton settles) the
-// steps go on and the point of least residual is kept.
+// steps go on until kPolishPatience steps in a row fail to lower the least
+// residual, and the point of least residual is kept.
 void polish(const double fp[4][generated::kRowParams], int iterations, bool monotone,
             Eigen::Vector4d* z) {
   Eigen::Vector4d current = *z, r, step;
   Eigen::Matrix4d J;
   quadruple_residual(fp, current, &r, &J);
   double norm = r.squaredNorm(), best = norm;
-  for (int it = 0; it < iterations && norm > 0.0; ++it) {
+  int last_best = 0;  // steps done when the least residual was reached
+  for (int it = 0; it < iterations && norm > 0.0 && it - last_best < kPolishPatience; ++it) {
     if (!solve4(J, r, &step)) return;
     const Eigen::Vector4d next = current - step;
     if (step.squaredNorm() <= kPolishConverged * kPolishConverged * (1.0 + next.squaredNorm())) {
@@ -594,6 +597,7 @@ void polish(const double fp[4][generated::kRowParams], int iterations, bool mono
     if (norm < best) {
       best = norm;
       *z = current;
+      last_best = it + 1;
     }
   }
 }
