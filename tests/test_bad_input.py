@@ -532,7 +532,7 @@ def pause_after(owner, name):
 # writing: model 0 and its points.ply are in the temporary sparse directory.
 hooks = {
     "features": (pycolmap, "extract_features"),
-    "matching": (pycolmap, "match_exhaustive"),
+    "matching": (pycolmap, "verify_matches"),
     "mapping": (p35p_sfm.reconstruct, "run_mapper"),
     "writing": (p35p_sfm.export, "write_point_cloud"),
 }

@@ -71,7 +71,7 @@ def test_extract_then_match_and_nothing_is_redone(
     assert num_verified >= 10
 
     # A second run finds everything in place and calls no pycolmap step at all.
-    for step in ("import_images", "extract_features", "match_exhaustive", "match_sequential", "match_vocabtree"):
+    for step in ("import_images", "extract_features", "match_image_pairs", "verify_matches"):
         monkeypatch.setattr(pycolmap, step, refuse)
     assert extract_features(rendered, database, FEATURES) == names
     match_features(database, MATCHING)
