@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 
@@ -34,6 +35,7 @@ class MapperConfig:
     init_max_homography_ratio: float = 0.8
     # Registration of the next images
     abs_pose_max_error: float = 8.0  # pixels, RANSAC inlier threshold
+    abs_pose_refinement_error_factor: float = 1.0  # P3.5P final refinement on points within this x max error
     abs_pose_min_num_inliers: int = 30
     abs_pose_min_inlier_ratio: float = 0.25
     max_reg_trials: int = 3  # attempts per image and model; retried only after the model changed
@@ -140,6 +142,10 @@ class MapperConfig:
             raise ValueError("num_threads must be -1 (all cores) or positive")
         if self.ba_distortion_min_radius < 0 or self.ba_distortion_min_observations < 0:
             raise ValueError("ba_distortion_min_radius and ba_distortion_min_observations must be non-negative")
+        if not 1 <= self.abs_pose_refinement_error_factor < math.inf:
+            raise ValueError(
+                f"abs_pose_refinement_error_factor must be finite and at least 1, got {self.abs_pose_refinement_error_factor}"
+            )
         if not self.focal_sigma_principal_point >= 0:
             raise ValueError(
                 f"focal_sigma_principal_point must be non-negative, got {self.focal_sigma_principal_point}"

@@ -146,6 +146,7 @@ def _ransac_options(
         max_focal=config.max_focal_ratio * size,
         focal_prior=focal_prior,
         focal_prior_sigma=config.exif_focal_sigma,
+        refinement_error_factor=config.abs_pose_refinement_error_factor,
     )
 
 
