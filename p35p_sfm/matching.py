@@ -162,9 +162,7 @@ def match_features(database_path: Path, config: MatchingConfig, image_dir: Path 
         _, missing = plan_missing_pairs(database_path, config, Path(scratch), image_dir)
         if not missing:
             return
-        # The planned pairs in their planned orientation, as the Ray shards match them: a pair's
-        # matches (their order) depend on which image is the first, and pycolmap's own
-        # retrieval matcher meets a few pairs the other way round.
+        # Through match_pairs, as the Ray shards: its result does not depend on the batching.
         with pycolmap.Database.open(database_path) as db:
             names = {image.image_id: image.name for image in db.read_all_images()}
         match_pairs(database_path, [(names[a], names[b]) for a, b in missing], config, Path(scratch))
@@ -198,8 +196,8 @@ def plan_pairs(
     """The method and the image id pairs it matches in the database (each pair once, smaller id
     first, sorted).
 
-    A vocabulary trained on the collection is written to ``scratch_dir``. Raises PipelineError when the database is missing or has fewer than two images
-    with features.
+    A vocabulary trained on the collection is written to ``scratch_dir``. Raises PipelineError
+    when the database is missing or has fewer than two images with features.
     """
     database_path = Path(database_path)
     if not database_path.is_file():
@@ -278,8 +276,9 @@ def match_pairs(working: Path, pairs: Sequence[tuple[str, str]], matching: Match
             images = {image.name: image for image in db.read_all_images()}
             aliases = {name: f"p35p-alias-{images[name].image_id}" for name in spaced}
             _rename_images(db, images, aliases)
+    aliased = [(aliases.get(a, a), aliases.get(b, b)) for a, b in pairs]
     pairs_path = scratch_dir / "pairs.txt"
-    pairs_path.write_text("".join(f"{aliases.get(a, a)} {aliases.get(b, b)}\n" for a, b in pairs))
+    pairs_path.write_text("".join(f"{a} {b}\n" for a, b in aliased))
     try:
         # Matched, put in a canonical order, then verified: the order in which pycolmap's matcher
         # lists a pair's matches, and which image it takes first, depend on what else its batch
@@ -294,7 +293,7 @@ def match_pairs(working: Path, pairs: Sequence[tuple[str, str]], matching: Match
             two_view_geometry_options(matching),
             device=pycolmap.Device.cpu,
         )
-        canonical = _sort_matches(working, [(aliases.get(a, a), aliases.get(b, b)) for a, b in pairs])
+        canonical = _sort_matches(working, aliased)
         pairs_path.write_text("".join(f"{a} {b}\n" for a, b in canonical))
         pycolmap.verify_matches(working, pairs_path, two_view_geometry_options(matching))
     finally:

@@ -59,7 +59,8 @@ def residual_variance(rec: pycolmap.Reconstruction) -> float:
 def _add_principal_point_priors(
     problem: pyceres.Problem, rec: pycolmap.Reconstruction, camera_ids: set[int], sigma_ratio: float
 ) -> list[pyceres.CostFunction]:
-    """A prior on each refined camera's principal point, centred on its value, σ = ``sigma_ratio``·max(w, h).
+    """A prior on the principal point of each of ``camera_ids`` (cameras the problem refines),
+    centred on its value, σ = ``sigma_ratio``·max(w, h).
 
     The adjustments hold the principal point at the image centre; the true one is elsewhere by
     an unknown amount, and a focal length that trades off against it (a narrow field of view)
@@ -70,8 +71,6 @@ def _add_principal_point_priors(
     for camera_id in sorted(camera_ids):
         camera = rec.cameras[camera_id]
         params = camera.params
-        if not problem.has_parameter_block(params) or problem.is_parameter_block_constant(params):
-            continue
         sigma = sigma_ratio * max(camera.width, camera.height)
         linear = [(int(i), float(params[i]), sigma) for i in camera.principal_point_idxs()]
         cost = intrinsics_prior(np.array(params), [], None, 1.0, linear)
@@ -123,9 +122,8 @@ def focal_sigmas(
     scale = max(1.0, residual_variance(rec))
     if pp_sigma > 0:
         # σ in the problem such that, after the scaling below, it is σ_pp itself.
-        priors.costs += _add_principal_point_priors(
-            adjuster.problem, rec, variable_cameras, pp_sigma / math.sqrt(scale)
-        )
+        refined = variable_cameras & priors.constant_idxs.keys()  # those add_intrinsics_priors found refined
+        priors.costs += _add_principal_point_priors(adjuster.problem, rec, refined, pp_sigma / math.sqrt(scale))
     covariance = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), rec, adjuster)
     if covariance is None:
         logger.warning("focal uncertainty: the covariance of the final adjustment could not be computed")
