@@ -14,7 +14,7 @@ import pytest
 from p35p_sfm.geometry import relative_focal_sigma
 from p35p_sfm.mapper import MapperConfig, MappingSession, run_mapper
 from p35p_sfm.mapper.bundle import refine_globally
-from p35p_sfm.mapper.initial_pair import _find_initial_pair, pair_fixes_focals
+from p35p_sfm.mapper.initial_pair import InitOutcome, _find_initial_pair, _initialize, pair_fixes_focals
 from p35p_sfm.mapper.registration import revisit_focals
 from p35p_sfm.synthetic import synthesize_scene_database
 
@@ -82,6 +82,26 @@ def test_a_planar_pair_is_the_last_resort(planar_and_general, tmp_path: Path) ->
     assert found is not None
     assert not pair_fixes_focals(session, found[0], found[1])
     session.end_model(discard=True)
+
+
+def test_a_pair_that_keeps_fewer_points_than_its_inliers_is_passed_over(tmp_path: Path) -> None:
+    """The pair is found on its two-view inliers; its points are those at ``init_min_tri_angle``
+    or more. Fewer points than the inliers asked for: thin structure, the next pair is tried,
+    and the relaxed requirements still start a model."""
+    database = tmp_path / "scene.db"
+    synthesize_scene_database(database, num_images=6, num_points3D=350, seed=5)
+    # The synthetic pairs see their points at wide angles: at 70° some of the first pair's
+    # 350 inliers fall under the angle (294 points kept), none of them at the default 16°.
+    strict = MapperConfig(init_min_tri_angle=70.0, init_min_num_inliers=300, init_num_relaxations=0)
+    session = _session(database, strict)
+    assert _initialize(session) is InitOutcome.PAIR_FAILED
+    assert 0 < session.reconstruction.num_points3D() < 300
+    session.end_model(discard=True)
+    session = _session(database, dataclasses.replace(strict, init_min_num_inliers=250))
+    assert _initialize(session) is InitOutcome.INITIALIZED
+    session.end_model(discard=True)
+    models = run_mapper(database, None, dataclasses.replace(strict, init_num_relaxations=1))
+    assert len(models) == 1 and models[0].num_reg_images() == 6
 
 
 def test_relative_focal_sigma_grows_for_a_narrow_far_view() -> None:
