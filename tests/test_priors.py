@@ -13,6 +13,7 @@ import pytest
 from p35p_sfm.evaluate import evaluate_model
 from p35p_sfm.events import ModelFinished
 from p35p_sfm.mapper import MapperConfig, run_mapper
+from p35p_sfm.mapper.options import _ba_options
 from p35p_sfm.mapper.priors import add_intrinsics_priors, distortion_observable, intrinsics_prior
 from p35p_sfm.synthetic import synthesize_scene_database
 
@@ -164,3 +165,37 @@ def test_bundle_adjustment_problems_hold_no_python_cost_function(tmp_path: Path)
     report = add_intrinsics_priors(adjuster.problem, rec, config, options, cache)
     assert report.num_focal_priors == report.num_distortion_priors == len(rec.cameras) == 5
     assert all(type(cost) is pyceres.CostFunction for cost in report.costs)  # C++, not a Python subclass
+
+
+def test_focal_bounds_hold_in_the_adjustment(tmp_path: Path) -> None:
+    """A focal whose data lie beyond ``max_focal_ratio`` ends on the bound, not past it, with the
+    adjustment options the mapper uses (no line search after each step: the step is projected)."""
+    database = tmp_path / "scene.db"
+    truth = synthesize_scene_database(database, num_images=6, focal_factors=[1.0, 2.0, 0.8, 1.0, 1.5, 0.9], seed=6)
+    size = max(truth.cameras[1].width, truth.cameras[1].height)
+    true_focals = {c: camera.focal_length for c, camera in truth.cameras.items()}
+    longest = max(true_focals, key=true_focals.get)  # 2.4 × size
+    upper = 1.5 * size
+
+    def adjust(config: MapperConfig) -> pycolmap.Reconstruction:
+        rec = pycolmap.Reconstruction(truth)
+        options = _ba_options(config, "global")
+        ba_config = pycolmap.BundleAdjustmentConfig()
+        for image_id in rec.reg_image_ids():
+            ba_config.add_image(image_id)
+        ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+        for camera in rec.cameras.values():  # start inside the bounds, 5 % short
+            camera.params = np.array([min(0.95 * camera.focal_length, upper), *camera.params[1:]])
+        adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec)
+        report = add_intrinsics_priors(adjuster.problem, rec, config, options)
+        assert adjuster.solve().is_solution_usable()
+        del report  # its manifolds had to outlive the solve
+        return rec
+
+    config = MapperConfig(max_focal_ratio=upper / size, num_threads=1)
+    assert _ba_options(config, "global").ceres.solver_options.max_num_line_search_step_size_iterations == 0
+    bounded = adjust(config)
+    assert all(camera.focal_length <= upper for camera in bounded.cameras.values())
+    assert bounded.cameras[longest].focal_length == pytest.approx(upper, rel=1e-9)  # the data push it there
+    free = adjust(dataclasses.replace(config, ba_priors=False))  # no bounds: it goes where the data say
+    assert free.cameras[longest].focal_length == pytest.approx(true_focals[longest], rel=0.01)

@@ -205,6 +205,10 @@ def _ba_options(config: MapperConfig, scope: str, *, robust: bool = False) -> py
     solver.function_tolerance = 0.0
     solver.parameter_tolerance = 0.0
     solver.max_linear_solver_iterations = 100
+    # Ceres runs a projected line search after every step of a problem with parameter bounds
+    # (ours: mapper.priors), costing +35 % per iteration; the step is projected onto the bounds
+    # anyway, and on our scenes the search changed no result (docs/benchmarks.md).
+    solver.max_num_line_search_step_size_iterations = 0
     if scope == "local":
         # Loose tolerance: the local problem is re-solved after every registration anyway.
         solver.gradient_tolerance = 10.0
