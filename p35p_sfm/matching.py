@@ -9,8 +9,11 @@ are kept; when all of them are, the step does nothing.
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
 import re
+import shutil
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -150,6 +153,45 @@ def train_visual_index(
     return index
 
 
+def collection_vocabulary(database_path: Path, config: MatchingConfig, scratch_dir: Path) -> Path:
+    """The vocabulary trained on the database's descriptors, kept beside the database.
+
+    Stored as ``<database name>.vocabulary-<key>.bin``, the key a hash of every image's name and
+    descriptors and of the training settings: the matching step and a later ``reconstruct``
+    (which checks that every pair is matched) then retrieve with one vocabulary, so they plan
+    the same pairs, and the second does not train again (minutes at a few hundred images). A
+    vocabulary of other features is replaced. Where the database's folder cannot be written,
+    the vocabulary is trained into ``scratch_dir`` instead (training is seeded: the same
+    descriptors give the same vocabulary).
+    """
+    digest = hashlib.sha256(f"v1 {config.vocabtree_num_visual_words}".encode())
+    descriptors = []
+    with pycolmap.Database.open(database_path) as db:
+        for image in sorted(db.read_all_images(), key=lambda image: image.image_id):
+            if db.exists_descriptors(image.image_id):
+                data = np.ascontiguousarray(db.read_descriptors(image.image_id).data)
+                digest.update(image.name.encode() + b"\0" + data.tobytes())
+                descriptors.append(data)
+    stem = f"{database_path.name}.vocabulary-"
+    path = database_path.with_name(f"{stem}{digest.hexdigest()[:16]}.bin")
+    if path.is_file():
+        logger.info("reusing the visual index %s", path)
+        return path
+    trained = Path(scratch_dir) / "vocabulary.bin"
+    train_visual_index(descriptors, config.vocabtree_num_visual_words, config.num_threads, trained)
+    try:
+        partial = path.with_name(path.name + ".partial")
+        shutil.copyfile(trained, partial)
+        os.replace(partial, path)  # whole or absent, never half written
+    except OSError as error:
+        logger.warning("cannot keep the visual index beside %s (%s): using it for this run only", database_path, error)
+        return trained
+    for stale in database_path.parent.glob(f"{stem}*.bin"):
+        if stale != path:
+            stale.unlink(missing_ok=True)
+    return path
+
+
 def match_features(database_path: Path, config: MatchingConfig, image_dir: Path | None = None) -> None:
     """Match and geometrically verify the image pairs of the database at ``database_path`` (CPU).
 
@@ -244,18 +286,9 @@ def _pairing_options(config: MatchingConfig, method: Method, database_path: Path
         options = pycolmap.VocabTreePairingOptions()
         options.num_images = config.vocabtree_num_images + 1  # the image itself is its best match
         options.num_threads = config.num_threads
-        if config.vocabtree_path:
-            options.vocab_tree_path = config.vocabtree_path
-        else:
-            with pycolmap.Database.open(database_path) as db:
-                descriptors = [
-                    db.read_descriptors(image.image_id).data
-                    for image in db.read_all_images()
-                    if db.exists_descriptors(image.image_id)
-                ]
-            path = Path(scratch_dir) / "vocabulary.bin"
-            train_visual_index(descriptors, config.vocabtree_num_visual_words, config.num_threads, path)
-            options.vocab_tree_path = str(path)
+        options.vocab_tree_path = config.vocabtree_path or str(
+            collection_vocabulary(database_path, config, scratch_dir)
+        )
         return options
     options = pycolmap.SequentialPairingOptions()
     options.overlap = config.sequential_overlap

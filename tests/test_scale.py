@@ -69,6 +69,30 @@ def test_auto_retrieves_pairs_of_shuffled_names_and_every_image_registers(strip,
     assert found >= 0.7
 
 
+def test_the_trained_vocabulary_is_kept_beside_the_database(small: Path, tmp_path: Path, monkeypatch) -> None:
+    """Matching and a later reconstruct retrieve with one vocabulary (no second training, the same
+    pairs); new features give a new one, which replaces the old."""
+    database = tmp_path / "db" / "database.db"
+    database.parent.mkdir()
+    names = sorted(p.name for p in small.iterdir())
+    extract_features_parallel(small, database, FEATURES, ParallelConfig(), image_names=names[:8])
+    config = MatchingConfig(method="vocabtree", vocabtree_num_images=4, num_threads=2)
+    trained = []
+    train = matching.train_visual_index
+    monkeypatch.setattr(matching, "train_visual_index", lambda *a, **k: trained.append(1) or train(*a, **k))
+    first = matching.plan_pairs(database, config, tmp_path)
+    kept = list(database.parent.glob("database.db.vocabulary-*.bin"))
+    assert len(trained) == 1 and len(kept) == 1
+    assert matching.plan_pairs(database, config, tmp_path) == first  # reused, not trained again
+    assert len(trained) == 1
+    extract_features_parallel(small, database, FEATURES, ParallelConfig(), image_names=names[:10])
+    matching.plan_pairs(database, config, tmp_path)
+    assert len(trained) == 2
+    again = list(database.parent.glob("database.db.vocabulary-*.bin"))
+    assert len(again) == 1 and again != kept
+    assert not list(database.parent.glob("*.partial"))
+
+
 def _table(database: Path, table: str, key: str) -> dict:
     """Rows of ``table`` keyed by image name(s) instead of ids (sorted, comparable)."""
     with sqlite3.connect(database) as db:
