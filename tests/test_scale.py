@@ -91,6 +91,16 @@ def test_the_trained_vocabulary_is_kept_beside_the_database(small: Path, tmp_pat
     again = list(database.parent.glob("database.db.vocabulary-*.bin"))
     assert len(again) == 1 and again != kept
     assert not list(database.parent.glob("*.partial"))
+    # A folder that cannot take it: the vocabulary serves this run from the scratch folder.
+    again[0].unlink()
+
+    def refuse(*args) -> None:
+        raise PermissionError("read-only")
+
+    monkeypatch.setattr(matching.os, "replace", refuse)
+    path = matching.collection_vocabulary(database, config, tmp_path)
+    assert path.parent == tmp_path and path.is_file()
+    assert not list(database.parent.glob("database.db.vocabulary-*"))
 
 
 def _table(database: Path, table: str, key: str) -> dict:
