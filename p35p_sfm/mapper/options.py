@@ -19,7 +19,7 @@ class MapperConfig:
     # Database
     min_num_matches: int = 15  # image pairs with fewer verified matches are ignored
     # Initial pair
-    init_min_num_inliers: int = 100
+    init_min_num_inliers: int = 100  # two-view inliers an initial pair needs, and 3D points it must keep
     init_max_error: float = 4.0  # pixels
     init_max_forward_motion: float = 0.95
     init_min_tri_angle: float = 16.0  # degrees
