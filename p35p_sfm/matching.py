@@ -9,10 +9,8 @@ are kept; when all of them are, the step does nothing.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import logging
-import os
 import re
 import shutil
 import tempfile
@@ -26,6 +24,7 @@ import pycolmap
 
 from .errors import PipelineError
 from .features import keypoint_counts
+from .io import atomic_path
 
 logger = logging.getLogger(__name__)
 
@@ -180,13 +179,10 @@ def collection_vocabulary(database_path: Path, config: MatchingConfig, scratch_d
         return path
     trained = Path(scratch_dir) / "vocabulary.bin"
     train_visual_index(descriptors, config.vocabtree_num_visual_words, config.num_threads, trained)
-    partial = path.with_name(path.name + ".partial")
     try:
-        shutil.copyfile(trained, partial)
-        os.replace(partial, path)  # whole or absent, never half written
+        with atomic_path(path) as tmp:  # whole or absent, never half written
+            shutil.copyfile(trained, tmp)
     except OSError as error:
-        with contextlib.suppress(OSError):
-            partial.unlink(missing_ok=True)
         logger.warning("cannot keep the visual index beside %s (%s): using it for this run only", database_path, error)
         return trained
     for stale in database_path.parent.glob(f"{stem}*.bin"):

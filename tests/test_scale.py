@@ -90,14 +90,14 @@ def test_the_trained_vocabulary_is_kept_beside_the_database(small: Path, tmp_pat
     assert len(trained) == 2
     again = list(database.parent.glob("database.db.vocabulary-*.bin"))
     assert len(again) == 1 and again != kept
-    assert not list(database.parent.glob("*.partial"))
+    assert not [p for p in database.parent.iterdir() if ".tmp" in p.name]
     # A folder that cannot take it: the vocabulary serves this run from the scratch folder.
     again[0].unlink()
 
     def refuse(*args) -> None:
         raise PermissionError("read-only")
 
-    monkeypatch.setattr(matching.os, "replace", refuse)
+    monkeypatch.setattr(os, "replace", refuse)
     path = matching.collection_vocabulary(database, config, tmp_path)
     assert path.parent == tmp_path and path.is_file()
     assert not list(database.parent.glob("database.db.vocabulary-*"))
