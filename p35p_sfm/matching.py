@@ -9,6 +9,7 @@ are kept; when all of them are, the step does nothing.
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import logging
 import re
@@ -185,7 +186,7 @@ def collection_vocabulary(database_path: Path, config: MatchingConfig, scratch_d
     except OSError as error:
         logger.warning("cannot keep the visual index beside %s (%s): using it for this run only", database_path, error)
         return trained
-    for stale in database_path.parent.glob(f"{stem}*.bin"):
+    for stale in database_path.parent.glob(f"{glob.escape(stem)}*.bin"):  # the name may hold [ or *
         if stale != path:
             stale.unlink(missing_ok=True)
     return path
@@ -237,8 +238,9 @@ def plan_pairs(
     """The method and the image id pairs it matches in the database (each pair once, smaller id
     first, sorted).
 
-    A vocabulary trained on the collection is written to ``scratch_dir``. Raises PipelineError
-    when the database is missing or has fewer than two images with features.
+    Retrieval uses the collection's vocabulary (:func:`collection_vocabulary`, trained once and
+    kept beside the database). Raises PipelineError when the database is missing or has fewer
+    than two images with features.
     """
     database_path = Path(database_path)
     if not database_path.is_file():
