@@ -286,7 +286,11 @@ def _pairing_options(config: MatchingConfig, method: Method, database_path: Path
     if method == "vocabtree":
         options = pycolmap.VocabTreePairingOptions()
         options.num_images = config.vocabtree_num_images + 1  # the image itself is its best match
-        options.num_threads = config.num_threads
+        # One thread: pycolmap 4.2.1's concurrent vocabulary-tree queries do not always return
+        # the same neighbours (8 plans of one 8-image database differed in 7 of 25 trials on
+        # 2 threads, in none of 25 on one), and the plan must not vary between runs, steps or
+        # backends. It costs 35 s instead of 18 s at 300 images.
+        options.num_threads = 1
         options.vocab_tree_path = config.vocabtree_path or str(
             collection_vocabulary(database_path, config, scratch_dir)
         )

@@ -83,7 +83,9 @@ def test_the_trained_vocabulary_is_kept_beside_the_database(small: Path, tmp_pat
     first = matching.plan_pairs(database, config, tmp_path)
     kept = list(database.parent.glob("database.db.vocabulary-*.bin"))
     assert len(trained) == 1 and len(kept) == 1
-    assert matching.plan_pairs(database, config, tmp_path) == first  # reused, not trained again
+    # Reused, not trained again; and retrieval plans one list every time (on 2 threads
+    # pycolmap's queries differed in 7 of 25 such runs of 8 plans).
+    assert all(matching.plan_pairs(database, config, tmp_path) == first for _ in range(7))
     assert len(trained) == 1
     extract_features_parallel(small, database, FEATURES, ParallelConfig(), image_names=names[:10])
     matching.plan_pairs(database, config, tmp_path)
