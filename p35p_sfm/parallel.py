@@ -39,8 +39,8 @@ class ParallelConfig:
     backend: Literal["local", "ray"] = "local"
     address: str = ""  # ray: "" starts an embedded Ray on this machine; "auto" or host:port joins a cluster
     workers: int = 2  # ray: tasks running at a time (each uses one CPU)
-    images_per_task: int = 8  # ray: images per feature-extraction task
-    pairs_per_task: int = 100  # ray: image pairs per matching task
+    images_per_task: int = 8  # ray: at most this many images per feature-extraction task
+    pairs_per_task: int = 400  # ray: at most this many image pairs per matching task
     max_retries: int = 3  # ray: retries of a task that failed or whose worker died
 
     def __post_init__(self) -> None:
@@ -76,7 +76,7 @@ def extract_features_parallel(
     ) -> None:
         with sqlite3.connect(database_path) as db:
             ids = dict(db.execute("SELECT name, image_id FROM images"))
-        shards = [names[k : k + parallel.images_per_task] for k in range(0, len(names), parallel.images_per_task)]
+        shards = even_shards(names, parallel.images_per_task, parallel.workers)
         done = 0
         if progress is not None:
             progress(0, len(names))
@@ -118,16 +118,13 @@ def match_features_parallel(
         _, missing = plan_missing_pairs(database_path, matching, Path(scratch), image_dir)
     if not missing:
         return
-    logger.info("%d matching task(s) on Ray", -(-len(missing) // parallel.pairs_per_task))
     with sqlite3.connect(database_path) as db:
         names = dict(db.execute("SELECT image_id, name FROM images"))
     snapshot = database_path.with_name(database_path.name + ".features-snapshot")
     _features_snapshot(database_path, snapshot)
     try:
-        shards = [
-            [(names[a], names[b]) for a, b in missing[k : k + parallel.pairs_per_task]]
-            for k in range(0, len(missing), parallel.pairs_per_task)
-        ]
+        shards = even_shards([(names[a], names[b]) for a, b in missing], parallel.pairs_per_task, parallel.workers)
+        logger.info("%d matching task(s) on Ray", len(shards))
         single_threaded = MatchingConfig(**{**matching.__dict__, "num_threads": 1})
         run_tasks(
             task or match_shard,
@@ -137,6 +134,16 @@ def match_features_parallel(
         )
     finally:
         snapshot.unlink(missing_ok=True)
+
+
+def even_shards(items: Sequence[Any], per_task: int, workers: int) -> list[list[Any]]:
+    """``items`` cut into consecutive shards of at most ``per_task``, as equal as can be, their
+    number a multiple of ``workers`` where there are enough items: the last round of tasks keeps
+    every worker busy (a lone last task left one of two workers idle for its whole length)."""
+    count = -(-len(items) // per_task)
+    count = min(len(items), -(-count // workers) * workers)
+    bounds = [round(k * len(items) / count) for k in range(count + 1)] if count else [0]
+    return [list(items[a:b]) for a, b in zip(bounds, bounds[1:])]
 
 
 def extract_shard(image_dir: Path, names: Sequence[str], config: FeaturesConfig) -> Rows:

@@ -103,6 +103,10 @@ def tilt_rows(runs: int) -> list[dict]:
         problems = make_tilted_plane_problems(np.random.default_rng(15 + lo), runs, (lo, hi))
         batch = solve_p35p_batch(problems.points2D, problems.points3D)
         ours = log_delta([batch.focal[batch.problem_index == k] for k in range(runs)], problems.focal)
+        # Filtered solutions whose focal is wrong yet whose 8th coordinate fits to a small share
+        # of f: no filter that tolerates that much image noise can drop them.
+        wrong = np.abs(np.log(batch.focal / problems.focal[batch.problem_index])) > 1e-4
+        fit = batch.residual / batch.focal
         strict = solve_p35p_batch(problems.points2D, problems.points3D, epsilon=1e-3)
         unobservable = sum(
             p35p_status(x, X) == P35PStatus.focal_unobservable for x, X in zip(problems.points2D, problems.points3D)
@@ -116,6 +120,8 @@ def tilt_rows(runs: int) -> list[dict]:
                 "success_1e-4": float(np.mean(ours < -4)),
                 "mean_solutions_filtered": len(batch.focal) / runs,
                 "mean_solutions_eps_1e-3": len(strict.focal) / runs,
+                "wrong_fitting_1e-3": float(np.sum(wrong & (fit < 1e-3)) / runs),
+                "wrong_fitting_1e-4": float(np.sum(wrong & (fit < 1e-4)) / runs),
                 "unobservable": unobservable / runs,
                 "poselib_success_1e-8": float(np.mean(theirs < -8)),
                 "poselib_success_1e-4": float(np.mean(theirs < -4)),

@@ -105,6 +105,19 @@ def test_the_trained_vocabulary_is_kept_beside_the_database(small: Path, tmp_pat
     assert not list(database.parent.glob("database.db.vocabulary-*"))
 
 
+@pytest.mark.parametrize(
+    ("count", "per_task", "workers"), [(7327, 400, 2), (300, 8, 2), (5, 8, 2), (1, 8, 4), (0, 8, 2)]
+)
+def test_shards_are_even_and_keep_every_worker_busy(count: int, per_task: int, workers: int) -> None:
+    items = list(range(count))
+    shards = parallel.even_shards(items, per_task, workers)
+    assert [i for shard in shards for i in shard] == items  # all of them, once, in order
+    assert all(1 <= len(shard) <= per_task for shard in shards)
+    if shards:
+        assert max(map(len, shards)) - min(map(len, shards)) <= 1
+        assert len(shards) % workers == 0 or len(shards) == count
+
+
 def _table(database: Path, table: str, key: str) -> dict:
     """Rows of ``table`` keyed by image name(s) instead of ids (sorted, comparable)."""
     with sqlite3.connect(database) as db:
