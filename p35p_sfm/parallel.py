@@ -140,9 +140,11 @@ def even_shards(items: Sequence[Any], per_task: int, workers: int) -> list[list[
     """``items`` cut into consecutive shards of at most ``per_task``, as equal as can be, their
     number a multiple of ``workers`` where there are enough items: the last round of tasks keeps
     every worker busy (a lone last task left one of two workers idle for its whole length)."""
+    if not items:
+        return []
     count = -(-len(items) // per_task)
     count = min(len(items), -(-count // workers) * workers)
-    bounds = [round(k * len(items) / count) for k in range(count + 1)] if count else [0]
+    bounds = [round(k * len(items) / count) for k in range(count + 1)]
     return [list(items[a:b]) for a, b in zip(bounds, bounds[1:])]
 
 
