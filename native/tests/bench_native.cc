@@ -131,12 +131,18 @@ void bench_estimator(bool quick) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  // --solves N: only the filtered solver benchmarks, one pass over N samples
-  // each (for instruction counts under callgrind).
+  // --solves N [general|coplanar]: only the filtered solver benchmarks (or
+  // the one named), one pass over N samples each (for instruction counts
+  // under callgrind).
   if (argc > 2 && std::strcmp(argv[1], "--solves") == 0) {
     const int n = std::max(1, std::atoi(argv[2]));
-    bench_solve_p35p("general", false, true, n, 1);
-    bench_solve_p35p("coplanar", true, true, n, 1);
+    const char* only = argc > 3 ? argv[3] : "";
+    if (*only && std::strcmp(only, "general") != 0 && std::strcmp(only, "coplanar") != 0) {
+      std::fprintf(stderr, "bench_native: --solves N takes general or coplanar, not %s\n", only);
+      return 2;
+    }
+    if (std::strcmp(only, "coplanar") != 0) bench_solve_p35p("general", false, true, n, 1);
+    if (std::strcmp(only, "general") != 0) bench_solve_p35p("coplanar", true, true, n, 1);
     return 0;
   }
   const bool quick = argc > 1 && std::strcmp(argv[1], "--quick") == 0;

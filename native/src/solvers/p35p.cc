@@ -113,18 +113,33 @@ void degeneracy_measures(const Problem& p, double* volume, double* area) {
   }
 }
 
-// Coincident or collinear (normalised) world points, up to tolerance.
-bool world_points_degenerate(const Eigen::Vector3d Xn[4], double tolerance) {
-  double max_area = 0.0;
+// The plane through the triple of largest area of the (normalised) world
+// points: its normal (unnormalised, twice the area) and the triple's first
+// point.
+struct LargestTriangle {
+  Eigen::Vector3d normal = Eigen::Vector3d::Zero();
+  int origin = 0;
+};
+
+// Coincident or collinear (normalised) world points, up to tolerance. Fills
+// *largest (when not degenerate).
+bool world_points_degenerate(const Eigen::Vector3d Xn[4], double tolerance,
+                             LargestTriangle* largest) {
+  double max_area2 = 0.0;
   for (int a = 0; a < 4; ++a) {
     for (int b = a + 1; b < 4; ++b) {
       if (!((Xn[a] - Xn[b]).norm() > tolerance)) return true;
       for (int c = b + 1; c < 4; ++c) {
-        max_area = std::max(max_area, (Xn[b] - Xn[a]).cross(Xn[c] - Xn[a]).norm());
+        const Eigen::Vector3d n = (Xn[b] - Xn[a]).cross(Xn[c] - Xn[a]);
+        if (n.squaredNorm() > max_area2) {
+          max_area2 = n.squaredNorm();
+          largest->normal = n;
+          largest->origin = a;
+        }
       }
     }
   }
-  return !(max_area > tolerance);
+  return !(std::sqrt(max_area2) > tolerance);
 }
 
 // --- planes seen head-on -----------------------------------------------------------
@@ -141,39 +156,40 @@ constexpr double kCoplanar = 1e-9;
 // in sin(tilt) * extent / depth: 0 for a plane seen head-on (or from far
 // away), where the focal trades off against the depth. Returns -1 when the
 // points are not (nearly) coplanar; *distance = their largest distance from
-// the plane.
-double plane_perspective(const Eigen::Vector3d Xn[4], const double x[4], const double y[4],
-                         double* distance) {
-  // The plane through the triple of largest area.
-  Eigen::Vector3d normal = Eigen::Vector3d::Zero();
-  int origin = 0;
-  for (int a = 0; a < 4; ++a) {
-    for (int b = a + 1; b < 4; ++b) {
-      for (int c = b + 1; c < 4; ++c) {
-        const Eigen::Vector3d n = (Xn[b] - Xn[a]).cross(Xn[c] - Xn[a]);
-        if (n.squaredNorm() > normal.squaredNorm()) {
-          normal = n;
-          origin = a;
-        }
-      }
-    }
-  }
-  normal.normalize();
+// the plane of the largest triangle.
+double plane_perspective(const Eigen::Vector3d Xn[4], const LargestTriangle& largest,
+                         const double x[4], const double y[4], double* distance) {
+  const Eigen::Vector3d normal = largest.normal.normalized();
+  const int origin = largest.origin;
   *distance = 0.0;
   for (int i = 0; i < 4; ++i) {
     *distance = std::max(*distance, std::abs(normal.dot(Xn[i] - Xn[origin])));
   }
   if (!(*distance <= kNearPlanar)) return -1.0;
+  // In plane coordinates P_i, the residual of the affine fit lies in the left
+  // null space of A = [P_i^T 1] (4x3, rank 3: one dimension), spanned by the
+  // cofactors n_i = (-1)^i det(A without row i), i.e. the signed areas of the
+  // triangles of the other three points: residual = n (n^T b) / |n|^2.
   const Eigen::Vector3d e1 = normal.unitOrthogonal(), e2 = normal.cross(e1);
-  Eigen::Matrix<double, 4, 3> A;
-  Eigen::Matrix<double, 4, 2> b;
+  Eigen::Vector2d P[4];
+  for (int i = 0; i < 4; ++i) P[i] = Eigen::Vector2d(e1.dot(Xn[i]), e2.dot(Xn[i]));
+  const auto area = [&P](int a, int b, int c) {
+    const Eigen::Vector2d u = P[b] - P[a], v = P[c] - P[a];
+    return u.x() * v.y() - u.y() * v.x();
+  };
+  const double n[4] = {area(1, 2, 3), -area(0, 2, 3), area(0, 1, 3), -area(0, 1, 2)};
+  double nx = 0.0, ny = 0.0, nn = 0.0, mx = 0.0, my = 0.0;
   for (int i = 0; i < 4; ++i) {
-    A.row(i) << e1.dot(Xn[i]), e2.dot(Xn[i]), 1.0;
-    b.row(i) << x[i], y[i];
+    nx += n[i] * x[i];
+    ny += n[i] * y[i];
+    nn += n[i] * n[i];
+    mx += 0.25 * x[i];
+    my += 0.25 * y[i];
   }
-  const Eigen::Matrix<double, 3, 2> affine = (A.transpose() * A).ldlt().solve(A.transpose() * b);
-  const Eigen::Matrix<double, 4, 2> centred = b.rowwise() - b.colwise().mean();
-  return (b - A * affine).norm() / centred.norm();
+  double spread = 0.0;
+  for (int i = 0; i < 4; ++i) spread += (x[i] - mx) * (x[i] - mx) + (y[i] - my) * (y[i] - my);
+  if (!(nn > 0.0) || !(spread > 0.0)) return -1.0;
+  return std::sqrt((nx * nx + ny * ny) / (nn * spread));
 }
 
 // --- elimination template ----------------------------------------------------------
@@ -608,13 +624,15 @@ void polish(const double fp[4][generated::kRowParams], int iterations, bool mono
 // Then the filter in the working frame (its decision is made again in the
 // input frame on the survivors; the margin covers the rounding of the
 // transform). cluster: the root may be far from converged (a cluster root,
-// see solve_working_frame): no early rejection, longer polishing.
+// see solve_working_frame): longer polishing, and early rejection only of a
+// root that fits the 7 coordinates to kAccurate already (the focal of a
+// cluster root is ill-conditioned: polishing a looser fit can move it far).
 bool accept_root(const Problem& p, const double fp[4][generated::kRowParams], bool filter,
                  double epsilon, bool cluster, double z[4], CameraFit<double>* cam) {
   // Cluster roots are always polished: there the focal is ill-conditioned and
   // a fit of the 7 coordinates to kAccurate can still leave it 1e-8 off.
   if (cluster || !(cam->used_error < kAccurate)) {
-    if (filter && !cluster && cam->used_error < kPrefilterConsistency &&
+    if (filter && cam->used_error < (cluster ? kAccurate : kPrefilterConsistency) &&
         !(cam->filter_error <= 2.0 * epsilon * cam->focal)) {
       return false;
     }
@@ -637,16 +655,29 @@ bool accept_root(const Problem& p, const double fp[4][generated::kRowParams], bo
 // a 4-fold cluster by about eps^(1/4) ~ 1e-4: its roots come out 1e-5..1e-3
 // off, or as complex pairs and are lost to the real-root search. From 1e-3
 // off, Newton on the quadruple constraints still converges to the true root.
-// So for such inputs (cluster = true) the real roots of p' whose p is nearly
-// zero (a complex pair a +- bi with small b: p(a) ~ -p''(a) b^2 / 2) are
-// tried as well, every root is polished longer, and duplicates are dropped.
+// So for such inputs (ClusterTreatment) every root is polished longer and
+// duplicates are dropped; closest to head-on, the real roots of p' whose p
+// is nearly zero (a complex pair a +- bi with small b: p(a) ~ -p''(a) b^2 / 2)
+// are tried as well.
+struct ClusterTreatment {
+  bool polish_all = false;        // every root polished, longer; duplicates dropped
+  bool stationary_roots = false;  // the roots of p' next to near-real pairs tried too
+};
 //
 // A root of p' is tried when the pair's estimated b is below this (relative
 // to max(1, |a|)).
 constexpr double kClusterPairWidth = 1e-2;
-// Planes whose perspective measure (plane_perspective) is below this get the
-// cluster treatment.
+// Planes whose perspective measure (plane_perspective) is below this get
+// every root polished; below kStationaryPerspective the roots of p' are
+// tried too (measured on the tilt buckets of bench_solver.py: they find
+// true roots only below about 2 degrees of tilt, and cost a second root
+// search).
 constexpr double kClusterPerspective = 0.02;
+constexpr double kStationaryPerspective = 2e-3;
+// A real root that fits the 7 coordinates worse than this before polishing
+// is the trace of a cluster moved by rounding: then the plane is solved in a
+// second frame too (see solve_p35p).
+constexpr double kClusterRounding = 1e-6;
 // Coplanar points with a perspective measure below this: the focal is not
 // determined (kFocalUnobservable).
 constexpr double kUnobservablePerspective = 1e-5;
@@ -686,17 +717,20 @@ void add_cluster_roots(const double p[11], double roots[20], int* count) {
 // One working-frame problem, along the paper's steps: action matrix, its
 // eigenvalues qx as the real roots of det M(qx), per root the unknowns and the
 // camera, polishing and the filter. filter, epsilon: the P3.5P filter
-// (options.filter, options.epsilon); cluster: the input is a plane seen
-// nearly head-on (see above). Writes the candidates (at most 10) to
-// out[0, *count).
+// (options.filter, options.epsilon); cluster: how a plane seen nearly
+// head-on is treated (see above). Writes the candidates (at most 10) to
+// out[0, *count) and whether some real root fit the 7 coordinates worse than
+// kClusterRounding before polishing to *rounded.
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
 // All the arithmetic of a solve, inlined (flatten): AVX2/FMA where the CPU
 // has it (chosen at load time), baseline x86-64 otherwise.
 __attribute__((target_clones("arch=x86-64-v3", "default"), flatten))
 #endif
-AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon, bool cluster,
-                                  Candidate out[10], int* count) {
+AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon,
+                                  ClusterTreatment cluster, Candidate out[10], int* count,
+                                  bool* rounded) {
   *count = 0;
+  *rounded = false;
   double fp[4][generated::kRowParams];
   double M[4][4][5];
   double charpoly[11];
@@ -706,7 +740,8 @@ AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon,
 
   double roots[20];
   int num_roots = math::real_roots_degree10(charpoly, roots);
-  if (cluster) add_cluster_roots(charpoly, roots, &num_roots);
+  const int num_real = num_roots;
+  if (cluster.stationary_roots) add_cluster_roots(charpoly, roots, &num_roots);
   double accepted[10][4];  // polished (fc, fs, qx, qy) of the candidates
   // The roots kLanes at a time through (fc, fs, qx, qy) to cameras, then the
   // accuracy and filter decisions root by root.
@@ -723,10 +758,13 @@ AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon,
     for (int l = 0; l < n; ++l) {
       if (!usable[l]) continue;
       CameraFit<double> cam = lane_of(cameras, l);
+      if (first + l < num_real && !(cam.used_error < kClusterRounding)) *rounded = true;
       double zl[4] = {z[0][l], z[1][l], z[2][l], z[3][l]};
-      if (!accept_root(p, fp, filter, epsilon, cluster, zl, &cam) || *count >= 10) continue;
+      if (!accept_root(p, fp, filter, epsilon, cluster.polish_all, zl, &cam) || *count >= 10) {
+        continue;
+      }
       bool duplicate = false;
-      for (int c = 0; c < *count && cluster && !duplicate; ++c) {
+      for (int c = 0; c < *count && cluster.polish_all && !duplicate; ++c) {
         double diff = 0.0, size = 1.0;
         for (int j = 0; j < 4; ++j) {
           diff = std::max(diff, std::abs(zl[j] - accepted[c][j]));
@@ -815,18 +853,21 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
   for (int i = 0; i < 4; ++i) max_abs = std::max(max_abs, X[i].cwiseAbs().maxCoeff());
   const double tolerance =
       kWorldDegenerate + 64.0 * std::numeric_limits<double>::epsilon() * max_abs / world_scale;
-  if (world_points_degenerate(Xn, tolerance)) {
+  LargestTriangle largest;
+  if (world_points_degenerate(Xn, tolerance, &largest)) {
     *status = P35PStatus::kDegenerate;
     return 0;
   }
   double plane_distance;
-  const double perspective = plane_perspective(Xn, base.x, base.y, &plane_distance);
+  const double perspective = plane_perspective(Xn, largest, base.x, base.y, &plane_distance);
   if (perspective >= 0.0 && perspective < kUnobservablePerspective &&
       plane_distance <= kCoplanar + tolerance) {
     *status = P35PStatus::kFocalUnobservable;
     return 0;
   }
-  const bool cluster = perspective >= 0.0 && perspective < kClusterPerspective;
+  ClusterTreatment cluster;
+  cluster.polish_all = perspective >= 0.0 && perspective < kClusterPerspective;
+  cluster.stationary_roots = perspective >= 0.0 && perspective < kStationaryPerspective;
 
   // Auxiliary world rotations (Sec. 4.4): the first frame whose D is not
   // (nearly) rank 2 is solved; the next is tried if its template turns out
@@ -846,10 +887,11 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
   bool tried[kNumAux] = {false, false, false, false};
   bool any_usable = false;
   int evaluated = 0;
-  // A plane seen nearly head-on is solved in two frames: a cluster root lost
-  // in one (its spread in qx depends on the frame) is usually found in the
-  // other. Solutions of the second frame found by the first are dropped.
-  const int frames_wanted = cluster ? 2 : 1;
+  // A plane seen nearly head-on whose first frame shows a cluster moved by
+  // rounding (a real root off by more than kClusterRounding) is solved in a
+  // second frame: a cluster root lost in one (its spread in qx depends on the
+  // frame) is usually found in the other. Solutions of the second frame found
+  // by the first are dropped.
   int solved_frames = 0, first_solution = 0;
   for (int attempt = 0; attempt < kNumAux; ++attempt) {
     // Next frame: the first untried one whose D has rank 3, else the best
@@ -884,8 +926,10 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
     const int fcoord = half_y ? 0 : 1;
     Candidate candidates[10];
     int num_candidates = 0;
-    const AttemptResult result = solve_working_frame(frames[pick], options.filter, options.epsilon,
-                                                     cluster, candidates, &num_candidates);
+    bool rounded = false;
+    const AttemptResult result =
+        solve_working_frame(frames[pick], options.filter, options.epsilon, cluster, candidates,
+                            &num_candidates, &rounded);
     for (int k = 0; k < num_candidates; ++k) {
       const Candidate& c = candidates[k];
       CameraPoseFocal cam;
@@ -907,7 +951,10 @@ int solve_p35p(const std::array<Eigen::Vector2d, 4>& x, const std::array<Eigen::
       }
       if (!same_camera_as_any(cam, *solutions, first_solution)) solutions->push_back(cam);
     }
-    if (result == AttemptResult::kSolved && ++solved_frames == frames_wanted) break;
+    if (result == AttemptResult::kSolved &&
+        (++solved_frames == 2 || !cluster.polish_all || !rounded)) {
+      break;
+    }
     first_solution = static_cast<int>(solutions->size());
   }
   if (solved_frames > 0) {
