@@ -4,7 +4,8 @@
 Scenes: ``synthetic.render_strip_images`` — cameras along a long textured wall, random file
 names, each image overlapping only its neighbourhood, focal 0.6–2× the default guess. Each stage
 of each variant runs in a child process of its own; the peak memory is the largest resident set
-of that child and all its descendants (Ray's workers too), sampled every 0.1 s.
+of that child and all its descendants (Ray's workers too), sampled every 0.1 s. Our variants
+run stage by stage, their order alternating (see ``_run_ours_stages``).
 
     .venv/bin/python scripts/bench_scale.py --sizes 100 300 --out build/bench_scale
 
@@ -128,6 +129,43 @@ def pair_stats(database: Path, truth_pairs: set[tuple[str, str]]) -> dict:
     }
 
 
+def _run_ours_stages(
+    variants: list[str], scene: Path, images: Path, cli: list[str], ours_set: list[str]
+) -> dict[str, dict[str, tuple[float, float]]]:
+    """Seconds and peak MB per stage of our variants, run stage by stage (every variant's
+    features, then every variant's matching, then mapping), the variants' order reversed at each
+    stage: this machine's speed drifts by up to 30 % within minutes (the same feature job 48 s
+    and 37 s), so the stages compared run next to each other, neither always first."""
+    stages: dict[str, dict[str, tuple[float, float]]] = {}
+    for variant in variants:
+        work = scene / variant
+        if work.exists():
+            shutil.rmtree(work)
+        work.mkdir(parents=True)
+        stages[variant] = {}
+
+    def extra(variant: str) -> list[str]:
+        ray = ["--backend", "ray", "--workers", "2"] if variant == "ours-ray" else []
+        return ray + [arg for item in ours_set for arg in ("--set", item)]
+
+    order = list(variants)
+    for stage in ("features", "matching", "mapping"):
+        for variant in order:
+            work, db = scene / variant, scene / variant / "database.db"
+            if stage == "features":
+                command = [*cli, "features", str(images), str(db), *extra(variant)]
+            elif stage == "matching":
+                command = [*cli, "matching", str(db), "--image-dir", str(images), *extra(variant)]
+            elif variant == "ours":  # the Ray variant's mapping is the local code: not run twice
+                command = [*cli, "reconstruct", str(images), str(work / "out"), "--database", str(db)]
+                command += ["--set", "export.write_ply=false", *extra(variant)]
+            else:
+                continue
+            stages[variant][stage] = run_stage(command, work / f"{stage}.log")
+        order.reverse()
+    return stages
+
+
 def bench_size(
     n: int, variants: list[str], out: Path, seed: int, width: int, height: int, ours_set: list[str]
 ) -> list[dict]:
@@ -142,47 +180,30 @@ def bench_size(
     python = sys.executable
     cli = [str(Path(python).parent / "p35p-sfm")]  # the installed command (not the checkout)
     records = []
+    ours = [v for v in variants if v.startswith("ours")]
+    ours_stages = _run_ours_stages(ours, scene, images, cli, ours_set)
     for variant in variants:
         work = scene / variant
-        if work.exists():
-            shutil.rmtree(work)
-        work.mkdir(parents=True)
-        db = work / "database.db"
-        stages: dict[str, tuple[float, float]] = {}
         registered, models = None, None
         if variant.startswith("ours"):
-            extra = ["--backend", "ray", "--workers", "2"] if variant == "ours-ray" else []
-            extra += [arg for item in ours_set for arg in ("--set", item)]
-            stages["features"] = run_stage([*cli, "features", str(images), str(db), *extra], work / "features.log")
-            stages["matching"] = run_stage(
-                [*cli, "matching", str(db), "--image-dir", str(images), *extra], work / "matching.log"
-            )
+            stages = ours_stages[variant]
             if variant == "ours":
-                stages["mapping"] = run_stage(
-                    [
-                        *cli,
-                        "reconstruct",
-                        str(images),
-                        str(work / "out"),
-                        "--database",
-                        str(db),
-                        "--set",
-                        "export.write_ply=false",
-                        *extra,
-                    ],
-                    work / "mapping.log",
-                )
                 summary = json.loads((work / "out" / "summary.json").read_text())
                 registered = summary["num_registered"]
                 models = [m["num_registered"] for m in summary["models"]]
                 stages["mapping_only"] = (summary["timings"]["mapping"], stages["mapping"][1])
         else:
+            if work.exists():
+                shutil.rmtree(work)
+            work.mkdir(parents=True)
+            stages = {}
             method = variant.removeprefix("stock-")
             script = work / "stage.py"
             shared = scene / "stock-features.db"  # both stock variants start from one extraction
             if shared.exists():
-                shutil.copyfile(shared, db)
+                shutil.copyfile(shared, work / "database.db")
                 stages["features"] = tuple(json.loads((scene / "stock-features.json").read_text()))
+            db = work / "database.db"
             for stage, code, args in (
                 ("features", STOCK_FEATURES, [str(db), str(images)]),
                 ("matching", STOCK_MATCHING, [str(db), method]),
@@ -197,6 +218,7 @@ def bench_size(
                     (scene / "stock-features.json").write_text(json.dumps(stages[stage]))
             models = json.loads((work / "sparse" / "models.json").read_text())
             registered = models[0] if models else 0
+        db = work / "database.db"
         record = {
             "num_images": n,
             "variant": variant,
