@@ -129,6 +129,13 @@ def pair_stats(database: Path, truth_pairs: set[tuple[str, str]]) -> dict:
     }
 
 
+def _fresh_dir(path: Path) -> None:
+    """An empty folder at ``path`` (what a previous run left there is removed)."""
+    if path.exists():
+        shutil.rmtree(path)
+    path.mkdir(parents=True)
+
+
 def _run_ours_stages(
     variants: list[str], scene: Path, images: Path, cli: list[str], ours_set: list[str]
 ) -> dict[str, dict[str, tuple[float, float]]]:
@@ -138,10 +145,7 @@ def _run_ours_stages(
     and 37 s), so the stages compared run next to each other, neither always first."""
     stages: dict[str, dict[str, tuple[float, float]]] = {}
     for variant in variants:
-        work = scene / variant
-        if work.exists():
-            shutil.rmtree(work)
-        work.mkdir(parents=True)
+        _fresh_dir(scene / variant)
         stages[variant] = {}
 
     def extra(variant: str) -> list[str]:
@@ -184,6 +188,7 @@ def bench_size(
     ours_stages = _run_ours_stages(ours, scene, images, cli, ours_set)
     for variant in variants:
         work = scene / variant
+        db = work / "database.db"
         registered, models = None, None
         if variant.startswith("ours"):
             stages = ours_stages[variant]
@@ -193,17 +198,14 @@ def bench_size(
                 models = [m["num_registered"] for m in summary["models"]]
                 stages["mapping_only"] = (summary["timings"]["mapping"], stages["mapping"][1])
         else:
-            if work.exists():
-                shutil.rmtree(work)
-            work.mkdir(parents=True)
+            _fresh_dir(work)
             stages = {}
             method = variant.removeprefix("stock-")
             script = work / "stage.py"
             shared = scene / "stock-features.db"  # both stock variants start from one extraction
             if shared.exists():
-                shutil.copyfile(shared, work / "database.db")
+                shutil.copyfile(shared, db)
                 stages["features"] = tuple(json.loads((scene / "stock-features.json").read_text()))
-            db = work / "database.db"
             for stage, code, args in (
                 ("features", STOCK_FEATURES, [str(db), str(images)]),
                 ("matching", STOCK_MATCHING, [str(db), method]),
@@ -218,7 +220,6 @@ def bench_size(
                     (scene / "stock-features.json").write_text(json.dumps(stages[stage]))
             models = json.loads((work / "sparse" / "models.json").read_text())
             registered = models[0] if models else 0
-        db = work / "database.db"
         record = {
             "num_images": n,
             "variant": variant,
