@@ -40,7 +40,9 @@ models, relative rotation / camera-centre / focal errors against ground truth (m
 max, largest model, ``p35p_sfm.evaluate.evaluate_model``), 3D points and mean reprojection
 error, mapping-stage wall and CPU time (process CPU time, all threads), and the ratios ours /
 stock and global / stock. No mapper extracts point colours; stock's and global's times include
-writing their models (they always do, a few ms here).
+writing their models (they always do, a few ms here). Where there is ground truth and ours ran,
+an ``oracle`` row: ours' tracks bundle-adjusted from the true poses and cameras (``oracle_model``),
+the floor of the camera model the mappers fit.
 
     scripts/bench_mapping.py [--max-image-size 1600] [--out DIR] [--repeats N] [--scenes ...]
                              [--seeds 0 1 2] [--mappers ours stock global]
@@ -224,6 +226,44 @@ def focal_sigma_coverage(
     }
 
 
+def oracle_model(
+    model: pycolmap.Reconstruction, truth: pycolmap.Reconstruction, num_threads: int
+) -> pycolmap.Reconstruction:
+    """``model``'s tracks bundle-adjusted from the ground truth: what the observations allow.
+
+    A copy of ``model`` in the ground truth's frame, every registered image given its true pose,
+    focal length and radial term, its principal point at the image centre (where both mappers
+    hold it; the truth's may be elsewhere), then plain global adjustments (no priors, principal
+    points fixed) until the focal lengths stop moving. A mapper whose focal lengths match the
+    oracle's has reached the optimum of its camera model on these observations.
+    """
+    rec = pycolmap.Reconstruction(model)
+    rec.transform(evaluate_model(model, truth).sim3)
+    for image_id in rec.reg_image_ids():
+        image = rec.images[image_id]
+        true_image = truth.find_image_with_name(image.name)
+        camera = rec.cameras[image.camera_id]
+        params = np.array(truth.cameras[true_image.camera_id].params, dtype=np.float64)
+        params[list(camera.principal_point_idxs())] = (camera.width / 2.0, camera.height / 2.0)
+        camera.params = params
+        rec.frames[image.frame_id].set_cam_from_world(image.camera_id, true_image.cam_from_world())
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_principal_point = False
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = num_threads
+    options.ceres.solver_options.max_num_iterations = 100
+    ba_config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        ba_config.add_image(image_id)
+    ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    for _ in range(5):
+        before = focal_lengths(rec)
+        pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec).solve()
+        if all(abs(f / before[name] - 1.0) < 1e-6 for name, f in focal_lengths(rec).items()):
+            break
+    return rec
+
+
 def focal_lengths(model: pycolmap.Reconstruction) -> dict[str, float]:
     """Mean focal length (pixels) of each registered image of ``model``, by name."""
     return {image.name: image.camera.mean_focal_length() for image in model.images.values() if image.has_pose}
@@ -275,6 +315,11 @@ def bench_scene(
     row: dict[str, Any] = {"database": {**steps, "max_image_size": args.max_image_size, "reused": reused}}
     for method in methods:
         row[method] = summarize(runs[method])
+    if "ours" in last and truth is not None:
+        wall, cpu = time.perf_counter(), time.process_time()
+        oracle = oracle_model(last["ours"], truth, args.num_threads)
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        row["oracle"] = summarize([measure([oracle], truth, num_images) | {"wall_s": wall, "cpu_s": cpu}])
     for method in ("ours", "global"):
         if method in methods and "stock" in methods:
             key = "ratio" if method == "ours" else "ratio_global"
@@ -377,7 +422,8 @@ LEGEND = (
     "reg: ground-truth images (all images without ground truth) in the largest model; all: images registered\n"
     "in all models; mdl: models. centre: 1e-3 ground-truth units (mm for fountain-P11; the lund-door reference\n"
     "has an arbitrary scale). Errors, points (pts) and mean reprojection error (px) are those of the largest\n"
-    "model; wall/cpu: mapping stage only (process CPU time, all threads).\n"
+    "model; wall/cpu: mapping stage only (process CPU time, all threads). oracle: ours' tracks adjusted from\n"
+    "the ground truth's poses and cameras, principal points at the image centre as the mappers hold them.\n"
     "X vs stock: the two largest models of the last run, observations in both / in either, per-image focal\n"
     "difference, and the distance between an image's two camera centres, each model aligned to the ground\n"
     "truth (units as centre; without ground truth, X's model aligned to stock's, in units of the median\n"
@@ -398,7 +444,7 @@ def format_table(report: dict[str, Any], *, legend: bool = True) -> str:
     ]
     for scene, row in report["scenes"].items():
         methods = [method for method in MAPPERS if method in row]
-        for method in methods:
+        for method in [*methods, "oracle"] if "oracle" in row else methods:
             r = row[method]
             points, reprojection = r.get("num_points3D"), r.get("mean_reprojection_error")
             lines.append(

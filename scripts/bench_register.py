@@ -41,6 +41,7 @@ Prints a table and writes ``OUT/bench_register_reregister_<size>.json``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import sys
@@ -52,6 +53,7 @@ from typing import Any
 import numpy as np
 import pycolmap
 
+from p35p_sfm.config import ConfigError, load_config
 from p35p_sfm.evaluate import evaluate_model, load_ground_truth
 from p35p_sfm.features import FeaturesConfig, extract_features
 from p35p_sfm.io import atomic_path, load_model, write_json_atomic
@@ -134,7 +136,13 @@ def real_scene(
         own = evaluate_model(model, truth)
         start = time.perf_counter()
         result = register_images(
-            model, database, [image_dir / name_k], features=features, matching=matching, mapper=mapper
+            model,
+            database,
+            [image_dir / name_k],
+            config=args.register,
+            features=features,
+            matching=matching,
+            mapper=mapper,
         )
         seconds = time.perf_counter() - start
         measured = measure_registration(result.images[0], result.reconstruction, truth, own.sim3, mapper)
@@ -175,6 +183,7 @@ def planar(work: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
             database if database.exists() else None,
             [image_dir / image.name],
             model_image_dir=image_dir,
+            config=args.register,
             features=features,
             matching=matching,
             mapper=mapper,
@@ -369,6 +378,7 @@ def reregister_scene(
             features=features,
             matching=matching,
             mapper=mapper,
+            register=args.register,
         )
         for row in measure_draw(draw, full, mapper):
             row |= {"scene": label, "draw": draw_seed}
@@ -443,6 +453,13 @@ def format_reregister_summary(scenes: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _settings(args: argparse.Namespace) -> dict[str, Any]:
+    """The command line's settings, for the report (paths as text, the register step's as a dict)."""
+    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    settings["register"] = dataclasses.asdict(args.register)
+    return settings
+
+
 def run_reregister(args: argparse.Namespace, data: Path) -> int:
     """The re-registration protocol on ``args.scenes``; table on stdout, JSON in ``args.out``."""
     work = args.out / "reregister" / str(args.max_image_size)
@@ -454,7 +471,7 @@ def run_reregister(args: argparse.Namespace, data: Path) -> int:
         print(f"no scene found in {data} (set P35P_DATA)")
         return 1
     print(format_reregister_summary(scenes))
-    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    settings = _settings(args)
     report = {"settings": settings, "pycolmap": pycolmap.__version__, "scenes": scenes}
     path = args.out / f"bench_register_reregister_{args.max_image_size}.json"
     write_json_atomic(path, report)
@@ -485,7 +502,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="reregister: every registered image taken out alone, once (leave-one-out against the full model)",
     )
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="register.KEY=VALUE",
+        help="settings of the register step (the [register] section of the config)",
+    )
     args = parser.parse_args(argv)
+    if any(not item.startswith("register.") for item in args.set):
+        parser.error("--set takes register.KEY=VALUE settings only")
+    try:
+        args.register = load_config(None, args.set).register
+    except ConfigError as error:
+        parser.error(str(error))
     loo_scenes = ("fountain", "lund", "planar")
     if args.scenes is None:
         args.scenes = list(loo_scenes if args.protocol == "leave-one-out" else REREGISTER_SCENES)
@@ -513,7 +543,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows += real_scene(scene, folder / "images", truth, work, args)
     summary = summarize(rows)
     print(_format_summary(summary))
-    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    settings = _settings(args)
     write_json_atomic(args.out / "bench_register.json", {"settings": settings, "summary": summary, "images": rows})
     print(f"\nwritten: {args.out / 'bench_register.json'}")
     return 0

@@ -5,7 +5,8 @@ Scenes: ``synthetic.render_strip_images`` — cameras along a long textured wall
 names, each image overlapping only its neighbourhood, focal 0.6–2× the default guess. Each stage
 of each variant runs in a child process of its own; the peak memory is the largest resident set
 of that child and all its descendants (Ray's workers too), sampled every 0.1 s. Our variants
-run stage by stage, their order alternating (see ``_run_ours_stages``).
+run stage by stage, their order alternating (see ``_run_ours_stages``); ``--rounds R`` runs
+their features and matching R times each (the median is reported, every round's seconds kept).
 
     .venv/bin/python scripts/bench_scale.py --sizes 100 300 --out build/bench_scale
 
@@ -137,41 +138,68 @@ def _fresh_dir(path: Path) -> None:
 
 
 def _run_ours_stages(
-    variants: list[str], scene: Path, images: Path, cli: list[str], ours_set: list[str]
-) -> dict[str, dict[str, tuple[float, float]]]:
+    variants: list[str], scene: Path, images: Path, cli: list[str], ours_set: list[str], rounds: int
+) -> tuple[dict[str, dict[str, tuple[float, float]]], dict[str, dict[str, list[float]]]]:
     """Seconds and peak MB per stage of our variants, run stage by stage (every variant's
     features, then every variant's matching, then mapping), the variants' order reversed at each
-    stage: this machine's speed drifts by up to 30 % within minutes (the same feature job 48 s
-    and 37 s), so the stages compared run next to each other, neither always first."""
-    stages: dict[str, dict[str, tuple[float, float]]] = {}
-    for variant in variants:
-        _fresh_dir(scene / variant)
-        stages[variant] = {}
+    stage and round: this machine's speed drifts by up to 30 % within minutes (the same feature
+    job 48 s and 37 s), so the stages compared run next to each other, neither always first.
+    With ``rounds`` > 1 features and matching run that many times (each matching round from the
+    features-only database, its vocabulary trained again); the seconds given are the median, the
+    peak the largest, and every round's seconds are returned beside them."""
+    stages: dict[str, dict[str, tuple[float, float]]] = {variant: {} for variant in variants}
+    times: dict[str, dict[str, list[float]]] = {variant: {} for variant in variants}
 
     def extra(variant: str) -> list[str]:
         ray = ["--backend", "ray", "--workers", "2"] if variant == "ours-ray" else []
         return ray + [arg for item in ours_set for arg in ("--set", item)]
 
+    def reset(variant: str, stage: str) -> None:
+        work, db = scene / variant, scene / variant / "database.db"
+        if stage == "features":
+            _fresh_dir(work)
+            return
+        features_only = work / "features-only.db"
+        if not features_only.exists():
+            shutil.copyfile(db, features_only)
+        shutil.copyfile(features_only, db)
+        for vocabulary in work.glob("database.db.vocabulary-*"):
+            vocabulary.unlink()
+
     order = list(variants)
     for stage in ("features", "matching", "mapping"):
-        for variant in order:
-            work, db = scene / variant, scene / variant / "database.db"
-            if stage == "features":
-                command = [*cli, "features", str(images), str(db), *extra(variant)]
-            elif stage == "matching":
-                command = [*cli, "matching", str(db), "--image-dir", str(images), *extra(variant)]
-            elif variant == "ours":  # the Ray variant's mapping is the local code: not run twice
-                command = [*cli, "reconstruct", str(images), str(work / "out"), "--database", str(db)]
-                command += ["--set", "export.write_ply=false", *extra(variant)]
-            else:
-                continue
-            stages[variant][stage] = run_stage(command, work / f"{stage}.log")
-        order.reverse()
-    return stages
+        for _ in range(rounds if stage != "mapping" else 1):
+            for variant in order:
+                work, db = scene / variant, scene / variant / "database.db"
+                if stage == "mapping":
+                    if variant != "ours":  # the Ray variant's mapping is the local code: not run twice
+                        continue
+                    command = [*cli, "reconstruct", str(images), str(work / "out"), "--database", str(db)]
+                    command += ["--set", "export.write_ply=false", *extra(variant)]
+                else:
+                    reset(variant, stage)
+                    command = [*cli, stage, str(images) if stage == "features" else str(db)]
+                    command += [str(db)] if stage == "features" else ["--image-dir", str(images)]
+                    command += extra(variant)
+                seconds, peak = run_stage(command, work / f"{stage}.log")
+                times[variant].setdefault(stage, []).append(round(seconds, 2))
+                stages[variant][stage] = (
+                    float(np.median(times[variant][stage])),
+                    max(peak, stages[variant].get(stage, (0.0, 0.0))[1]),
+                )
+            order.reverse()
+    return stages, times
 
 
 def bench_size(
-    n: int, variants: list[str], out: Path, seed: int, width: int, height: int, ours_set: list[str]
+    n: int,
+    variants: list[str],
+    out: Path,
+    seed: int,
+    width: int,
+    height: int,
+    ours_set: list[str],
+    rounds: int,
 ) -> list[dict]:
     from p35p_sfm.synthetic import overlapping_pairs, render_strip_images
 
@@ -185,7 +213,7 @@ def bench_size(
     cli = [str(Path(python).parent / "p35p-sfm")]  # the installed command (not the checkout)
     records = []
     ours = [v for v in variants if v.startswith("ours")]
-    ours_stages = _run_ours_stages(ours, scene, images, cli, ours_set)
+    ours_stages, ours_rounds = _run_ours_stages(ours, scene, images, cli, ours_set, rounds)
     for variant in variants:
         work = scene / variant
         db = work / "database.db"
@@ -225,6 +253,7 @@ def bench_size(
             "variant": variant,
             "settings": ours_set if variant.startswith("ours") else [],
             "stages": {k: {"seconds": round(s, 2), "peak_mb": round(m, 1)} for k, (s, m) in stages.items()},
+            "round_seconds": ours_rounds.get(variant, {}),
             "total_seconds": round(sum(s for k, (s, _) in stages.items() if k != "mapping_only"), 2),
             "largest_model": registered if variant.startswith("stock") else (max(models) if models else None),
             "registered": registered,
@@ -271,12 +300,17 @@ def main() -> None:
         metavar="KEY=VALUE",
         help="settings for our variants, e.g. matching.exhaustive_max_images=30",
     )
+    parser.add_argument(
+        "--rounds", type=int, default=1, help="times our variants' features and matching run (median reported)"
+    )
     parser.add_argument("--fit-only", action="store_true", help="only print the fitted growth of OUT/results.json")
     args = parser.parse_args()
+    if args.rounds < 1:
+        parser.error(f"--rounds must be at least 1, got {args.rounds}")
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.fit_only:
         for n in args.sizes:
-            bench_size(n, args.variants, args.out, args.seed, args.width, args.height, args.ours_set)
+            bench_size(n, args.variants, args.out, args.seed, args.width, args.height, args.ours_set, args.rounds)
     print(json.dumps({"growth_exponents": growth(_load(args.out))}, indent=1))
 
 

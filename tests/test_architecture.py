@@ -25,6 +25,7 @@ LAYERS: dict[str, tuple[int, int]] = {
     "export": (1, 0),
     "viz.options": (1, 0),
     "mapper.options": (1, 0),
+    "mapper.observations": (1, 0),
     "mapper.session": (1, 1),
     "mapper.priors": (1, 1),
     "mapper.uncertainty": (1, 2),

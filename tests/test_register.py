@@ -169,6 +169,16 @@ def test_the_input_model_and_database_are_untouched(fountain) -> None:
     assert fountain.result.reconstruction.num_reg_images() == 12
 
 
+def test_the_model_cameras_are_held(fountain) -> None:
+    """``refine_model_cameras`` is off by default: the local adjustments move the model's poses
+    near the new images but leave every model camera as it was."""
+    assert not RegisterConfig().refine_model_cameras
+    out = fountain.result.reconstruction
+    for image in fountain.loaded.images.values():
+        if image.has_pose:
+            assert np.array_equal(out.images[image.image_id].camera.params, image.camera.params)
+
+
 def test_outputs_and_events(fountain) -> None:
     written = load_model(fountain.out / "sparse" / "0")
     assert written.num_reg_images() == 12
@@ -186,8 +196,36 @@ def test_outputs_and_events(fountain) -> None:
     registered = [e for e in fountain.events if isinstance(e, ImageRegistered)]
     assert [e.image_id for e in registered] == [r.image_id for r in fountain.result.images[:2]]
     assert all(e.estimator == "p35p" for e in registered)
-    assert sum(isinstance(e, BundleAdjusted) for e in fountain.events) == 2
+    # One local adjustment per registered image, then the joint one of both.
+    assert sum(isinstance(e, BundleAdjusted) for e in fountain.events) == 3
     assert isinstance(fountain.events[-1], ModelFinished)
+
+
+def test_the_final_adjustment_holds_the_model(fountain, fountain_dir: Path) -> None:
+    """The joint adjustment alone (no local ones) moves the new image and its points only: the
+    model's images keep their poses and cameras to the bit, and the new focal stays right."""
+    events: list = []
+    result = register_images(
+        fountain.loaded,
+        fountain.database,
+        [fountain_dir / "images" / LEFT_OUT],
+        config=RegisterConfig(local_bundle_adjustment=False, final_adjustment=True),
+        features=FEATURES,
+        matching=MATCHING,
+        mapper=MAPPER,
+        observers=[events.append],
+    )
+    assert sum(isinstance(e, BundleAdjusted) for e in events) == 1
+    out = result.reconstruction
+    for image in fountain.loaded.images.values():
+        if image.has_pose:
+            kept = out.images[image.image_id]
+            assert np.array_equal(kept.cam_from_world().matrix(), image.cam_from_world().matrix())
+            assert np.array_equal(kept.camera.params, image.camera.params)
+    rotation, _, focal = _errors(fountain.model, result, fountain.truth, LEFT_OUT)
+    print(f"\n{LEFT_OUT}, joint adjustment only: rotation {rotation:.3f}°, focal {100 * focal:.2f} %")
+    assert rotation < 0.5
+    assert focal < 0.01
 
 
 def test_retrieval_picks_the_candidates_of_a_large_model(fountain, fountain_dir: Path, tmp_path: Path) -> None:

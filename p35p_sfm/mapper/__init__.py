@@ -22,15 +22,16 @@ the loop (``controllers/incremental_pipeline``); each imports only those listed 
 - :mod:`.priors`: intrinsics priors and bounds added to pycolmap's bundle adjustment problem;
 - :mod:`.uncertainty`: σ of each focal length from the final adjustment's covariance;
 - :mod:`.bundle`: local and global bundle adjustment, frame filtering;
+- :mod:`.observations`: bulk reads of a model's observations;
 - :mod:`.initial_pair`: the initial pair's focal lengths and its registration;
 - :mod:`.pipeline`: the loop, one model after another (:func:`run_mapper`).
 
-The two steps the ``register`` feature reuses on an existing model are
-:func:`register_image` and :func:`adjust_local_bundle`, both working on a
+The steps the ``register`` feature reuses on an existing model are :func:`register_image`,
+:func:`adjust_local_bundle` and :func:`adjust_given_model`, all working on a
 :class:`MappingSession`.
 """
 
-from .bundle import LocalBundleReport, adjust_global_bundle, adjust_local_bundle, refine_globally
+from .bundle import LocalBundleReport, adjust_given_model, adjust_global_bundle, adjust_local_bundle, refine_globally
 from .initial_pair import calibrate_initial_pair
 from .options import EXIF_FOCAL_MODES, MapperConfig
 from .pipeline import run_mapper
@@ -45,6 +46,7 @@ __all__ = [
     "MappingSession",
     "RegistrationResult",
     "adjust_global_bundle",
+    "adjust_given_model",
     "adjust_local_bundle",
     "calibrate_initial_pair",
     "find_2d3d_correspondences",

@@ -94,10 +94,11 @@ def _adjust_local_bundle_once(
         for i in image_ids:
             camera_id = rec.images[i].camera_id
             in_bundle[camera_id] = in_bundle.get(camera_id, 0) + 1
-        # ... and so do weak focal lengths (P3.5P with a large σ_f) until a re-estimate confirms them.
-        weak = session.weak_focal_camera_ids()
+        # ... and so do weak focal lengths (P3.5P with a large σ_f) until a re-estimate confirms
+        # them, and the cameras the session holds.
+        held = session.weak_focal_camera_ids() | session.held_camera_ids
         for camera_id, count in in_bundle.items():
-            if count < per_camera.get(camera_id, 0) or camera_id in weak:
+            if count < per_camera.get(camera_id, 0) or camera_id in held:
                 ba_config.set_constant_cam_intrinsics(camera_id)
         frames_in_bundle: dict[int, int] = {}
         for frame_id in frame_ids:
@@ -111,7 +112,11 @@ def _adjust_local_bundle_once(
         variable = set()
         points3D = rec.points3D
         for point3D_id in point3D_ids:
-            if rec.exists_point3D(point3D_id) and points3D[point3D_id].track.length() <= _MAX_VARIABLE_TRACK_LENGTH:
+            try:  # a modified point may have been merged away or filtered since
+                short = points3D[point3D_id].track.length() <= _MAX_VARIABLE_TRACK_LENGTH
+            except KeyError:
+                continue
+            if short:
                 ba_config.add_variable_point(point3D_id)
                 variable.add(point3D_id)
         options = _ba_options(config, "local", robust=robust)
@@ -182,6 +187,40 @@ def adjust_global_bundle(session: MappingSession, *, refine_intrinsics: bool = T
         options.refine_focal_length = options.refine_extra_params = options.refine_principal_point = False
     summary = _solve(session, options, ba_config)
     return summary.is_solution_usable()
+
+
+def adjust_given_model(session: MappingSession, image_ids: set[int]) -> int:
+    """One bundle adjustment of ``image_ids`` (poses, cameras) and every point they observe, the
+    other images' poses and cameras held: the new images of ``register`` adjusted together once
+    all have joined. Then their points with large errors or small angles are filtered.
+
+    Returns the number of points filtered (0 when nothing could be adjusted).
+    """
+    rec = session.reconstruction
+    config = session.config
+    ba_config = pycolmap.BundleAdjustmentConfig()
+    for image_id in sorted(image_ids):
+        ba_config.add_image(image_id)
+    # The points' observations in other images enter with those images' poses fixed; their
+    # cameras are fixed here.
+    own_cameras = {rec.images[i].camera_id for i in image_ids}
+    for image_id in rec.reg_image_ids():
+        camera_id = rec.images[image_id].camera_id
+        if image_id not in image_ids and camera_id not in own_cameras:
+            ba_config.set_constant_cam_intrinsics(camera_id)
+    for camera_id in own_cameras & (session.weak_focal_camera_ids() | session.held_camera_ids):
+        ba_config.set_constant_cam_intrinsics(camera_id)
+    summary = _solve(session, _ba_options(config, "global"), ba_config)
+    if not summary.is_solution_usable():
+        logger.warning("the joint adjustment of the new images failed: %s", summary.message)
+        return 0
+    num_filtered = session.observation_manager.filter_points3D_in_images(
+        config.filter_max_reproj_error, config.filter_min_tri_angle, set(image_ids)
+    )
+    session.notify(BundleAdjusted(rec, "local"))
+    if num_filtered:
+        session.notify(PointsFiltered(rec, num_filtered))
+    return num_filtered
 
 
 def _filter_frames(session: MappingSession) -> int:

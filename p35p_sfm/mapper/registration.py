@@ -19,6 +19,7 @@ import pycolmap
 
 from ..events import ImageRegistered
 from ..geometry import RansacOptions, estimate_pose_focal, relative_focal_sigma
+from .observations import observed_point3D_ids, point3D_id_lookup
 from .options import MapperConfig
 from .session import MappingSession
 
@@ -58,15 +59,6 @@ def _notify_registered(session: MappingSession, result: RegistrationResult) -> N
     )
 
 
-def _point3D_ids_at(image: pycolmap.Image, point2D_idxs: np.ndarray) -> np.ndarray:
-    """point3D_id of each of the given 2D points of ``image`` (INVALID for untriangulated ones).
-
-    Read one point at a time (pycolmap has no bulk accessor), so only the points asked for.
-    """
-    points2D = image.points2D
-    return np.array([points2D[i].point3D_id for i in point2D_idxs.tolist()], dtype=np.uint64)
-
-
 def find_2d3d_correspondences(session: MappingSession, image_id: int) -> tuple[np.ndarray, np.ndarray]:
     """2D-3D correspondences of an unregistered image through the correspondence graph.
 
@@ -90,7 +82,7 @@ def find_2d3d_correspondences(session: MappingSession, image_id: int) -> tuple[n
         ):
             continue
         matches = graph.extract_matches_between_images(image_id, other_id)
-        point3D_ids = _point3D_ids_at(other, matches[:, 1])
+        point3D_ids = point3D_id_lookup(other)[matches[:, 1]]
         valid = point3D_ids != _INVALID_POINT3D_ID
         pairs.append(np.stack([matches[valid, 0].astype(np.uint64), point3D_ids[valid]], axis=1))
     if not pairs:
@@ -366,8 +358,8 @@ def revisit_focals(session: MappingSession) -> list[int]:
         if not image.has_pose or per_camera.get(image.camera_id, 0) != 1:
             continue
         camera = rec.cameras[image.camera_id]
-        observed = np.asarray(image.get_observation_point2D_idxs(), dtype=np.int64)
-        point3D_ids = _point3D_ids_at(image, observed).tolist()
+        observed, point3D_ids = observed_point3D_ids(image)
+        point3D_ids = point3D_ids.tolist()
         keep = [k for k, point3D_id in enumerate(point3D_ids) if point3D_id in well_seen]
         idxs = observed[keep]
         xyz = [well_seen[point3D_ids[k]] for k in keep]

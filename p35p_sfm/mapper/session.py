@@ -45,6 +45,8 @@ class MappingSession:
         self.focal_sigma: dict[int, float] = {}
         #: Two-view models (F, H, inliers) of the initial pairs looked at, per (image1, image2).
         self.two_view_models: dict[tuple[int, int], object] = {}
+        #: Cameras every adjustment keeps fixed (``register``: the given model's, unless refined).
+        self.held_camera_ids: set[int] = set()
 
     # -- model lifetime
     def begin_model(self, reconstruction: pycolmap.Reconstruction) -> None:

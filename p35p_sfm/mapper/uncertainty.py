@@ -29,6 +29,7 @@ import numpy as np
 import pyceres
 import pycolmap
 
+from .observations import point_positions, reprojection_errors
 from .options import MapperConfig, _ba_options
 from .priors import add_intrinsics_priors, intrinsics_prior
 
@@ -38,18 +39,9 @@ logger = logging.getLogger(__name__)
 def residual_variance(rec: pycolmap.Reconstruction) -> float:
     """Mean squared reprojection error per image coordinate (px²) over the model's observations."""
     total, count = 0.0, 0
-    points3D = rec.points3D
+    xyz_of = point_positions(rec)
     for image_id in rec.reg_image_ids():
-        image = rec.images[image_id]
-        idxs = image.get_observation_point2D_idxs()
-        if not idxs:
-            continue
-        points2D = image.points2D
-        xy = np.array([points2D[i].xy for i in idxs])
-        xyz = np.array([points3D[points2D[i].point3D_id].xyz for i in idxs])
-        pose = image.cam_from_world()
-        projected = image.camera.img_from_cam(xyz @ pose.rotation.matrix().T + pose.translation)
-        error = projected - xy
+        error = reprojection_errors(rec, image_id, xyz_of)
         good = np.all(np.isfinite(error), axis=1)
         total += float(np.sum(error[good] ** 2))
         count += 2 * int(good.sum())

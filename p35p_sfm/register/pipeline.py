@@ -21,11 +21,13 @@ from ..io import atomic_outputs, atomic_path, json_text, load_model
 from ..mapper import (
     MapperConfig,
     MappingSession,
+    adjust_given_model,
     adjust_local_bundle,
     find_2d3d_correspondences,
     focal_sigmas,
     register_image,
 )
+from ..mapper.observations import reprojection_errors
 from ..matching import MatchingConfig
 from .candidates import match_pairs, retrieve_candidates
 from .results import ImageResult, RegisterConfig, RegisterResult
@@ -35,23 +37,13 @@ logger = logging.getLogger(__name__)
 
 
 def _mean_reprojection_error(rec: pycolmap.Reconstruction, image_id: int) -> float | None:
-    image = rec.images[image_id]
-    idxs = image.get_observation_point2D_idxs()
-    if not idxs:
-        return None
-    camera = rec.cameras[image.camera_id]
-    pose = image.cam_from_world()
-    points2D = image.points2D
-    xy = np.array([points2D[i].xy for i in idxs])
-    xyz = np.array([rec.points3D[points2D[i].point3D_id].xyz for i in idxs])
-    projected = camera.img_from_cam(xyz @ pose.rotation.matrix().T + pose.translation)
-    return float(np.mean(np.linalg.norm(projected - xy, axis=1)))
+    errors = reprojection_errors(rec, image_id)
+    return float(np.mean(np.linalg.norm(errors, axis=1))) if len(errors) else None
 
 
 def _register_one(session: MappingSession, image_id: int, config: RegisterConfig, result: ImageResult) -> None:
     """Register one new image (the mapper also triangulates it and tells the observers), adjust it; fills ``result``."""
     rec = session.reconstruction
-    mapper = session.config
     point2D_idxs, point3D_ids = find_2d3d_correspondences(session, image_id)
     result.points2D = session.keypoints(image_id)[point2D_idxs]
     result.points3D = np.array([rec.points3D[int(i)].xyz for i in point3D_ids]).reshape(-1, 3)
@@ -64,16 +56,21 @@ def _register_one(session: MappingSession, image_id: int, config: RegisterConfig
         return
     if config.local_bundle_adjustment:
         adjust_local_bundle(session, image_id)
-    image = rec.images[image_id]
-    camera = rec.cameras[image.camera_id]
-    # Bundle adjustment may pull a weakly constrained camera somewhere implausible: such an
-    # image leaves again rather than stay with a wrong pose.
-    if camera.has_bogus_params(mapper.min_focal_ratio, mapper.max_focal_ratio, mapper.max_extra_param):
-        session.observation_manager.deregister_frame(image.frame_id)
-        result.reason = f"implausible camera after bundle adjustment ({camera.params_to_string()})"
-        return
     result.registered = True
     result.reason = ""
+    _drop_if_implausible(session, result)
+
+
+def _drop_if_implausible(session: MappingSession, result: ImageResult) -> None:
+    """De-register a registered new image whose camera an adjustment pulled somewhere implausible
+    (a weakly constrained one can be): it leaves rather than stay with a wrong pose."""
+    config = session.config
+    image = session.reconstruction.images[result.image_id]
+    camera = image.camera
+    if camera.has_bogus_params(config.min_focal_ratio, config.max_focal_ratio, config.max_extra_param):
+        session.observation_manager.deregister_frame(image.frame_id)
+        result.registered = False
+        result.reason = f"implausible camera after bundle adjustment ({camera.params_to_string()})"
 
 
 def register_images(
@@ -220,6 +217,8 @@ def _register_all(
         )
     session = MappingSession(cache, mapper, observers)
     session.begin_model(rec)
+    if not config.refine_model_cameras:
+        session.held_camera_ids = {rec.images[i].camera_id for i in model_ids}
     graph = session.correspondence_graph
     for result in todo:
         result.num_matched_images = sum(
@@ -237,6 +236,11 @@ def _register_all(
             break
         pending = still
     sigmas: dict[int, float] = {}
+    if config.final_adjustment and any(result.registered for result in todo):
+        adjust_given_model(session, {result.image_id for result in todo if result.registered})
+        for result in todo:
+            if result.registered:
+                _drop_if_implausible(session, result)
     new_ids = {result.image_id for result in todo if result.registered}
     if new_ids and mapper.focal_uncertainty:
         # The new images' σ_f given the model (its poses and cameras held fixed).

@@ -26,7 +26,7 @@ import pycolmap
 from ..features import FeaturesConfig
 from ..mapper import MapperConfig
 from ..matching import MatchingConfig
-from ..register import RegisterResult, register_images
+from ..register import RegisterConfig, RegisterResult, register_images
 from .registration import image_errors, measure_registration, model_without
 
 #: The methods a draw is measured for: the ``register`` pipeline, our estimator and
@@ -187,6 +187,7 @@ def reregister(
     features: FeaturesConfig,
     matching: MatchingConfig,
     mapper: MapperConfig,
+    register: RegisterConfig | None = None,
 ) -> Draw:
     """``full`` without ``removed``, the images registered back by ``register`` and by pycolmap's mapper.
 
@@ -198,7 +199,7 @@ def reregister(
     work.mkdir(parents=True, exist_ok=True)
     working = work / "working.db"
     paths = [image_dir / name for name in removed]
-    steps = {"features": features, "matching": matching, "mapper": mapper}
+    steps = {"features": features, "matching": matching, "mapper": mapper, "config": register}
     start = time.perf_counter()
     result = register_images(reduced, database, paths, database_out=working, **steps)
     register_seconds = time.perf_counter() - start
