@@ -21,6 +21,7 @@ from p35p_sfm.mapper import (
     run_mapper,
 )
 from p35p_sfm.mapper.initial_pair import _essential_focal
+from p35p_sfm.mapper.observations import observations, point3D_id_lookup
 from p35p_sfm.synthetic import synthesize_scene_database
 
 pycolmap.logging.minloglevel = 2
@@ -123,6 +124,22 @@ def test_trusted_exif_focal_uses_the_calibrated_estimator(tmp_path: Path) -> Non
         estimators = Counter(e.estimator for e in events if isinstance(e, ImageRegistered))
         assert estimators == {"initial-pair": 2, "p35p": 4}
         assert evaluate_model(models[0], truth).summary()["focal_error_max"] < 0.01
+
+
+def test_bulk_observation_reads_equal_point_by_point_reads(mapped) -> None:
+    """``mapper.observations`` pairs pycolmap's two observation accessors by position: they must
+    list the same 2D points in the same order as reading the points one by one does."""
+    model = mapped[0][0]
+    for image_id in model.reg_image_ids():
+        image = model.images[image_id]
+        points2D = image.points2D
+        idxs, point3D_ids, xy = observations(image)
+        expected = [i for i in range(len(points2D)) if points2D[i].has_point3D()]
+        assert idxs.tolist() == expected
+        assert point3D_ids.tolist() == [points2D[i].point3D_id for i in expected]
+        assert np.array_equal(xy, np.array([points2D[i].xy for i in expected]).reshape(-1, 2))
+        lookup = point3D_id_lookup(image)
+        assert lookup.tolist() == [points2D[i].point3D_id for i in range(len(points2D))]
 
 
 def test_initial_pair_focal_lengths_come_from_a_third_view(scene) -> None:
