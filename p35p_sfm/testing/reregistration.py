@@ -228,10 +228,12 @@ def measure_draw(draw: Draw, full: pycolmap.Reconstruction, mapper: MapperConfig
             image_result, draw.result.reconstruction, full, ours_sim3, mapper, truth_from_estimates=pycolmap.Sim3d()
         )
         row["register"]["seconds"] = draw.register_seconds / len(draw.removed)
+        # An image the mapper could not register is not in its model at all (torn down).
         image = draw.mapper_model.find_image_with_name(image_result.name)
-        cell: dict[str, Any] = {"success": image.has_pose, "num_inliers": image.num_points3D if image.has_pose else 0}
+        registered = image is not None and image.has_pose
+        cell: dict[str, Any] = {"success": registered, "num_inliers": image.num_points3D if registered else 0}
         cell["seconds"] = draw.mapper_seconds.get(image_result.name, math.nan)
-        if image.has_pose:
+        if registered:
             reference = full.find_image_with_name(image_result.name)
             cell |= image_errors(image.cam_from_world(), image.camera.mean_focal_length(), reference, theirs_sim3)
         row["mapper"] = cell
