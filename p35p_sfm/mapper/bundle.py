@@ -94,9 +94,8 @@ def _adjust_local_bundle_once(
         for i in image_ids:
             camera_id = rec.images[i].camera_id
             in_bundle[camera_id] = in_bundle.get(camera_id, 0) + 1
-        # ... and so do weak focal lengths (P3.5P with a large σ_f) until a re-estimate confirms
-        # them, and the cameras the session holds.
-        held = session.weak_focal_camera_ids() | session.held_camera_ids
+        # ... and so do the cameras the session holds (weak focal lengths among them).
+        held = session.intrinsics_held_camera_ids()
         for camera_id, count in in_bundle.items():
             if count < per_camera.get(camera_id, 0) or camera_id in held:
                 ba_config.set_constant_cam_intrinsics(camera_id)
@@ -208,7 +207,7 @@ def adjust_given_model(session: MappingSession, image_ids: set[int]) -> int:
         camera_id = rec.images[image_id].camera_id
         if image_id not in image_ids and camera_id not in own_cameras:
             ba_config.set_constant_cam_intrinsics(camera_id)
-    for camera_id in own_cameras & (session.weak_focal_camera_ids() | session.held_camera_ids):
+    for camera_id in own_cameras & session.intrinsics_held_camera_ids():
         ba_config.set_constant_cam_intrinsics(camera_id)
     summary = _solve(session, _ba_options(config, "global"), ba_config)
     if not summary.is_solution_usable():

@@ -14,11 +14,23 @@ import numpy as np
 import pycolmap
 
 
+def _point3D_ids(points: list[pycolmap.Point2D]) -> np.ndarray:
+    return np.array([p.point3D_id for p in points], dtype=np.uint64)
+
+
+def _xy(points: list[pycolmap.Point2D]) -> np.ndarray:
+    return np.array([p.xy for p in points], dtype=np.float64).reshape(-1, 2)
+
+
 def observed_point3D_ids(image: pycolmap.Image) -> tuple[np.ndarray, np.ndarray]:
     """``(point2D_idxs, point3D_ids)`` of the image's 2D points that have a 3D point."""
     idxs = np.asarray(image.get_observation_point2D_idxs(), dtype=np.int64)
-    point3D_ids = np.array([p.point3D_id for p in image.get_observation_points2D()], dtype=np.uint64)
-    return idxs, point3D_ids
+    return idxs, _point3D_ids(image.get_observation_points2D())
+
+
+def observed_xy(image: pycolmap.Image) -> np.ndarray:
+    """(N, 2) positions (pixels) of the image's 2D points that have a 3D point."""
+    return _xy(image.get_observation_points2D())
 
 
 def observations(image: pycolmap.Image) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -26,9 +38,7 @@ def observations(image: pycolmap.Image) -> tuple[np.ndarray, np.ndarray, np.ndar
     ``xy`` costs as much again as the ids: :func:`observed_point3D_ids` where it is not needed)."""
     idxs = np.asarray(image.get_observation_point2D_idxs(), dtype=np.int64)
     points = image.get_observation_points2D()
-    point3D_ids = np.array([p.point3D_id for p in points], dtype=np.uint64)
-    xy = np.array([p.xy for p in points], dtype=np.float64).reshape(-1, 2)
-    return idxs, point3D_ids, xy
+    return idxs, _point3D_ids(points), _xy(points)
 
 
 def point3D_id_lookup(image: pycolmap.Image) -> np.ndarray:

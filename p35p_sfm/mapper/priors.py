@@ -29,7 +29,7 @@ import numpy as np
 import pyceres  # also registers ceres::Problem with pycolmap's bindings
 import pycolmap
 
-from .observations import observations
+from .observations import observed_xy
 from .options import MapperConfig
 
 #: Camera models whose extra parameters are not zero at "no distortion" (no zero-mean prior).
@@ -93,7 +93,7 @@ def _far_observations(rec: pycolmap.Reconstruction, image_ids: list[int], min_ra
         camera = image.camera
         half_diagonal = 0.5 * math.hypot(camera.width, camera.height)
         centre = np.array([camera.principal_point_x, camera.principal_point_y])
-        _, _, xy = observations(image)
+        xy = observed_xy(image)
         count += int(np.count_nonzero(np.linalg.norm(xy - centre, axis=1) >= min_radius * half_diagonal))
         if count >= enough:
             break

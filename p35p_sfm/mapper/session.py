@@ -75,6 +75,11 @@ class MappingSession:
         limit = self.config.focal_weak_sigma
         return {rec.images[i].camera_id for i, sigma in self.focal_sigma.items() if sigma > limit and i in rec.images}
 
+    def intrinsics_held_camera_ids(self) -> set[int]:
+        """Cameras whose intrinsics no adjustment may change now: weak focal lengths until a
+        re-estimate confirms them, and the cameras the session holds (``held_camera_ids``)."""
+        return self.weak_focal_camera_ids() | self.held_camera_ids
+
     # -- views of pycolmap's state
     @property
     def reconstruction(self) -> pycolmap.Reconstruction:
