@@ -169,14 +169,16 @@ def test_the_input_model_and_database_are_untouched(fountain) -> None:
     assert fountain.result.reconstruction.num_reg_images() == 12
 
 
-def test_the_model_cameras_are_held(fountain) -> None:
-    """``refine_model_cameras`` is off by default: the local adjustments move the model's poses
-    near the new images but leave every model camera as it was."""
-    assert not RegisterConfig().refine_model_cameras
+def test_the_model_cameras_and_poses_are_held(fountain) -> None:
+    """``refine_model_cameras`` and ``refine_model_poses`` are off by default: the adjustments
+    move the new images and points but leave every model image's camera and pose as it was."""
+    assert not RegisterConfig().refine_model_cameras and not RegisterConfig().refine_model_poses
     out = fountain.result.reconstruction
     for image in fountain.loaded.images.values():
         if image.has_pose:
-            assert np.array_equal(out.images[image.image_id].camera.params, image.camera.params)
+            after = out.images[image.image_id]
+            assert np.array_equal(after.camera.params, image.camera.params)
+            assert np.array_equal(after.cam_from_world().matrix(), image.cam_from_world().matrix())
 
 
 def test_outputs_and_events(fountain) -> None:
@@ -224,6 +226,33 @@ def test_the_final_adjustment_holds_the_model(fountain, fountain_dir: Path) -> N
             assert np.array_equal(kept.camera.params, image.camera.params)
     rotation, _, focal = _errors(fountain.model, result, fountain.truth, LEFT_OUT)
     print(f"\n{LEFT_OUT}, joint adjustment only: rotation {rotation:.3f}°, focal {100 * focal:.2f} %")
+    assert rotation < 0.5
+    assert focal < 0.01
+
+
+def test_model_poses_refined_when_asked(fountain, fountain_dir: Path) -> None:
+    """With ``refine_model_poses`` the local adjustment moves the model's images near the new one
+    (gauge by three points, as in mapping); the cameras stay held and the new focal right."""
+    result = register_images(
+        fountain.loaded,
+        fountain.database,
+        [fountain_dir / "images" / LEFT_OUT],
+        config=RegisterConfig(refine_model_poses=True, final_adjustment=False),
+        features=FEATURES,
+        matching=MATCHING,
+        mapper=MAPPER,
+    )
+    out = result.reconstruction
+    model_images = [image for image in fountain.loaded.images.values() if image.has_pose]
+    moved = [
+        image.name
+        for image in model_images
+        if not np.array_equal(out.images[image.image_id].cam_from_world().matrix(), image.cam_from_world().matrix())
+    ]
+    assert moved
+    assert all(np.array_equal(out.images[i.image_id].camera.params, i.camera.params) for i in model_images)
+    rotation, _, focal = _errors(fountain.model, result, fountain.truth, LEFT_OUT)
+    print(f"\n{LEFT_OUT}, model poses refined: {len(moved)} moved, rotation {rotation:.3f}°, focal {100 * focal:.2f} %")
     assert rotation < 0.5
     assert focal < 0.01
 

@@ -80,8 +80,12 @@ def _adjust_local_bundle_once(
     image_ids: set[int] = set()
     if local_bundle:
         ba_config = pycolmap.BundleAdjustmentConfig()
-        ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
         frame_ids = {rec.images[i].frame_id for i in [image_id, *local_bundle]}
+        held_frames = frame_ids & session.held_frame_ids
+        for frame_id in held_frames:
+            ba_config.set_constant_rig_from_world_pose(frame_id)
+        if not held_frames:  # held poses fix the gauge themselves
+            ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
         for frame_id in frame_ids:
             for data_id in rec.frames[frame_id].image_ids:
                 ba_config.add_image(data_id.id)

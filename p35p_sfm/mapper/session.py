@@ -47,6 +47,8 @@ class MappingSession:
         self.two_view_models: dict[tuple[int, int], object] = {}
         #: Cameras every adjustment keeps fixed (``register``: the given model's, unless refined).
         self.held_camera_ids: set[int] = set()
+        #: Frames whose poses every local adjustment keeps fixed (``register``: the given model's).
+        self.held_frame_ids: set[int] = set()
 
     # -- model lifetime
     def begin_model(self, reconstruction: pycolmap.Reconstruction) -> None:

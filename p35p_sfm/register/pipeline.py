@@ -219,6 +219,8 @@ def _register_all(
     session.begin_model(rec)
     if not config.refine_model_cameras:
         session.held_camera_ids = {rec.images[i].camera_id for i in model_ids}
+    if not config.refine_model_poses:
+        session.held_frame_ids = {rec.images[i].frame_id for i in model_ids}
     graph = session.correspondence_graph
     for result in todo:
         result.num_matched_images = sum(

@@ -27,6 +27,7 @@ class RegisterConfig:
     exif_focal: Literal["ignore", "soft", "trust"] = "ignore"
     local_bundle_adjustment: bool = True  # refine each new image with its neighbours
     refine_model_cameras: bool = False  # those adjustments may refine the model images' cameras too
+    refine_model_poses: bool = False  # ... and the model images' poses
     final_adjustment: bool = True  # once all have joined, the new images adjusted together, the model held
     retrieval_min_images: int = 50  # models with more registered images use retrieval
     retrieval_num_images: int = 20  # model images each new image is matched with, by retrieval
