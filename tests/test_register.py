@@ -203,19 +203,26 @@ def test_outputs_and_events(fountain) -> None:
     assert isinstance(fountain.events[-1], ModelFinished)
 
 
+def _register_left_out(fountain, fountain_dir: Path, config: RegisterConfig, events: list | None = None):
+    """The fixture's left-out image registered again into its model with ``config``."""
+    return register_images(
+        fountain.loaded,
+        fountain.database,
+        [fountain_dir / "images" / LEFT_OUT],
+        config=config,
+        features=FEATURES,
+        matching=MATCHING,
+        mapper=MAPPER,
+        observers=[] if events is None else [events.append],
+    )
+
+
 def test_the_final_adjustment_holds_the_model(fountain, fountain_dir: Path) -> None:
     """The joint adjustment alone (no local ones) moves the new image and its points only: the
     model's images keep their poses and cameras to the bit, and the new focal stays right."""
     events: list = []
-    result = register_images(
-        fountain.loaded,
-        fountain.database,
-        [fountain_dir / "images" / LEFT_OUT],
-        config=RegisterConfig(local_bundle_adjustment=False, final_adjustment=True),
-        features=FEATURES,
-        matching=MATCHING,
-        mapper=MAPPER,
-        observers=[events.append],
+    result = _register_left_out(
+        fountain, fountain_dir, RegisterConfig(local_bundle_adjustment=False, final_adjustment=True), events
     )
     assert sum(isinstance(e, BundleAdjusted) for e in events) == 1
     out = result.reconstruction
@@ -233,15 +240,7 @@ def test_the_final_adjustment_holds_the_model(fountain, fountain_dir: Path) -> N
 def test_model_poses_refined_when_asked(fountain, fountain_dir: Path) -> None:
     """With ``refine_model_poses`` the local adjustment moves the model's images near the new one
     (gauge by three points, as in mapping); the cameras stay held and the new focal right."""
-    result = register_images(
-        fountain.loaded,
-        fountain.database,
-        [fountain_dir / "images" / LEFT_OUT],
-        config=RegisterConfig(refine_model_poses=True, final_adjustment=False),
-        features=FEATURES,
-        matching=MATCHING,
-        mapper=MAPPER,
-    )
+    result = _register_left_out(fountain, fountain_dir, RegisterConfig(refine_model_poses=True, final_adjustment=False))
     out = result.reconstruction
     model_images = [image for image in fountain.loaded.images.values() if image.has_pose]
     moved = [
