@@ -15,7 +15,7 @@ import logging
 import re
 import shutil
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -173,23 +173,36 @@ def collection_vocabulary(database_path: Path, config: MatchingConfig, scratch_d
                 data = np.ascontiguousarray(db.read_descriptors(image.image_id).data)
                 digest.update(image.name.encode() + b"\0" + data.tobytes())
                 descriptors.append(data)
-    stem = f"{database_path.name}.vocabulary-"
-    path = database_path.with_name(f"{stem}{digest.hexdigest()[:16]}.bin")
+    path = _beside(database_path, "vocabulary", digest.hexdigest()[:16], ".bin")
     if path.is_file():
         logger.info("reusing the visual index %s", path)
         return path
     trained = Path(scratch_dir) / "vocabulary.bin"
     train_visual_index(descriptors, config.vocabtree_num_visual_words, config.num_threads, trained)
+    if not _keep_beside(path, lambda tmp: shutil.copyfile(trained, tmp)):
+        return trained
+    return path
+
+
+def _beside(database_path: Path, kind: str, key: str, suffix: str) -> Path:
+    """``<database name>.<kind>-<key><suffix>`` in the database's folder: a file derived from it."""
+    return database_path.with_name(f"{database_path.name}.{kind}-{key}{suffix}")
+
+
+def _keep_beside(path: Path, write: Callable[[Path], None]) -> bool:
+    """Write a :func:`_beside` file atomically with ``write(tmp)`` and remove those of the same
+    kind with other keys (stale). False, with a warning, where the folder cannot be written."""
     try:
         with atomic_path(path) as tmp:  # whole or absent, never half written
-            shutil.copyfile(trained, tmp)
+            write(tmp)
     except OSError as error:
-        logger.warning("cannot keep the visual index beside %s (%s): using it for this run only", database_path, error)
-        return trained
-    for stale in database_path.parent.glob(f"{glob.escape(stem)}*.bin"):  # the name may hold [ or *
+        logger.warning("cannot keep %s beside the database (%s): using it for this run only", path.name, error)
+        return False
+    stem = path.name[: path.name.rindex("-") + 1]
+    for stale in path.parent.glob(f"{glob.escape(stem)}*{path.suffix}"):  # the name may hold [ or *
         if stale != path:
             stale.unlink(missing_ok=True)
-    return path
+    return True
 
 
 def match_features(database_path: Path, config: MatchingConfig, image_dir: Path | None = None) -> None:
@@ -255,6 +268,13 @@ def plan_pairs(
     method = matching_method(config, with_features, times)
     pairing = _pairing_options(config, method, database_path, scratch_dir)
     with pycolmap.Database.open(database_path) as db:
+        ids = sorted(image.image_id for image in db.read_all_images())
+        kept = _kept_plan(database_path, db, config, method, pairing)
+        if kept is not None and kept.is_file():
+            pairs = _read_plan(kept, set(ids))
+            if pairs is not None:
+                logger.info("reusing the retrieval plan %s", kept)
+                return method, pairs
         generator = {
             "exhaustive": pycolmap.ExhaustivePairGenerator,
             "sequential": pycolmap.SequentialPairGenerator,
@@ -262,7 +282,41 @@ def plan_pairs(
         }[method](pairing, db)
         # Each pair once, smaller id first, sorted: the generator's own order varies with its threads.
         pairs = sorted({(min(a, b), max(a, b)) for a, b in generator.all_pairs() if a != b})
+    if kept is not None:
+        _keep_beside(kept, lambda tmp: tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs)))
     return method, pairs
+
+
+def _kept_plan(
+    database_path: Path, db: pycolmap.Database, config: MatchingConfig, method: Method, pairing: Pairing
+) -> Path | None:
+    """Where the retrieval plan of this database is kept beside it, or None where none is kept.
+
+    Retrieval is the one costly plan (~35 s at 300 images: its queries run on one thread), and a
+    ``reconstruct`` after ``matching`` plans again to find the pairs still missing. Kept only
+    with the collection's own vocabulary, whose file name is a hash of every image's name and
+    descriptors; the key adds the image ids and names and every pairing option.
+    """
+    if method != "vocabtree" or config.vocabtree_path:
+        return None
+    digest = hashlib.sha256(b"v1")
+    digest.update(repr(sorted((k, str(v)) for k, v in pairing.todict().items())).encode())
+    for image in sorted(db.read_all_images(), key=lambda image: image.image_id):
+        digest.update(f"{image.image_id} {image.name}\0".encode())
+    return _beside(database_path, "pairs", digest.hexdigest()[:16], ".txt")
+
+
+def _read_plan(path: Path, ids: set[int]) -> list[tuple[int, int]] | None:
+    """The pairs of a kept plan, or None (with a warning) when the file is not one of this database."""
+    try:
+        pairs = [tuple(int(v) for v in line.split()) for line in path.read_text().splitlines()]
+    except (OSError, ValueError) as error:
+        logger.warning("ignoring the kept plan %s: %s", path, error)
+        return None
+    if not all(len(pair) == 2 and pair[0] < pair[1] and pair[0] in ids and pair[1] in ids for pair in pairs):
+        logger.warning("ignoring the kept plan %s: it names pairs this database does not have", path)
+        return None
+    return sorted(pairs)  # type: ignore[arg-type]
 
 
 def plan_missing_pairs(

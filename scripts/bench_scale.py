@@ -163,8 +163,8 @@ def _run_ours_stages(
         if not features_only.exists():
             shutil.copyfile(db, features_only)
         shutil.copyfile(features_only, db)
-        for vocabulary in work.glob("database.db.vocabulary-*"):
-            vocabulary.unlink()
+        for kept in (*work.glob("database.db.vocabulary-*"), *work.glob("database.db.pairs-*")):
+            kept.unlink()
 
     order = list(variants)
     for stage in ("features", "matching", "mapping"):

@@ -8,6 +8,7 @@ import sqlite3
 import sys
 from pathlib import Path
 
+import pycolmap
 import pytest
 
 from p35p_sfm import matching, parallel
@@ -69,13 +70,19 @@ def test_auto_retrieves_pairs_of_shuffled_names_and_every_image_registers(strip,
     assert found >= 0.7
 
 
-def test_the_trained_vocabulary_is_kept_beside_the_database(small: Path, tmp_path: Path, monkeypatch) -> None:
-    """Matching and a later reconstruct retrieve with one vocabulary (no second training, the same
-    pairs); new features give a new one, which replaces the old."""
+def _eight_image_database(small: Path, tmp_path: Path) -> tuple[Path, list[str]]:
+    """A database in a folder of its own with the features of the first 8 of ``small``'s images."""
     database = tmp_path / "db" / "database.db"
     database.parent.mkdir()
     names = sorted(p.name for p in small.iterdir())
     extract_features_parallel(small, database, FEATURES, ParallelConfig(), image_names=names[:8])
+    return database, names
+
+
+def test_the_trained_vocabulary_is_kept_beside_the_database(small: Path, tmp_path: Path, monkeypatch) -> None:
+    """Matching and a later reconstruct retrieve with one vocabulary (no second training, the same
+    pairs); new features give a new one, which replaces the old."""
+    database, names = _eight_image_database(small, tmp_path)
     config = MatchingConfig(method="vocabtree", vocabtree_num_images=4, num_threads=2)
     trained = []
     train = matching.train_visual_index
@@ -85,7 +92,8 @@ def test_the_trained_vocabulary_is_kept_beside_the_database(small: Path, tmp_pat
     assert len(trained) == 1 and len(kept) == 1
     # Reused, not trained again; and retrieval plans one list every time (on 2 threads
     # pycolmap's queries differed in 7 of 25 such runs of 8 plans).
-    assert all(matching.plan_pairs(database, config, tmp_path) == first for _ in range(7))
+    # The kept plan is removed before each, so that retrieval runs every time.
+    assert all(_unkept_plan(database) and matching.plan_pairs(database, config, tmp_path) == first for _ in range(7))
     assert len(trained) == 1
     extract_features_parallel(small, database, FEATURES, ParallelConfig(), image_names=names[:10])
     matching.plan_pairs(database, config, tmp_path)
@@ -103,6 +111,40 @@ def test_the_trained_vocabulary_is_kept_beside_the_database(small: Path, tmp_pat
     path = matching.collection_vocabulary(database, config, tmp_path)
     assert path.parent == tmp_path and path.is_file()
     assert not list(database.parent.glob("database.db.vocabulary-*"))
+
+
+def _unkept_plan(database: Path) -> bool:
+    for plan in database.parent.glob("database.db.pairs-*.txt"):
+        plan.unlink()
+    return True
+
+
+def test_the_retrieval_plan_is_kept_beside_the_database(small: Path, tmp_path: Path, monkeypatch) -> None:
+    """A second plan of the same database reads the first's pairs instead of retrieving again;
+    other features plan afresh and replace it; a damaged plan file is ignored and rewritten."""
+    database, names = _eight_image_database(small, tmp_path)
+    config = MatchingConfig(method="vocabtree", vocabtree_num_images=4, num_threads=2)
+    retrievals = []
+    generator = pycolmap.VocabTreePairGenerator
+    monkeypatch.setattr(pycolmap, "VocabTreePairGenerator", lambda *a: retrievals.append(1) or generator(*a))
+    first = matching.plan_pairs(database, config, tmp_path)
+    plans = list(database.parent.glob("database.db.pairs-*.txt"))
+    assert len(retrievals) == 1 and len(plans) == 1
+    assert matching.plan_pairs(database, config, tmp_path) == first and len(retrievals) == 1
+    # Another number of neighbours is another plan.
+    other = MatchingConfig(method="vocabtree", vocabtree_num_images=2, num_threads=2)
+    assert matching.plan_pairs(database, other, tmp_path) != first and len(retrievals) == 2
+    assert matching.plan_pairs(database, config, tmp_path) == first and len(retrievals) == 3
+    # A damaged file: ignored, retrieved again, rewritten.
+    plans = list(database.parent.glob("database.db.pairs-*.txt"))
+    plans[0].write_text("1 999\nnot a pair\n")
+    assert matching.plan_pairs(database, config, tmp_path) == first and len(retrievals) == 4
+    assert matching.plan_pairs(database, config, tmp_path) == first and len(retrievals) == 4
+    # New features: a new vocabulary, a new plan, the old one gone.
+    extract_features_parallel(small, database, FEATURES, ParallelConfig(), image_names=names[:10])
+    _, pairs = matching.plan_pairs(database, config, tmp_path)
+    assert len(retrievals) == 5 and max(b for _, b in pairs) > max(b for _, b in first[1])
+    assert len(list(database.parent.glob("database.db.pairs-*.txt"))) == 1
 
 
 @pytest.mark.parametrize(
