@@ -252,7 +252,8 @@ def plan_pairs(
     first, sorted).
 
     Retrieval uses the collection's vocabulary (:func:`collection_vocabulary`, trained once and
-    kept beside the database). Raises PipelineError when the database is missing or has fewer
+    kept beside the database), and what it retrieved is kept beside the database too
+    (:func:`_kept_plan`), so that planning again reads it. Raises PipelineError when the database is missing or has fewer
     than two images with features.
     """
     database_path = Path(database_path)
