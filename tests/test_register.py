@@ -171,14 +171,18 @@ def test_the_input_model_and_database_are_untouched(fountain) -> None:
 
 def test_the_model_cameras_and_poses_are_held(fountain) -> None:
     """``refine_model_cameras`` and ``refine_model_poses`` are off by default: the adjustments
-    move the new images and points but leave every model image's camera and pose as it was."""
+    move the new images and points but leave every model image's camera and pose as it was.
+
+    Poses to 1e-12, not to the bit: pycolmap's adjuster re-normalizes the rotation of every frame
+    in its problem, held ones too (a change of ~1e-15 when a model image joins a local bundle; a
+    refined pose moves by orders of magnitude more)."""
     assert not RegisterConfig().refine_model_cameras and not RegisterConfig().refine_model_poses
     out = fountain.result.reconstruction
     for image in fountain.loaded.images.values():
         if image.has_pose:
             after = out.images[image.image_id]
             assert np.array_equal(after.camera.params, image.camera.params)
-            assert np.array_equal(after.cam_from_world().matrix(), image.cam_from_world().matrix())
+            assert np.allclose(after.cam_from_world().matrix(), image.cam_from_world().matrix(), rtol=0, atol=1e-12)
 
 
 def test_outputs_and_events(fountain) -> None:
@@ -246,7 +250,8 @@ def test_model_poses_refined_when_asked(fountain, fountain_dir: Path) -> None:
     moved = [
         image.name
         for image in model_images
-        if not np.array_equal(out.images[image.image_id].cam_from_world().matrix(), image.cam_from_world().matrix())
+        # moved by far more than the re-normalization of a held rotation (~1e-15)
+        if np.abs(out.images[image.image_id].cam_from_world().matrix() - image.cam_from_world().matrix()).max() > 1e-9
     ]
     assert moved
     assert all(np.array_equal(out.images[i.image_id].camera.params, i.camera.params) for i in model_images)
