@@ -269,10 +269,11 @@ def plan_pairs(
     method = matching_method(config, with_features, times)
     pairing = _pairing_options(config, method, database_path, scratch_dir)
     with pycolmap.Database.open(database_path) as db:
-        ids = sorted(image.image_id for image in db.read_all_images())
-        kept = _kept_plan(database_path, db, config, method, pairing)
-        if kept is not None and kept.is_file():
-            pairs = _read_plan(kept, set(ids))
+        kept = None
+        if method == "vocabtree" and not config.vocabtree_path:
+            images = db.read_all_images()
+            kept = _kept_plan(database_path, images, pairing)
+            pairs = _read_plan(kept, {image.image_id for image in images}) if kept.is_file() else None
             if pairs is not None:
                 logger.info("reusing the retrieval plan %s", kept)
                 return method, pairs
@@ -288,21 +289,17 @@ def plan_pairs(
     return method, pairs
 
 
-def _kept_plan(
-    database_path: Path, db: pycolmap.Database, config: MatchingConfig, method: Method, pairing: Pairing
-) -> Path | None:
-    """Where the retrieval plan of this database is kept beside it, or None where none is kept.
+def _kept_plan(database_path: Path, images: Sequence[pycolmap.Image], pairing: Pairing) -> Path:
+    """Where the retrieval plan of the database holding ``images`` is kept beside it.
 
     Retrieval is the one costly plan (~35 s at 300 images: its queries run on one thread), and a
     ``reconstruct`` after ``matching`` plans again to find the pairs still missing. Kept only
-    with the collection's own vocabulary, whose file name is a hash of every image's name and
-    descriptors; the key adds the image ids and names and every pairing option.
+    with the collection's own vocabulary, whose file name (in ``pairing``) is a hash of every
+    image's name and descriptors; the key adds the image ids and names and every pairing option.
     """
-    if method != "vocabtree" or config.vocabtree_path:
-        return None
     digest = hashlib.sha256(b"v1")
     digest.update(repr(sorted((k, str(v)) for k, v in pairing.todict().items())).encode())
-    for image in sorted(db.read_all_images(), key=lambda image: image.image_id):
+    for image in sorted(images, key=lambda image: image.image_id):
         digest.update(f"{image.image_id} {image.name}\0".encode())
     return _beside(database_path, "pairs", digest.hexdigest()[:16], ".txt")
 

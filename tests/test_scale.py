@@ -93,7 +93,9 @@ def test_the_trained_vocabulary_is_kept_beside_the_database(small: Path, tmp_pat
     # Reused, not trained again; and retrieval plans one list every time (on 2 threads
     # pycolmap's queries differed in 7 of 25 such runs of 8 plans).
     # The kept plan is removed before each, so that retrieval runs every time.
-    assert all(_unkept_plan(database) and matching.plan_pairs(database, config, tmp_path) == first for _ in range(7))
+    for _ in range(7):
+        _remove_kept_plans(database)
+        assert matching.plan_pairs(database, config, tmp_path) == first
     assert len(trained) == 1
     extract_features_parallel(small, database, FEATURES, ParallelConfig(), image_names=names[:10])
     matching.plan_pairs(database, config, tmp_path)
@@ -113,10 +115,9 @@ def test_the_trained_vocabulary_is_kept_beside_the_database(small: Path, tmp_pat
     assert not list(database.parent.glob("database.db.vocabulary-*"))
 
 
-def _unkept_plan(database: Path) -> bool:
+def _remove_kept_plans(database: Path) -> None:
     for plan in database.parent.glob("database.db.pairs-*.txt"):
         plan.unlink()
-    return True
 
 
 def test_the_retrieval_plan_is_kept_beside_the_database(small: Path, tmp_path: Path, monkeypatch) -> None:
