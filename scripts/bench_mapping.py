@@ -243,9 +243,7 @@ def oracle_model(
         image = rec.images[image_id]
         true_image = truth.find_image_with_name(image.name)
         camera = rec.cameras[image.camera_id]
-        params = np.array(truth.cameras[true_image.camera_id].params, dtype=np.float64)
-        params[list(camera.principal_point_idxs())] = (camera.width / 2.0, camera.height / 2.0)
-        camera.params = params
+        camera.params = _true_params(camera, truth.cameras[true_image.camera_id])
         rec.frames[image.frame_id].set_cam_from_world(image.camera_id, true_image.cam_from_world())
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_principal_point = False
@@ -262,6 +260,25 @@ def oracle_model(
         if all(abs(f / before[name] - 1.0) < 1e-6 for name, f in focal_lengths(rec).items()):
             break
     return rec
+
+
+def _true_params(camera: pycolmap.Camera, true_camera: pycolmap.Camera) -> np.ndarray:
+    """``camera``'s params with the truth's focal length and distortion, principal point at the centre.
+
+    The truth's model may differ from the mapper's (fountain-P11: PINHOLE with fx, fy): its
+    focal then enters as the mean focal and its distortion must be none.
+    """
+    if true_camera.model == camera.model:
+        params = np.array(true_camera.params, dtype=np.float64)
+    else:
+        if np.any(np.asarray(true_camera.params)[list(true_camera.extra_params_idxs())] != 0):
+            raise ValueError(
+                f"ground-truth camera model {true_camera.model_name} has distortion {camera.model_name} cannot hold"
+            )
+        params = np.zeros(len(camera.params))
+        params[list(camera.focal_length_idxs())] = true_camera.mean_focal_length()
+    params[list(camera.principal_point_idxs())] = (camera.width / 2.0, camera.height / 2.0)
+    return params
 
 
 def focal_lengths(model: pycolmap.Reconstruction) -> dict[str, float]:

@@ -82,6 +82,9 @@ def test_overrides_are_parsed_by_the_field_type(override: str, expected: object)
         ("max_image_size=800", "not of the form section.key=value"),
         ("features.max_image_size=0", r"invalid \[features\].*max_image_size must be at least 1"),
         ("features.camera_model=FANCY", "not a COLMAP camera model"),
+        ("mapper.ba_global_growth_function_tolerance=1", "ba_global_growth_function_tolerance must be in"),
+        ("mapper.ba_global_growth_function_tolerance=-1e-5", "ba_global_growth_function_tolerance must be in"),
+        ("mapper.focal_revisit_evidence_ratio=0.9", "focal_revisit_evidence_ratio must be finite and at least 1"),
     ],
 )
 def test_bad_overrides_name_the_key(override: str, message: str) -> None:

@@ -176,3 +176,36 @@ def test_revisiting_a_right_model_changes_nothing(mapped_scene) -> None:
     assert revisit_focals(session) == []
     assert before == {i: model.cameras[model.images[i].camera_id].focal_length for i in model.reg_image_ids()}
     session.end_model()
+
+
+def test_an_image_is_re_estimated_again_only_on_new_evidence(mapped_scene, monkeypatch: pytest.MonkeyPatch) -> None:
+    database, truth, mapped, config = mapped_scene
+    from p35p_sfm.mapper import registration
+
+    estimated: list[int] = []
+    estimate = registration.estimate_pose_focal
+
+    def counting(*args, **kwargs):
+        estimated.append(len(args[0]))
+        return estimate(*args, **kwargs)
+
+    monkeypatch.setattr(registration, "estimate_pose_focal", counting)
+    for ratio, repeats in ((1.1, 0), (1.0, 8)):
+        model = pycolmap.Reconstruction(mapped)
+        with pycolmap.Database.open(database) as db:
+            cache = pycolmap.DatabaseCache.create(db, pycolmap.DatabaseCacheOptions())
+        session = MappingSession(cache, dataclasses.replace(config, focal_revisit_evidence_ratio=ratio))
+        session.begin_model(model)
+        session.focal_sigma = {i: 0.2 for i in model.reg_image_ids()}
+        estimated.clear()
+        revisit_focals(session)
+        assert len(estimated) == 8  # first time: every image
+        # The same model again: no new evidence, so nothing is re-estimated (ratio 1: all again).
+        revisit_focals(session)
+        assert len(estimated) == 8 + repeats
+        # One image's evidence grown by 10 % (as if new images saw its points): it alone again.
+        image_id = sorted(model.reg_image_ids())[2]
+        session.focal_evidence[image_id] = int(session.focal_evidence[image_id] / 1.1) - 1
+        revisit_focals(session)
+        assert len(estimated) == 8 + 2 * repeats + (1 if ratio > 1 else 0)
+        session.end_model()

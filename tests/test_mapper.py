@@ -126,6 +126,27 @@ def test_trusted_exif_focal_uses_the_calibrated_estimator(tmp_path: Path) -> Non
         assert evaluate_model(models[0], truth).summary()["focal_error_max"] < 0.01
 
 
+def test_global_adjustments_stop_early_only_while_the_model_grows(scene, monkeypatch: pytest.MonkeyPatch) -> None:
+    from p35p_sfm.mapper import bundle
+
+    database, _ = scene
+    calls: list[tuple[int, float]] = []
+    adjust = bundle.adjust_global_bundle
+
+    def recording(session, **kwargs):
+        calls.append((session.reconstruction.num_reg_images(), kwargs.get("function_tolerance", 0.0)))
+        return adjust(session, **kwargs)
+
+    monkeypatch.setattr(bundle, "adjust_global_bundle", recording)
+    config = MapperConfig(ba_global_growth_function_tolerance=1e-4)
+    models = run_mapper(database, None, config)
+    assert models[0].num_reg_images() == 10
+    growing = [n for n, tolerance in calls if tolerance == 1e-4]
+    assert growing and min(growing) < 10  # while the model grew
+    assert calls[-1] == (10, 0.0)  # the last one, once no image is left to register, converges
+    assert {tolerance for _, tolerance in calls} == {0.0, 1e-4}
+
+
 def test_bulk_observation_reads_equal_point_by_point_reads(mapped) -> None:
     """``mapper.observations`` pairs pycolmap's two observation accessors by position: they must
     list the same 2D points in the same order as reading the points one by one does."""

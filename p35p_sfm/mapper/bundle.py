@@ -170,10 +170,14 @@ def adjust_local_bundle(session: MappingSession, image_id: int) -> LocalBundleRe
     return total
 
 
-def adjust_global_bundle(session: MappingSession, *, refine_intrinsics: bool = True) -> bool:
+def adjust_global_bundle(
+    session: MappingSession, *, refine_intrinsics: bool = True, function_tolerance: float = 0.0
+) -> bool:
     """One bundle adjustment of the whole model (gauge: two camera poses). False if not possible.
 
     ``refine_intrinsics=False`` keeps every camera fixed whatever the config says.
+    ``function_tolerance``: the relative cost decrease of an iteration below which Ceres stops
+    (0: only the gradient and the iteration limit stop it, as in stock COLMAP).
     """
     rec = session.reconstruction
     session.observation_manager.filter_observations_with_negative_depth()
@@ -186,6 +190,7 @@ def adjust_global_bundle(session: MappingSession, *, refine_intrinsics: bool = T
         return False
     ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     options = _ba_options(session.config, "global")
+    options.ceres.solver_options.function_tolerance = function_tolerance
     if not refine_intrinsics:
         options.refine_focal_length = options.refine_extra_params = options.refine_principal_point = False
     summary = _solve(session, options, ba_config)
@@ -238,8 +243,13 @@ def _filter_frames(session: MappingSession) -> int:
     return len(frame_ids)
 
 
-def refine_globally(session: MappingSession) -> None:
+def refine_globally(session: MappingSession, *, final: bool = True) -> None:
     """Complete/merge tracks, retriangulate, then alternate global BA and filtering until stable.
+
+    ``final=False`` (a refinement while the model still grows) stops each adjustment once an
+    iteration lowers the cost by less than ``ba_global_growth_function_tolerance``: on long
+    chains of images the last tens of iterations move the cost by 1e-5 each, and the next
+    refinement continues from there anyway.
 
     Sends :class:`BundleAdjusted` (``"global"``) and, if points were dropped,
     :class:`PointsFiltered`.
@@ -253,7 +263,8 @@ def refine_globally(session: MappingSession) -> None:
     num_filtered = 0
     for _ in range(config.ba_global_max_refinements):
         num_observations = rec.compute_num_observations()
-        if not adjust_global_bundle(session):
+        tolerance = 0.0 if final else config.ba_global_growth_function_tolerance
+        if not adjust_global_bundle(session, function_tolerance=tolerance):
             break
         rec.normalize()
         filtered = mapper.filter_points(session.mapper_options)

@@ -52,6 +52,9 @@ class MapperConfig:
     focal_weak_sigma: float = 0.02
     focal_revisit: bool = True  # re-estimate focal lengths (P3.5P on the grown model) before global BA
     focal_revisit_min_change: float = 0.03  # relative change (and > 3 σ) that resets a focal length
+    focal_revisit_evidence_ratio: float = (
+        1.1  # re-estimate again once the well-seen observations grew by this; 1: always
+    )
     # Triangulation
     tri_min_angle: float = 1.5  # degrees
     tri_create_max_angle_error: float = 2.0  # degrees
@@ -74,6 +77,9 @@ class MapperConfig:
     ba_global_max_num_iterations: int = 50
     ba_global_max_refinements: int = 5
     ba_global_max_refinement_change: float = 0.0005
+    # A global adjustment while the model grows stops once an iteration lowers the cost by less
+    # than this (relative); the one after the last registration runs to convergence (0: always).
+    ba_global_growth_function_tolerance: float = 1e-5
     # Intrinsics priors and bounds in every bundle adjustment (mapper.priors)
     ba_priors: bool = True  # false: no priors, bounds or observability rule (stock behaviour)
     ba_distortion_prior_sigma: float = 0.1  # σ of the zero-mean prior on each distortion parameter
@@ -145,6 +151,14 @@ class MapperConfig:
         if not 1 <= self.abs_pose_refinement_error_factor < math.inf:
             raise ValueError(
                 f"abs_pose_refinement_error_factor must be finite and at least 1, got {self.abs_pose_refinement_error_factor}"
+            )
+        if not 1 <= self.focal_revisit_evidence_ratio < math.inf:
+            raise ValueError(
+                f"focal_revisit_evidence_ratio must be finite and at least 1, got {self.focal_revisit_evidence_ratio}"
+            )
+        if not 0 <= self.ba_global_growth_function_tolerance < 1:
+            raise ValueError(
+                f"ba_global_growth_function_tolerance must be in [0, 1), got {self.ba_global_growth_function_tolerance}"
             )
         if not self.focal_sigma_principal_point >= 0:
             raise ValueError(

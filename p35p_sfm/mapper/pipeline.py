@@ -20,18 +20,22 @@ from .uncertainty import focal_sigmas
 logger = logging.getLogger(__name__)
 
 
-def _refine_globally(session: MappingSession) -> None:
-    """Global refinement, preceded by the focal re-estimates (``focal_revisit``) it continues from."""
+def _refine_globally(session: MappingSession, *, final: bool) -> None:
+    """Global refinement, preceded by the focal re-estimates (``focal_revisit``) it continues from.
+
+    ``final``: no image was left to register (see :func:`refine_globally`).
+    """
     if session.config.focal_revisit:
         revisit_focals(session)
-    refine_globally(session)
+    refine_globally(session, final=final)
 
 
 def _grow_model(session: MappingSession) -> None:
     """Register images one at a time (next best first) until none can join.
 
-    Always ends with a global refinement: the last round that registers nothing
-    runs one and retries the failed images after it.
+    Always ends with a global refinement run to convergence: the last round that
+    registers nothing runs one (unless one ran since the last registration) and
+    retries the failed images after it.
     """
     config = session.config
     rec = session.reconstruction
@@ -40,7 +44,9 @@ def _grow_model(session: MappingSession) -> None:
     failed_at: dict[int, int] = {}  # image -> model epoch of its last failure
     epoch = 0  # grows whenever the model changes enough to retry failed images
     schedule = _GrowthSchedule(config, rec)
-    refined_since_last_registration = True
+    # Whether a global refinement ran to convergence since the last registration: those
+    # while the model grows stop early unless their tolerance is 0.
+    converged_since_last_registration = True
     while True:
         candidates = [
             image_id
@@ -57,16 +63,16 @@ def _grow_model(session: MappingSession) -> None:
             failed_at[image_id] = epoch
             logger.debug("image %d not registered: %s", image_id, result.reason)
         if registered is None:
-            if refined_since_last_registration:
+            if converged_since_last_registration:
                 break
             # A global refinement may rescue the failed images: retry them once after it.
-            _refine_globally(session)
+            _refine_globally(session, final=True)
             schedule.mark(rec)
-            refined_since_last_registration = True
+            converged_since_last_registration = True
             epoch += 1
             continue
         epoch += 1
-        refined_since_last_registration = False
+        converged_since_last_registration = False
         # A local adjustment after every registration, also when a global refinement follows:
         # its robust loss and filtering deal with the new image's outliers (its pose and focal
         # come from RANSAC) before the global one, whose loss is not robust, fits everything
@@ -77,9 +83,9 @@ def _grow_model(session: MappingSession) -> None:
         # (robust, then plain, with the same merging, completion and filtering): the global
         # refinement waits until the model outgrows the bundle.
         if schedule.due(rec) and local.num_images < rec.num_reg_images():
-            _refine_globally(session)
+            _refine_globally(session, final=False)
             schedule.mark(rec)
-            refined_since_last_registration = True
+            converged_since_last_registration = config.ba_global_growth_function_tolerance == 0
 
 
 def _remaining_cache(

@@ -288,6 +288,7 @@ def register_image(session: MappingSession, image_id: int, *, estimate_focal: bo
     session.observation_manager.register_frame(image.frame_id)
     if math.isfinite(result.focal_sigma) or result.estimator == "p35p":
         session.focal_sigma[image_id] = result.focal_sigma if math.isfinite(result.focal_sigma) else math.inf
+    session.focal_evidence.pop(image_id, None)  # a new registration: re-estimated next time
     _continue_tracks(session, image_id, point2D_idxs[inlier_mask], point3D_ids[inlier_mask])
     session.mapper.triangulate_image(session.triangulation_options, image_id)
     result.registered = True
@@ -337,6 +338,10 @@ def revisit_focals(session: MappingSession) -> list[int]:
     camera takes it and the frame its pose: the next bundle adjustment continues
     from there. Every re-estimate also updates the image's σ_f / f, so weak
     images are released from being held once the model around them is sure.
+    An image is re-estimated again only once its well-seen observations reached
+    ``focal_revisit_evidence_ratio`` times those of its last re-estimate: the
+    evidence about its focal has not changed otherwise (far along a long chain of
+    images, most images' have not).
 
     Returns:
         The ids of the images whose focal length was reset.
@@ -365,6 +370,11 @@ def revisit_focals(session: MappingSession) -> list[int]:
         xyz = [well_seen[point3D_ids[k]] for k in keep]
         if len(idxs) < config.abs_pose_min_num_inliers:
             continue
+        last = session.focal_evidence.get(image_id)
+        ratio = config.focal_revisit_evidence_ratio
+        if last is not None and ratio > 1 and len(idxs) < ratio * last:
+            continue
+        session.focal_evidence[image_id] = len(idxs)
         focal = camera.mean_focal_length()
         centre = np.array([camera.principal_point_x, camera.principal_point_y])
         # Undistorted pixels at the current focal: P3.5P is a pinhole model.

@@ -43,6 +43,8 @@ class MappingSession:
         self.init_relaxations = 0
         #: σ_f / f of the focal each P3.5P-registered image got (or its last re-estimate).
         self.focal_sigma: dict[int, float] = {}
+        #: Well-seen observations (``revisit_focals``) of each image at its last focal re-estimate.
+        self.focal_evidence: dict[int, int] = {}
         #: Two-view models (F, H, inliers) of the initial pairs looked at, per (image1, image2).
         self.two_view_models: dict[tuple[int, int], object] = {}
         #: Cameras every adjustment keeps fixed (``register``: the given model's, unless refined).
@@ -56,6 +58,7 @@ class MappingSession:
         self.mapper.begin_reconstruction(reconstruction)
         self._reconstruction = reconstruction
         self.focal_sigma = {}
+        self.focal_evidence = {}
 
     def end_model(self, discard: bool = False) -> None:
         """Detach the current model; ``discard=True`` de-registers all its frames first."""
