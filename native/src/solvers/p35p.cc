@@ -210,27 +210,43 @@ bool scale_to_unit(double* c) {
 
 // row[r] -= (row[r][k] / pivot) * pivot_row on columns >= kFirstColumn, for
 // the rows r in [begin, end). Rows whose entry in column k is zero (the
-// template is sparse at first) are skipped.
-template <int kFirstColumn>
+// template is sparse at first) are skipped. kSearch: the pivot of column k + 1
+// among these rows is found too (*next: the first of largest magnitude, *best
+// its magnitude), while the rows are at hand rather than in a second pass.
+template <int kFirstColumn, bool kSearch>
 inline __attribute__((always_inline)) void eliminate_range(double** row, int k, int begin, int end,
                                                            const double* __restrict pivot_row,
-                                                           double inv) {
+                                                           double inv, int* next, double* best) {
   static_assert(generated::kTemplateStride % 4 == 0, "row length: whole vectors");
   for (int r = begin; r < end; ++r) {
     double* __restrict target = row[r];
-    if (target[k] == 0.0) continue;
-    const double f = target[k] * inv;
-    for (int c = kFirstColumn; c < generated::kTemplateStride; ++c) target[c] -= f * pivot_row[c];
+    if (target[k] != 0.0) {
+      const double f = target[k] * inv;
+      for (int c = kFirstColumn; c < generated::kTemplateStride; ++c) {
+        target[c] -= f * pivot_row[c];
+      }
+    }
+    if (kSearch) {
+      // Branch-free (which row wins is hard to predict).
+      const double v = std::abs(target[k + 1]);
+      const bool larger = v > *best;
+      *best = larger ? v : *best;
+      *next = larger ? r : *next;
+    }
   }
+  // A NaN in the first row leaves no pivot (as a search from it would).
+  if (kSearch && begin < end && std::isnan(row[begin][k + 1])) *best = row[begin][k + 1];
 }
 
-// The rows r >= first other than k.
+// The rows r >= first other than k; the pivot of column k + 1 (rows > k).
 template <int kFirstColumn>
 inline __attribute__((always_inline)) void eliminate_rows(double** row, int k, int first,
                                                           const double* __restrict pivot_row,
-                                                          double inv) {
-  eliminate_range<kFirstColumn>(row, k, first, k, pivot_row, inv);
-  eliminate_range<kFirstColumn>(row, k, std::max(first, k + 1), kTemplateRows, pivot_row, inv);
+                                                          double inv, int* next, double* best) {
+  eliminate_range<kFirstColumn, false>(row, k, first, k, pivot_row, inv, next, best);
+  *best = -1.0;  // below any magnitude: the first row is taken
+  eliminate_range<kFirstColumn, true>(row, k, std::max(first, k + 1), kTemplateRows, pivot_row, inv,
+                                      next, best);
 }
 
 // Eliminates the columns of degree >= 5 (partial pivoting); the bottom 5
@@ -242,16 +258,17 @@ bool reduce_template(generated::TemplateMatrix& T, double red[4][10]) {
   double* row[kTemplateRows];  // row permutation instead of copying rows
   for (int r = 0; r < kTemplateRows; ++r) row[r] = T.data() + r * generated::kTemplateStride;
   double max_pivot = 0.0;
-  for (int k = 0; k < kTemplateRows; ++k) {
-    int p = k;
-    double best = std::abs(row[k][k]);
-    for (int r = k + 1; r < kTemplateRows; ++r) {
-      const double v = std::abs(row[r][k]);
-      if (v > best) {
-        best = v;
-        p = r;
-      }
+  // The pivot of column 0; those of the next columns come with the elimination.
+  int p = 0;
+  double best = std::abs(row[0][0]);
+  for (int r = 1; r < kTemplateRows; ++r) {
+    const double v = std::abs(row[r][0]);
+    if (v > best) {
+      best = v;
+      p = r;
     }
+  }
+  for (int k = 0; k < kTemplateRows; ++k) {
     max_pivot = std::max(max_pivot, best);
     if (!(best > kPivotRatio * max_pivot)) return false;
     std::swap(row[k], row[p]);
@@ -263,11 +280,11 @@ bool reduce_template(generated::TemplateMatrix& T, double red[4][10]) {
     // trip count that vectorises cleanly.
     const int first = k < kQuartic ? k + 1 : kQuartic;
     switch (k >> 2) {
-      case 0: eliminate_rows<0>(row, k, first, pivot_row, inv); break;
-      case 1: eliminate_rows<4>(row, k, first, pivot_row, inv); break;
-      case 2: eliminate_rows<8>(row, k, first, pivot_row, inv); break;
-      case 3: eliminate_rows<12>(row, k, first, pivot_row, inv); break;
-      default: eliminate_rows<16>(row, k, first, pivot_row, inv); break;
+      case 0: eliminate_rows<0>(row, k, first, pivot_row, inv, &p, &best); break;
+      case 1: eliminate_rows<4>(row, k, first, pivot_row, inv, &p, &best); break;
+      case 2: eliminate_rows<8>(row, k, first, pivot_row, inv, &p, &best); break;
+      case 3: eliminate_rows<12>(row, k, first, pivot_row, inv, &p, &best); break;
+      default: eliminate_rows<16>(row, k, first, pivot_row, inv, &p, &best); break;
     }
   }
   for (int q = 0; q < 4; ++q) {
