@@ -45,6 +45,11 @@ inline bool all(LaneMask m) {
   for (int l = 0; l < kLanes; ++l) acc &= m[l];
   return acc != 0;
 }
+inline bool any(LaneMask m) {
+  std::int64_t acc = 0;
+  for (int l = 0; l < kLanes; ++l) acc |= m[l];
+  return acc != 0;
+}
 inline Lanes max(Lanes a, Lanes b) { return select(a > b, a, b); }
 
 // The same operations on plain doubles.

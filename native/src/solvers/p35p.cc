@@ -59,6 +59,7 @@ struct Candidate {
 };
 
 using math::abs;
+using math::any;
 using math::finite;
 using math::horner_fixed;
 using math::kLanes;
@@ -552,113 +553,114 @@ constexpr double kAccurate = 1e-12;
 // the 7 coordinates, far less than the margin.
 constexpr double kPrefilterConsistency = 1e-5;
 
-// Solves A z = b (4x4) by Gaussian elimination with partial pivoting.
-bool solve4(Eigen::Matrix4d A, Eigen::Vector4d b, Eigen::Vector4d* z) {
+// Solves A z = b (4x4) by Gaussian elimination with partial pivoting, in
+// every lane; A and b are overwritten. Returns where it succeeded (nonzero
+// pivots, finite z).
+LaneMask solve4(Lanes A[4][4], Lanes b[4], Lanes z[4]) {
+  LaneMask ok = LaneMask{} - 1;
   for (int k = 0; k < 4; ++k) {
-    int p = k;
+    // The first row of largest magnitude (as a scalar search would pick),
+    // swapped into row k; columns left of k are never read again.
+    Lanes largest = abs(A[k][k]);
+    LaneMask pivot[4] = {};
     for (int r = k + 1; r < 4; ++r) {
-      if (std::abs(A(r, k)) > std::abs(A(p, k))) p = r;
-    }
-    if (!(A(p, k) != 0.0)) return false;
-    if (p != k) {
-      A.row(k).swap(A.row(p));
-      std::swap(b(k), b(p));
+      const Lanes v = abs(A[r][k]);
+      const LaneMask larger = v > largest;
+      for (int q = k + 1; q < r; ++q) pivot[q] &= ~larger;
+      pivot[r] = larger;
+      largest = select(larger, v, largest);
     }
     for (int r = k + 1; r < 4; ++r) {
-      const double f = A(r, k) / A(k, k);
-      A.row(r).tail(3 - k) -= f * A.row(k).tail(3 - k);
-      b(r) -= f * b(k);
+      for (int c = k; c < 4; ++c) {
+        const Lanes top = A[k][c];
+        A[k][c] = select(pivot[r], A[r][c], top);
+        A[r][c] = select(pivot[r], top, A[r][c]);
+      }
+      const Lanes top = b[k];
+      b[k] = select(pivot[r], b[r], top);
+      b[r] = select(pivot[r], top, b[r]);
+    }
+    ok &= A[k][k] != 0.0;
+    for (int r = k + 1; r < 4; ++r) {
+      const Lanes f = A[r][k] / A[k][k];
+      for (int c = k + 1; c < 4; ++c) A[r][c] -= f * A[k][c];
+      b[r] -= f * b[k];
     }
   }
   for (int k = 3; k >= 0; --k) {
-    double v = b(k);
-    for (int c = k + 1; c < 4; ++c) v -= A(k, c) * (*z)(c);
-    (*z)(k) = v / A(k, k);
+    Lanes v = b[k];
+    for (int c = k + 1; c < 4; ++c) v -= A[k][c] * z[c];
+    z[k] = v / A[k][k];
   }
-  return z->allFinite();
+  return ok & finite(z[0]) & finite(z[1]) & finite(z[2]) & finite(z[3]);
+}
+
+// |v|^2, summed in the order (and, with FMA, fused as) Eigen's squaredNorm
+// of a Vector4d: (v0^2 + v2^2) + (v1^2 + v3^2).
+inline Lanes squared_norm(const Lanes v[4]) {
+  const Lanes high0 = v[2] * v[2], high1 = v[3] * v[3];  // these are the fused ones
+  return (high0 + v[0] * v[0]) + (high1 + v[1] * v[1]);
 }
 
 // Residual and Jacobian of the quadruple constraints F(qx, qy) [fc, fs, 1]^T
 // as a square system in z = (fc, fs, qx, qy).
-void quadruple_residual(const double fp[4][generated::kRowParams], const Eigen::Vector4d& z,
-                        Eigen::Vector4d* r, Eigen::Matrix4d* J) {
-  const double fc = z(0), fs = z(1), x = z(2), y = z(3);
-  const double d = x * x - y * y, m = x * y, c = 1.0 - x * x - y * y;
+void quadruple_residual(const double fp[4][generated::kRowParams], const Lanes z[4], Lanes r[4],
+                        Lanes J[4][4]) {
+  const Lanes fc = z[0], fs = z[1], x = z[2], y = z[3];
+  const Lanes d = x * x - y * y, m = x * y, c = 1.0 - x * x - y * y;
   for (int k = 0; k < 4; ++k) {
     const double* p = fp[k];
-    const double f0 = p[0] + p[1] * x + p[2] * y + p[3] * d + p[4] * m;
-    const double f1 = p[5] + p[6] * x + p[7] * y + p[8] * d + p[9] * m;
-    (*r)(k) = f0 * fc + f1 * fs + p[10] * x + p[11] * y + p[12] * c;
-    (*J)(k, 0) = f0;
-    (*J)(k, 1) = f1;
-    (*J)(k, 2) = (p[1] + 2 * p[3] * x + p[4] * y) * fc + (p[6] + 2 * p[8] * x + p[9] * y) * fs +
-                 p[10] - 2 * p[12] * x;
-    (*J)(k, 3) = (p[2] - 2 * p[3] * y + p[4] * x) * fc + (p[7] - 2 * p[8] * y + p[9] * x) * fs +
-                 p[11] - 2 * p[12] * y;
+    const Lanes f0 = p[0] + p[1] * x + p[2] * y + p[3] * d + p[4] * m;
+    const Lanes f1 = p[5] + p[6] * x + p[7] * y + p[8] * d + p[9] * m;
+    r[k] = f0 * fc + f1 * fs + p[10] * x + p[11] * y + p[12] * c;
+    J[k][0] = f0;
+    J[k][1] = f1;
+    J[k][2] = (p[1] + 2 * p[3] * x + p[4] * y) * fc + (p[6] + 2 * p[8] * x + p[9] * y) * fs +
+              p[10] - 2 * p[12] * x;
+    J[k][3] = (p[2] - 2 * p[3] * y + p[4] * x) * fc + (p[7] - 2 * p[8] * y + p[9] * x) * fs +
+              p[11] - 2 * p[12] * y;
   }
 }
 
-// Newton on the quadruple constraints: sharpens a root found through the
-// univariate polynomial, whose coefficients limit accuracy when roots cluster.
-// monotone: a step that increases the residual ends the polishing; otherwise
-// (cluster roots, whose first steps may overshoot before Newton settles) the
-// steps go on until kPolishPatience steps in a row fail to lower the least
-// residual, and the point of least residual is kept.
+// Newton on the quadruple constraints, in the lanes of active (the others
+// are left alone): sharpens a root found through the univariate polynomial,
+// whose coefficients limit accuracy when roots cluster. monotone: a step that
+// increases the residual ends the polishing; otherwise (cluster roots, whose
+// first steps may overshoot before Newton settles) the steps go on until
+// kPolishPatience steps in a row fail to lower the least residual, and the
+// point of least residual is kept. Several roots side by side: their long
+// dependent chains (divisions) overlap.
 void polish(const double fp[4][generated::kRowParams], int iterations, bool monotone,
-            Eigen::Vector4d* z) {
-  Eigen::Vector4d current = *z, r, step;
-  Eigen::Matrix4d J;
-  quadruple_residual(fp, current, &r, &J);
-  double norm = r.squaredNorm(), best = norm;
-  int last_best = 0;  // steps done when the least residual was reached
-  for (int it = 0; it < iterations && norm > 0.0 && it - last_best < kPolishPatience; ++it) {
-    if (!solve4(J, r, &step)) return;
-    const Eigen::Vector4d next = current - step;
-    if (step.squaredNorm() <= kPolishConverged * kPolishConverged * (1.0 + next.squaredNorm())) {
-      *z = next;  // quadratic convergence: the next step would be below rounding
-      return;
-    }
-    Eigen::Vector4d r_next;
-    Eigen::Matrix4d J_next;
-    quadruple_residual(fp, next, &r_next, &J_next);
-    const double norm_next = r_next.squaredNorm();
-    if (monotone && !(norm_next < norm)) return;
-    current = next;
-    r = r_next;
-    J = J_next;
-    norm = norm_next;
-    if (norm < best) {
-      best = norm;
-      *z = current;
-      last_best = it + 1;
-    }
+            LaneMask active, Lanes z[4]) {
+  Lanes current[4], r[4], J[4][4];
+  for (int j = 0; j < 4; ++j) current[j] = z[j];
+  // An empty barrier: no products shared with the root's earlier arithmetic,
+  // whose reuse would change which multiply-adds are fused (and the last bits).
+  asm volatile("" : "+m"(current));
+  quadruple_residual(fp, current, r, J);
+  Lanes norm = squared_norm(r), best = norm;
+  LaneMask last_best = LaneMask{};  // steps done when the least residual was reached
+  for (int it = 0; it < iterations; ++it) {
+    active &= (norm > 0.0) & ((LaneMask{} + it) - last_best < kPolishPatience);
+    if (!any(active)) break;
+    Lanes step[4], next[4];
+    active &= solve4(J, r, step);  // J, r used up
+    for (int j = 0; j < 4; ++j) next[j] = current[j] - step[j];
+    // Quadratic convergence: the next step would be below rounding.
+    const LaneMask converged = active & (squared_norm(step) <= kPolishConverged * kPolishConverged *
+                                                                   (1.0 + squared_norm(next)));
+    for (int j = 0; j < 4; ++j) z[j] = select(converged, next[j], z[j]);
+    active &= ~converged;
+    quadruple_residual(fp, next, r, J);
+    const Lanes norm_next = squared_norm(r);
+    if (monotone) active &= norm_next < norm;
+    for (int j = 0; j < 4; ++j) current[j] = select(active, next[j], current[j]);
+    norm = select(active, norm_next, norm);
+    const LaneMask improved = active & (norm < best);
+    best = select(improved, norm, best);
+    for (int j = 0; j < 4; ++j) z[j] = select(improved, current[j], z[j]);
+    last_best = (improved & (it + 1)) | (~improved & last_best);
   }
-}
-
-// Whether the camera of a root (cam, from z) is a solution: most roots are
-// accurate already; the others are polished (Newton on the quadruple
-// constraints, z and cam updated), unless the filter is sure to reject them.
-// Then the filter in the working frame (its decision is made again in the
-// input frame on the survivors; the margin covers the rounding of the
-// transform). cluster: the root may be far from converged (a cluster root,
-// see solve_working_frame): longer polishing, and early rejection only of a
-// root that fits the 7 coordinates to kAccurate already (the focal of a
-// cluster root is ill-conditioned: polishing a looser fit can move it far).
-bool accept_root(const Problem& p, const double fp[4][generated::kRowParams], bool filter,
-                 double epsilon, bool cluster, double z[4], CameraFit<double>* cam) {
-  // Cluster roots are always polished: there the focal is ill-conditioned and
-  // a fit of the 7 coordinates to kAccurate can still leave it 1e-8 off.
-  if (cluster || !(cam->used_error < kAccurate)) {
-    if (filter && cam->used_error < (cluster ? kAccurate : kPrefilterConsistency) &&
-        !(cam->filter_error <= 2.0 * epsilon * cam->focal)) {
-      return false;
-    }
-    Eigen::Vector4d polished(z[0], z[1], z[2], z[3]);
-    polish(fp, cluster ? kClusterPolishIterations : kPolishIterations, !cluster, &polished);
-    for (int j = 0; j < 4; ++j) z[j] = polished(j);
-    if (!recover_camera(p, z, cam) || !(cam->used_error < kConsistency)) return false;
-  }
-  return !filter || (cam->in_front && cam->filter_error <= (1.0 + 1e-6) * epsilon * cam->focal);
 }
 
 // --- one working frame -------------------------------------------------------------
@@ -772,14 +774,48 @@ AttemptResult solve_working_frame(const Problem& p, bool filter, double epsilon,
     const LaneMask defined = unknowns_from_null_vector(fp, qx, u, z);
     CameraFit<Lanes> cameras;
     const LaneMask usable = recover_camera(p, z, &cameras) & defined;
+    // Most roots are accurate already; the others (with cluster, all) are
+    // polished (Newton on the quadruple constraints), side by side, unless the
+    // filter is sure to reject them: with the filter on, a root that fits the
+    // 7 coordinates well but misses the filtering coordinate by twice the
+    // threshold (polishing moves the camera by about the error of the 7
+    // coordinates, far less than the margin). Cluster roots (see above) may be
+    // far from converged: longer polishing, and that early rejection only of
+    // roots that fit the 7 coordinates to kAccurate already (their focal is
+    // ill-conditioned: polishing a looser fit can move it far), and they are
+    // always polished (a fit to kAccurate can still leave the focal 1e-8 off).
+    LaneMask polished = LaneMask{}, rejected = LaneMask{};
     for (int l = 0; l < n; ++l) {
       if (!usable[l]) continue;
-      CameraFit<double> cam = lane_of(cameras, l);
-      if (first + l < num_real && !(cam.used_error < kClusterRounding)) *rounded = true;
-      double zl[4] = {z[0][l], z[1][l], z[2][l], z[3][l]};
-      if (!accept_root(p, fp, filter, epsilon, cluster.polish_all, zl, &cam) || *count >= 10) {
+      const double used_error = cameras.used_error[l];
+      if (first + l < num_real && !(used_error < kClusterRounding)) *rounded = true;
+      if (!cluster.polish_all && used_error < kAccurate) continue;
+      if (filter && used_error < (cluster.polish_all ? kAccurate : kPrefilterConsistency) &&
+          !(cameras.filter_error[l] <= 2.0 * epsilon * cameras.focal[l])) {
+        rejected[l] = -1;
+      } else {
+        polished[l] = -1;
+      }
+    }
+    CameraFit<Lanes> polished_cameras;
+    LaneMask polished_usable = LaneMask{};
+    if (any(polished)) {
+      polish(fp, cluster.polish_all ? kClusterPolishIterations : kPolishIterations,
+             !cluster.polish_all, polished, z);
+      polished_usable = recover_camera(p, z, &polished_cameras);
+    }
+    // Then the filter in the working frame (its decision is made again in the
+    // input frame on the survivors; the margin covers the rounding of the
+    // transform), root by root.
+    for (int l = 0; l < n; ++l) {
+      if (!usable[l] || rejected[l]) continue;
+      const CameraFit<double> cam = lane_of(polished[l] ? polished_cameras : cameras, l);
+      if (polished[l] && (!polished_usable[l] || !(cam.used_error < kConsistency))) continue;
+      if (filter && !(cam.in_front && cam.filter_error <= (1.0 + 1e-6) * epsilon * cam.focal)) {
         continue;
       }
+      if (*count >= 10) continue;
+      const double zl[4] = {z[0][l], z[1][l], z[2][l], z[3][l]};
       bool duplicate = false;
       for (int c = 0; c < *count && cluster.polish_all && !duplicate; ++c) {
         double diff = 0.0, size = 1.0;
