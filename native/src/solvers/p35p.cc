@@ -210,10 +210,12 @@ bool scale_to_unit(double* c) {
 }
 
 // row[r] -= (row[r][k] / pivot) * pivot_row on columns >= kFirstColumn, for
-// the rows r in [begin, end). Rows whose entry in column k is zero (the
-// template is sparse at first) are skipped. kSearch: the pivot of column k + 1
-// among these rows is found too (*next: the first of largest magnitude, *best
-// its magnitude), while the rows are at hand rather than in a second pass.
+// the rows r in [begin, end). In the first 4 columns, where the template is
+// still sparse, rows whose entry in column k is zero are skipped; further on
+// nearly every row has one, and the test (a poorly predicted branch) would
+// cost more than it saves (an update by a zero factor changes nothing). kSearch: the pivot of
+// column k + 1 among these rows is found too (*next: the first of largest magnitude, *best its
+// magnitude), while the rows are at hand rather than in a second pass.
 template <int kFirstColumn, bool kSearch>
 inline __attribute__((always_inline)) void eliminate_range(double** row, int k, int begin, int end,
                                                            const double* __restrict pivot_row,
@@ -221,7 +223,7 @@ inline __attribute__((always_inline)) void eliminate_range(double** row, int k, 
   static_assert(generated::kTemplateStride % 4 == 0, "row length: whole vectors");
   for (int r = begin; r < end; ++r) {
     double* __restrict target = row[r];
-    if (target[k] != 0.0) {
+    if (kFirstColumn >= 4 || target[k] != 0.0) {
       const double f = target[k] * inv;
       for (int c = kFirstColumn; c < generated::kTemplateStride; ++c) {
         target[c] -= f * pivot_row[c];
