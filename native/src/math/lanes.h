@@ -21,9 +21,9 @@ typedef double Lanes __attribute__((vector_size(8 * kLanes)));
 typedef std::int64_t LaneMask __attribute__((vector_size(8 * kLanes)));  // -1 / 0 per lane
 typedef std::uint64_t LaneBits __attribute__((vector_size(8 * kLanes)));
 
-inline Lanes select(LaneMask m, Lanes a, Lanes b) {
-  return (Lanes)(((LaneMask)a & m) | ((LaneMask)b & ~m));
-}
+// m: -1 / 0 per lane (a comparison's result). The vector conditional becomes
+// one blend instruction where the CPU has it (three bitwise ones otherwise).
+inline Lanes select(LaneMask m, Lanes a, Lanes b) { return m ? a : b; }
 inline Lanes abs(Lanes v) {
   return (Lanes)((LaneMask)v & std::numeric_limits<std::int64_t>::max());
 }
