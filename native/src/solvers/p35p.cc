@@ -636,9 +636,6 @@ void polish(const double fp[4][generated::kRowParams], int iterations, bool mono
             LaneMask active, Lanes z[4]) {
   Lanes current[4], r[4], J[4][4];
   for (int j = 0; j < 4; ++j) current[j] = z[j];
-  // An empty barrier: no products shared with the root's earlier arithmetic,
-  // whose reuse would change which multiply-adds are fused (and the last bits).
-  asm volatile("" : "+m"(current));
   quadruple_residual(fp, current, r, J);
   Lanes norm = squared_norm(r), best = norm;
   LaneMask last_best = LaneMask{};  // steps done when the least residual was reached
@@ -653,6 +650,7 @@ void polish(const double fp[4][generated::kRowParams], int iterations, bool mono
                                                                    (1.0 + squared_norm(next)));
     for (int j = 0; j < 4; ++j) z[j] = select(converged, next[j], z[j]);
     active &= ~converged;
+    if (!any(active)) break;
     quadruple_residual(fp, next, r, J);
     const Lanes norm_next = squared_norm(r);
     if (monotone) active &= norm_next < norm;
