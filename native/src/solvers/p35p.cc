@@ -213,9 +213,10 @@ bool scale_to_unit(double* c) {
 // the rows r in [begin, end). In the first 4 columns, where the template is
 // still sparse, rows whose entry in column k is zero are skipped; further on
 // nearly every row has one, and the test (a poorly predicted branch) would
-// cost more than it saves (an update by a zero factor changes nothing). kSearch: the pivot of
-// column k + 1 among these rows is found too (*next: the first of largest magnitude, *best its
-// magnitude), while the rows are at hand rather than in a second pass.
+// cost more than it saves (an update by a zero factor changes nothing).
+// kSearch: the pivot of column k + 1 among these rows is found too (*next:
+// the first of largest magnitude, *best its magnitude), while the rows are at
+// hand rather than in a second pass.
 template <int kFirstColumn, bool kSearch>
 inline __attribute__((always_inline)) void eliminate_range(double** row, int k, int begin, int end,
                                                            const double* __restrict pivot_row,
@@ -597,10 +598,10 @@ LaneMask solve4(Lanes A[4][4], Lanes b[4], Lanes z[4]) {
   return ok & finite(z[0]) & finite(z[1]) & finite(z[2]) & finite(z[3]);
 }
 
-// |v|^2, summed in the order (and, with FMA, fused as) Eigen's squaredNorm
-// of a Vector4d: (v0^2 + v2^2) + (v1^2 + v3^2).
+// |v|^2, summed pairwise as Eigen's squaredNorm of a Vector4d (which the
+// polishing used on one root at a time): (v0^2 + v2^2) + (v1^2 + v3^2).
 inline Lanes squared_norm(const Lanes v[4]) {
-  const Lanes high0 = v[2] * v[2], high1 = v[3] * v[3];  // these are the fused ones
+  const Lanes high0 = v[2] * v[2], high1 = v[3] * v[3];
   return (high0 + v[0] * v[0]) + (high1 + v[1] * v[1]);
 }
 
