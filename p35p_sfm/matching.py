@@ -297,8 +297,11 @@ def _kept_plan(database_path: Path, images: Sequence[pycolmap.Image], pairing: P
     with the collection's own vocabulary, whose file name (in ``pairing``) is a hash of every
     image's name and descriptors; the key adds the image ids and names and every pairing option.
     """
+    options = pairing.todict()
+    # The vocabulary by its content key, not its path: a copied or renamed database keeps its plan.
+    options["vocab_tree_path"] = Path(options["vocab_tree_path"]).name.rsplit("-", 1)[-1]
     digest = hashlib.sha256(b"v1")
-    digest.update(repr(sorted((k, str(v)) for k, v in pairing.todict().items())).encode())
+    digest.update(repr(sorted((k, str(v)) for k, v in options.items())).encode())
     for image in sorted(images, key=lambda image: image.image_id):
         digest.update(f"{image.image_id} {image.name}\0".encode())
     return _beside(database_path, "pairs", digest.hexdigest()[:16], ".txt")

@@ -4,6 +4,7 @@ and matching (same database as the local path; a worker killed mid-shard costs n
 from __future__ import annotations
 
 import os
+import shutil
 import sqlite3
 import sys
 from pathlib import Path
@@ -136,6 +137,11 @@ def test_the_retrieval_plan_is_kept_beside_the_database(small: Path, tmp_path: P
     other = MatchingConfig(method="vocabtree", vocabtree_num_images=2, num_threads=2)
     assert matching.plan_pairs(database, other, tmp_path) != first and len(retrievals) == 2
     assert matching.plan_pairs(database, config, tmp_path) == first and len(retrievals) == 3
+    # A copy of the database with its kept files, under another name: the same plan, not retrieved.
+    copy = database.with_name("copy.db")
+    for kept in database.parent.glob("database.db*"):
+        shutil.copy(kept, copy.with_name("copy.db" + kept.name.removeprefix("database.db")))
+    assert matching.plan_pairs(copy, config, tmp_path) == first and len(retrievals) == 3
     # A damaged file: ignored, retrieved again, rewritten.
     plans = list(database.parent.glob("database.db.pairs-*.txt"))
     plans[0].write_text("1 999\nnot a pair\n")
