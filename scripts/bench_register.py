@@ -24,7 +24,7 @@ Prints a table and writes ``OUT/bench_register.json``.
 and lund-mixed (``--seeds``) and sacre-coeur: the full model of each scene by our mapper (once,
 kept in ``OUT/reregister/<size>/<scene>/full_model``, in the ground truth's frame and units; for
 sacre-coeur, which has none, centred with unit median camera distance from the centroid), then
-per draw (``--draws``, seeded 0, 1, ...) ``--fraction`` of its images taken out and registered
+per draw (``--draws``, seeded 0, 1, ..., a seed that repeats an earlier draw passed over) ``--fraction`` of its images taken out and registered
 back by ``register`` (focal unknown); with ``--each``, every image alone once instead. Beside it on the same correspondences: our estimator,
 ``estimate_and_refine_absolute_pose`` (P4Pf; "stock", and "stock+k" with the radial term), and
 pycolmap's ``IncrementalMapper`` (``register_next_image``, ``triangulate_image``,
@@ -73,7 +73,7 @@ from p35p_sfm.testing.datasets import (
 )
 from p35p_sfm.testing.registration import measure_registration, model_without
 from p35p_sfm.testing.reregistration import METHODS as REREGISTER_METHODS
-from p35p_sfm.testing.reregistration import draw_removed, measure_draw, reregister, summarize_draws
+from p35p_sfm.testing.reregistration import distinct_draws, measure_draw, reregister, summarize_draws
 
 logger = logging.getLogger("bench_register")
 
@@ -365,10 +365,11 @@ def reregister_scene(
         scene["full_vs_truth"] = evaluate_model(full, truth).summary()
     rows = []
     if args.each:
-        draws = [[image.name] for image in sorted(full.images.values(), key=lambda i: i.name) if image.has_pose]
+        names = sorted(image.name for image in full.images.values() if image.has_pose)
+        draws = [(index, [name]) for index, name in enumerate(names)]
     else:
-        draws = [draw_removed(full, args.fraction, draw_seed) for draw_seed in range(args.draws)]
-    for draw_seed, removed in enumerate(draws):
+        draws = distinct_draws(full, args.fraction, args.draws)
+    for draw_seed, removed in draws:
         draw = reregister(
             full,
             database,

@@ -23,6 +23,7 @@ from p35p_sfm.synthetic import render_scene_images
 from p35p_sfm.testing.reregistration import (
     METHODS,
     check_model,
+    distinct_draws,
     draw_removed,
     measure_draw,
     reduced_model,
@@ -66,6 +67,17 @@ def test_draws_are_seeded_and_sized() -> None:
     assert len(first) == 3 and first == sorted(first)
     assert draw_removed(model, 0.25, seed=0) == first
     assert any(draw_removed(model, 0.25, seed=s) != first for s in range(1, 5))
+    # Distinct draws: on 5 images one out there are only 5, and seeds that repeat are passed over.
+    small = pycolmap.Reconstruction()
+    for index in range(1, 6):
+        small.add_camera_with_trivial_rig(pycolmap.Camera.create_from_model_name(index, "SIMPLE_PINHOLE", 100, 64, 48))
+        small.add_image_with_trivial_frame(
+            pycolmap.Image(name=f"{index}.png", camera_id=index, image_id=index), pycolmap.Rigid3d()
+        )
+    draws = distinct_draws(small, 0.2, 8)
+    assert len(draws) == 5 and len({tuple(names) for _, names in draws}) == 5
+    assert all(draw_removed(small, 0.2, seed) == names for seed, names in draws)
+    assert [seed for seed, _ in distinct_draws(model, 0.25, 3)][0] == 0
     assert len(draw_removed(model, 0.01, seed=0)) == 1
     assert len(draw_removed(model, 0.99, seed=0)) == 9  # three always stay
     with pytest.raises(ValueError, match="fraction"):

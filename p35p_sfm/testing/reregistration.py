@@ -48,6 +48,25 @@ def draw_removed(model: pycolmap.Reconstruction, fraction: float, seed: int) -> 
     return sorted(names[int(i)] for i in chosen)
 
 
+def distinct_draws(model: pycolmap.Reconstruction, fraction: float, count: int) -> list[tuple[int, list[str]]]:
+    """``count`` different draws of :func:`draw_removed` as ``(seed, names)``, seeds 0, 1, ...
+
+    A seed whose draw repeats an earlier one is passed over (on a small model two seeds can draw
+    the same images: sacre-coeur's 10 images, a quarter out, have 210 draws); fewer than
+    ``count`` only when the model has fewer different draws than that.
+    """
+    draws: list[tuple[int, list[str]]] = []
+    seen: set[tuple[str, ...]] = set()
+    seed = 0
+    while len(draws) < count and seed < 100 * count:  # bounded: every draw found long before
+        names = draw_removed(model, fraction, seed)
+        if tuple(names) not in seen:
+            seen.add(tuple(names))
+            draws.append((seed, names))
+        seed += 1
+    return draws
+
+
 def reduced_model(model: pycolmap.Reconstruction, names: Sequence[str]) -> pycolmap.Reconstruction:
     """``model`` without the images ``names``, checked to be a valid model (see :func:`check_model`).
 
