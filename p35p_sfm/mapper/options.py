@@ -52,9 +52,8 @@ class MapperConfig:
     focal_weak_sigma: float = 0.02
     focal_revisit: bool = True  # re-estimate focal lengths (P3.5P on the grown model) before global BA
     focal_revisit_min_change: float = 0.03  # relative change (and > 3 σ) that resets a focal length
-    focal_revisit_evidence_ratio: float = (
-        1.1  # re-estimate again once the well-seen observations grew by this; 1: always
-    )
+    # An image's focal is re-estimated again once its well-seen observations grew by this; 1: always.
+    focal_revisit_evidence_ratio: float = 1.1
     # Triangulation
     tri_min_angle: float = 1.5  # degrees
     tri_create_max_angle_error: float = 2.0  # degrees
