@@ -367,7 +367,6 @@ def revisit_focals(session: MappingSession) -> list[int]:
         point3D_ids = point3D_ids.tolist()
         keep = [k for k, point3D_id in enumerate(point3D_ids) if point3D_id in well_seen]
         idxs = observed[keep]
-        xyz = [well_seen[point3D_ids[k]] for k in keep]
         if len(idxs) < config.abs_pose_min_num_inliers:
             continue
         last = session.focal_evidence.get(image_id)
@@ -380,7 +379,7 @@ def revisit_focals(session: MappingSession) -> list[int]:
         # Undistorted pixels at the current focal: P3.5P is a pinhole model.
         normalised = camera.cam_from_img(session.keypoints(image_id)[idxs])
         undistorted = focal * normalised + centre
-        xyz = np.array(xyz)
+        xyz = np.array([well_seen[point3D_ids[k]] for k in keep])
         # The observations passed bundle adjustment and filtering: nearly all are inliers.
         options = dataclasses.replace(
             _ransac_options(config, camera, config.seed * 1_000_003 + image_id), max_iterations=200
