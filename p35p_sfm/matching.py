@@ -128,13 +128,14 @@ def exif_times(image_dir: Path, names: Sequence[str]) -> list[str | None]:
 
 
 def train_visual_index(
-    descriptors: Sequence[np.ndarray], num_visual_words: int, num_threads: int, path: Path, seed: int = 0
+    descriptors: Sequence[np.ndarray], num_visual_words: int, path: Path, seed: int = 0
 ) -> pycolmap.VisualIndex:
     """Train a vocabulary (pycolmap ``VisualIndex``) on SIFT ``descriptors`` (one array per image),
     write it to ``path`` and return it.
 
     About 50 training descriptors per word, at most ``num_visual_words`` words: enough for
-    k-means, whose time grows with both; a fixed subsample (``seed``) keeps it repeatable.
+    k-means, whose time grows with both; a fixed subsample (``seed``) and one thread keep it
+    repeatable.
     """
     rng = np.random.default_rng(seed)
     training = np.concatenate([d[d.any(axis=1)] for d in descriptors]).astype(np.float32)
@@ -146,7 +147,9 @@ def train_visual_index(
     build.num_visual_words = num_words
     build.num_iterations = 10
     build.num_rounds = 1
-    build.num_threads = num_threads
+    # On 2 threads pycolmap's k-means gave another vocabulary each time (300 images: two runs,
+    # two vocabularies, 400 of ~7350 retrieved pairs different), and it was no faster (40 s vs 42 s).
+    build.num_threads = 1
     pycolmap.set_random_seed(seed)  # k-means' initial centres
     index.build(build, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, training))
     index.write(path)
@@ -165,7 +168,7 @@ def collection_vocabulary(database_path: Path, config: MatchingConfig, scratch_d
     the vocabulary is trained into ``scratch_dir`` instead (training is seeded: the same
     descriptors give the same vocabulary).
     """
-    digest = hashlib.sha256(f"v1 {config.vocabtree_num_visual_words}".encode())
+    digest = hashlib.sha256(f"v2 {config.vocabtree_num_visual_words}".encode())  # v2: trained on one thread
     descriptors = []
     with pycolmap.Database.open(database_path) as db:
         for image in sorted(db.read_all_images(), key=lambda image: image.image_id):
@@ -178,7 +181,7 @@ def collection_vocabulary(database_path: Path, config: MatchingConfig, scratch_d
         logger.info("reusing the visual index %s", path)
         return path
     trained = Path(scratch_dir) / "vocabulary.bin"
-    train_visual_index(descriptors, config.vocabtree_num_visual_words, config.num_threads, trained)
+    train_visual_index(descriptors, config.vocabtree_num_visual_words, trained)
     if not _keep_beside(path, lambda tmp: shutil.copyfile(trained, tmp)):
         return trained
     return path

@@ -15,6 +15,7 @@ only here, inside the functions that need it.
 from __future__ import annotations
 
 import logging
+import math
 import shutil
 import sqlite3
 import tempfile
@@ -40,7 +41,7 @@ class ParallelConfig:
     address: str = ""  # ray: "" starts an embedded Ray on this machine; "auto" or host:port joins a cluster
     workers: int = 2  # ray: tasks running at a time (each uses one CPU)
     images_per_task: int = 8  # ray: at most this many images per feature-extraction task
-    pairs_per_task: int = 400  # ray: at most this many image pairs per matching task
+    pairs_per_task: int = 1000  # ray: at most this many image pairs per matching task
     max_retries: int = 3  # ray: retries of a task that failed or whose worker died
 
     def __post_init__(self) -> None:
@@ -123,7 +124,10 @@ def match_features_parallel(
     snapshot = database_path.with_name(database_path.name + ".features-snapshot")
     _features_snapshot(database_path, snapshot)
     try:
-        shards = even_shards([(names[a], names[b]) for a, b in missing], parallel.pairs_per_task, parallel.workers)
+        shards = [
+            [(names[a], names[b]) for a, b in shard]
+            for shard in pair_shards(missing, parallel.pairs_per_task, parallel.workers)
+        ]
         logger.info("%d matching task(s) on Ray", len(shards))
         single_threaded = MatchingConfig(**{**matching.__dict__, "num_threads": 1})
         run_tasks(
@@ -146,6 +150,26 @@ def even_shards(items: Sequence[Any], per_task: int, workers: int) -> list[list[
     count = min(len(items), -(-count // workers) * workers)
     bounds = [round(k * len(items) / count) for k in range(count + 1)]
     return [list(items[a:b]) for a, b in zip(bounds, bounds[1:])]
+
+
+def pair_shards(pairs: Sequence[tuple[int, int]], per_task: int, workers: int) -> list[list[tuple[int, int]]]:
+    """``pairs`` (image ids) cut into :func:`even_shards` whose pairs fall among few images.
+
+    A matching task reads the features of every image its pairs touch, ~12 ms of CPU each, where
+    the local run reads each image once; in the plan's order (by first image) a shard of retrieval
+    pairs touched most of the collection. The images are cut into blocks of consecutive ids, about
+    as many block pairs as shards, and the pairs sorted by the blocks of their two images: a shard
+    then holds the pairs between a few blocks (on a 300-image collection a third fewer reads).
+    """
+    count = len(even_shards(pairs, per_task, workers))
+    rank = {image_id: k for k, image_id in enumerate(sorted({i for pair in pairs for i in pair}))}
+    block = max(1, math.ceil(len(rank) / max(1, round(math.sqrt(2 * count)))))
+
+    def by_blocks(pair: tuple[int, int]) -> tuple[int, int, int, int]:
+        a, b = sorted((rank[pair[0]], rank[pair[1]]))
+        return a // block, b // block, a, b
+
+    return even_shards(sorted(pairs, key=by_blocks), per_task, workers)
 
 
 def extract_shard(image_dir: Path, names: Sequence[str], config: FeaturesConfig) -> Rows:

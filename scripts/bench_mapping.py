@@ -42,10 +42,12 @@ error, mapping-stage wall and CPU time (process CPU time, all threads), and the 
 stock and global / stock. No mapper extracts point colours; stock's and global's times include
 writing their models (they always do, a few ms here). Where there is ground truth and ours ran,
 an ``oracle`` row: ours' tracks bundle-adjusted from the true poses and cameras (``oracle_model``),
-the floor of the camera model the mappers fit.
+the floor of the camera model the mappers fit. With ``--track-spread K`` each mapper's model is
+also adjusted to convergence and then re-adjusted K times without a random 0.5 % of its tracks
+(``track_spread``): how far its centre median moves with the tracks it happened to keep.
 
     scripts/bench_mapping.py [--max-image-size 1600] [--out DIR] [--repeats N] [--scenes ...]
-                             [--seeds 0 1 2] [--mappers ours stock global]
+                             [--seeds 0 1 2] [--mappers ours stock global] [--track-spread K]
 
 Prints a table and writes ``DIR/bench_mapping_<size>.json`` (DIR: ``--out``, default
 ``build/bench_mapping``). Databases are kept in ``DIR/<size>/<scene>/database.db`` and reused
@@ -104,6 +106,9 @@ SCENES = (
     "sacre-coeur",
 )
 MAPPERS = ("ours", "stock", "global")
+#: Share of a model's tracks ``--track-spread`` leaves out per trial: about as many as ours' and
+#: stock's models differ by on the mixed lund-door scenes (0.3–0.6 %).
+TRACK_SPREAD_SHARE = 0.005
 
 
 # --------------------------------------------------------------------------- running the mappers
@@ -245,6 +250,13 @@ def oracle_model(
         camera = rec.cameras[image.camera_id]
         camera.params = _true_params(camera, truth.cameras[true_image.camera_id])
         rec.frames[image.frame_id].set_cam_from_world(image.camera_id, true_image.cam_from_world())
+    adjust_to_convergence(rec, num_threads)
+    return rec
+
+
+def adjust_to_convergence(rec: pycolmap.Reconstruction, num_threads: int) -> None:
+    """Plain global bundle adjustments of ``rec`` (no priors, principal points fixed, pycolmap's
+    default tolerances, which are tight) until its focal lengths stop moving."""
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_principal_point = False
     options.print_summary = False
@@ -259,7 +271,35 @@ def oracle_model(
         pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec).solve()
         if all(abs(f / before[name] - 1.0) < 1e-6 for name, f in focal_lengths(rec).items()):
             break
-    return rec
+
+
+def track_spread(
+    model: pycolmap.Reconstruction, truth: pycolmap.Reconstruction, trials: int, share: float, num_threads: int
+) -> dict[str, Any]:
+    """How much a mapper's camera-centre median depends on which tracks it happened to keep.
+
+    ``converged``: the centre median of ``model`` adjusted to convergence (:func:`adjust_to_convergence`;
+    equal to the mapper's own figure when its last adjustment reached the optimum). Then
+    ``trials`` times a random ``share`` of its tracks (seeded by the trial's index) left out and
+    the rest adjusted to convergence: the spread of those medians is what a difference of that
+    many tracks between two mappers' models does to the figure.
+    """
+    base = pycolmap.Reconstruction(model)
+    adjust_to_convergence(base, num_threads)
+    ids = np.array(sorted(base.points3D))
+    medians = []
+    for trial in range(trials):
+        rec = pycolmap.Reconstruction(base)
+        for point3D_id in np.random.default_rng(trial).choice(ids, int(share * len(ids)), replace=False):
+            rec.delete_point3D(int(point3D_id))
+        adjust_to_convergence(rec, num_threads)
+        medians.append(evaluate_model(rec, truth).summary()["center_error_median"])
+    return {
+        "share": share,
+        "converged_center_error_median": evaluate_model(base, truth).summary()["center_error_median"],
+        "center_error_medians": medians,
+        "center_error_median_sd": statistics.stdev(medians) if len(medians) > 1 else None,
+    }
 
 
 def _true_params(camera: pycolmap.Camera, true_camera: pycolmap.Camera) -> np.ndarray:
@@ -337,6 +377,11 @@ def bench_scene(
         oracle = oracle_model(last["ours"], truth, args.num_threads)
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
         row["oracle"] = summarize([measure([oracle], truth, num_images) | {"wall_s": wall, "cpu_s": cpu}])
+    if args.track_spread and truth is not None:
+        for method, model in last.items():
+            row[method]["track_spread"] = track_spread(
+                model, truth, args.track_spread, TRACK_SPREAD_SHARE, args.num_threads
+            )
     for method in ("ours", "global"):
         if method in methods and "stock" in methods:
             key = "ratio" if method == "ours" else "ratio_global"
@@ -495,6 +540,15 @@ def format_table(report: dict[str, Any], *, legend: bool = True) -> str:
                     f"{format(scale * agreement['center_difference_max'], spec)} apart"
                 )
             lines.append(text + " (med/max)")
+        for method in methods:
+            spread = row[method].get("track_spread")
+            if spread and spread["center_error_median_sd"] is not None:
+                lines.append(
+                    f"{'':<20} {method}: centre median {1000 * spread['converged_center_error_median']:.2f} adjusted to "
+                    f"convergence; without {100 * spread['share']:g} % of its tracks "
+                    f"{1000 * statistics.mean(spread['center_error_medians']):.2f} ± "
+                    f"{1000 * spread['center_error_median_sd']:.2f} (mean ± sd, {len(spread['center_error_medians'])} trials)"
+                )
         if row.get("ground_truth") is False:
             lines += _focal_table(row, methods)
     if legend:
@@ -600,6 +654,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=[],
         metavar="KEY=VALUE",
         help="our mapper's settings, e.g. --set ba_priors=false (repeatable)",
+    )
+    parser.add_argument(
+        "--track-spread",
+        type=int,
+        default=0,
+        metavar="K",
+        help=f"also adjust each mapper's model to convergence, then K times without a random "
+        f"{100 * TRACK_SPREAD_SHARE:g} %% of its tracks: the spread of the centre median (default 0: not done)",
     )
     parser.add_argument("--tag", default="", help="report name suffix: bench_mapping_<size>_<tag>.json")
     parser.add_argument("-v", "--verbose", action="store_true")

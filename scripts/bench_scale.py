@@ -54,7 +54,7 @@ else:
     with pycolmap.Database.open(db) as d:
         descriptors = [d.read_descriptors(i.image_id).data for i in d.read_all_images()]
     scratch = tempfile.mkdtemp()
-    train_visual_index(descriptors, 4096, -1, Path(scratch) / "vocab.bin")
+    train_visual_index(descriptors, 4096, Path(scratch) / "vocab.bin")
     pairing = pycolmap.VocabTreePairingOptions(); pairing.vocab_tree_path = str(Path(scratch) / "vocab.bin")
     pairing.num_images = 31  # as ours: 30 neighbours per image (pycolmap's default, 100, is all pairs here)
     pycolmap.match_vocabtree(db, options, pairing, device=pycolmap.Device.cpu)

@@ -9,6 +9,7 @@ import sqlite3
 import sys
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 import pytest
 
@@ -165,6 +166,32 @@ def test_shards_are_even_and_keep_every_worker_busy(count: int, per_task: int, w
     if shards:
         assert max(map(len, shards)) - min(map(len, shards)) <= 1
         assert len(shards) % workers == 0 or len(shards) == count
+
+
+def test_pair_shards_hold_every_pair_once_and_read_fewer_images() -> None:
+    """Retrieval-like pairs (each image with 30 others at random): the block order keeps the
+    shards even and cuts the images a shard's task must read."""
+    rng = np.random.default_rng(0)
+    pairs = sorted({tuple(sorted((int(a), int(b)))) for a in range(1, 301) for b in rng.choice(300, 30) + 1 if a != b})
+    shards = parallel.pair_shards(pairs, 1000, 2)
+    assert sorted(pair for shard in shards for pair in shard) == pairs
+    assert [len(shard) for shard in shards] == [len(shard) for shard in parallel.even_shards(pairs, 1000, 2)]
+
+    def reads(cut: list[list[tuple[int, int]]]) -> int:
+        return sum(len({i for pair in shard for i in pair}) for shard in cut)
+
+    assert reads(shards) < 0.85 * reads(parallel.even_shards(pairs, 1000, 2))
+    assert parallel.pair_shards([], 1000, 2) == []
+
+
+def test_the_vocabulary_is_trained_the_same_way_every_time(tmp_path: Path) -> None:
+    """On 2 threads pycolmap's k-means gave another vocabulary each run, even on 5000 descriptors."""
+    rng = np.random.default_rng(0)
+    descriptors = [rng.integers(0, 60, (500, 128), dtype=np.uint8) for _ in range(10)]
+    for k in range(3):
+        matching.train_visual_index(descriptors, 100, tmp_path / f"vocabulary-{k}.bin")
+    trained = [(tmp_path / f"vocabulary-{k}.bin").read_bytes() for k in range(3)]
+    assert trained[0] == trained[1] == trained[2]
 
 
 def _table(database: Path, table: str, key: str) -> dict:

@@ -20,14 +20,13 @@ def retrieve_candidates(
     model_ids: Sequence[int],
     new_ids: Sequence[int],
     config: RegisterConfig,
-    num_threads: int,
     scratch_dir: Path,
 ) -> dict[int, list[int]]:
     """The most similar model images of each new image, by a visual index trained on the model."""
     with pycolmap.Database.open(working) as db:
         per_image = [db.read_descriptors(i).data for i in model_ids]
     index_path = scratch_dir / "visual_index.bin"
-    train_visual_index(per_image, config.retrieval_num_visual_words, num_threads, index_path)
+    train_visual_index(per_image, config.retrieval_num_visual_words, index_path)
 
     options = pycolmap.VocabTreePairingOptions()
     options.vocab_tree_path = index_path

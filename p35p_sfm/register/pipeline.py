@@ -173,9 +173,7 @@ def register_images(
             start = time.perf_counter()
             query_ids = [result.image_id for result in todo]
             if len(model_ids) > config.retrieval_min_images:
-                candidates = retrieve_candidates(
-                    working, sorted(model_ids), query_ids, config, matching.num_threads, scratch
-                )
+                candidates = retrieve_candidates(working, sorted(model_ids), query_ids, config, scratch)
                 timings["retrieval"] = time.perf_counter() - start
             else:
                 candidates = {i: sorted(model_ids) for i in query_ids}
