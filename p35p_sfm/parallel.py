@@ -146,10 +146,15 @@ def even_shards(items: Sequence[Any], per_task: int, workers: int) -> list[list[
     every worker busy (a lone last task left one of two workers idle for its whole length)."""
     if not items:
         return []
-    count = -(-len(items) // per_task)
-    count = min(len(items), -(-count // workers) * workers)
+    count = shard_count(len(items), per_task, workers)
     bounds = [round(k * len(items) / count) for k in range(count + 1)]
     return [list(items[a:b]) for a, b in zip(bounds, bounds[1:])]
+
+
+def shard_count(num_items: int, per_task: int, workers: int) -> int:
+    """How many shards :func:`even_shards` cuts ``num_items`` (≥ 1) into."""
+    tasks = -(-num_items // per_task)  # ceil
+    return min(num_items, -(-tasks // workers) * workers)
 
 
 def pair_shards(pairs: Sequence[tuple[int, int]], per_task: int, workers: int) -> list[list[tuple[int, int]]]:
@@ -162,7 +167,9 @@ def pair_shards(pairs: Sequence[tuple[int, int]], per_task: int, workers: int) -
     then holds the pairs between a few blocks (300 retrieval-paired images: 1368 reads instead of
     1718 at 1000 pairs a task, 2267 instead of 3475 at 400).
     """
-    count = len(even_shards(pairs, per_task, workers))
+    if not pairs:
+        return []
+    count = shard_count(len(pairs), per_task, workers)
     rank = {image_id: k for k, image_id in enumerate(sorted({i for pair in pairs for i in pair}))}
     block = max(1, math.ceil(len(rank) / max(1, round(math.sqrt(2 * count)))))
 

@@ -278,7 +278,7 @@ def track_spread(
 ) -> dict[str, Any]:
     """How much a mapper's camera-centre median depends on which tracks it happened to keep.
 
-    ``converged``: the centre median of ``model`` adjusted to convergence (:func:`adjust_to_convergence`;
+    ``converged_center_error_median``: that of ``model`` adjusted to convergence (:func:`adjust_to_convergence`;
     equal to the mapper's own figure when its last adjustment reached the optimum). Then
     ``trials`` times a random ``share`` of its tracks (seeded by the trial's index) left out and
     the rest adjusted to convergence: the spread of those medians is what a difference of that

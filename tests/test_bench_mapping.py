@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib.util
-import sys
 from pathlib import Path
 from types import ModuleType
 
@@ -17,7 +16,6 @@ SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "bench_mapping.py"
 def bench_mapping() -> ModuleType:
     spec = importlib.util.spec_from_file_location("bench_mapping", SCRIPT)
     module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_mapping"] = module  # dataclasses in the script look their module up
     spec.loader.exec_module(module)
     return module
 
