@@ -31,7 +31,7 @@ from .export import write_model_set
 from .features import Progress, keypoint_counts, list_images
 from .io import atomic_outputs, json_text, recover_interrupted
 from .mapper import run_mapper
-from .parallel import extract_features_parallel, match_features_parallel
+from .parallel import extract_features_parallel, match_features_parallel, ray_session
 
 logger = logging.getLogger(__name__)
 
@@ -158,21 +158,25 @@ def reconstruct(
     for target in (output_dir / "sparse", output_dir / "summary.json"):
         recover_interrupted(target)  # a previous run killed while writing
     timings: dict[str, float] = {}
+    # One Ray session for both fanned-out steps, ended before the mapper: its start is timed with
+    # the features, its end with the matching.
+    start = time.perf_counter()
     try:
-        start = time.perf_counter()
-        names = extract_features_parallel(image_dir, database_path, config.features, config.parallel, progress=progress)
-        timings["features"] = time.perf_counter() - start
+        with ray_session(config.parallel):
+            names = extract_features_parallel(
+                image_dir, database_path, config.features, config.parallel, progress=progress
+            )
+            timings["features"] = time.perf_counter() - start
+            if len(names) < 2:
+                raise PipelineError(f"need at least 2 images with features in {image_dir}, found {len(names)}")
+            start = time.perf_counter()
+            match_features_parallel(database_path, config.matching, config.parallel, image_dir)
     except BaseException:
         # Leave no half-made output directory behind, unless it holds features worth reusing
         # (an interrupted first run goes on from them next time).
         if created and not _has_features(database_path, output_dir):
             shutil.rmtree(output_dir, ignore_errors=True)
         raise
-    if len(names) < 2:
-        raise PipelineError(f"need at least 2 images with features in {image_dir}, found {len(names)}")
-
-    start = time.perf_counter()
-    match_features_parallel(database_path, config.matching, config.parallel, image_dir)
     timings["matching"] = time.perf_counter() - start
 
     log = RegistrationLog()

@@ -72,6 +72,57 @@ def test_auto_retrieves_pairs_of_shuffled_names_and_every_image_registers(strip,
     assert found >= 0.7
 
 
+def test_reconstruct_on_ray_gives_the_local_model_and_ends_ray_before_mapping(strip, tmp_path: Path) -> None:
+    """A whole run on an embedded Ray: every image registers, as in the local run above, and the
+    session it started is over before the mapper's first event (placed before this module's
+    Ray-cluster fixture, which would keep a session of its own running)."""
+    ray = pytest.importorskip("ray")
+    assert not ray.is_initialized(), "a Ray session was left running by an earlier test"
+    folder, _ = strip
+    config = Config(
+        features=FEATURES,
+        matching=MatchingConfig(exhaustive_max_images=8, vocabtree_num_images=6, num_threads=2),
+        mapper=MapperConfig(num_threads=2),
+        parallel=RAY,
+    )
+    ray_up_while_mapping: list[bool] = []
+    summary = reconstruct(
+        folder, tmp_path / "out", config, observers=[lambda _: ray_up_while_mapping.append(ray.is_initialized())]
+    )
+    assert len(summary.models) == 1 and summary.num_registered == 14
+    assert ray_up_while_mapping and not any(ray_up_while_mapping)
+
+
+def test_ray_session_ends_only_a_session_it_started(monkeypatch) -> None:
+    ray = pytest.importorskip("ray")
+    up = {"now": False}
+    calls: list[str] = []
+    monkeypatch.setattr(ray, "is_initialized", lambda: up["now"])
+    monkeypatch.setattr(ray, "init", lambda **kw: (calls.append(f"init {kw.get('address', '')}"), up.update(now=True)))
+    monkeypatch.setattr(ray, "shutdown", lambda: (calls.append("shutdown"), up.update(now=False)))
+    with parallel.ray_session(RAY):
+        assert up["now"]
+    assert calls == ["init ", "shutdown"] and not up["now"]
+    calls.clear()
+    with (
+        pytest.raises(RuntimeError, match="a step failed"),
+        parallel.ray_session(ParallelConfig(backend="ray", address="head:6379")),
+    ):
+        raise RuntimeError("a step failed")
+    assert calls == ["init head:6379", "shutdown"] and not up["now"]  # joined, and left, on error too
+    calls.clear()
+    up["now"] = True  # the caller's session
+    with parallel.ray_session(RAY):
+        pass
+    with parallel.ray_session(ParallelConfig()):
+        pass
+    assert calls == [] and up["now"]
+    up["now"] = False
+    with parallel.ray_session(ParallelConfig()):  # local: Ray is not started
+        assert not up["now"]
+    assert calls == []
+
+
 def _eight_image_database(small: Path, tmp_path: Path) -> tuple[Path, list[str]]:
     """A database in a folder of its own with the features of the first 8 of ``small``'s images."""
     database = tmp_path / "db" / "database.db"
