@@ -15,8 +15,8 @@ import logging
 import re
 import shutil
 import tempfile
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -245,19 +245,43 @@ def two_view_geometry_options(config: MatchingConfig) -> pycolmap.TwoViewGeometr
     return options
 
 
+def _vocabtree_options(config: MatchingConfig, vocabulary: str) -> pycolmap.VocabTreePairingOptions:
+    options = pycolmap.VocabTreePairingOptions()
+    options.num_images = config.vocabtree_num_images + 1  # the image itself is its best match
+    # One thread: pycolmap 4.2.1's concurrent vocabulary-tree queries do not always return
+    # the same neighbours (8 plans of one 8-image database differed in 7 of 25 trials on
+    # 2 threads, in none of 25 on one), and the plan must not vary between runs, steps or
+    # backends. At 300 images: 9 s to index every image, then 16 s of queries on the one thread
+    # (the Ray backend splits the queries among its workers).
+    options.num_threads = 1
+    options.vocab_tree_path = vocabulary
+    return options
+
+
 Pairing = pycolmap.ExhaustivePairingOptions | pycolmap.SequentialPairingOptions | pycolmap.VocabTreePairingOptions
 
 
+Retriever = Callable[[MatchingConfig, list[int]], list[tuple[int, int]]]
+"""``retrieve(config, image_ids)``: the pairs :func:`retrieve_pairs` finds for the database's
+images ``image_ids`` (all of them), ``config.vocabtree_path`` naming the vocabulary; run where
+the caller chooses (the Ray backend: in shards of query images, as tasks)."""
+
+
 def plan_pairs(
-    database_path: Path, config: MatchingConfig, scratch_dir: Path, image_dir: Path | None = None
+    database_path: Path,
+    config: MatchingConfig,
+    scratch_dir: Path,
+    image_dir: Path | None = None,
+    retrieve: Retriever | None = None,
 ) -> tuple[Method, list[tuple[int, int]]]:
     """The method and the image id pairs it matches in the database (each pair once, smaller id
     first, sorted).
 
     Retrieval uses the collection's vocabulary (:func:`collection_vocabulary`, trained once and
-    kept beside the database), and what it retrieved is kept beside the database too
-    (:func:`_kept_plan`), so that planning again reads it. Raises PipelineError when the database is missing or has fewer
-    than two images with features.
+    kept beside the database), runs through ``retrieve`` (default: :func:`retrieve_pairs` here),
+    and what it retrieved is kept beside the database too (:func:`_kept_plan`), so that planning
+    again reads it. Raises PipelineError when the database is missing or has fewer than two
+    images with features.
     """
     database_path = Path(database_path)
     if not database_path.is_file():
@@ -272,30 +296,59 @@ def plan_pairs(
     method = matching_method(config, with_features, times)
     pairing = _pairing_options(config, method, database_path, scratch_dir)
     with pycolmap.Database.open(database_path) as db:
-        kept = None
-        if method == "vocabtree" and not config.vocabtree_path:
-            images = db.read_all_images()
-            kept = _kept_plan(database_path, images, pairing)
-            pairs = _read_plan(kept, {image.image_id for image in images}) if kept.is_file() else None
-            if pairs is not None:
-                logger.info("reusing the retrieval plan %s", kept)
-                return method, pairs
-        generator = {
-            "exhaustive": pycolmap.ExhaustivePairGenerator,
-            "sequential": pycolmap.SequentialPairGenerator,
-            "vocabtree": pycolmap.VocabTreePairGenerator,
-        }[method](pairing, db)
-        # Each pair once, smaller id first, sorted: the generator's own order varies with its threads.
-        pairs = sorted({(min(a, b), max(a, b)) for a, b in generator.all_pairs() if a != b})
+        images = db.read_all_images()
+        if method != "vocabtree":
+            generator = {
+                "exhaustive": pycolmap.ExhaustivePairGenerator,
+                "sequential": pycolmap.SequentialPairGenerator,
+            }[method](pairing, db)
+            return method, _canonical(generator.all_pairs())
+    kept = None
+    if not config.vocabtree_path:
+        kept = _kept_plan(database_path, images, pairing)
+        pairs = _read_plan(kept, {image.image_id for image in images}) if kept.is_file() else None
+        if pairs is not None:
+            logger.info("reusing the retrieval plan %s", kept)
+            return method, pairs
+    with_vocabulary = replace(config, vocabtree_path=str(pairing.vocab_tree_path))
+    if retrieve is None:
+        pairs = retrieve_pairs(database_path, with_vocabulary)
+    else:
+        pairs = _canonical(retrieve(with_vocabulary, sorted(image.image_id for image in images)))
     if kept is not None:
         _keep_beside(kept, lambda tmp: tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs)))
     return method, pairs
 
 
+def retrieve_pairs(
+    database_path: Path, config: MatchingConfig, image_ids: Sequence[int] | None = None
+) -> list[tuple[int, int]]:
+    """The pairs vocabulary-tree retrieval finds for the images ``image_ids`` of the database
+    (None: every image) among all its images, with the vocabulary ``config.vocabtree_path``;
+    each pair once, smaller id first, sorted.
+
+    An image's neighbours do not depend on which other images are queried with it (the index
+    holds every image either way), so shards of query images give the whole plan between them.
+    """
+    if not config.vocabtree_path:
+        raise ValueError("retrieve_pairs needs config.vocabtree_path (a trained vocabulary)")
+    if image_ids is not None and not image_ids:
+        return []  # (pycolmap reads no query images as all of them)
+    options = _vocabtree_options(config, config.vocabtree_path)
+    with pycolmap.Database.open(database_path) as db:
+        generator = pycolmap.VocabTreePairGenerator(options, db, list(image_ids or []))
+        return _canonical(generator.all_pairs())
+
+
+def _canonical(pairs: Iterable[tuple[int, int]]) -> list[tuple[int, int]]:
+    """Each pair once, smaller id first, sorted: a generator's own order varies with its threads."""
+    return sorted({(min(a, b), max(a, b)) for a, b in pairs if a != b})
+
+
 def _kept_plan(database_path: Path, images: Sequence[pycolmap.Image], pairing: Pairing) -> Path:
     """Where the retrieval plan of the database holding ``images`` is kept beside it.
 
-    Retrieval is the one costly plan (~35 s at 300 images: its queries run on one thread), and a
+    Retrieval is the one costly plan (~25 s at 300 images: its queries run on one thread), and a
     ``reconstruct`` after ``matching`` plans again to find the pairs still missing. Kept only
     with the collection's own vocabulary, whose file name (in ``pairing``) is a hash of every
     image's name and descriptors; the key adds the image ids and names and every pairing option.
@@ -324,11 +377,15 @@ def _read_plan(path: Path, ids: set[int]) -> list[tuple[int, int]] | None:
 
 
 def plan_missing_pairs(
-    database_path: Path, config: MatchingConfig, scratch_dir: Path, image_dir: Path | None = None
+    database_path: Path,
+    config: MatchingConfig,
+    scratch_dir: Path,
+    image_dir: Path | None = None,
+    retrieve: Retriever | None = None,
 ) -> tuple[Method, list[tuple[int, int]]]:
     """:func:`plan_pairs`, keeping only the pairs whose matches or two-view geometry the database
     lacks (logged)."""
-    method, pairs = plan_pairs(database_path, config, scratch_dir, image_dir)
+    method, pairs = plan_pairs(database_path, config, scratch_dir, image_dir, retrieve)
     with pycolmap.Database.open(database_path) as db:
         missing = [pair for pair in pairs if not (db.exists_matches(*pair) and db.exists_two_view_geometry(*pair))]
     if missing:
@@ -342,17 +399,9 @@ def _pairing_options(config: MatchingConfig, method: Method, database_path: Path
     if method == "exhaustive":
         return pycolmap.ExhaustivePairingOptions()
     if method == "vocabtree":
-        options = pycolmap.VocabTreePairingOptions()
-        options.num_images = config.vocabtree_num_images + 1  # the image itself is its best match
-        # One thread: pycolmap 4.2.1's concurrent vocabulary-tree queries do not always return
-        # the same neighbours (8 plans of one 8-image database differed in 7 of 25 trials on
-        # 2 threads, in none of 25 on one), and the plan must not vary between runs, steps or
-        # backends. It costs 35 s instead of 18 s at 300 images.
-        options.num_threads = 1
-        options.vocab_tree_path = config.vocabtree_path or str(
-            collection_vocabulary(database_path, config, scratch_dir)
+        return _vocabtree_options(
+            config, config.vocabtree_path or str(collection_vocabulary(database_path, config, scratch_dir))
         )
-        return options
     options = pycolmap.SequentialPairingOptions()
     options.overlap = config.sequential_overlap
     options.quadratic_overlap = config.sequential_quadratic_overlap

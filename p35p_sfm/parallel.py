@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from .features import FeaturesConfig, Progress, extract_features, extract_in_database, import_images
-from .matching import MatchingConfig, match_features, match_pairs, plan_missing_pairs
+from .matching import MatchingConfig, match_features, match_pairs, plan_missing_pairs, retrieve_pairs
 
 logger = logging.getLogger(__name__)
 
@@ -142,23 +142,47 @@ def match_features_parallel(
 ) -> None:
     """:func:`matching.match_features`, matching and verification fanned out as ``parallel`` says.
 
-    The pairs are those the local path matches; each task matches its pairs on a copy of the
-    database's features (a snapshot beside the database, so on the cluster's shared filesystem).
+    The pairs are those the local path matches. Retrieval's queries (when the plan is retrieved)
+    and then the matching run as tasks, each on a copy of the database's features (a snapshot
+    beside the database, so on the cluster's shared filesystem).
     ``task`` replaces the shard function (:func:`match_shard`; for tests).
     """
     if parallel.backend == "local":
         match_features(database_path, matching, image_dir)
         return
     database_path = Path(database_path)
-    with tempfile.TemporaryDirectory(prefix="p35p-matching-") as scratch:
-        _, missing = plan_missing_pairs(database_path, matching, Path(scratch), image_dir)
-    if not missing:
-        return
-    with sqlite3.connect(database_path) as db:
-        names = dict(db.execute("SELECT image_id, name FROM images"))
     snapshot = database_path.with_name(database_path.name + ".features-snapshot")
-    _features_snapshot(database_path, snapshot)
+    snapshot_made = False  # this call's own snapshot (one a killed run left behind is replaced)
+
+    def make_snapshot() -> None:
+        nonlocal snapshot_made
+        if not snapshot_made:
+            _features_snapshot(database_path, snapshot)
+            snapshot_made = True
+
+    def retrieve(config: MatchingConfig, image_ids: list[int]) -> list[tuple[int, int]]:
+        # One shard of query images per worker: each task indexes every image again (9 s of the
+        # 25 s that retrieval takes at 300 images), so more shards than workers would not pay.
+        make_snapshot()
+        pairs: list[tuple[int, int]] = []
+        shards = [image_ids[k :: parallel.workers] for k in range(min(parallel.workers, len(image_ids)))]
+        logger.info("retrieval in %d task(s) on Ray", len(shards))
+        run_tasks(
+            retrieve_shard,
+            [(snapshot, config, shard) for shard in shards],
+            parallel,
+            lambda k, found: pairs.extend(found),
+        )
+        return pairs
+
     try:
+        with tempfile.TemporaryDirectory(prefix="p35p-matching-") as scratch:
+            _, missing = plan_missing_pairs(database_path, matching, Path(scratch), image_dir, retrieve)
+        if not missing:
+            return
+        with sqlite3.connect(database_path) as db:
+            names = dict(db.execute("SELECT image_id, name FROM images"))
+        make_snapshot()
         shards = [
             [(names[a], names[b]) for a, b in shard]
             for shard in pair_shards(missing, parallel.pairs_per_task, parallel.workers)
@@ -236,6 +260,15 @@ def extract_shard(image_dir: Path, names: Sequence[str], config: FeaturesConfig)
                 ]
                 for table in ("keypoints", "descriptors")
             }
+
+
+def retrieve_shard(snapshot: Path, config: MatchingConfig, image_ids: Sequence[int]) -> list[tuple[int, int]]:
+    """The work of one retrieval task: :func:`matching.retrieve_pairs` for ``image_ids``, on a
+    scratch copy of the features snapshot."""
+    with tempfile.TemporaryDirectory(prefix="p35p-retrieval-") as scratch:
+        database = Path(scratch) / "shard.db"
+        shutil.copyfile(snapshot, database)
+        return retrieve_pairs(database, config, image_ids)
 
 
 def match_shard(snapshot: Path, pairs: Sequence[tuple[str, str]], config: MatchingConfig) -> Rows:

@@ -206,6 +206,23 @@ def test_the_retrieval_plan_is_kept_beside_the_database(small: Path, tmp_path: P
     assert len(list(database.parent.glob("database.db.pairs-*.txt"))) == 1
 
 
+def test_retrieval_in_shards_of_query_images_gives_the_whole_plan(small: Path, tmp_path: Path) -> None:
+    """What the Ray backend relies on to fan retrieval out: the union of shards' pairs is the plan."""
+    database, _ = _eight_image_database(small, tmp_path)
+    config = MatchingConfig(method="vocabtree", vocabtree_num_images=3, num_threads=2)
+    _, whole = matching.plan_pairs(database, config, tmp_path)
+    (vocabulary,) = database.parent.glob("database.db.vocabulary-*.bin")
+    with_vocabulary = MatchingConfig(method="vocabtree", vocabtree_num_images=3, vocabtree_path=str(vocabulary))
+    ids = list(range(1, 9))
+    assert matching.retrieve_pairs(database, with_vocabulary) == whole
+    shards = [matching.retrieve_pairs(database, with_vocabulary, ids[k::3]) for k in range(3)]
+    assert all(shards) and sorted(set().union(*shards)) == whole
+    assert all(a in ids[k::3] or b in ids[k::3] for k, shard in enumerate(shards) for a, b in shard)
+    assert matching.retrieve_pairs(database, with_vocabulary, []) == []
+    with pytest.raises(ValueError, match="vocabtree_path"):
+        matching.retrieve_pairs(database, config, ids)
+
+
 @pytest.mark.parametrize(
     ("count", "per_task", "workers"), [(7327, 400, 2), (300, 8, 2), (5, 8, 2), (1, 8, 4), (0, 8, 2)]
 )
