@@ -1,9 +1,10 @@
 """Fan-out of feature extraction and matching on Ray, local by default (config section ``[parallel]``).
 
-The steps' work is cut into shards: feature extraction into shards of images, matching and
-geometric verification into shards of image pairs. With ``backend = "ray"`` each shard is a Ray
-task that works on a scratch database of its own (a temporary directory on its worker) and
-returns the database rows it produced; the driver alone writes the one ``database.db``, each
+The steps' work is cut into shards: feature extraction into shards of images, retrieval into
+shards of query images (one per worker), matching and geometric verification into shards of
+image pairs. With ``backend = "ray"`` each shard is a Ray task that works on a scratch database
+of its own (a temporary directory on its worker) and returns what it found (database rows; for
+retrieval, image pairs); the driver alone writes the one ``database.db``, each
 shard's rows in one SQLite transaction, so a shard lands whole or not at all. A task that raises
 or whose worker dies is retried (Ray's ``max_retries``). What the database holds is never redone:
 an interrupted run goes on from it, as the local path does.
