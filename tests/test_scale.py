@@ -302,8 +302,17 @@ def small(strip) -> Path:
 
 
 @pytest.mark.parametrize("method", ["exhaustive", "vocabtree"])
-def test_ray_gives_the_local_database(small: Path, tmp_path: Path, ray_cluster, method: str) -> None:
+def test_ray_gives_the_local_database(small: Path, tmp_path: Path, ray_cluster, method: str, monkeypatch) -> None:
     config = MatchingConfig(method=method, vocabtree_num_images=4, num_threads=2)
+    retrieval_shards: list[list[int]] = []
+    run_tasks = parallel.run_tasks
+
+    def recording(function, arguments, *rest):
+        if function is parallel.retrieve_shard:
+            retrieval_shards.extend(ids for _, _, ids in arguments)
+        return run_tasks(function, arguments, *rest)
+
+    monkeypatch.setattr(parallel, "run_tasks", recording)
     local, remote = tmp_path / "local.db", tmp_path / "ray.db"
     names = sorted(p.name for p in small.iterdir())[:8]
     extract_features_parallel(small, local, FEATURES, ParallelConfig(), image_names=names)
@@ -311,6 +320,8 @@ def test_ray_gives_the_local_database(small: Path, tmp_path: Path, ray_cluster, 
     extract_features_parallel(small, remote, FEATURES, RAY, image_names=names)
     match_features_parallel(remote, config, RAY)
     expected, got = _content(local), _content(remote)
+    # Retrieval ran as one task per worker, its query images split between them.
+    assert sorted(map(len, retrieval_shards)) == ([] if method == "exhaustive" else [4, 4])
     assert len(expected["keypoints"]) == 8
     assert len(expected["matches"]) == 28 if method == "exhaustive" else 8 <= len(expected["matches"]) < 28
     for table in expected:
