@@ -266,25 +266,31 @@ def extract_shard(image_dir: Path, names: Sequence[str], config: FeaturesConfig)
 def retrieve_shard(snapshot: Path, config: MatchingConfig, image_ids: Sequence[int]) -> list[tuple[int, int]]:
     """The work of one retrieval task: :func:`matching.retrieve_pairs` for ``image_ids``, on a
     scratch copy of the features snapshot."""
-    with tempfile.TemporaryDirectory(prefix="p35p-retrieval-") as scratch:
-        database = Path(scratch) / "shard.db"
-        shutil.copyfile(snapshot, database)
+    with _scratch_copy(snapshot, "p35p-retrieval-") as database:
         return retrieve_pairs(database, config, image_ids)
 
 
 def match_shard(snapshot: Path, pairs: Sequence[tuple[str, str]], config: MatchingConfig) -> Rows:
     """The work of one matching task: the match and two-view geometry rows of ``pairs`` (names),
     matched and verified on a scratch copy of the features snapshot."""
-    with tempfile.TemporaryDirectory(prefix="p35p-matching-") as scratch:
-        database = Path(scratch) / "shard.db"
-        shutil.copyfile(snapshot, database)
-        match_pairs(database, pairs, config, Path(scratch))
+    with _scratch_copy(snapshot, "p35p-matching-") as database:
+        match_pairs(database, pairs, config, database.parent)
         with sqlite3.connect(database) as db:
             db.row_factory = sqlite3.Row
             return {
                 table: [dict(row) for row in db.execute(f"SELECT * FROM {table}")]
                 for table in ("matches", "two_view_geometries")
             }
+
+
+@contextmanager
+def _scratch_copy(snapshot: Path, prefix: str) -> Iterator[Path]:
+    """A task's own copy of the features snapshot, in a temporary directory (its scratch space)
+    that is removed afterwards."""
+    with tempfile.TemporaryDirectory(prefix=prefix) as scratch:
+        database = Path(scratch) / "shard.db"
+        shutil.copyfile(snapshot, database)
+        yield database
 
 
 def write_rows(database_path: Path, rows: Rows) -> None:

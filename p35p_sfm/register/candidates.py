@@ -32,7 +32,7 @@ def retrieve_candidates(
     options.vocab_tree_path = index_path
     # The database also holds the other new images: ask for enough to keep the wanted number.
     options.num_images = config.retrieval_num_images + len(new_ids)
-    options.num_threads = 1  # repeatable: see matching._pairing_options
+    options.num_threads = 1  # repeatable: see matching._vocabtree_options
     model = set(model_ids)
     candidates: dict[int, list[int]] = {i: [] for i in new_ids}
     with pycolmap.Database.open(working) as db:
