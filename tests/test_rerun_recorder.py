@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+import shutil
 from collections import defaultdict
 from pathlib import Path
 
@@ -266,3 +268,74 @@ def test_new_model_and_deregistered_image(scene, tmp_path: Path) -> None:
 def test_entity_paths_escape_image_names() -> None:
     assert rrec.camera_entity("sub dir/a.jpg") == "world/cameras/sub\\ dir\\/a.jpg"
     assert rrec.focal_entity("a.jpg") == "stats/focal/a.jpg"
+
+
+#: The one table of the recording's entities, which the recorder's docstring points at.
+USAGE = Path(__file__).resolve().parents[1] / "docs" / "usage.md"
+
+
+def documented_entities() -> dict[str, set[str]]:
+    """The entity table of docs/usage.md: entity path (``<name>`` for an image) -> archetypes."""
+    lines = USAGE.read_text(encoding="utf-8").splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("| entity path |"))
+    table: dict[str, set[str]] = {}
+    for line in lines[start + 2 :]:
+        if not line.startswith("|"):
+            break
+        paths, archetypes = (cell.strip() for cell in line.strip("|").split("|")[:2])
+        for path in re.findall(r"`([^`]+)`", paths):
+            table[path] = {name.strip() for name in archetypes.split(",")}
+    return table
+
+
+def logged_entities(path: Path) -> dict[str, set[str]]:
+    """Entity path -> the archetypes the recording at ``path`` logged there (rerun's own left out)."""
+    found: dict[str, set[str]] = defaultdict(set)
+    for chunk in RrdReader(path).stream().to_chunks():
+        batch = chunk.to_record_batch()
+        entity = batch.schema.metadata[b"rerun:entity_path"].decode().lstrip("/")
+        for field in batch.schema:
+            if field.metadata and field.metadata.get(b"rerun:kind") == b"data":
+                found[entity].add(field.name.split(":", 1)[0])
+    found.pop("__properties", None)  # rerun's recording properties, not the recorder's
+    return found
+
+
+def test_entity_table_in_the_docs_is_what_the_recorder_logs(scene, tmp_path: Path) -> None:
+    rec, image_dir = scene
+    ids = sorted(rec.images)
+    # Every image's file but the fourth's, so that a newest image without a picture occurs too.
+    images = tmp_path / "images"
+    images.mkdir()
+    for image_id in ids[:3]:
+        shutil.copy(image_dir / rec.images[image_id].name, images)
+    path = tmp_path / "all.rrd"
+    with RerunRecorder(RerunConfig(path=path), images) as recorder:
+        for k in range(1, 4):
+            recorder(registered_event(partial_model(rec, k), ids[k - 1]))
+        part = partial_model(rec, 3)
+        part.deregister_frame(part.images[ids[1]].frame_id)  # its camera is cleared
+        recorder(BundleAdjusted(part, "global"))
+        sigmas = {part.images[i].camera_id: 1.5 for i in part.reg_image_ids()}
+        recorder(ModelFinished(part, 0, sigmas))
+        recorder(registered_event(partial_model(rec, 4), ids[3]))  # a second model starts
+
+    documented = documented_entities()
+    patterns = {
+        entry: re.compile(re.escape(entry).replace(re.escape("<name>"), r"(?:[^/\\]|\\.)+") + "$")
+        for entry in documented
+    }
+    seen: dict[str, set[str]] = defaultdict(set)
+    for entity, archetypes in logged_entities(path).items():
+        matches = [entry for entry, pattern in patterns.items() if pattern.match(entity)]
+        assert len(matches) == 1, f"{entity} matches {matches} in {USAGE.name}'s entity table"
+        (entry,) = matches
+        assert archetypes <= documented[entry], f"{entity} logs {archetypes}, the table says {documented[entry]}"
+        seen[entry] |= archetypes
+    assert seen == documented, f"in {USAGE.name}'s entity table but never logged"
+    # The recorder's own path constants are the table's.
+    constants = {rrec.WORLD, rrec.POINTS, rrec.CAMERAS, rrec.NEW_IMAGE, rrec.NEW_INLIERS, rrec.NEW_OUTLIERS}
+    constants |= {rrec.NUM_REGISTERED, rrec.NUM_POINTS, rrec.MEAN_ERROR, rrec.LOG}
+    constants |= {rrec.FOCAL + "/<name>", rrec.FOCAL_SIGMA + "/<name>", rrec.CAMERAS + "/<name>"}
+    constants.add(rrec.CAMERAS + "/<name>/image")
+    assert constants == set(documented)

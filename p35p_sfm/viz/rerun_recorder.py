@@ -10,24 +10,10 @@ registered (counted over the whole run, also across models). A global bundle
 adjustment is logged at the step of the registration before it, so each step
 shows the state after that adjustment.
 
-Entity paths (`<name>` is the image name, escaped as one path part with
-`rr.escape_entity_path_part`; see :func:`camera_entity`):
-
-| entity path | archetypes | content |
-|---|---|---|
-| `world` | ViewCoordinates | right-handed, Y down (as COLMAP's cameras); static |
-| `world/points` | Points3D | sparse points coloured from the images, at most `max_points` |
-| `world/cameras/<name>` | Transform3D | `cam_from_world`, relation ChildFromParent |
-| `world/cameras/<name>/image` | Pinhole, EncodedImage | K and resolution of the downscaled image, `camera_xyz` RDF; frustum orange for the newest image, grey otherwise; JPEG copy of the image when found |
-| `new_image` | EncodedImage | the newest registered image (the blueprint's 2D view) |
-| `new_image/inliers` | Points2D | its 2D-3D matches the estimator kept (green) |
-| `new_image/outliers` | Points2D | its 2D-3D matches the estimator rejected (red) |
-| `stats/focal/<name>` | Scalars | focal length estimate of each image (px) |
-| `stats/focal_sigma/<name>` | Scalars | σ of each image's focal length (px) in the finished model, from the final adjustment's covariance; logged at the model's last step |
-| `stats/num_registered_images` | Scalars | images in the current model |
-| `stats/num_points3D` | Scalars | 3D points in the current model |
-| `stats/mean_reprojection_error` | Scalars | mean reprojection error (px) |
-| `log` | TextLog | one line per registration, global adjustment and finished model |
+The entity paths and what each holds are in one table, docs/usage.md ("Rerun
+recordings"; tests/test_rerun_recorder.py checks it against a recording). ``<name>`` there is
+the image name, escaped as one path part with `rr.escape_entity_path_part` (see
+:func:`camera_entity`).
 
 2D positions (Pinhole, `new_image/*`) are in pixels of the downscaled image:
 full-resolution pixels times `min(1, image_max_size / max(width, height))`.
