@@ -299,7 +299,10 @@ def _view_command(args: argparse.Namespace) -> None:
                 args.images,
                 missing[0],
             )
-    config = RerunConfig(max_points=args.max_points, image_max_size=args.image_max_size, spawn=args.spawn)
+    try:
+        config = RerunConfig(max_points=args.max_points, image_max_size=args.image_max_size, spawn=args.spawn)
+    except ValueError as error:
+        raise PipelineError(f"invalid option: {error}") from None
     written = record_model(reconstruction, args.images, args.rrd, config)
     logger.info(
         "wrote %s (%d images, %d points)", written, reconstruction.num_reg_images(), reconstruction.num_points3D()

@@ -41,6 +41,12 @@ class ExportConfig:
     nb_neighbors: int = 20
     std_ratio: float = 2.0
 
+    def __post_init__(self) -> None:
+        if self.nb_neighbors < 1:
+            raise ValueError(f"nb_neighbors must be at least 1, got {self.nb_neighbors}")
+        if not self.std_ratio > 0:
+            raise ValueError(f"std_ratio must be positive, got {self.std_ratio}")
+
 
 def _open3d() -> ModuleType:
     """Import open3d, or raise a PipelineError that says how to fix the machine."""
@@ -85,8 +91,6 @@ def write_point_cloud(
     """
     config = config or ExportConfig()
     o3d = _open3d()
-    if config.nb_neighbors < 1 or config.std_ratio <= 0:
-        raise ValueError(f"need nb_neighbors >= 1 and std_ratio > 0, got {config.nb_neighbors} and {config.std_ratio}")
     path = Path(path)
     xyz, rgb = reconstruction_points(reconstruction)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))

@@ -28,3 +28,8 @@ class RerunConfig:
     points_interval: int = 1
     spawn: bool = False
     application_id: str = "p35p_sfm"
+
+    def __post_init__(self) -> None:
+        for name, low in (("max_points", 0), ("image_max_size", 0), ("points_interval", 1)):
+            if getattr(self, name) < low:
+                raise ValueError(f"{name} must be at least {low}, got {getattr(self, name)}")

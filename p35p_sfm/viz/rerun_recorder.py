@@ -175,8 +175,6 @@ class RerunRecorder:
     def __init__(self, config: RerunConfig, image_dir: Path | None = None) -> None:
         if config.path is None and not config.spawn:
             raise ValueError("RerunConfig needs a path or spawn=True")
-        if config.max_points < 0 or config.image_max_size < 0 or config.points_interval < 1:
-            raise ValueError(f"invalid RerunConfig: {config}")
         self.config = config
         self.image_dir = Path(image_dir) if image_dir is not None else None
         self._files = contextlib.ExitStack()
