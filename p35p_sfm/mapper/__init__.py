@@ -33,7 +33,7 @@ The steps the ``register`` feature reuses on an existing model are :func:`regist
 
 from .bundle import LocalBundleReport, adjust_given_model, adjust_global_bundle, adjust_local_bundle, refine_globally
 from .initial_pair import calibrate_initial_pair
-from .options import EXIF_FOCAL_MODES, MapperConfig
+from .options import EXIF_FOCAL_MODES, ExifFocal, MapperConfig
 from .pipeline import run_mapper
 from .registration import RegistrationResult, find_2d3d_correspondences, register_image
 from .session import MappingSession, read_keypoints
@@ -41,6 +41,7 @@ from .uncertainty import focal_sigmas
 
 __all__ = [
     "EXIF_FOCAL_MODES",
+    "ExifFocal",
     "LocalBundleReport",
     "MapperConfig",
     "MappingSession",

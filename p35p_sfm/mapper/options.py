@@ -5,11 +5,13 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import pycolmap
 
 #: Ways to treat a focal length from EXIF (``has_prior_focal_length=True``).
-EXIF_FOCAL_MODES = ("trust", "soft", "ignore")
+ExifFocal = Literal["trust", "soft", "ignore"]
+EXIF_FOCAL_MODES: tuple[ExifFocal, ...] = get_args(ExifFocal)
 
 
 @dataclass(frozen=True)
@@ -42,7 +44,7 @@ class MapperConfig:
     ransac_confidence: float = 0.9999
     ransac_max_iterations: int = 10000
     # Focal length
-    exif_focal: str = "trust"  # "trust": fixed-focal registration; "soft": P3.5P with a prior; "ignore"
+    exif_focal: ExifFocal = "trust"  # "trust": fixed-focal registration; "soft": P3.5P with a prior; "ignore"
     exif_focal_sigma: float = 0.1  # relative standard deviation of the EXIF prior in "soft" mode
     min_focal_ratio: float = 0.1  # plausible focal range, multiples of max(width, height)
     max_focal_ratio: float = 10.0

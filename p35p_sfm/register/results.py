@@ -5,13 +5,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import pycolmap
 
 from ..mapper import (
     EXIF_FOCAL_MODES,
+    ExifFocal,
 )
 
 logger = logging.getLogger(__name__)
@@ -24,7 +25,7 @@ class RegisterConfig:
     # EXIF focal of the new images: "ignore" (P3.5P, the default: a crop or a digital zoom
     # keeps the EXIF focal in mm but changes it in pixels), "soft" (P3.5P with the EXIF
     # focal as prior) or "trust" (focal fixed, calibrated pose).
-    exif_focal: Literal["ignore", "soft", "trust"] = "ignore"
+    exif_focal: ExifFocal = "ignore"
     local_bundle_adjustment: bool = True  # refine each new image with its neighbours
     refine_model_cameras: bool = False  # those adjustments may refine the model images' cameras too
     refine_model_poses: bool = False  # ... and the model images' poses
