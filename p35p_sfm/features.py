@@ -33,7 +33,7 @@ class FeaturesConfig:
     camera_model: str = "SIMPLE_RADIAL"  # any pycolmap.CameraModelId name
     use_exif_focal: bool = True  # False: every camera starts without a focal prior
     min_image_size: int = 64  # images with a shorter side are skipped as unusable
-    num_threads: int = -1  # -1: all cores
+    num_threads: int = -1  # -1: all cores (the results do not depend on the count)
 
     def __post_init__(self) -> None:
         for name in ("max_image_size", "max_num_features", "min_image_size"):

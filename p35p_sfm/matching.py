@@ -41,7 +41,7 @@ class MatchingConfig:
     vocabtree_num_images: int = 30  # vocabtree: each image is matched with this many most similar ones
     vocabtree_num_visual_words: int = 4096  # vocabulary trained on the collection (at most)
     vocabtree_path: str = ""  # a vocabulary file (pycolmap VisualIndex) to use instead; "": train one
-    num_threads: int = -1  # -1: all cores
+    num_threads: int = -1  # -1: all cores (the results do not depend on the count)
     seed: int = 0  # RANSAC seed of the geometric verification (repeatable per pair); -1: random
 
     def __post_init__(self) -> None:

@@ -101,7 +101,9 @@ class MapperConfig:
     min_model_size: int = 3  # smaller models are discarded
     # Run
     extract_colors: bool = True
-    num_threads: int = 2  # -1: all cores
+    # -1: all cores. A fixed default here (all cores in [features] and [matching], whose results do
+    # not depend on it): Ceres sums per thread, so the models depend on the count.
+    num_threads: int = 2
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -146,7 +148,7 @@ class MapperConfig:
         if not 0 <= self.init_max_forward_motion <= 1:
             raise ValueError("init_max_forward_motion must be in [0, 1]")
         if self.num_threads == 0 or self.num_threads < -1:
-            raise ValueError("num_threads must be -1 (all cores) or positive")
+            raise ValueError(f"num_threads must be -1 (all cores) or at least 1, got {self.num_threads}")
         if self.ba_distortion_min_radius < 0 or self.ba_distortion_min_observations < 0:
             raise ValueError("ba_distortion_min_radius and ba_distortion_min_observations must be non-negative")
         if not 1 <= self.abs_pose_refinement_error_factor < math.inf:
