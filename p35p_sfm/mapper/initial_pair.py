@@ -25,6 +25,20 @@ from .session import MappingSession
 
 logger = logging.getLogger(__name__)
 
+# Work budgets of the focal search, fixed rather than settings: each lies where more work stops
+# changing the outcome, so it only trades time, and a user has no figure to set it by.
+#: P3.5P iterations per scoring view: good candidates have a high inlier ratio, bad ones score badly anyway.
+_SCORING_VIEW_ITERATIONS = 300
+#: Tracks per scoring view (a random subset beyond): a few hundred tell good focal lengths from bad ones.
+_SCORING_TRACKS = 300
+#: Points in front of both cameras choose between decompositions: a few hundred vote as all would.
+_POSE_VOTERS = 200
+#: RANSAC trials of a pair's F and H. The matches are verified already (inlier ratio near 1):
+#: pycolmap's default of at least 1000 would cost more than the rest of the fit. Capped: the
+#: homography of a non-planar pair finds few inliers and would use every trial.
+_TWO_VIEW_MIN_TRIALS = 100
+_TWO_VIEW_MAX_TRIALS = 2000
+
 
 # --------------------------------------------------------------------------- initial focal lengths
 
@@ -99,8 +113,9 @@ def _view_cost(config: MapperConfig, view: _ScoringView, points3D: np.ndarray) -
     valid = np.all(np.isfinite(points3D), axis=1)
     if valid.sum() < config.abs_pose_min_num_inliers:
         return threshold2
-    # Few iterations: good candidates have a high inlier ratio, bad ones score badly anyway.
-    options = dataclasses.replace(_ransac_options(config, view.camera, config.seed + view.image_id), max_iterations=300)
+    options = dataclasses.replace(
+        _ransac_options(config, view.camera, config.seed + view.image_id), max_iterations=_SCORING_VIEW_ITERATIONS
+    )
     estimate = estimate_pose_focal(
         view.points2D[valid], points3D[valid], (0.0, 0.0), max_error=config.init_max_error, options=options
     )
@@ -141,12 +156,11 @@ def _scoring_views(
         if len(rows) >= config.abs_pose_min_num_inliers:
             views.append((len(rows), image_id, rows, matches[cols, 1]))
     views.sort(key=lambda v: v[0], reverse=True)
-    # A few hundred tracks tell good focal lengths from bad ones; more only cost time.
     rng = np.random.default_rng(config.seed)
     chosen = []
     for _, image_id, rows, idx in views[:count]:
-        if len(rows) > 300:
-            keep = rng.choice(len(rows), 300, replace=False)
+        if len(rows) > _SCORING_TRACKS:
+            keep = rng.choice(len(rows), _SCORING_TRACKS, replace=False)
             rows, idx = rows[keep], idx[keep]
         camera = rec.cameras[rec.images[image_id].camera_id]
         chosen.append(_ScoringView(image_id, camera, rows, _centred_keypoints(session, image_id)[idx]))
@@ -207,11 +221,11 @@ def _two_view_models(session: MappingSession, image_id1: int, image_id2: int) ->
     matches = session.correspondence_graph.extract_matches_between_images(image_id1, image_id2)
     x1 = _centred_keypoints(session, image_id1)[matches[:, 0]]
     x2 = _centred_keypoints(session, image_id2)[matches[:, 1]]
-    # The matches are verified already (inlier ratio near 1): pycolmap's default of at least
-    # 1000 trials would cost more than the rest of the fit. Capped: the homography of a
-    # non-planar pair finds few inliers and would use every trial.
     ransac = pycolmap.RANSACOptions(
-        max_error=config.init_max_error, random_seed=config.seed, min_num_trials=100, max_num_trials=2000
+        max_error=config.init_max_error,
+        random_seed=config.seed,
+        min_num_trials=_TWO_VIEW_MIN_TRIALS,
+        max_num_trials=_TWO_VIEW_MAX_TRIALS,
     )
     fundamental = pycolmap.estimate_fundamental_matrix(x1, x2, ransac)
     models = None
@@ -306,8 +320,7 @@ def calibrate_initial_pair(
             fundamental["F"], size1 * f, config.min_focal_ratio * size2, config.max_focal_ratio * size2
         )
 
-    # Points in front of both cameras choose between decompositions: a few hundred vote as all would.
-    voters = np.linspace(0, len(x1) - 1, min(len(x1), 200)).astype(int)
+    voters = np.linspace(0, len(x1) - 1, min(len(x1), _POSE_VOTERS)).astype(int)
 
     def poses(f1: float, f2: float) -> list[tuple[np.ndarray, np.ndarray]]:
         """Relative poses (R, t) the two-view geometry allows for these focal lengths."""

@@ -28,6 +28,10 @@ logger = logging.getLogger(__name__)
 
 _INVALID_POINT3D_ID = pycolmap.INVALID_POINT3D_ID
 
+#: P3.5P iterations when a focal length is re-estimated (fixed, not a setting: the observations
+#: passed bundle adjustment and filtering, nearly all are inliers, so more iterations find nothing).
+_REVISIT_ITERATIONS = 200
+
 
 @dataclass
 class RegistrationResult:
@@ -380,9 +384,8 @@ def revisit_focals(session: MappingSession) -> list[int]:
         normalised = camera.cam_from_img(session.keypoints(image_id)[idxs])
         undistorted = focal * normalised + centre
         xyz = np.array([well_seen[point3D_ids[k]] for k in keep])
-        # The observations passed bundle adjustment and filtering: nearly all are inliers.
         options = dataclasses.replace(
-            _ransac_options(config, camera, config.seed * 1_000_003 + image_id), max_iterations=200
+            _ransac_options(config, camera, config.seed * 1_000_003 + image_id), max_iterations=_REVISIT_ITERATIONS
         )
         estimate = estimate_pose_focal(undistorted, xyz, centre, max_error=config.abs_pose_max_error, options=options)
         if estimate is None or estimate.num_inliers < config.abs_pose_min_num_inliers:
