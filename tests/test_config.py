@@ -11,7 +11,7 @@ import pytest
 import tomllib
 
 from p35p_sfm import config as config_module
-from p35p_sfm.cli import add_config_arguments, config_from_args
+from p35p_sfm.cli import add_config_arguments, config_from_args, main
 from p35p_sfm.config import Config, ConfigError, load_config, sections
 from p35p_sfm.errors import PipelineError
 
@@ -110,6 +110,44 @@ def test_bad_files_name_the_key(tmp_path: Path, text: str, message: str) -> None
     path.write_text(text)
     with pytest.raises(ConfigError, match=message):
         load_config(path)
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("features.num_threads=0", r"invalid \[features\].*num_threads must be -1 \(all cores\) or at least 1"),
+        ("matching.num_threads=-2", r"invalid \[matching\].*num_threads must be -1 \(all cores\) or at least 1"),
+        ("mapper.num_threads=0", r"invalid \[mapper\].*num_threads must be -1 \(all cores\) or at least 1"),
+        ("mapper.exif_focal=sometimes", "mapper.exif_focal must be one of trust, soft, ignore"),
+        ("register.exif_focal=sometimes", "register.exif_focal must be one of trust, soft, ignore"),
+        ("register.retrieval_num_images=0", r"invalid \[register\].*retrieval_num_images must be at least 1"),
+        ("export.nb_neighbors=0", r"invalid \[export\].*nb_neighbors must be at least 1"),
+        ("export.std_ratio=0", r"invalid \[export\].*std_ratio must be positive"),
+        ("rerun.max_points=-1", r"invalid \[rerun\].*max_points must be at least 0"),
+        ("rerun.image_max_size=-5", r"invalid \[rerun\].*image_max_size must be at least 0"),
+        ("rerun.points_interval=0", r"invalid \[rerun\].*points_interval must be at least 1"),
+        ("parallel.workers=0", r"invalid \[parallel\].*workers must be at least 1"),
+    ],
+)
+def test_a_bad_value_in_each_section_is_rejected_naming_the_key(override: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        load_config(None, [override])
+
+
+def test_the_same_bad_value_in_a_file_is_rejected_too(tmp_path: Path) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text("[rerun]\npoints_interval = 0\n")
+    with pytest.raises(ConfigError, match=r"invalid \[rerun\].*points_interval must be at least 1, got 0"):
+        load_config(path)
+
+
+def test_the_cli_prints_one_line_for_a_bad_rerun_value(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    # Rejected when the config is read, before any work: no image folder is needed.
+    argv = ["reconstruct", str(tmp_path / "images"), str(tmp_path / "out"), "--rerun", str(tmp_path / "run.rrd")]
+    assert main([*argv, "--set", "rerun.max_points=-1"]) == 1
+    err = capsys.readouterr().err
+    assert err.splitlines() == ["error: invalid [rerun] setting: max_points must be at least 0, got -1"]
+    assert not (tmp_path / "out").exists()
 
 
 def test_missing_file_is_a_pipeline_error(tmp_path: Path) -> None:
