@@ -1,10 +1,10 @@
-"""Issue 7, pipeline side: bad input through the CLI, and nothing lost when a run is killed.
+"""Bad input through the CLI, and nothing lost when a run is killed.
 
-Bad input (each row of the issue's table that concerns reconstruct / register / evaluate /
-view / config): unusable files are skipped with a warning naming them and the rest
-reconstructs; odd but valid images (grayscale, 16-bit, CMYK, EXIF-rotated, huge, duplicated)
-are handled; photos of another scene end in a model of their own or unregistered; a broken
-model directory or config is an error naming the missing piece or the key.
+Bad input (to reconstruct / register / evaluate / view / the config): unusable files are
+skipped with a warning naming them and the rest reconstructs; odd but valid images (grayscale,
+16-bit, CMYK, EXIF-rotated, huge, duplicated) are handled; photos of another scene end in a
+model of their own or unregistered; a broken model directory or config is an error naming the
+missing piece or the key.
 
 Nothing lost: ``p35p-sfm reconstruct`` is stopped with SIGINT and SIGKILL during features,
 matching, mapping and writing (a small driver pauses the run inside each stage, so the signal

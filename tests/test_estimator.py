@@ -17,7 +17,7 @@ TRIALS = 60
 
 
 def succeeded(estimate, problem: PoseFocalProblem) -> bool:
-    """Focal within 1 % and rotation within 0.5° (the issue's success criterion)."""
+    """Focal within 1 % and rotation within 0.5°: what counts as a success here."""
     return (
         estimate is not None
         and abs(estimate.focal_length - problem.focal) / problem.focal < 0.01

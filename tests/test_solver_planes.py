@@ -1,4 +1,4 @@
-"""P3.5P on planes seen nearly head-on (issue #15): accuracy by tilt, and the unobservable case."""
+"""P3.5P on planes seen nearly head-on: accuracy by tilt, and the unobservable case."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Issue #13 at CI size: a scene like internet photos, with exact ground truth, where focal lengths go wrong.
+"""The mapper's hold on weakly determined focal lengths, on a scene like internet photos (digital
+zooms among plain views) with exact ground truth, where focal lengths go wrong without it.
 
 lund-door's far variant, seed 2 (``p35p_sfm.testing.datasets.far_warps``): DSC_0002, DSC_0003
 and DSC_0004 are replaced by narrow central crops resampled to full size (digital zooms of
@@ -9,9 +10,9 @@ to the bit.
 
 Measured 2026-12-18 (benchmark, two threads): stock pycolmap ends with a worst focal error of
 13.5 %; our mapper without holding weakly determined focal lengths in local bundle adjustment
-(``focal_weak_sigma`` off) 12.5 %; our mapper as configured 1.9 %. The bound is the issue's
-target, 3 %; the second test keeps the scene one that needs the hold (if the mapper without it
-ever passes here, the scene no longer tests anything).
+(``focal_weak_sigma`` off) 12.5 %; our mapper as configured 1.9 %. The bound is the target for
+such scenes, 3 %; the second test keeps the scene one that needs the hold (if the mapper without
+it ever passes here, the scene no longer tests anything).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ pytestmark = pytest.mark.slow
 SIZE = 400  # longest side SIFT sees
 THREADS = 1  # repeatable
 SEED = 2  # far_warps(lund-door, 2): DSC_0002, DSC_0003, DSC_0004
-FOCAL_ERROR_MAX = 0.03  # issue #13 target
+FOCAL_ERROR_MAX = 0.03  # the target for internet-like scenes
 CONFIG = MapperConfig(num_threads=THREADS, extract_colors=False, seed=0)
 WITHOUT_HOLD = dataclasses.replace(CONFIG, focal_weak_sigma=100.0)  # no P3.5P focal is ever held
 
