@@ -9,6 +9,7 @@ import numpy as np
 import pycolmap
 import pytest
 
+from p35p_sfm import features
 from p35p_sfm.cli import main
 
 
@@ -41,13 +42,18 @@ def test_demo_reconstructs_and_evaluates(demo_dir: Path) -> None:
     assert not [p for p in demo_dir.rglob(".*") if p.name.endswith((".tmp", ".old")) or ".tmp" in p.name]
 
 
-def test_rerun_is_idempotent_and_reuses_database(demo_dir: Path, tmp_path: Path) -> None:
+def test_rerun_is_idempotent_and_reuses_database(
+    demo_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def extract_again(*args: object, **kwargs: object) -> None:
+        raise AssertionError("features extracted again")
+
+    monkeypatch.setattr(features, "extract_in_database", extract_again)
     before = (demo_dir / "database.db").stat().st_mtime_ns
     out = demo_dir  # the same output directory: features and matches are reused
     assert main(["reconstruct", str(demo_dir / "images"), str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["num_registered"] == 6
-    assert summary["timings"]["features"] < 5.0  # nothing re-extracted
     assert (demo_dir / "database.db").stat().st_mtime_ns >= before
 
 
