@@ -1,8 +1,9 @@
 """The ``p35p-sfm`` command: reconstruct, register, evaluate, view, demo, features, matching.
 
 All argument parsing lives here (as COLMAP keeps its command lines in ``exe/``); the steps
-are plain library functions. Progress bars and log lines share stderr through
-:class:`TqdmLogHandler`, so a log line never cuts through a bar.
+are plain library functions. On a terminal, progress bars and log lines share stderr through
+:class:`TqdmLogHandler`, so a log line never cuts through a bar; where stderr is not a terminal
+(a log file, a pipe, CI) there are no bars, only a progress line now and then (:class:`Progress`).
 
 Exit codes: 0 success, 1 a problem with the input or settings (the message
 says which), 130 interrupted (Ctrl-C), 143 stopped by SIGTERM. Outputs are
@@ -16,6 +17,7 @@ import logging
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -78,34 +80,88 @@ def config_from_args(args: argparse.Namespace) -> Config:
     return load_config(args.config, args.overrides)
 
 
+#: Where stderr is not a terminal: seconds between progress lines (at least), and a line when done.
+PROGRESS_LINE_SECONDS = 15.0
+
+
+def stderr_is_terminal() -> bool:
+    """Whether stderr is a terminal (progress bars) rather than a log file, a pipe or CI."""
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):  # a replaced or closed stream
+        return False
+
+
+class Progress:
+    """Progress of one step, in images: a tqdm bar on a terminal. Elsewhere an INFO line
+    (``features: 40/120 images``) every :data:`PROGRESS_LINE_SECONDS` and one at the end, since a
+    bar's carriage-return frames and the log lines would run together into one line in a file.
+
+    Args:
+        desc: the step, first on the bar or line.
+        total: images the step expects.
+    """
+
+    def __init__(self, desc: str, total: int) -> None:
+        self.desc = desc
+        self.total = total
+        self.done = 0
+        self._note = ""
+        self._bar = tqdm(total=total, desc=desc, unit="image", leave=False) if stderr_is_terminal() else None
+        self._shown = 0  # ``done`` at the last line
+        self._shown_at = time.monotonic()
+
+    def set(self, done: int, **postfix: str) -> None:
+        """``done`` images so far; ``postfix`` (e.g. ``focal="1200"``) is shown beside the count."""
+        self.done = done
+        if self._bar is not None:
+            if postfix:
+                self._bar.set_postfix(postfix, refresh=False)
+            self._bar.update(done - self._bar.n)
+            return
+        self._note = ", ".join(f"{key} {value}" for key, value in postfix.items())
+        if time.monotonic() - self._shown_at >= PROGRESS_LINE_SECONDS:
+            self._line()
+
+    def close(self) -> None:
+        """Remove the bar, or write the last line (unless nothing changed since the one before)."""
+        if self._bar is not None:
+            self._bar.close()
+        elif self.done != self._shown:
+            self._line()
+
+    def _line(self) -> None:
+        note = f" ({self._note})" if self._note else ""
+        logger.info("%s: %d/%d images%s", self.desc, self.done, self.total, note)
+        self._shown, self._shown_at = self.done, time.monotonic()
+
+
 class RegistrationProgress:
-    """Observer drawing one progress bar of registered images per model."""
+    """Observer showing the registered images of each model as a :class:`Progress`."""
 
     def __init__(self, total: int) -> None:
         self.total = total
-        self.bar: tqdm | None = None
+        self.progress: Progress | None = None
 
     def __call__(self, event: Event) -> None:
         if isinstance(event, ImageRegistered):
-            if self.bar is None:
-                self.bar = tqdm(total=self.total, desc="registering", unit="image", leave=False)
-            self.bar.update(1)
-            self.bar.set_postfix(focal=f"{event.focal_length:.0f}", refresh=False)
-        elif isinstance(event, ModelFinished) and self.bar is not None:
-            self.bar.close()
-            self.bar = None
+            if self.progress is None:
+                self.progress = Progress("registering", self.total)
+            self.progress.set(self.progress.done + 1, focal=f"{event.focal_length:.0f}")
+        elif isinstance(event, ModelFinished) and self.progress is not None:
+            self.progress.close()
+            self.progress = None
 
 
 def _feature_progress() -> Callable[[int, int], None]:
-    bar: dict[str, tqdm] = {}
+    shown: dict[str, Progress] = {}
 
     def update(done: int, total: int) -> None:
-        if "bar" not in bar:
-            bar["bar"] = tqdm(total=total, desc="features", unit="image", leave=False)
-        bar["bar"].n = done
-        bar["bar"].refresh()
+        if "progress" not in shown:
+            shown["progress"] = Progress("features", total)
+        shown["progress"].set(done)
         if done >= total:
-            bar["bar"].close()
+            shown["progress"].close()
 
     return update
 

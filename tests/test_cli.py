@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import json
+import logging
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 import pytest
 
-from p35p_sfm import features
+from p35p_sfm import cli, features
 from p35p_sfm.cli import main
 
 
@@ -123,3 +126,47 @@ def test_bad_config_is_reported_before_any_work(tmp_path: Path, capsys) -> None:
     assert main(["reconstruct", str(tmp_path), str(out), "--config", str(config)]) == 1
     assert "features.max_image_size" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_log_gets_lines_not_bar_frames(demo_dir: Path, tmp_path: Path) -> None:
+    """stderr to a file (a log, CI, nohup): no carriage-return frames of progress bars, each log
+    record on a line of its own, and the progress of features and registration as plain lines."""
+    log = tmp_path / "run.log"
+    with log.open("wb") as stderr:
+        proc = subprocess.run(
+            [sys.executable, "-m", "p35p_sfm.cli", "reconstruct", str(demo_dir / "images"), str(tmp_path / "out")],
+            stdout=subprocess.DEVNULL,
+            stderr=stderr,
+            cwd=tmp_path,  # not the source tree: the installed package, with its native core
+            timeout=600,  # guards against a hang only
+        )
+    text = log.read_bytes().decode()
+    assert proc.returncode == 0, text[-3000:]
+    assert "\r" not in text
+    lines = text.splitlines()
+    records = [line for line in lines if "INFO: " in line or "WARNING: " in line]
+    assert all(line.startswith(("INFO: ", "WARNING: ")) for line in records), text
+    assert all(line.count("INFO: ") + line.count("WARNING: ") == 1 for line in records), text
+    assert "INFO: features: 6/6 images" in lines
+    assert any(line.startswith("INFO: registered ") for line in lines)
+    assert [line for line in lines if line.startswith("INFO: registering: ")][-1].startswith(
+        "INFO: registering: 6/6 images (focal "
+    )
+
+
+def test_progress_in_a_log_is_a_line_now_and_then(monkeypatch: pytest.MonkeyPatch, caplog) -> None:
+    monkeypatch.setattr(cli, "stderr_is_terminal", lambda: False)
+    caplog.set_level(logging.INFO, logger="p35p_sfm")
+
+    def lines(interval: float) -> list[str]:
+        monkeypatch.setattr(cli, "PROGRESS_LINE_SECONDS", interval)
+        caplog.clear()
+        progress = cli.Progress("features", 3)
+        for done in (1, 2, 3):
+            progress.set(done, focal=str(100 * done))
+        progress.close()
+        return [record.getMessage() for record in caplog.records]
+
+    # A line once the interval has passed, and one at the end unless it would repeat the last.
+    assert lines(0.0) == [f"features: {k}/3 images (focal {100 * k})" for k in (1, 2, 3)]
+    assert lines(3600.0) == ["features: 3/3 images (focal 300)"]
