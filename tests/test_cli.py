@@ -97,6 +97,13 @@ def test_view_writes_a_recording(demo_dir: Path, tmp_path: Path) -> None:
     assert rrd.stat().st_size > 1000
 
 
+def test_view_rejects_a_bad_option_in_one_line(demo_dir: Path, tmp_path: Path, capsys) -> None:
+    rrd = tmp_path / "model.rrd"
+    assert main(["view", str(demo_dir / "sparse" / "0"), "--rrd", str(rrd), "--max-points", "-1"]) == 1
+    assert capsys.readouterr().err.splitlines() == ["error: invalid option: max_points must be at least 0, got -1"]
+    assert not rrd.exists()
+
+
 def test_empty_folder_fails_cleanly(tmp_path: Path, capsys) -> None:
     images = tmp_path / "empty"
     images.mkdir()
