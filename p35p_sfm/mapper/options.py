@@ -5,11 +5,13 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import pycolmap
 
 #: Ways to treat a focal length from EXIF (``has_prior_focal_length=True``).
-EXIF_FOCAL_MODES = ("trust", "soft", "ignore")
+ExifFocal = Literal["trust", "soft", "ignore"]
+EXIF_FOCAL_MODES: tuple[ExifFocal, ...] = get_args(ExifFocal)
 
 
 @dataclass(frozen=True)
@@ -42,7 +44,7 @@ class MapperConfig:
     ransac_confidence: float = 0.9999
     ransac_max_iterations: int = 10000
     # Focal length
-    exif_focal: str = "trust"  # "trust": fixed-focal registration; "soft": P3.5P with a prior; "ignore"
+    exif_focal: ExifFocal = "trust"  # "trust": fixed-focal registration; "soft": P3.5P with a prior; "ignore"
     exif_focal_sigma: float = 0.1  # relative standard deviation of the EXIF prior in "soft" mode
     min_focal_ratio: float = 0.1  # plausible focal range, multiples of max(width, height)
     max_focal_ratio: float = 10.0
@@ -99,7 +101,9 @@ class MapperConfig:
     min_model_size: int = 3  # smaller models are discarded
     # Run
     extract_colors: bool = True
-    num_threads: int = 2  # -1: all cores
+    # -1: all cores. A fixed default here (all cores in [features] and [matching], whose results do
+    # not depend on it): Ceres sums per thread, so the models depend on the count.
+    num_threads: int = 2
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -144,7 +148,7 @@ class MapperConfig:
         if not 0 <= self.init_max_forward_motion <= 1:
             raise ValueError("init_max_forward_motion must be in [0, 1]")
         if self.num_threads == 0 or self.num_threads < -1:
-            raise ValueError("num_threads must be -1 (all cores) or positive")
+            raise ValueError(f"num_threads must be -1 (all cores) or at least 1, got {self.num_threads}")
         if self.ba_distortion_min_radius < 0 or self.ba_distortion_min_observations < 0:
             raise ValueError("ba_distortion_min_radius and ba_distortion_min_observations must be non-negative")
         if not 1 <= self.abs_pose_refinement_error_factor < math.inf:
