@@ -96,4 +96,15 @@ if(P35P_BUILD_PYTHON)
   target_link_libraries(_core PRIVATE p35p::core)
   target_compile_options(_core PRIVATE ${P35P_EXTRA_FLAGS})
   install(TARGETS _core LIBRARY DESTINATION p35p_sfm)
+  # Type stubs (_core.pyi, with the docstrings) from the built module, so that
+  # editors and type checkers see the native API: stubgen imports the module
+  # as the top-level `_core` from the build folder, which needs nothing of the
+  # Python package (nor its dependencies, absent under build isolation).
+  nanobind_add_stub(
+    _core_stub
+    MODULE _core
+    OUTPUT ${CMAKE_CURRENT_BINARY_DIR}/_core.pyi
+    PYTHON_PATH $<TARGET_FILE_DIR:_core>
+    DEPENDS _core)
+  install(FILES ${CMAKE_CURRENT_BINARY_DIR}/_core.pyi DESTINATION p35p_sfm)
 endif()

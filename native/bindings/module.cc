@@ -307,91 +307,154 @@ OutBool mask_to_numpy(const std::vector<char>& mask) {
 }  // namespace
 
 NB_MODULE(_core, m) {
-  m.doc() =
-      "Native core of p35p_sfm: the P3.5P minimal solver and the LO-RANSAC pose + focal estimator.";
+  m.doc() = "Native core of p35p_sfm: the P3.5P minimal solver and the LO-RANSAC pose + focal "
+            "estimator.\n\n"
+            "Image points are in pixels; t and focal refer to image coordinates centred at the "
+            "principal\n"
+            "point. The Python API (p35p_sfm.geometry) wraps these with pycolmap types.";
 
   // The estimator's options: fields and defaults are those of the C++ struct
   // (p35p_sfm.geometry.RansacOptions reads its defaults from here).
-  nb::class_<p35p::RansacOptions>(m, "RansacOptions")
-      .def(nb::init<>())
-      .def_rw("max_error", &p35p::RansacOptions::max_error)
-      .def_rw("confidence", &p35p::RansacOptions::confidence)
-      .def_rw("min_iterations", &p35p::RansacOptions::min_iterations)
-      .def_rw("max_iterations", &p35p::RansacOptions::max_iterations)
-      .def_rw("min_num_inliers", &p35p::RansacOptions::min_num_inliers)
-      .def_rw("seed", &p35p::RansacOptions::seed)
-      .def_rw("filter_epsilon", &p35p::RansacOptions::filter_epsilon)
-      .def_rw("local_optimization", &p35p::RansacOptions::local_optimization)
-      .def_rw("final_refinement", &p35p::RansacOptions::final_refinement)
-      .def_rw("refinement_error_factor", &p35p::RansacOptions::refinement_error_factor)
-      .def_rw("min_focal", &p35p::RansacOptions::min_focal)
-      .def_rw("max_focal", &p35p::RansacOptions::max_focal)
-      .def_rw("focal_prior", &p35p::RansacOptions::focal_prior)
-      .def_rw("focal_prior_sigma", &p35p::RansacOptions::focal_prior_sigma)
+  nb::class_<p35p::RansacOptions>(
+      m, "RansacOptions",
+      "Options of estimate_pose_focal (LO-RANSAC around P3.5P), with the defaults of the native "
+      "p35p::RansacOptions. Nothing is checked on assignment: check() (and estimate_pose_focal) "
+      "raise ValueError naming the first invalid field.")
+      .def(nb::init<>(), "Options with the native defaults.")
+      .def_rw("max_error", &p35p::RansacOptions::max_error,
+              "Inlier threshold on the reprojection error, pixels (> 0, finite).")
+      .def_rw("confidence", &p35p::RansacOptions::confidence,
+              "Probability, in (0, 1), of having drawn at least one all-inlier sample when the "
+              "adaptive termination stops the sampling.")
+      .def_rw("min_iterations", &p35p::RansacOptions::min_iterations,
+              "Samples drawn at least, whatever the adaptive termination says (>= 0).")
+      .def_rw("max_iterations", &p35p::RansacOptions::max_iterations,
+              "Samples drawn at most (>= 1 and >= min_iterations).")
+      .def_rw("min_num_inliers", &p35p::RansacOptions::min_num_inliers,
+              "Inliers (within max_error) a model needs; fewer and no model is returned (>= 4).")
+      .def_rw("seed", &p35p::RansacOptions::seed,
+              "Seed of the sampler (unsigned 64-bit): the same seed and input give the same "
+              "result on every platform.")
+      .def_rw("filter_epsilon", &p35p::RansacOptions::filter_epsilon,
+              "P3.5P filter threshold, as a fraction of the focal: a candidate whose filtering "
+              "coordinate misses by more than filter_epsilon * focal pixels is dropped (> 0).")
+      .def_rw("local_optimization", &p35p::RansacOptions::local_optimization,
+              "Refine each new best model by robust Levenberg-Marquardt on its inliers (LO).")
+      .def_rw("final_refinement", &p35p::RansacOptions::final_refinement,
+              "Refine the best model at the end on the points within "
+              "refinement_error_factor * max_error.")
+      .def_rw("refinement_error_factor", &p35p::RansacOptions::refinement_error_factor,
+              "Multiple of max_error (dimensionless, >= 1) within which the final refinement "
+              "fits points, with a robust loss of scale max_error: true inliers of noisy 3D "
+              "points fall beyond max_error and still pin the focal. The returned inliers are "
+              "those within max_error.")
+      .def_rw("min_focal", &p35p::RansacOptions::min_focal,
+              "Smallest plausible focal, pixels (>= 0; 0 = unbounded); hypotheses below are "
+              "rejected before scoring.")
+      .def_rw("max_focal", &p35p::RansacOptions::max_focal,
+              "Largest plausible focal, pixels (> min_focal; inf = unbounded); hypotheses above "
+              "are rejected before scoring.")
+      .def_rw("focal_prior", &p35p::RansacOptions::focal_prior,
+              "Prior focal, pixels (0 = no prior). When > 0 the refinements add the cost "
+              "((f - focal_prior) / (focal_prior_sigma * focal_prior))^2.")
+      .def_rw("focal_prior_sigma", &p35p::RansacOptions::focal_prior_sigma,
+              "Standard deviation of the focal prior relative to focal_prior (dimensionless, "
+              "> 0; 0.1 = 10 %).")
       .def("check", &raise_if_invalid, "Raise ValueError naming the first invalid option.");
 
   // The estimator's result (the principal point was subtracted before: t and
   // focal refer to centred image coordinates).
-  nb::class_<p35p::PoseFocalEstimate>(m, "PoseFocalEstimate")
+  nb::class_<p35p::PoseFocalEstimate>(
+      m, "PoseFocalEstimate",
+      "Result of estimate_pose_focal: the camera cam_from_world (R, t), its focal and the "
+      "inliers within max_error.")
       .def_prop_ro(
           "R", [](const p35p::PoseFocalEstimate& e) { return matrix_to_numpy<3, 3>(e.camera.R); },
           nb::rv_policy::move, "(3, 3) rotation of cam_from_world.")
       .def_prop_ro(
           "t", [](const p35p::PoseFocalEstimate& e) { return matrix_to_numpy<3, 1>(e.camera.t); },
-          nb::rv_policy::move, "(3,) translation of cam_from_world.")
+          nb::rv_policy::move, "(3,) translation of cam_from_world, world units.")
       .def_prop_ro(
           "focal", [](const p35p::PoseFocalEstimate& e) { return e.camera.focal; },
           "Focal length, pixels.")
       .def_prop_ro(
           "inlier_mask",
           [](const p35p::PoseFocalEstimate& e) { return mask_to_numpy(e.inlier_mask); },
-          nb::rv_policy::move, "(N,) bool, one per correspondence.")
-      .def_ro("num_inliers", &p35p::PoseFocalEstimate::num_inliers)
-      .def_ro("num_iterations", &p35p::PoseFocalEstimate::num_iterations)
+          nb::rv_policy::move, "(N,) bool, one per correspondence: reprojection error < max_error.")
+      .def_ro("num_inliers", &p35p::PoseFocalEstimate::num_inliers,
+              "Number of True entries of inlier_mask.")
+      .def_ro("num_iterations", &p35p::PoseFocalEstimate::num_iterations,
+              "Samples drawn (including those skipped without solving).")
       .def_ro("num_hypotheses", &p35p::PoseFocalEstimate::num_hypotheses,
               "Models scored (after the P3.5P filter and the focal bounds).")
-      .def("__repr__", [](const p35p::PoseFocalEstimate& e) {
-        char text[128];
-        std::snprintf(text, sizeof text,
-                      "PoseFocalEstimate(focal=%.6g, num_inliers=%d, num_iterations=%d)",
-                      e.camera.focal, e.num_inliers, e.num_iterations);
-        return std::string(text);
-      });
+      .def(
+          "__repr__",
+          [](const p35p::PoseFocalEstimate& e) {
+            char text[128];
+            std::snprintf(text, sizeof text,
+                          "PoseFocalEstimate(focal=%.6g, num_inliers=%d, num_iterations=%d)",
+                          e.camera.focal, e.num_inliers, e.num_iterations);
+            return std::string(text);
+          },
+          "The focal and the counts, in one line.");
 
   // One solution of a minimal problem; made in C++ so a single solve costs one call.
-  nb::class_<p35p::CameraPoseFocal>(m, "P35PSolution")
+  nb::class_<p35p::CameraPoseFocal>(
+      m, "P35PSolution",
+      "One camera from the P3.5P solver: cam_from_world (R, t), focal and the error of the "
+      "filtering coordinate.")
       .def_prop_ro(
           "R", [](const p35p::CameraPoseFocal& s) { return matrix_to_numpy<3, 3>(s.R); },
           nb::rv_policy::move, "(3, 3) rotation of cam_from_world.")
       .def_prop_ro(
           "t", [](const p35p::CameraPoseFocal& s) { return matrix_to_numpy<3, 1>(s.t); },
-          nb::rv_policy::move, "(3,) translation of cam_from_world.")
+          nb::rv_policy::move, "(3,) translation of cam_from_world, world units.")
       .def_ro("focal", &p35p::CameraPoseFocal::focal, "Focal length, pixels.")
       .def_ro("residual", &p35p::CameraPoseFocal::residual,
               "Error (pixels) of the coordinate not used to solve (the filtering coordinate).")
-      .def("__repr__", [](const p35p::CameraPoseFocal& s) {
-        char text[96];
-        std::snprintf(text, sizeof text, "P35PSolution(focal=%.6g, residual=%.3g)", s.focal,
-                      s.residual);
-        return std::string(text);
-      });
+      .def(
+          "__repr__",
+          [](const p35p::CameraPoseFocal& s) {
+            char text[96];
+            std::snprintf(text, sizeof text, "P35PSolution(focal=%.6g, residual=%.3g)", s.focal,
+                          s.residual);
+            return std::string(text);
+          },
+          "The focal and the residual, in one line.");
 
   nb::enum_<p35p::P35PStatus>(m, "P35PStatus", "How a P3.5P solve ended.")
-      .value("ok", p35p::P35PStatus::kOk)
-      .value("non_finite", p35p::P35PStatus::kNonFinite)
-      .value("degenerate", p35p::P35PStatus::kDegenerate)
-      .value("template_failed", p35p::P35PStatus::kTemplateFailed)
-      .value("focal_unobservable", p35p::P35PStatus::kFocalUnobservable);
+      .value("ok", p35p::P35PStatus::kOk,
+             "Solved (the solution list may still be empty after filtering).")
+      .value("non_finite", p35p::P35PStatus::kNonFinite, "NaN or inf in the input.")
+      .value("degenerate", p35p::P35PStatus::kDegenerate,
+             "Collinear or repeated points: the pose is not determined.")
+      .value("template_failed", p35p::P35PStatus::kTemplateFailed,
+             "The elimination template stayed rank-deficient, even after the auxiliary rotation.")
+      .value("focal_unobservable", p35p::P35PStatus::kFocalUnobservable,
+             "Coplanar points seen (nearly) head-on: the focal is not determined; no solutions.");
 
+  // Static: nanobind keeps the pointer of a docstring.
+  static const std::string solve_args =
+      "points2D: (4, 2) image points, pixels. points3D: (4, 3) world points. principal_point: "
+      "(cx, cy), pixels. filter: drop candidates whose filtering coordinate misses by more than "
+      "epsilon * focal pixels, or with a point behind the camera. half: 'x' or 'y', the "
+      "coordinate of the 4th image point used to solve (the other one filters).";
+  static const std::string solve_with_status_doc =
+      "Solve one P3.5P problem; (solutions, P35PStatus).\n\n" + solve_args;
+  static const std::string solve_doc =
+      "Solve one P3.5P problem; the solutions as P35PSolution objects.\n\n" + solve_args;
   m.def("solve_p35p_with_status", &solve_one_with_status, "points2D"_a.none(), "points3D"_a.none(),
         "principal_point"_a.none(), "filter"_a.none(), "epsilon"_a, "half"_a,
-        "Solve one P3.5P problem; (solutions, P35PStatus).");
+        solve_with_status_doc.c_str());
   m.def("solve_p35p", &solve_one, "points2D"_a.none(), "points3D"_a.none(),
-        "principal_point"_a.none(), "filter"_a.none(), "epsilon"_a, "half"_a,
-        "Solve one P3.5P problem; the solutions as P35PSolution objects.");
+        "principal_point"_a.none(), "filter"_a.none(), "epsilon"_a, "half"_a, solve_doc.c_str());
   m.def("solve_p35p_batch", &solve_batch, "points2D"_a, "points3D"_a, "cx"_a, "cy"_a, "filter"_a,
         "epsilon"_a, "half"_a,
-        "Solve N problems in one call; rows and the problem index of each row.");
+        "Solve N problems in one call: points2D (N, 4, 2) pixels, points3D (N, 4, 3), the "
+        "principal point (cx, cy) common to all, pixels. Returns (rows, index): rows (M, 14) = "
+        "[R row-major (9), t (3), focal, residual] per solution, index (M,) the problem of each.");
   m.def("estimate_pose_focal", &estimate, "points2D"_a, "points3D"_a, "cx"_a, "cy"_a, "options"_a,
-        "LO-RANSAC pose + focal: a PoseFocalEstimate, or None when no model was found.");
+        "LO-RANSAC pose + focal from N >= 4 matches: points2D (N, 2) pixels, points3D (N, 3), "
+        "the principal point (cx, cy), pixels, and RansacOptions. A PoseFocalEstimate, or None "
+        "when no model was found; ValueError on malformed input or invalid options.");
 }
