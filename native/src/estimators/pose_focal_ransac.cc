@@ -112,18 +112,193 @@ bool is_finite(const CameraPoseFocal& cam) {
   return cam.R.allFinite() && cam.t.allFinite() && std::isfinite(cam.focal);
 }
 
-// All work happens in normalised coordinates: image points scaled by 1/s
-// (s = mean |x|), world points centred and scaled to unit RMS distance.
-class Estimator {
+// ---- Normalisation -----------------------------------------------------------
+// All estimation happens in normalised coordinates: xn = x / s (s = mean |x|),
+// Xn = (X - c) / d (d = RMS distance to the centroid c). A camera (R, tn, fn)
+// in these units is R, t = d tn - R c, f = s fn in the caller's.
+struct Normalization {
+  double image_scale = 1.0;      // s, pixels
+  double inv_image_scale = 1.0;  // 1 / s: thresholds and focal bounds scale by it
+  Eigen::Vector3d centroid = Eigen::Vector3d::Zero();  // c
+  double world_scale = 1.0;                            // d
+};
+
+// False when either scale vanishes or is not finite (all image points at the
+// principal point, all world points at one place).
+bool find_normalization(const std::vector<Eigen::Vector2d>& x,
+                        const std::vector<Eigen::Vector3d>& X, Normalization* norm) {
+  const int n = static_cast<int>(x.size());
+  double s = 0.0;
+  for (const auto& p : x) s += p.norm();
+  s /= n;
+  Eigen::Vector3d c = Eigen::Vector3d::Zero();
+  for (const auto& P : X) c += P;
+  c /= n;
+  double d2 = 0.0;
+  for (const auto& P : X) d2 += (P - c).squaredNorm();
+  const double d = std::sqrt(d2 / n);
+  if (!(s > 0.0) || !std::isfinite(s) || !(d > 1e-12 * std::max(1.0, c.norm())) ||
+      !std::isfinite(d))
+    return false;
+  norm->image_scale = s;
+  norm->inv_image_scale = 1.0 / s;
+  norm->centroid = c;
+  norm->world_scale = d;
+  return true;
+}
+
+void normalize_points(const std::vector<Eigen::Vector2d>& x, const std::vector<Eigen::Vector3d>& X,
+                      const Normalization& norm, std::vector<Eigen::Vector2d>* xn,
+                      std::vector<Eigen::Vector3d>* Xn) {
+  const std::size_t n = x.size();
+  const double inv_d = 1.0 / norm.world_scale;
+  xn->resize(n);
+  Xn->resize(n);
+  for (std::size_t i = 0; i < n; ++i) {
+    (*xn)[i] = x[i] * norm.inv_image_scale;
+    (*Xn)[i] = (X[i] - norm.centroid) * inv_d;
+  }
+}
+
+// A camera found in normalised coordinates, in the caller's.
+CameraPoseFocal to_input_frame(const CameraPoseFocal& camera, const Normalization& norm) {
+  CameraPoseFocal out;
+  out.R = camera.R;
+  out.t = norm.world_scale * camera.t - camera.R * norm.centroid;
+  out.focal = norm.image_scale * camera.focal;
+  out.residual = 0.0;
+  return out;
+}
+
+// Solve with the image axis of larger spread (X for landscape images): it
+// gives usable hypotheses more often than the short one, and trying both
+// halves costs twice the solver time for no better final success
+// (docs/benchmarks.md).
+HalfCoordinate axis_of_larger_spread(const std::vector<Eigen::Vector2d>& xn) {
+  double spread_x = 0.0, spread_y = 0.0;
+  for (const auto& p : xn) {
+    spread_x += p.x() * p.x();
+    spread_y += p.y() * p.y();
+  }
+  return spread_y > spread_x ? HalfCoordinate::Y : HalfCoordinate::X;
+}
+
+// ---- The estimator: generate, score, refine ----------------------------------
+
+// A model with its MSAC score at some threshold and the number of points below it.
+struct ScoredModel {
+  CameraPoseFocal camera;
+  double score = std::numeric_limits<double>::infinity();
+  int num_inliers = 0;
+};
+
+// Pose + focal from 2D-3D points, in PoseLib's shape: generate_models solves a
+// minimal sample, score_model is MSAC, refine_model is LO (and the final
+// refinement). Works on the normalised points; the RANSAC loop (run_lo_ransac)
+// only drives it.
+class PoseFocalEstimator {
  public:
-  Estimator(const std::vector<Eigen::Vector2d>& x, const std::vector<Eigen::Vector3d>& X,
-            double tau, double min_focal, double max_focal)
-      : x_(x), X_(X), n_(static_cast<int>(x.size())), tau_(tau), tau2_(tau * tau),
-        min_focal_(min_focal), max_focal_(max_focal) {
-    inliers_.reserve(x.size());
-    previous_.reserve(x.size());
+  PoseFocalEstimator(const std::vector<Eigen::Vector2d>& xn, const std::vector<Eigen::Vector3d>& Xn,
+                     const RansacOptions& options, double inv_image_scale)
+      : x_(xn), X_(Xn), n_(static_cast<int>(xn.size())), tau_(options.max_error * inv_image_scale),
+        tau2_(tau_ * tau_), min_focal_(options.min_focal * inv_image_scale),
+        max_focal_(options.max_focal * inv_image_scale) {
+    solver_.filter = true;
+    solver_.epsilon = options.filter_epsilon;
+    solver_.half = axis_of_larger_spread(xn);
+    // The prior term is defined against pixel residuals, which shrink by 1/s here.
+    if (options.focal_prior > 0.0) {
+      refine_.focal_prior = options.focal_prior * inv_image_scale;
+      refine_.focal_prior_sigma = options.focal_prior_sigma;
+      refine_.prior_residual_scale = inv_image_scale;
+    }
+    inliers_.reserve(xn.size());
+    previous_.reserve(xn.size());
   }
 
+  int num_points() const { return n_; }
+  // The squared inlier threshold, normalised units.
+  double tau2() const { return tau2_; }
+
+  // The P3.5P models of a minimal sample; false when the sample gives none (a
+  // plane seen head-on does not determine the focal).
+  bool generate_models(const std::array<int, 4>& sample, std::vector<CameraPoseFocal>* models) {
+    for (int k = 0; k < 4; ++k) {
+      sample_x_[k] = x_[sample[k]];
+      sample_X_[k] = X_[sample[k]];
+    }
+    P35PStatus status;
+    solve_p35p(sample_x_, sample_X_, solver_, models, &status);
+    return status == P35PStatus::kOk;
+  }
+
+  // Finite, with the focal within the bounds: worth scoring.
+  bool is_plausible(const CameraPoseFocal& cam) const {
+    const double f = cam.focal;
+    return is_finite(cam) && f >= min_focal_ && f <= max_focal_ && f > 0.0;
+  }
+
+  // MSAC score: squared reprojection errors truncated at threshold2 (points
+  // behind the camera cost threshold2), counting the points below it. Stops
+  // once above `bound`, since such a model cannot become the best; the result
+  // then only tells it exceeds the bound.
+  double score_model(const CameraPoseFocal& cam, double threshold2, double bound,
+                     int* num_inliers) const {
+    double cost = 0.0;
+    int count = 0;
+    for (int i = 0; i < n_; ++i) {
+      const double e2 = squared_error(cam, i);
+      if (e2 < threshold2) {
+        cost += e2;
+        ++count;
+      } else {
+        cost += threshold2;
+      }
+      if (cost > bound) break;
+    }
+    *num_inliers = count;
+    return cost;
+  }
+
+  void collect_inliers(const CameraPoseFocal& cam, double threshold2, std::vector<int>* idx) const {
+    idx->clear();
+    for (int i = 0; i < n_; ++i)
+      if (squared_error(cam, i) < threshold2) idx->push_back(i);
+  }
+
+  // True when every point of the sample is an inlier (within tau) of cam.
+  bool fits_all(const CameraPoseFocal& cam, const std::array<int, 4>& sample) const {
+    for (int i : sample)
+      if (!(squared_error(cam, i) < tau2_)) return false;
+    return true;
+  }
+
+  // Rounds of (collect the points within threshold2, LM with the stage's loss
+  // of scale tau on them); a round is kept only if it lowers model->score (the
+  // MSAC score truncated at threshold2), else the loop stops.
+  void refine_model(const RefineStage& stage, double threshold2, ScoredModel* model) {
+    configure_refinement(stage);
+    previous_.clear();
+    for (int r = 0; r < stage.rounds; ++r) {
+      collect_inliers(model->camera, threshold2, &inliers_);
+      if (static_cast<int>(inliers_.size()) < kMinRefineInliers) return;
+      // Same set as the last round: LM would restart at its own optimum.
+      if (inliers_ == previous_) return;
+      previous_.swap(inliers_);
+      CameraPoseFocal trial = model->camera;
+      if (!refine_pose_focal(x_, X_, &previous_, refine_, &trial)) return;
+      if (!is_plausible(trial)) return;
+      int count = 0;
+      const double score =
+          score_model(trial, threshold2, std::numeric_limits<double>::infinity(), &count);
+      if (!(score < model->score)) return;
+      model->camera = trial;
+      model->score = score;
+      model->num_inliers = count;
+    }
+  }
+
+ private:
   // Squared reprojection error of correspondence i; infinite behind the camera.
   double squared_error(const CameraPoseFocal& cam, int i) const {
     const Eigen::Vector3d p = cam.R * X_[i] + cam.t;
@@ -134,88 +309,25 @@ class Estimator {
     return du * du + dv * dv;
   }
 
-  // MSAC score: squared reprojection errors truncated at threshold2 (points
-  // behind the camera cost threshold2), counting the points below it. Stops
-  // once above `bound`, since such a model cannot become the best; the result
-  // then only tells it exceeds the bound.
-  double score(const CameraPoseFocal& cam, double threshold2, double bound,
-               int* num_inliers) const {
-    double s = 0.0;
-    int inl = 0;
-    for (int i = 0; i < n_; ++i) {
-      const double e2 = squared_error(cam, i);
-      if (e2 < threshold2) {
-        s += e2;
-        ++inl;
-      } else {
-        s += threshold2;
-      }
-      if (s > bound) break;
-    }
-    *num_inliers = inl;
-    return s;
-  }
-
-  void collect_inliers(const CameraPoseFocal& cam, double threshold2, std::vector<int>* idx) const {
-    idx->clear();
-    for (int i = 0; i < n_; ++i)
-      if (squared_error(cam, i) < threshold2) idx->push_back(i);
-  }
-
-  bool all_inliers(const CameraPoseFocal& cam, const std::array<int, 4>& sample) const {
-    for (int i : sample)
-      if (!(squared_error(cam, i) < tau2_)) return false;
-    return true;
-  }
-
-  bool focal_ok(double f) const { return f >= min_focal_ && f <= max_focal_ && f > 0.0; }
-
-  void set_prior(double prior, double sigma, double residual_scale) {
-    refine_.focal_prior = prior;
-    refine_.focal_prior_sigma = sigma;
-    refine_.prior_residual_scale = residual_scale;
-  }
-
-  // Rounds of (collect the points within threshold2, LM with the stage's loss
-  // of scale tau on them); a round is kept only if it lowers the MSAC score
-  // truncated at threshold2 (`best_score`, with `best_inliers` the points
-  // below it), else the loop stops.
-  void optimize(const RefineStage& stage, double threshold2, CameraPoseFocal* cam,
-                double* best_score, int* best_inliers) {
+  void configure_refinement(const RefineStage& stage) {
     refine_.loss = stage.loss;
     refine_.loss_scale = tau_;
     refine_.max_iterations = stage.iterations;
     refine_.function_tolerance = stage.tolerance;
-    previous_.clear();
-    for (int r = 0; r < stage.rounds; ++r) {
-      collect_inliers(*cam, threshold2, &inliers_);
-      if (static_cast<int>(inliers_.size()) < kMinRefineInliers) return;
-      // Same set as the last round: LM would restart at its own optimum.
-      if (inliers_ == previous_) return;
-      previous_.swap(inliers_);
-      const std::vector<int>& set = previous_;
-      CameraPoseFocal trial = *cam;
-      if (!refine_pose_focal(x_, X_, &set, refine_, &trial)) return;
-      if (!is_finite(trial) || !focal_ok(trial.focal)) return;
-      int inl = 0;
-      const double s = score(trial, threshold2, std::numeric_limits<double>::infinity(), &inl);
-      if (!(s < *best_score)) return;
-      *cam = trial;
-      *best_score = s;
-      *best_inliers = inl;
-    }
   }
 
-  double tau2() const { return tau2_; }
-
- private:
   const std::vector<Eigen::Vector2d>& x_;
   const std::vector<Eigen::Vector3d>& X_;
   const int n_;
   const double tau_, tau2_, min_focal_, max_focal_;
+  P35POptions solver_;
   RefineOptions refine_;
+  std::array<Eigen::Vector2d, 4> sample_x_;
+  std::array<Eigen::Vector3d, 4> sample_X_;
   std::vector<int> inliers_, previous_;
 };
+
+// ---- The LO-RANSAC loop ------------------------------------------------------
 
 // Samples needed so that an all-inlier 4-sample is drawn with `confidence`.
 int required_iterations(int num_inliers, int n, const RansacOptions& o) {
@@ -226,6 +338,92 @@ int required_iterations(int num_inliers, int n, const RansacOptions& o) {
   const double k = std::log(1.0 - std::max(o.confidence, 0.0)) / std::log1p(-p);
   if (!(k < o.max_iterations)) return o.max_iterations;
   return static_cast<int>(std::ceil(k));
+}
+
+// Four distinct indices in [0, n), drawn in turn (a repeat is drawn again).
+void draw_sample(std::mt19937_64& rng, int n, std::array<int, 4>* sample) {
+  for (int k = 0; k < 4; ++k) {
+    int index;
+    bool repeated;
+    do {
+      index = static_cast<int>(uniform_index(rng, n));
+      repeated = false;
+      for (int j = 0; j < k; ++j) repeated |= (*sample)[j] == index;
+    } while (repeated);
+    (*sample)[k] = index;
+  }
+}
+
+// Scores `model` against *best (stopping once it cannot win) and takes its place if lower.
+bool replace_if_better(const PoseFocalEstimator& estimator, const CameraPoseFocal& model,
+                       ScoredModel* best) {
+  int num_inliers = 0;
+  const double score = estimator.score_model(model, estimator.tau2(), best->score, &num_inliers);
+  if (!(score < best->score)) return false;
+  best->camera = model;
+  best->score = score;
+  best->num_inliers = num_inliers;
+  return true;
+}
+
+struct RansacResult {
+  ScoredModel best;  // scored at max_error
+  int num_iterations = 0;
+  int num_hypotheses = 0;
+};
+
+RansacResult run_lo_ransac(PoseFocalEstimator& estimator, const RansacOptions& options) {
+  const int n = estimator.num_points();
+  const int lo_min_inliers = std::max(options.min_num_inliers, kMinRefineInliers);
+  std::mt19937_64 rng(options.seed);
+  std::vector<CameraPoseFocal> models;
+  models.reserve(10);
+  std::array<int, 4> sample;
+  RansacResult result;
+  ScoredModel& best = result.best;
+  bool best_is_optimized = false;
+  int required = options.max_iterations;
+  int& iteration = result.num_iterations;
+  for (; iteration < options.max_iterations; ++iteration) {
+    if (iteration >= options.min_iterations && iteration >= required) break;
+    draw_sample(rng, n, &sample);
+    // A sample made only of inliers of the locally optimised best model would
+    // at best reproduce it (LO already fit those points): count it as an
+    // iteration but skip the solver, which dominates the run time.
+    if (best_is_optimized && estimator.fits_all(best.camera, sample)) continue;
+    if (!estimator.generate_models(sample, &models)) continue;
+    for (const CameraPoseFocal& model : models) {
+      if (!estimator.is_plausible(model)) continue;
+      ++result.num_hypotheses;
+      if (!replace_if_better(estimator, model, &best)) continue;
+      best_is_optimized = options.local_optimization && best.num_inliers >= lo_min_inliers;
+      if (best_is_optimized) estimator.refine_model(kLocalOptimization, estimator.tau2(), &best);
+      required = required_iterations(best.num_inliers, n, options);
+    }
+  }
+  return result;
+}
+
+// The final refinement: on the points within refinement_error_factor *
+// max_error, each round kept if it lowers the MSAC score at that threshold.
+void refine_final(PoseFocalEstimator& estimator, const RansacOptions& options,
+                  CameraPoseFocal* camera) {
+  const double wide2 =
+      options.refinement_error_factor * options.refinement_error_factor * estimator.tau2();
+  ScoredModel wide;
+  wide.camera = *camera;
+  wide.score = estimator.score_model(wide.camera, wide2, std::numeric_limits<double>::infinity(),
+                                     &wide.num_inliers);
+  estimator.refine_model(kFinalRefinement, wide2, &wide);
+  *camera = wide.camera;
+}
+
+void write_estimate(const CameraPoseFocal& camera, const std::vector<int>& inliers, int n,
+                    PoseFocalEstimate* estimate) {
+  estimate->camera = camera;
+  estimate->inlier_mask.assign(n, 0);
+  for (int i : inliers) estimate->inlier_mask[i] = 1;
+  estimate->num_inliers = static_cast<int>(inliers.size());
 }
 
 // The shortest decimal that reads back as v ("1.5", "1e-13", "inf", "nan").
@@ -272,134 +470,32 @@ bool estimate_pose_focal(const std::vector<Eigen::Vector2d>& x,
   estimate->num_hypotheses = 0;
   const int n = static_cast<int>(x.size());
   if (n < 4 || X.size() != x.size() || !check_options(options).empty()) return false;
-
-  // Normalisation: xn = x / s; Xn = (X - c) / d. A camera (R, tn, fn) in these
-  // units maps back to R, t = d tn - R c, f = s fn.
-  double s = 0.0;
-  for (const auto& p : x) s += p.norm();
-  s /= n;
-  Eigen::Vector3d c = Eigen::Vector3d::Zero();
-  for (const auto& P : X) c += P;
-  c /= n;
-  double d2 = 0.0;
-  for (const auto& P : X) d2 += (P - c).squaredNorm();
-  const double d = std::sqrt(d2 / n);
-  if (!(s > 0.0) || !std::isfinite(s) || !(d > 1e-12 * std::max(1.0, c.norm())) ||
-      !std::isfinite(d))
-    return false;
+  Normalization norm;
+  if (!find_normalization(x, X, &norm)) return false;
   // The normalised points carry the rounding error of the input, scaled by 1/d.
   const double noise = rounding_noise(X);
   if (is_degenerate_point_set(X, nullptr, noise)) return false;
+  std::vector<Eigen::Vector2d> xn;
+  std::vector<Eigen::Vector3d> Xn;
+  normalize_points(x, X, norm, &xn, &Xn);
 
-  std::vector<Eigen::Vector2d> xn(n);
-  std::vector<Eigen::Vector3d> Xn(n);
-  const double inv_s = 1.0 / s, inv_d = 1.0 / d;
-  for (int i = 0; i < n; ++i) {
-    xn[i] = x[i] * inv_s;
-    Xn[i] = (X[i] - c) * inv_d;
-  }
-
-  Estimator est(xn, Xn, options.max_error * inv_s, options.min_focal * inv_s,
-                options.max_focal * inv_s);
-  // The prior term is defined against pixel residuals, which shrink by 1/s here.
-  if (options.focal_prior > 0.0)
-    est.set_prior(options.focal_prior * inv_s, options.focal_prior_sigma, inv_s);
-
-  std::mt19937_64 rng(options.seed);
-  P35POptions so;
-  so.filter = true;
-  so.epsilon = options.filter_epsilon;
-  std::vector<CameraPoseFocal> solutions;
-  solutions.reserve(10);
-  std::array<int, 4> sample;
-  std::array<Eigen::Vector2d, 4> xs;
-  std::array<Eigen::Vector3d, 4> Xs;
-  const int lo_min_inliers = std::max(options.min_num_inliers, kMinRefineInliers);
-
-  CameraPoseFocal best;
-  double best_score = std::numeric_limits<double>::infinity();
-  int best_inliers = 0;
-  bool best_refined = false;
-  int required = options.max_iterations;
-  int hypotheses = 0;
-  int iter = 0;
-  // Solve with the image axis of larger spread (X for landscape images): it
-  // gives usable hypotheses more often than the short one, and trying both
-  // halves costs twice the solver time for no better final success
-  // (docs/benchmarks.md).
-  double spread_x = 0.0, spread_y = 0.0;
-  for (const auto& p : xn) {
-    spread_x += p.x() * p.x();
-    spread_y += p.y() * p.y();
-  }
-  so.half = spread_y > spread_x ? HalfCoordinate::Y : HalfCoordinate::X;
-  for (; iter < options.max_iterations; ++iter) {
-    if (iter >= options.min_iterations && iter >= required) break;
-    for (int k = 0; k < 4; ++k) {
-      int idx;
-      bool dup;
-      do {
-        idx = static_cast<int>(uniform_index(rng, n));
-        dup = false;
-        for (int j = 0; j < k; ++j) dup |= sample[j] == idx;
-      } while (dup);
-      sample[k] = idx;
-      xs[k] = xn[idx];
-      Xs[k] = Xn[idx];
-    }
-    // A sample made only of inliers of the locally optimised best model would
-    // at best reproduce it (LO already fit those points): count it as an
-    // iteration but skip the solver, which dominates the run time.
-    if (best_refined && est.all_inliers(best, sample)) continue;
-    P35PStatus status;
-    solve_p35p(xs, Xs, so, &solutions, &status);
-    // A sample that does not determine the focal (a plane seen head-on) gives no model.
-    if (status != P35PStatus::kOk) continue;
-    for (const CameraPoseFocal& sol : solutions) {
-      if (!is_finite(sol) || !est.focal_ok(sol.focal)) continue;
-      ++hypotheses;
-      int inl = 0;
-      const double sc = est.score(sol, est.tau2(), best_score, &inl);
-      if (!(sc < best_score)) continue;
-      best = sol;
-      best_score = sc;
-      best_inliers = inl;
-      best_refined = false;
-      if (options.local_optimization && inl >= lo_min_inliers) {
-        est.optimize(kLocalOptimization, est.tau2(), &best, &best_score, &best_inliers);
-        best_refined = true;
-      }
-      required = required_iterations(best_inliers, n, options);
-    }
-  }
-  estimate->num_iterations = iter;
-  estimate->num_hypotheses = hypotheses;
-  if (best_inliers < options.min_num_inliers || best_inliers < 4) return false;
-
-  if (options.final_refinement) {
-    const double wide2 =
-        options.refinement_error_factor * options.refinement_error_factor * est.tau2();
-    int wide_inliers = 0;
-    double wide_score =
-        est.score(best, wide2, std::numeric_limits<double>::infinity(), &wide_inliers);
-    est.optimize(kFinalRefinement, wide2, &best, &wide_score, &wide_inliers);
-  }
-  std::vector<int> inl;
-  est.collect_inliers(best, est.tau2(), &inl);
-  if (static_cast<int>(inl.size()) < options.min_num_inliers ||
-      is_degenerate_point_set(Xn, &inl, noise / d))
+  PoseFocalEstimator estimator(xn, Xn, options, norm.inv_image_scale);
+  const RansacResult ransac = run_lo_ransac(estimator, options);
+  estimate->num_iterations = ransac.num_iterations;
+  estimate->num_hypotheses = ransac.num_hypotheses;
+  if (ransac.best.num_inliers < options.min_num_inliers || ransac.best.num_inliers < 4)
     return false;
 
-  CameraPoseFocal out;
-  out.R = best.R;
-  out.t = d * best.t - best.R * c;
-  out.focal = s * best.focal;
-  out.residual = 0.0;
+  CameraPoseFocal camera = ransac.best.camera;
+  if (options.final_refinement) refine_final(estimator, options, &camera);
+  std::vector<int> inliers;
+  estimator.collect_inliers(camera, estimator.tau2(), &inliers);
+  if (static_cast<int>(inliers.size()) < options.min_num_inliers ||
+      is_degenerate_point_set(Xn, &inliers, noise / norm.world_scale))
+    return false;
+  const CameraPoseFocal out = to_input_frame(camera, norm);
   if (!is_finite(out)) return false;
-  estimate->camera = out;
-  estimate->inlier_mask.assign(n, 0);
-  for (int i : inl) estimate->inlier_mask[i] = 1;
-  estimate->num_inliers = static_cast<int>(inl.size());
+  write_estimate(out, inliers, n, estimate);
   return true;
 }
 
