@@ -176,10 +176,6 @@ def _grid_search(cost, dims: int, low: float, high: float, steps: int) -> tuple[
     return best[1], best[2]
 
 
-#: A pair is planar (F meaningless) when a homography explains this share of the F inliers.
-_PLANAR_INLIER_RATIO = 0.8
-
-
 @dataclass
 class _TwoViewModels:
     """F and H of a pair's verified matches (principal-point-centred pixels)."""
@@ -278,7 +274,7 @@ def calibrate_initial_pair(
     if models is None:
         return None
     fundamental, homography = models.fundamental, models.homography
-    planar = models.homography_ratio >= _PLANAR_INLIER_RATIO
+    planar = models.homography_ratio >= config.init_max_homography_ratio
     inliers = np.asarray((homography if planar else fundamental)["inlier_mask"], dtype=bool)
     matches, x1, x2 = models.matches[inliers], models.x1[inliers], models.x2[inliers]
     # A plane leaves one more focal free after three views: it takes a fourth to judge.

@@ -30,8 +30,9 @@ class MapperConfig:
     init_focal_search_min_ratio: float = 0.35  # search range, multiples of max(width, height)
     init_focal_search_max_ratio: float = 6.0
     init_focal_search_steps: int = 15
-    # A pair of two unknown focal lengths whose homography explains this share of its fundamental
-    # matrix's inliers lies on one plane, which cannot fix both: used only when no other pair is left.
+    # A pair whose homography explains this share of its fundamental matrix's inliers lies on one
+    # plane: with two unknown focal lengths (which it cannot fix) used only when no other pair is
+    # left, and its focal lengths are searched from the homography.
     init_max_homography_ratio: float = 0.8
     # Registration of the next images
     abs_pose_max_error: float = 8.0  # pixels, RANSAC inlier threshold
