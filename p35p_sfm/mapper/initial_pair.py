@@ -100,7 +100,7 @@ def _view_cost(config: MapperConfig, view: _ScoringView, points3D: np.ndarray) -
     if valid.sum() < config.abs_pose_min_num_inliers:
         return threshold2
     # Few iterations: good candidates have a high inlier ratio, bad ones score badly anyway.
-    options = dataclasses.replace(_ransac_options(config, view.camera, config.seed + view.image_id), max_iterations=300)
+    options = dataclasses.replace(_ransac_options(config, view.camera, view.image_id), max_iterations=300)
     estimate = estimate_pose_focal(
         view.points2D[valid], points3D[valid], (0.0, 0.0), max_error=config.init_max_error, options=options
     )

@@ -119,9 +119,10 @@ def _focal_is_trusted(session: MappingSession, camera: pycolmap.Camera) -> bool:
 
 
 def _ransac_options(
-    config: MapperConfig, camera: pycolmap.Camera, seed: int, focal_prior: float = 0.0
+    config: MapperConfig, camera: pycolmap.Camera, image_id: int, focal_prior: float = 0.0
 ) -> RansacOptions:
-    """P3.5P RANSAC options: plausible focal range of ``camera``, iterations capped for the min inlier ratio."""
+    """P3.5P RANSAC options for an image: plausible focal range of ``camera``, iterations capped
+    for the min inlier ratio, and a random stream of its own for each (``config.seed``, image)."""
     size = max(camera.width, camera.height)
     # Enough samples to find a model at the smallest acceptable inlier ratio; more
     # would only be spent on images that are then rejected for their ratio anyway.
@@ -133,7 +134,7 @@ def _ransac_options(
         min_iterations=min(50, max_iterations),
         max_iterations=max_iterations,
         min_num_inliers=config.abs_pose_min_num_inliers,
-        seed=seed,
+        seed=config.seed * 1_000_003 + image_id,
         min_focal=config.min_focal_ratio * size,
         max_focal=config.max_focal_ratio * size,
         focal_prior=focal_prior,
@@ -166,7 +167,7 @@ def _estimate_with_unknown_focal(
         points3D,
         centre,
         max_error=config.abs_pose_max_error,
-        options=_ransac_options(config, camera, config.seed * 1_000_003 + image_id, prior),
+        options=_ransac_options(config, camera, image_id, prior),
     )
     if estimate is None:
         return None
@@ -381,9 +382,7 @@ def revisit_focals(session: MappingSession) -> list[int]:
         undistorted = focal * normalised + centre
         xyz = np.array([well_seen[point3D_ids[k]] for k in keep])
         # The observations passed bundle adjustment and filtering: nearly all are inliers.
-        options = dataclasses.replace(
-            _ransac_options(config, camera, config.seed * 1_000_003 + image_id), max_iterations=200
-        )
+        options = dataclasses.replace(_ransac_options(config, camera, image_id), max_iterations=200)
         estimate = estimate_pose_focal(undistorted, xyz, centre, max_error=config.abs_pose_max_error, options=options)
         if estimate is None or estimate.num_inliers < config.abs_pose_min_num_inliers:
             continue
