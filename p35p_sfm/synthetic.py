@@ -32,6 +32,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from .mapper.observations import points2D_xy
+
 logger = logging.getLogger(__name__)
 
 #: Focal length guessed for a photo without EXIF, as a multiple of max(width, height).
@@ -306,7 +308,7 @@ def synthesize_scene_database(
             database.update_camera(camera)
         for image_id, image in rec.images.items():
             keypoints = database.read_keypoints(image_id)
-            xy = np.array([p.xy for p in image.points2D])
+            xy = points2D_xy(image)
             keypoints[:, :2] = xy + rng.normal(0.0, noise_px, xy.shape)
             database.update_keypoints(image_id, keypoints.astype(np.float32))
         database.clear_matches()

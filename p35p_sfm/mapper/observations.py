@@ -3,7 +3,8 @@
 pycolmap 4.2.1 has no array accessor for an image's 2D points; reading them one index at a
 time costs ~5 µs each (11 000 points: 54 ms an image). ``Image.get_observation_points2D`` and
 ``get_observation_point2D_idxs`` return just the observed ones, in the same order, in a few
-hundred microseconds: everything here reads through those.
+hundred microseconds: everything here but :func:`points2D_xy` (all of them) reads through those.
+The package reads 2D and 3D point positions through this module.
 """
 
 from __future__ import annotations
@@ -20,6 +21,17 @@ def _point3D_ids(points: list[pycolmap.Point2D]) -> np.ndarray:
 
 def _xy(points: list[pycolmap.Point2D]) -> np.ndarray:
     return np.array([p.xy for p in points], dtype=np.float64).reshape(-1, 2)
+
+
+def points2D_xy(image: pycolmap.Image) -> np.ndarray:
+    """(N, 2) positions (pixels) of all the image's 2D points, by index (one at a time: slow)."""
+    return _xy(image.points2D)
+
+
+def points3D_xyz(rec: pycolmap.Reconstruction, point3D_ids: np.ndarray) -> np.ndarray:
+    """(N, 3) positions of the given 3D points of ``rec``."""
+    points3D = rec.points3D
+    return np.array([points3D[int(i)].xyz for i in point3D_ids], dtype=np.float64).reshape(-1, 3)
 
 
 def observed_point3D_ids(image: pycolmap.Image) -> tuple[np.ndarray, np.ndarray]:
@@ -60,8 +72,7 @@ def reprojection_errors(
     image = rec.images[image_id]
     _, point3D_ids, xy = observations(image)
     if xyz_of is None:
-        points3D = rec.points3D
-        xyz = np.array([points3D[int(i)].xyz for i in point3D_ids]).reshape(-1, 3)
+        xyz = points3D_xyz(rec, point3D_ids)
     else:
         xyz = np.array([xyz_of[int(i)] for i in point3D_ids]).reshape(-1, 3)
     pose = image.cam_from_world()

@@ -19,7 +19,7 @@ import pycolmap
 
 from ..events import ImageRegistered
 from ..geometry import RansacOptions, estimate_pose_focal, relative_focal_sigma
-from .observations import observed_point3D_ids, point3D_id_lookup
+from .observations import observed_point3D_ids, point3D_id_lookup, points3D_xyz
 from .options import MapperConfig
 from .session import MappingSession
 
@@ -254,8 +254,7 @@ def register_image(session: MappingSession, image_id: int, *, estimate_focal: bo
         result.reason = f"{len(point2D_idxs)} 2D-3D correspondences < {config.abs_pose_min_num_inliers}"
         return result
     points2D = session.keypoints(image_id)[point2D_idxs]
-    model_points3D = rec.points3D
-    points3D = np.array([model_points3D[int(i)].xyz for i in point3D_ids])
+    points3D = points3D_xyz(rec, point3D_ids)
     result.points2D, result.points3D = points2D, points3D
     min_inliers = max(config.abs_pose_min_num_inliers, config.abs_pose_min_inlier_ratio * len(point2D_idxs))
 

@@ -8,6 +8,7 @@ import numpy as np
 import pycolmap
 
 from ..events import Observer, notify
+from .observations import points2D_xy
 from .options import MapperConfig, _mapper_options, _triangulation_options
 
 
@@ -112,8 +113,7 @@ class MappingSession:
         """
         xy = self._keypoints.get(image_id)
         if xy is None:
-            points2D = self.reconstruction.images[image_id].points2D
-            xy = np.array([p.xy for p in points2D], dtype=np.float64).reshape(-1, 2)
+            xy = points2D_xy(self.reconstruction.images[image_id])
             self._keypoints[image_id] = xy
         return xy
 

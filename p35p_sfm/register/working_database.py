@@ -16,6 +16,7 @@ import pycolmap
 
 from ..errors import PipelineError
 from ..features import FeaturesConfig, extract_features
+from ..mapper.observations import points2D_xy
 from .results import RegisterConfig
 
 logger = logging.getLogger(__name__)
@@ -35,10 +36,6 @@ def _write_model_entities(db: pycolmap.Database, rec: pycolmap.Reconstruction, i
         db.write_frame(rec.frames[frame_id], use_frame_id=True)
     for image_id in image_ids:
         db.write_image(rec.images[image_id], use_image_id=True)
-
-
-def _model_xy(image: pycolmap.Image) -> np.ndarray:
-    return np.array([p.xy for p in image.points2D], dtype=np.float64).reshape(-1, 2)
 
 
 def _image_ids_by_name(db: pycolmap.Database) -> dict[str, int]:
@@ -123,7 +120,7 @@ def _extract_model_features(
             # The tolerance is in pixels SIFT saw; keypoints are stored in full-size pixels.
             scale = max(1.0, max(camera.width, camera.height) / features.max_image_size)
             keypoints, descriptors = _associate(
-                _model_xy(image),
+                points2D_xy(image),
                 db.read_keypoints(stored_id),
                 db.read_descriptors(stored_id).data,
                 config.association_max_error * scale,
@@ -186,7 +183,7 @@ def build_working_database(
             ids = _image_ids_by_name(source)
             for image_id in image_ids:
                 image = rec.images[image_id]
-                stored = _features_from_database(source, ids.get(image.name), _model_xy(image))
+                stored = _features_from_database(source, ids.get(image.name), points2D_xy(image))
                 if stored is not None:
                     found[image_id] = stored
                     model_from_source[ids[image.name]] = image_id
@@ -225,7 +222,7 @@ def build_working_database(
                     keypoints, descriptors = found[image_id]
                 else:  # zero descriptors: the image keeps its 2D points but never matches
                     keypoints = np.zeros((rec.images[image_id].num_points2D(), 6), dtype=np.float32)
-                    keypoints[:, :2] = _model_xy(rec.images[image_id])
+                    keypoints[:, :2] = points2D_xy(rec.images[image_id])
                     descriptors = np.zeros((len(keypoints), 128), dtype=np.uint8)
                 db.write_keypoints(image_id, np.asarray(keypoints, dtype=np.float32))
                 db.write_descriptors(

@@ -57,6 +57,7 @@ import rerun.blueprint as rrb
 
 from ..events import BundleAdjusted, Event, ImageRegistered, ModelFinished
 from ..io import atomic_path
+from ..mapper.observations import observed_xy
 from .options import RerunConfig
 
 logger = logging.getLogger(__name__)
@@ -504,7 +505,7 @@ def record_model(
     config = replace(config or RerunConfig(), path=Path(path), points_interval=len(images) + 1)
     with RerunRecorder(config, image_dir) as recorder:
         for step, image in enumerate(images, start=1):
-            xy = np.array([p.xy for p in image.get_observation_points2D()]).reshape(-1, 2)
+            xy = observed_xy(image)
             recorder(
                 ImageRegistered(
                     reconstruction=reconstruction,
