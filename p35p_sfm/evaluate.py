@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ import numpy as np
 import pycolmap
 
 from .errors import PipelineError
+from .geometry import rotation_angle_deg
 from .io import load_model
 
 logger = logging.getLogger(__name__)
@@ -192,21 +192,19 @@ def pose_errors(
     centre_in_truth = (
         scaled_rotation @ (-cam_from_world.rotation.matrix().T @ cam_from_world.translation) + matrix[:, 3]
     )
-    delta = rotation_in_truth @ truth.cam_from_world().rotation.matrix().T
-    angle = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(delta) - 1) / 2))))
+    angle = float(rotation_angle_deg(rotation_in_truth, truth.cam_from_world().rotation.matrix()))
     return angle, float(np.linalg.norm(centre_in_truth - truth.projection_center()))
 
 
 def _pair_rotation_errors(model: list[pycolmap.Image], truth: list[pycolmap.Image]) -> np.ndarray:
     """Matrix of angles (deg) between model and true relative rotations, over all image pairs.
 
-    With D_i = R_i(model)ᵀ R_i(true), the error of pair (i, j) is the angle of D_j D_iᵀ, and
-    trace(D_i D_jᵀ) is the dot product of the flattened D_i and D_j: one matrix product.
+    With D_i = R_i(model)ᵀ R_i(true), the error of pair (i, j) is the angle of D_j D_iᵀ.
     """
     if not model:
         return np.zeros((0, 0))
-    d = np.stack([_rotation(m).T @ _rotation(t) for m, t in zip(model, truth)]).reshape(len(model), 9)
-    return np.degrees(np.arccos(np.clip((d @ d.T - 1.0) / 2.0, -1.0, 1.0)))
+    d = np.stack([_rotation(m).T @ _rotation(t) for m, t in zip(model, truth)])
+    return rotation_angle_deg(d[:, None], d[None, :])
 
 
 def _rotation(image: pycolmap.Image) -> np.ndarray:

@@ -33,6 +33,7 @@ __all__ = [
     "camera_from_estimate",
     "focal_bounds_from_field_of_view",
     "relative_focal_sigma",
+    "rotation_angle_deg",
 ]
 
 
@@ -347,3 +348,13 @@ def relative_focal_sigma(
         return math.inf
     value = variance * covariance[6, 6]
     return math.sqrt(value) if np.isfinite(value) and value >= 0 else math.inf
+
+
+def rotation_angle_deg(rotation_a: np.ndarray, rotation_b: np.ndarray) -> np.ndarray:
+    """Angle (degrees) of the rotation between rotation matrices, that of ``R_a R_bᵀ``.
+
+    ``(..., 3, 3)`` arrays broadcast: ``R[:, None]`` against ``R[None, :]`` gives all pairs.
+    The trace of ``R_a R_bᵀ`` is the element-wise dot product of the two matrices.
+    """
+    trace = np.einsum("...ij,...ij->...", np.asarray(rotation_a), np.asarray(rotation_b))
+    return np.degrees(np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0)))

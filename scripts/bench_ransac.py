@@ -28,7 +28,8 @@ import numpy as np
 import pycolmap
 
 from p35p_sfm import RansacOptions, estimate_pose_focal
-from p35p_sfm.testing.problems import PoseFocalProblem, make_pose_focal_problem, rotation_error_deg
+from p35p_sfm.geometry import rotation_angle_deg
+from p35p_sfm.testing.problems import PoseFocalProblem, make_pose_focal_problem
 
 MAX_ERROR = 4.0  # pixels, the inlier threshold of every method
 # name -> make_pose_focal_problem's scene arguments. near-planar: a relief of 1e-4 / 1e-3 of
@@ -129,7 +130,7 @@ def run_cell(
                 ok.append(False)
                 continue
             fe = abs(focal - problem.focal) / problem.focal
-            re = rotation_error_deg(R, problem.R)
+            re = rotation_angle_deg(R, problem.R)
             focal_err.append(fe)
             rot_err.append(re)
             ok.append(fe < 0.01 and re < 0.5)

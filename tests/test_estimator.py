@@ -10,8 +10,9 @@ import pycolmap
 import pytest
 
 from p35p_sfm import RansacOptions, _core, camera_from_estimate, estimate_pose_focal, focal_bounds_from_field_of_view
+from p35p_sfm.geometry import rotation_angle_deg
 from p35p_sfm.testing.checks import assert_valid_estimate
-from p35p_sfm.testing.problems import PoseFocalProblem, make_pose_focal_problem, rotation_error_deg
+from p35p_sfm.testing.problems import PoseFocalProblem, make_pose_focal_problem
 
 TRIALS = 60
 
@@ -21,7 +22,7 @@ def succeeded(estimate, problem: PoseFocalProblem) -> bool:
     return (
         estimate is not None
         and abs(estimate.focal_length - problem.focal) / problem.focal < 0.01
-        and rotation_error_deg(estimate.cam_from_world.rotation.matrix(), problem.R) < 0.5
+        and rotation_angle_deg(estimate.cam_from_world.rotation.matrix(), problem.R) < 0.5
     )
 
 
@@ -42,7 +43,7 @@ def oracle_succeeded(problem: PoseFocalProblem) -> bool:
     return (
         result is not None
         and abs(camera.mean_focal_length() - problem.focal) / problem.focal < 0.01
-        and rotation_error_deg(result["cam_from_world"].rotation.matrix(), problem.R) < 0.5
+        and rotation_angle_deg(result["cam_from_world"].rotation.matrix(), problem.R) < 0.5
     )
 
 

@@ -182,9 +182,3 @@ def make_pose_focal_problem(
         is_inlier[bad] = False
     X_world, R, t = _to_world(rng, X_cam[None])
     return PoseFocalProblem(points2D, X_world[0], (cx, cy), R[0], t[0], float(focal), is_inlier)
-
-
-def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """Angle (degrees) of the rotation between two rotation matrices."""
-    cos = (np.trace(R_a.T @ R_b) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))

@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import TracebackType
@@ -56,6 +55,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from ..events import BundleAdjusted, Event, ImageRegistered, ModelFinished
+from ..geometry import rotation_angle_deg
 from ..io import atomic_path
 from ..mapper.observations import observed_xy
 from .options import RerunConfig
@@ -155,7 +155,7 @@ class _LoggedCamera:
     """What was last logged for a camera, to decide whether it moved since."""
 
     name: str
-    rotation_xyzw: np.ndarray
+    rotation: np.ndarray  # (3, 3), cam_from_world
     center: np.ndarray
     focal: float
 
@@ -294,7 +294,7 @@ class RerunRecorder:
         first_time = image.image_id not in self._logged
         focal = camera.mean_focal_length() if focal is None else focal
         self._logged[image.image_id] = _LoggedCamera(
-            image.name, np.array(cam_from_world.rotation.quat), image.projection_center(), focal
+            image.name, cam_from_world.rotation.matrix(), image.projection_center(), focal
         )
         self.stream.log(focal_entity(image.name), rr.Scalars(focal))
         if not first_time:
@@ -346,8 +346,7 @@ class RerunRecorder:
         moved = 0
         for image, center in zip(images, centers):
             old = self._logged[image.image_id]
-            quat = np.array(image.cam_from_world().rotation.quat)
-            angle = 2.0 * math.degrees(math.acos(min(1.0, abs(float(quat @ old.rotation_xyzw)))))
+            angle = rotation_angle_deg(image.cam_from_world().rotation.matrix(), old.rotation)
             focal = rec.cameras[image.camera_id].mean_focal_length()
             if (
                 angle > ROTATION_TOLERANCE_DEG
