@@ -42,7 +42,7 @@ class RegistrationResult:
     focal_length: float = math.nan
     focal_sigma: float = math.nan  # σ_f / f of a P3.5P focal (Gauss-Newton, on the inliers)
     points2D: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (N, 2) pixels of the 2D-3D matches
-    points3D: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (N, 3) their 3D points, as matched
+    points3D: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (N, 3) their 3D points, before it joined
     inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (N,)
 
 
@@ -249,13 +249,13 @@ def register_image(session: MappingSession, image_id: int, *, estimate_focal: bo
         return result
 
     point2D_idxs, point3D_ids = find_2d3d_correspondences(session, image_id)
+    points2D = session.keypoints(image_id)[point2D_idxs]
+    points3D = points3D_xyz(rec, point3D_ids)
     result.num_correspondences = len(point2D_idxs)
+    result.points2D, result.points3D = points2D, points3D
     if len(point2D_idxs) < config.abs_pose_min_num_inliers:
         result.reason = f"{len(point2D_idxs)} 2D-3D correspondences < {config.abs_pose_min_num_inliers}"
         return result
-    points2D = session.keypoints(image_id)[point2D_idxs]
-    points3D = points3D_xyz(rec, point3D_ids)
-    result.points2D, result.points3D = points2D, points3D
     min_inliers = max(config.abs_pose_min_num_inliers, config.abs_pose_min_inlier_ratio * len(point2D_idxs))
 
     saved_params = np.array(camera.params)

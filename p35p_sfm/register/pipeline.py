@@ -23,7 +23,6 @@ from ..mapper import (
     MappingSession,
     adjust_given_model,
     adjust_local_bundle,
-    find_2d3d_correspondences,
     focal_sigmas,
     register_image,
 )
@@ -43,11 +42,8 @@ def _mean_reprojection_error(rec: pycolmap.Reconstruction, image_id: int) -> flo
 
 def _register_one(session: MappingSession, image_id: int, config: RegisterConfig, result: ImageResult) -> None:
     """Register one new image (the mapper also triangulates it and tells the observers), adjust it; fills ``result``."""
-    rec = session.reconstruction
-    point2D_idxs, point3D_ids = find_2d3d_correspondences(session, image_id)
-    result.points2D = session.keypoints(image_id)[point2D_idxs]
-    result.points3D = np.array([rec.points3D[int(i)].xyz for i in point3D_ids]).reshape(-1, 3)
     outcome = register_image(session, image_id)
+    result.points2D, result.points3D = outcome.points2D, outcome.points3D
     result.estimator = outcome.estimator
     result.num_correspondences = outcome.num_correspondences
     result.num_inliers = outcome.num_inliers
