@@ -152,13 +152,13 @@ def test_a_focal_registered_wrong_is_reset_once_the_model_has_grown(mapped_scene
     refinement.refine_focal_length = refinement.refine_extra_params = False
     answer = pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, camera, estimation, refinement)
     model.frames[image.frame_id].set_cam_from_world(image.camera_id, answer["cam_from_world"])
-    session.focal_sigma = {i: 0.001 for i in model.reg_image_ids()}
-    session.focal_sigma[image_id] = 0.2  # registered weak
+    session.focal_sigma_ratio = {i: 0.001 for i in model.reg_image_ids()}
+    session.focal_sigma_ratio[image_id] = 0.2  # registered weak
 
     reset = revisit_focals(session)
     assert reset == [image_id]
     assert camera.focal_length == pytest.approx(true_focal, rel=0.02)
-    assert session.focal_sigma[image_id] <= config.focal_weak_sigma  # released: no longer held
+    assert session.focal_sigma_ratio[image_id] <= config.focal_weak_sigma  # released: no longer held
     refine_globally(session)
     assert model.cameras[image.camera_id].focal_length == pytest.approx(true_focal, rel=0.01)
     session.end_model()
@@ -171,7 +171,7 @@ def test_revisiting_a_right_model_changes_nothing(mapped_scene) -> None:
         cache = pycolmap.DatabaseCache.create(db, pycolmap.DatabaseCacheOptions())
     session = MappingSession(cache, config)
     session.begin_model(model)
-    session.focal_sigma = {i: 0.2 for i in model.reg_image_ids()}
+    session.focal_sigma_ratio = {i: 0.2 for i in model.reg_image_ids()}
     before = {i: model.cameras[model.images[i].camera_id].focal_length for i in model.reg_image_ids()}
     assert revisit_focals(session) == []
     assert before == {i: model.cameras[model.images[i].camera_id].focal_length for i in model.reg_image_ids()}
@@ -196,7 +196,7 @@ def test_an_image_is_re_estimated_again_only_on_new_evidence(mapped_scene, monke
             cache = pycolmap.DatabaseCache.create(db, pycolmap.DatabaseCacheOptions())
         session = MappingSession(cache, dataclasses.replace(config, focal_revisit_evidence_ratio=ratio))
         session.begin_model(model)
-        session.focal_sigma = {i: 0.2 for i in model.reg_image_ids()}
+        session.focal_sigma_ratio = {i: 0.2 for i in model.reg_image_ids()}
         estimated.clear()
         revisit_focals(session)
         assert len(estimated) == 8  # first time: every image

@@ -45,12 +45,12 @@ def intrinsics_prior(
     params: np.ndarray,
     focal_idxs: Sequence[int],
     prior_focal: float | None,
-    focal_sigma: float,
+    focal_sigma_ratio: float,
     linear_priors: Sequence[tuple[int, float, float]] = (),
 ) -> pyceres.CostFunction:
     """A Gaussian prior over a camera's params block: residuals ``(p_i − μ_i) / σ_i``, one per entry.
 
-    ``prior_focal``: each focal entry gets mean ``prior_focal`` and σ ``focal_sigma·prior_focal``
+    ``prior_focal``: each focal entry gets mean ``prior_focal`` and σ ``focal_sigma_ratio·prior_focal``
     (a relative σ: the log-focal prior to first order). ``linear_priors``: ``(index, mean, σ)``
     of other entries (distortion: mean 0; the principal point of the σ_f problem). The rest
     are open (σ ``_OPEN_SIGMA`` about their current value).
@@ -64,7 +64,7 @@ def intrinsics_prior(
     sigma = np.full(len(mean), _OPEN_SIGMA)
     if prior_focal is not None:
         mean[list(focal_idxs)] = prior_focal
-        sigma[list(focal_idxs)] = focal_sigma * prior_focal
+        sigma[list(focal_idxs)] = focal_sigma_ratio * prior_focal
     for idx, value, spread in linear_priors:
         mean[idx], sigma[idx] = value, spread
     return pyceres.factors.NormalPrior(mean, np.diag(sigma**2))

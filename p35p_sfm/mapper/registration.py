@@ -40,7 +40,7 @@ class RegistrationResult:
     num_correspondences: int = 0
     num_inliers: int = 0
     focal_length: float = math.nan
-    focal_sigma: float = math.nan  # σ_f / f of a P3.5P focal (Gauss-Newton, on the inliers)
+    focal_sigma_ratio: float = math.nan  # σ_f / f of a P3.5P focal (Gauss-Newton, on the inliers)
     points2D: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (N, 2) pixels of the 2D-3D matches
     points3D: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (N, 3) their 3D points, before it joined
     inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (N,)
@@ -176,7 +176,7 @@ def _estimate_with_unknown_focal(
     return estimate.cam_from_world, np.asarray(estimate.inlier_mask, dtype=bool)
 
 
-def _focal_sigma_of(
+def _focal_sigma_ratio_of(
     camera: pycolmap.Camera, points2D: np.ndarray, points3D: np.ndarray, cam_from_world: pycolmap.Rigid3d
 ) -> float:
     """σ_f / f of ``camera``'s focal from a pose fit on these inliers (distortion ignored)."""
@@ -272,7 +272,7 @@ def register_image(session: MappingSession, image_id: int, *, estimate_focal: bo
             result.focal_length = camera.mean_focal_length()
             if result.num_inliers >= min_inliers:
                 if estimate:
-                    result.focal_sigma = _focal_sigma_of(
+                    result.focal_sigma_ratio = _focal_sigma_ratio_of(
                         camera, points2D[inlier_mask], points3D[inlier_mask], cam_from_world
                     )
                 break
@@ -286,8 +286,10 @@ def register_image(session: MappingSession, image_id: int, *, estimate_focal: bo
 
     rec.frames[image.frame_id].set_cam_from_world(image.camera_id, cam_from_world)
     session.observation_manager.register_frame(image.frame_id)
-    if math.isfinite(result.focal_sigma) or result.estimator == "p35p":
-        session.focal_sigma[image_id] = result.focal_sigma if math.isfinite(result.focal_sigma) else math.inf
+    if math.isfinite(result.focal_sigma_ratio) or result.estimator == "p35p":
+        session.focal_sigma_ratio[image_id] = (
+            result.focal_sigma_ratio if math.isfinite(result.focal_sigma_ratio) else math.inf
+        )
     session.focal_evidence.pop(image_id, None)  # a new registration: re-estimated next time
     _continue_tracks(session, image_id, point2D_idxs[inlier_mask], point3D_ids[inlier_mask])
     session.mapper.triangulate_image(session.triangulation_options, image_id)
@@ -300,7 +302,7 @@ def register_image(session: MappingSession, image_id: int, *, estimate_focal: bo
         result.num_inliers,
         len(inlier_mask),
         result.focal_length,
-        100 * result.focal_sigma,
+        100 * result.focal_sigma_ratio,
         rec.num_reg_images(),
         rec.num_points3D(),
     )
@@ -358,7 +360,7 @@ def revisit_focals(session: MappingSession) -> list[int]:
         if point.track.length() >= _REVISIT_MIN_TRACK_LENGTH
     }
     reset = []
-    for image_id in sorted(session.focal_sigma):
+    for image_id in sorted(session.focal_sigma_ratio):
         image = rec.images[image_id]
         if not image.has_pose or per_camera.get(image.camera_id, 0) != 1:
             continue
@@ -406,5 +408,5 @@ def revisit_focals(session: MappingSession) -> list[int]:
                 estimate.num_inliers,
                 len(idxs),
             )
-        session.focal_sigma[image_id] = sigma
+        session.focal_sigma_ratio[image_id] = sigma
     return reset

@@ -43,7 +43,7 @@ class MappingSession:
         #: How often the initial-pair requirements have been relaxed.
         self.init_relaxations = 0
         #: σ_f / f of the focal each P3.5P-registered image got (or its last re-estimate).
-        self.focal_sigma: dict[int, float] = {}
+        self.focal_sigma_ratio: dict[int, float] = {}
         #: Well-seen observations (``revisit_focals``) of each image at its last focal re-estimate.
         self.focal_evidence: dict[int, int] = {}
         #: Two-view models (F, H, inliers) of the initial pairs looked at, per (image1, image2).
@@ -58,7 +58,7 @@ class MappingSession:
         """Attach ``reconstruction`` (empty, or an existing model) and load the database into it."""
         self.mapper.begin_reconstruction(reconstruction)
         self._reconstruction = reconstruction
-        self.focal_sigma = {}
+        self.focal_sigma_ratio = {}
         self.focal_evidence = {}
 
     def end_model(self, discard: bool = False) -> None:
@@ -79,7 +79,9 @@ class MappingSession:
         """Cameras of images whose focal is not yet sure (σ_f / f above ``config.focal_weak_sigma``)."""
         rec = self.reconstruction
         limit = self.config.focal_weak_sigma
-        return {rec.images[i].camera_id for i, sigma in self.focal_sigma.items() if sigma > limit and i in rec.images}
+        return {
+            rec.images[i].camera_id for i, sigma in self.focal_sigma_ratio.items() if sigma > limit and i in rec.images
+        }
 
     def intrinsics_held_camera_ids(self) -> set[int]:
         """Cameras whose intrinsics no adjustment may change now: weak focal lengths until a
