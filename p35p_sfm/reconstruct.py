@@ -30,7 +30,7 @@ from .events import Event, ImageRegistered, ModelFinished, Observer
 from .export import write_model_set
 from .features import Progress, keypoint_counts, list_images
 from .io import atomic_outputs, json_text, recover_interrupted
-from .mapper import run_mapper
+from .mapper import FocalReport, run_mapper
 from .parallel import extract_features_parallel, match_features_parallel, ray_session
 
 logger = logging.getLogger(__name__)
@@ -88,28 +88,18 @@ class ReconstructionSummary:
         return {**asdict(self), "num_registered": self.num_registered}
 
 
-def focal_uncertainty_fields(focal: float, sigma: float | None, flag_ratio: float) -> dict[str, Any]:
-    """``focal_sigma`` (px), ``focal_sigma_ratio`` (σ_f / f) and ``focal_flagged`` (σ_f / f above
-    ``flag_ratio``: the focal length is poorly determined) of one image; None when σ_f is unknown."""
-    if sigma is None:
-        return {"focal_sigma": None, "focal_sigma_ratio": None, "focal_flagged": False}
-    ratio = sigma / focal
-    return {"focal_sigma": float(sigma), "focal_sigma_ratio": float(ratio), "focal_flagged": bool(ratio > flag_ratio)}
-
-
 def _model_report(model: pycolmap.Reconstruction, log: RegistrationLog, flag_ratio: float) -> dict[str, Any]:
     images = []
     for image_id in sorted(model.reg_image_ids()):
         image = model.images[image_id]
         camera = model.cameras[image.camera_id]
         stats = log.by_name.get(image.name)
-        focal = float(camera.mean_focal_length())
+        focal = FocalReport.of(camera.mean_focal_length(), log.focal_sigma.get(image.name), flag_ratio)
         images.append(
             {
                 "name": image.name,
                 "camera_model": camera.model.name,
-                "focal_length": focal,
-                **focal_uncertainty_fields(focal, log.focal_sigma.get(image.name), flag_ratio),
+                **focal.to_json(),
                 "extra_params": [float(camera.params[i]) for i in camera.extra_params_idxs()],
                 "width": camera.width,
                 "height": camera.height,

@@ -63,7 +63,7 @@ def _errors(model: pycolmap.Reconstruction, result, truth: pycolmap.Reconstructi
     truth_image = truth.find_image_with_name(name)
     rotation, centre = pose_errors(image.cam_from_world(), truth_image, sim3)
     truth_focal = truth.cameras[truth_image.camera_id].mean_focal_length()
-    return rotation, centre, abs(row.focal_length - truth_focal) / truth_focal
+    return rotation, centre, abs(row.focal.focal_length - truth_focal) / truth_focal
 
 
 # --------------------------------------------------------------------------- fountain-P11
@@ -147,8 +147,8 @@ def test_a_centre_crop_registers_with_the_same_focal_in_pixels(fountain) -> None
     camera = fountain.result.reconstruction.cameras[image.camera_id]
     assert (camera.width, camera.height) == (1536, 1024)
     truth_focal = fountain.truth.find_image_with_name(LEFT_OUT).camera.mean_focal_length()
-    print(f"\ncrop: focal {row.focal_length:.1f} px, ground truth {truth_focal:.1f} px")
-    assert abs(row.focal_length - truth_focal) / truth_focal < 0.01
+    print(f"\ncrop: focal {row.focal.focal_length:.1f} px, ground truth {truth_focal:.1f} px")
+    assert abs(row.focal.focal_length - truth_focal) / truth_focal < 0.01
     # The crop sees what the full image sees, from the same place.
     full = fountain.result.reconstruction.images[fountain.result.images[0].image_id]
     angle = np.degrees((image.cam_from_world().rotation * full.cam_from_world().rotation.inverse()).angle())

@@ -149,7 +149,9 @@ def test_a_wrong_registration_shows_in_the_figures(protocol) -> None:
         )
         rec.cameras[image.camera_id].focal_length *= 1.2
     images = [
-        dataclasses.replace(r, focal_length=1.2 * r.focal_length) if r.name == name else r
+        dataclasses.replace(r, focal=dataclasses.replace(r.focal, focal_length=1.2 * r.focal.focal_length))
+        if r.name == name
+        else r
         for r in protocol.draw.result.images
     ]
     result = dataclasses.replace(protocol.draw.result, reconstruction=models[0], images=images)

@@ -37,10 +37,11 @@ from .options import EXIF_FOCAL_MODES, MapperConfig
 from .pipeline import run_mapper
 from .registration import RegistrationResult, find_2d3d_correspondences, register_image
 from .session import MappingSession, read_keypoints
-from .uncertainty import focal_sigmas
+from .uncertainty import FocalReport, focal_sigmas
 
 __all__ = [
     "EXIF_FOCAL_MODES",
+    "FocalReport",
     "LocalBundleReport",
     "MapperConfig",
     "MappingSession",

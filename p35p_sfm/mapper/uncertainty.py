@@ -22,8 +22,11 @@ large for a narrow field of view, is then part of the stated uncertainty.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pyceres
@@ -34,6 +37,28 @@ from .options import MapperConfig, _ba_options
 from .priors import add_intrinsics_priors, intrinsics_prior
 
 logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FocalReport:
+    """One image's focal length and how well it is known: the per-image fields of
+    ``summary.json`` (``reconstruct``) and ``register.json`` (``register``)."""
+
+    focal_length: float | None = None  # pixels; None: the image is not registered
+    focal_sigma: float | None = None  # σ_f (pixels), covariance of the final adjustment; None: unknown
+    focal_sigma_ratio: float | None = None  # focal_sigma / focal_length
+    focal_flagged: bool = False  # focal_sigma_ratio above the flag ratio: the focal length is poorly determined
+
+    @classmethod
+    def of(cls, focal_length: float, focal_sigma: float | None, flag_ratio: float) -> FocalReport:
+        """The report of a registered image; ``flag_ratio``: ``MapperConfig.focal_sigma_flag_ratio``."""
+        if focal_sigma is None:
+            return cls(float(focal_length))
+        ratio = focal_sigma / focal_length
+        return cls(float(focal_length), float(focal_sigma), float(ratio), bool(ratio > flag_ratio))
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
 
 
 def residual_variance(rec: pycolmap.Reconstruction) -> float:

@@ -19,6 +19,7 @@ from ..export import ExportConfig, write_model_set
 from ..features import FeaturesConfig
 from ..io import atomic_outputs, atomic_path, json_text, load_model
 from ..mapper import (
+    FocalReport,
     MapperConfig,
     MappingSession,
     adjust_given_model,
@@ -247,11 +248,9 @@ def _register_all(
             continue
         image = rec.images[result.image_id]
         camera = rec.cameras[image.camera_id]
-        result.focal_length = float(camera.mean_focal_length())
-        if image.camera_id in sigmas:
-            result.focal_sigma = sigmas[image.camera_id]
-            result.focal_sigma_ratio = result.focal_sigma / result.focal_length
-            result.focal_flagged = result.focal_sigma_ratio > mapper.focal_sigma_flag_ratio
+        result.focal = FocalReport.of(
+            camera.mean_focal_length(), sigmas.get(image.camera_id), mapper.focal_sigma_flag_ratio
+        )
         result.mean_reprojection_error = _mean_reprojection_error(rec, result.image_id)
         result.num_observations = image.num_points3D
         if mapper.extract_colors:

@@ -10,9 +10,7 @@ from typing import Any, Literal
 import numpy as np
 import pycolmap
 
-from ..mapper import (
-    EXIF_FOCAL_MODES,
-)
+from ..mapper import EXIF_FOCAL_MODES, FocalReport
 
 logger = logging.getLogger(__name__)
 
@@ -57,10 +55,8 @@ class ImageResult:
     num_matched_images: int = 0  # model images with verified matches
     num_correspondences: int = 0  # 2D-3D correspondences through the model's tracks
     num_inliers: int = 0
-    focal_length: float | None = None  # pixels, after refinement
-    focal_sigma: float | None = None  # σ of the focal length (pixels), given the model (covariance)
-    focal_sigma_ratio: float | None = None  # focal_sigma / focal_length
-    focal_flagged: bool = False  # focal_sigma_ratio above the mapper's focal_sigma_flag_ratio
+    #: The focal length after refinement; σ_f given the model (its poses and cameras held).
+    focal: FocalReport = field(default_factory=FocalReport)
     mean_reprojection_error: float | None = None  # pixels, over the image's observations
     num_observations: int = 0  # 2D points of the image in the final model
     #: The 2D-3D correspondences the estimator saw, (N, 2) pixels and (N, 3) model coordinates
@@ -69,9 +65,14 @@ class ImageResult:
     points3D: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
 
     def to_json(self) -> dict[str, Any]:
-        return {
-            f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("points2D", "points3D")
-        }
+        """The fields but the correspondences, the focal report's among them."""
+        fields = {}
+        for f in dataclasses.fields(self):
+            if f.name == "focal":
+                fields.update(self.focal.to_json())
+            elif f.name not in ("points2D", "points3D"):
+                fields[f.name] = getattr(self, f.name)
+        return fields
 
 
 @dataclass
@@ -108,17 +109,21 @@ class RegisterResult:
         lines = [f"{'image':<{width}}  reg    inliers     focal     σ_f   σ_f/f  reproj px  reason"]
         for image in self.images:
             inliers = f"{image.num_inliers}/{image.num_correspondences}" if image.num_correspondences else "-"
-            focal = f"{image.focal_length:9.1f}" if image.registered and image.focal_length else f"{'-':>9}"
-            sigma = f"{image.focal_sigma:7.1f}" if image.registered and image.focal_sigma is not None else f"{'-':>7}"
+            focal = f"{image.focal.focal_length:9.1f}" if image.registered and image.focal.focal_length else f"{'-':>9}"
+            sigma = (
+                f"{image.focal.focal_sigma:7.1f}"
+                if image.registered and image.focal.focal_sigma is not None
+                else f"{'-':>7}"
+            )
             ratio = (
-                f"{100 * image.focal_sigma_ratio:6.2f}%"
-                if image.registered and image.focal_sigma_ratio is not None
+                f"{100 * image.focal.focal_sigma_ratio:6.2f}%"
+                if image.registered and image.focal.focal_sigma_ratio is not None
                 else f"{'-':>7}"
             )
             error = (
                 f"{image.mean_reprojection_error:9.2f}" if image.mean_reprojection_error is not None else f"{'-':>9}"
             )
-            reason = image.reason or ("focal poorly determined" if image.focal_flagged else "")
+            reason = image.reason or ("focal poorly determined" if image.focal.focal_flagged else "")
             lines.append(
                 f"{image.name:<{width}}  {'yes' if image.registered else ' no'}  {inliers:>9}  {focal}  {sigma} {ratio}"
                 f"  {error}  {reason}"
@@ -128,7 +133,7 @@ class RegisterResult:
             f"registered {self.num_registered} of {len(self.images)} images; model: "
             f"{self.num_model_images} → {rec.num_reg_images()} images, {rec.num_points3D()} points"
         )
-        flagged = [image.name for image in self.images if image.registered and image.focal_flagged]
+        flagged = [image.name for image in self.images if image.registered and image.focal.focal_flagged]
         if flagged:
             lines.append(f"focal length poorly determined: {', '.join(flagged)}")
         lines.append("time: " + ", ".join(f"{stage} {seconds:.1f} s" for stage, seconds in self.timings.items()))

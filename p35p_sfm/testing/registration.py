@@ -130,7 +130,7 @@ def measure_registration(
         image = output_model.images[result.image_id]
         rows["register"] = {"success": result.num_inliers >= min_inliers, "num_inliers": result.num_inliers}
         rows["register"] |= {"seconds": math.nan} | image_errors(
-            image.cam_from_world(), result.focal_length, truth_image, truth_from_model
+            image.cam_from_world(), result.focal.focal_length, truth_image, truth_from_model
         )
     else:
         rows["register"] = {"success": False, "reason": result.reason, "num_inliers": result.num_inliers}
