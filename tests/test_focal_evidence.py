@@ -14,7 +14,7 @@ import pytest
 from p35p_sfm.geometry import relative_focal_sigma
 from p35p_sfm.mapper import MapperConfig, MappingSession, run_mapper
 from p35p_sfm.mapper.bundle import refine_globally
-from p35p_sfm.mapper.initial_pair import InitOutcome, _find_initial_pair, _initialize, pair_fixes_focals
+from p35p_sfm.mapper.initial_pair import InitOutcome, find_initial_pair, initialize_model, pair_fixes_focals
 from p35p_sfm.mapper.registration import revisit_focals
 from p35p_sfm.synthetic import synthesize_scene_database
 
@@ -63,13 +63,13 @@ def test_a_planar_pair_is_not_chosen_to_calibrate_two_unknown_focals(planar_and_
     assert {first1, first2} <= planar_ids
     assert not pair_fixes_focals(session, first1, first2)
 
-    image_id1, image_id2, _ = _find_initial_pair(session)
+    image_id1, image_id2, _ = find_initial_pair(session)
     assert not {image_id1, image_id2} & planar_ids
     assert pair_fixes_focals(session, image_id1, image_id2)
     session.end_model(discard=True)
     # With the check off (as before it existed), the model starts on the plane.
     unchecked = _session(database, MapperConfig(init_max_homography_ratio=100.0))
-    assert set(_find_initial_pair(unchecked)[:2]) <= planar_ids
+    assert set(find_initial_pair(unchecked)[:2]) <= planar_ids
     unchecked.end_model(discard=True)
 
 
@@ -78,7 +78,7 @@ def test_a_planar_pair_is_the_last_resort(planar_and_general, tmp_path: Path) ->
     planar_db = tmp_path / "planar.db"
     synthesize_scene_database(planar_db, num_images=5, num_points3D=500, planar=True, seed=3)
     session = _session(planar_db, MapperConfig(init_num_relaxations=1))
-    found = _find_initial_pair(session)
+    found = find_initial_pair(session)
     assert found is not None
     assert not pair_fixes_focals(session, found[0], found[1])
     session.end_model(discard=True)
@@ -94,11 +94,11 @@ def test_a_pair_that_keeps_fewer_points_than_its_inliers_is_passed_over(tmp_path
     # 350 inliers fall under the angle (294 points kept), none of them at the default 16°.
     strict = MapperConfig(init_min_tri_angle=70.0, init_min_num_inliers=300, init_num_relaxations=0)
     session = _session(database, strict)
-    assert _initialize(session) is InitOutcome.PAIR_FAILED
+    assert initialize_model(session) is InitOutcome.PAIR_FAILED
     assert 0 < session.reconstruction.num_points3D() < 300
     session.end_model(discard=True)
     session = _session(database, dataclasses.replace(strict, init_min_num_inliers=250))
-    assert _initialize(session) is InitOutcome.INITIALIZED
+    assert initialize_model(session) is InitOutcome.INITIALIZED
     session.end_model(discard=True)
     models = run_mapper(database, None, dataclasses.replace(strict, init_num_relaxations=1))
     assert len(models) == 1 and models[0].num_reg_images() == 6

@@ -20,7 +20,7 @@ from p35p_sfm.mapper import (
     register_image,
     run_mapper,
 )
-from p35p_sfm.mapper.initial_pair import _essential_focal
+from p35p_sfm.mapper.initial_pair import essential_focal
 from p35p_sfm.mapper.observations import observations, point3D_id_lookup
 from p35p_sfm.synthetic import synthesize_scene_database
 
@@ -191,9 +191,9 @@ def test_essential_focal_is_exact_on_a_noise_free_pair() -> None:
         # Principal-point-centred pixels: F = K2^-T [t]x R K1^-1.
         F = np.diag([1 / f2, 1 / f2, 1.0]) @ cross @ rotation @ np.diag([1 / f1, 1 / f1, 1.0])
         F *= rng.uniform(0.1, 10)  # F's scale is arbitrary
-        assert _essential_focal(F, f1, 100.0, 10000.0) == pytest.approx(f2, rel=1e-6)
-        assert _essential_focal(F, f1, 2 * f2, 3 * f2) == pytest.approx(2 * f2)
-        assert _essential_focal(F, f1, f2 / 3, f2 / 2) == pytest.approx(f2 / 2)
+        assert essential_focal(F, f1, 100.0, 10000.0) == pytest.approx(f2, rel=1e-6)
+        assert essential_focal(F, f1, 2 * f2, 3 * f2) == pytest.approx(2 * f2)
+        assert essential_focal(F, f1, f2 / 3, f2 / 2) == pytest.approx(f2 / 2)
 
 
 def test_register_and_adjust_an_image_into_an_existing_model(scene, mapped) -> None:

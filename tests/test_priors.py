@@ -13,7 +13,7 @@ import pytest
 from p35p_sfm.evaluate import evaluate_model
 from p35p_sfm.events import ModelFinished
 from p35p_sfm.mapper import MapperConfig, run_mapper
-from p35p_sfm.mapper.options import _ba_options
+from p35p_sfm.mapper.options import bundle_adjustment_options
 from p35p_sfm.mapper.priors import add_intrinsics_priors, distortion_observable, intrinsics_prior
 from p35p_sfm.synthetic import synthesize_scene_database
 
@@ -179,7 +179,7 @@ def test_focal_bounds_hold_in_the_adjustment(tmp_path: Path) -> None:
 
     def adjust(config: MapperConfig) -> pycolmap.Reconstruction:
         rec = pycolmap.Reconstruction(truth)
-        options = _ba_options(config, "global")
+        options = bundle_adjustment_options(config, "global")
         ba_config = pycolmap.BundleAdjustmentConfig()
         for image_id in rec.reg_image_ids():
             ba_config.add_image(image_id)
@@ -193,7 +193,9 @@ def test_focal_bounds_hold_in_the_adjustment(tmp_path: Path) -> None:
         return rec
 
     config = MapperConfig(max_focal_ratio=upper / size, num_threads=1)
-    assert _ba_options(config, "global").ceres.solver_options.max_num_line_search_step_size_iterations == 0
+    assert (
+        bundle_adjustment_options(config, "global").ceres.solver_options.max_num_line_search_step_size_iterations == 0
+    )
     bounded = adjust(config)
     assert all(camera.focal_length <= upper for camera in bounded.cameras.values())
     assert bounded.cameras[longest].focal_length == pytest.approx(upper, rel=1e-9)  # the data push it there

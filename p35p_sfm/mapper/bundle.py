@@ -1,4 +1,4 @@
-"""Local and global bundle adjustment, frame filtering, and when to refine globally.
+"""Local and global bundle adjustment, frame filtering.
 
 Registering frames from outside ``IncrementalMapper.register_next_image``
 leaves the mapper's private per-camera/per-rig counters behind, so the
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import pycolmap
 
 from ..events import BundleAdjusted, PointsFiltered
-from .options import MapperConfig, _ba_options
+from .options import bundle_adjustment_options
 from .priors import add_intrinsics_priors
 from .session import MappingSession
 
@@ -122,7 +122,7 @@ def _adjust_local_bundle_once(
             if short:
                 ba_config.add_variable_point(point3D_id)
                 variable.add(point3D_id)
-        options = _ba_options(config, "local", robust=robust)
+        options = bundle_adjustment_options(config, "local", robust=robust)
         summary = _solve(session, options, ba_config)
         report.num_adjusted = summary.num_residuals // 2
         tri_options = session.triangulation_options
@@ -189,7 +189,7 @@ def adjust_global_bundle(
     if len(ba_config.images) < 2:
         return False
     ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    options = _ba_options(session.config, "global")
+    options = bundle_adjustment_options(session.config, "global")
     options.ceres.solver_options.function_tolerance = function_tolerance
     if not refine_intrinsics:
         options.refine_focal_length = options.refine_extra_params = options.refine_principal_point = False
@@ -218,7 +218,7 @@ def adjust_given_model(session: MappingSession, image_ids: set[int]) -> int:
             ba_config.set_constant_cam_intrinsics(camera_id)
     for camera_id in own_cameras & session.intrinsics_held_camera_ids():
         ba_config.set_constant_cam_intrinsics(camera_id)
-    summary = _solve(session, _ba_options(config, "global"), ba_config)
+    summary = _solve(session, bundle_adjustment_options(config, "global"), ba_config)
     if not summary.is_solution_usable():
         logger.warning("the joint adjustment of the new images failed: %s", summary.message)
         return 0
@@ -278,25 +278,3 @@ def refine_globally(session: MappingSession, *, final: bool = True) -> None:
     session.notify(BundleAdjusted(rec, "global"))
     if num_filtered:
         session.notify(PointsFiltered(rec, num_filtered))
-
-
-class _GrowthSchedule:
-    """When to run a global bundle adjustment: after relative or absolute growth of the model."""
-
-    def __init__(self, config: MapperConfig, rec: pycolmap.Reconstruction) -> None:
-        self.config = config
-        self.mark(rec)
-
-    def mark(self, rec: pycolmap.Reconstruction) -> None:
-        self.images = rec.num_reg_images()
-        self.points = rec.num_points3D()
-
-    def due(self, rec: pycolmap.Reconstruction) -> bool:
-        c = self.config
-        images, points = rec.num_reg_images(), rec.num_points3D()
-        return (
-            images >= c.ba_global_images_ratio * self.images
-            or images >= c.ba_global_images_freq + self.images
-            or points >= c.ba_global_points_ratio * self.points
-            or points >= c.ba_global_points_freq + self.points
-        )

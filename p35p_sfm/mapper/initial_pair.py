@@ -19,8 +19,8 @@ import pycolmap
 
 from ..geometry import estimate_pose_focal
 from .bundle import adjust_global_bundle
-from .options import MapperConfig, _triangulation_options
-from .registration import RegistrationResult, _focal_is_trusted, _notify_registered, _ransac_options, _set_focal
+from .options import MapperConfig, triangulator_options
+from .registration import RegistrationResult, focal_is_trusted, notify_registered, ransac_options, set_focal
 from .session import MappingSession
 
 logger = logging.getLogger(__name__)
@@ -34,7 +34,7 @@ def _centred_keypoints(session: MappingSession, image_id: int) -> np.ndarray:
     return session.keypoints(image_id) - np.array([camera.principal_point_x, camera.principal_point_y])
 
 
-def _essential_focal(F: np.ndarray, focal1: float, min_focal2: float, max_focal2: float) -> float:
+def essential_focal(F: np.ndarray, focal1: float, min_focal2: float, max_focal2: float) -> float:
     """The focal of image 2 that makes ``K2ᵀ F K1`` closest to an essential matrix, in a range.
 
     ``F`` maps principal-point-centred pixels. With ``E = diag(f, f, 1) M``, ``M = F K1`` of
@@ -100,7 +100,7 @@ def _view_cost(config: MapperConfig, view: _ScoringView, points3D: np.ndarray) -
     if valid.sum() < config.abs_pose_min_num_inliers:
         return threshold2
     # Few iterations: good candidates have a high inlier ratio, bad ones score badly anyway.
-    options = dataclasses.replace(_ransac_options(config, view.camera, view.image_id), max_iterations=300)
+    options = dataclasses.replace(ransac_options(config, view.camera, view.image_id), max_iterations=300)
     estimate = estimate_pose_focal(
         view.points2D[valid], points3D[valid], (0.0, 0.0), max_error=config.init_max_error, options=options
     )
@@ -231,7 +231,7 @@ def pair_fixes_focals(session: MappingSession, image_id1: int, image_id2: int) -
     camera2 = rec.cameras[rec.images[image_id2].camera_id]
     if camera1.camera_id == camera2.camera_id:
         return True
-    if _focal_is_trusted(session, camera1) or _focal_is_trusted(session, camera2):
+    if focal_is_trusted(session, camera1) or focal_is_trusted(session, camera2):
         return True
     models = _two_view_models(session, image_id1, image_id2)
     if models is None:
@@ -266,8 +266,8 @@ def calibrate_initial_pair(
     rec = session.reconstruction
     camera1 = rec.cameras[rec.images[image_id1].camera_id]
     camera2 = rec.cameras[rec.images[image_id2].camera_id]
-    free1 = not _focal_is_trusted(session, camera1)
-    free2 = not _focal_is_trusted(session, camera2)
+    free1 = not focal_is_trusted(session, camera1)
+    free2 = not focal_is_trusted(session, camera2)
     if not (free1 or free2):
         return None
     models = _two_view_models(session, image_id1, image_id2)
@@ -298,7 +298,7 @@ def calibrate_initial_pair(
             return camera1.mean_focal_length(), size2 * f
         if not free2:
             return size1 * f, camera2.mean_focal_length()
-        return size1 * f, _essential_focal(
+        return size1 * f, essential_focal(
             fundamental["F"], size1 * f, config.min_focal_ratio * size2, config.max_focal_ratio * size2
         )
 
@@ -353,7 +353,7 @@ def calibrate_initial_pair(
 # --------------------------------------------------------------------------- initialisation
 
 
-def _find_initial_pair(session: MappingSession) -> tuple[int, int, pycolmap.Rigid3d] | None:
+def find_initial_pair(session: MappingSession) -> tuple[int, int, pycolmap.Rigid3d] | None:
     """The next untried initial pair, relaxing the requirements when none is left.
 
     A pair that cannot fix its two unknown focal lengths (:func:`pair_fixes_focals`)
@@ -390,7 +390,7 @@ def _find_initial_pair(session: MappingSession) -> tuple[int, int, pycolmap.Rigi
 
 
 class InitOutcome(enum.Enum):
-    """What became of an attempt to start a model (:func:`_initialize`)."""
+    """What became of an attempt to start a model (:func:`initialize_model`)."""
 
     #: The pair is registered, triangulated and adjusted: grow the model from it.
     INITIALIZED = "initialized"
@@ -401,13 +401,14 @@ class InitOutcome(enum.Enum):
     NO_PAIR_LEFT = "no pair left"
 
 
-def _initialize(session: MappingSession) -> InitOutcome:
-    """Register, triangulate and bundle-adjust an initial pair."""
+def initialize_model(session: MappingSession) -> InitOutcome:
+    """Start the session's model: find an initial pair, set its focal lengths
+    (:func:`calibrate_initial_pair`), register, triangulate and bundle-adjust it."""
     config = session.config
     mapper = session.mapper
     rec = session.reconstruction
     options = session.mapper_options
-    pair = _find_initial_pair(session)
+    pair = find_initial_pair(session)
     if pair is None:
         return InitOutcome.NO_PAIR_LEFT
     image_id1, image_id2, cam2_from_cam1 = pair
@@ -415,11 +416,11 @@ def _initialize(session: MappingSession) -> InitOutcome:
     if calibration is not None:
         focal1, focal2, cam2_from_cam1 = calibration
         for image_id, focal in ((image_id1, focal1), (image_id2, focal2)):
-            _set_focal(rec.cameras[rec.images[image_id].camera_id], focal)
+            set_focal(rec.cameras[rec.images[image_id].camera_id], focal)
     # Positional: the binding's keyword names are wrong.
     mapper.register_initial_image_pair(options, image_id1, image_id2, cam2_from_cam1)
     session.mapper_frame_ids = {rec.images[i].frame_id for i in (image_id1, image_id2)}
-    init_tri = _triangulation_options(config, min_angle=options.init_min_tri_angle)
+    init_tri = triangulator_options(config, min_angle=options.init_min_tri_angle)
     for image_id in (image_id1, image_id2):
         mapper.triangulate_image(init_tri, image_id)
     # Two views hardly constrain focal lengths (not at all when the optical axes meet):
@@ -437,7 +438,7 @@ def _initialize(session: MappingSession) -> InitOutcome:
     for image_id in (image_id1, image_id2):
         image = rec.images[image_id]
         xy = session.keypoints(image_id)[image.get_observation_point2D_idxs()]
-        _notify_registered(
+        notify_registered(
             session,
             RegistrationResult(
                 image_id=image_id,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
+from typing import Literal
 
 import pycolmap
 
@@ -168,7 +169,8 @@ class MapperConfig:
             raise ValueError("seed must be non-negative")
 
 
-def _mapper_options(config: MapperConfig) -> pycolmap.IncrementalMapperOptions:
+def incremental_mapper_options(config: MapperConfig) -> pycolmap.IncrementalMapperOptions:
+    """pycolmap's ``IncrementalMapper`` options (initial pair, next images, filtering) from ``config``."""
     return pycolmap.IncrementalMapperOptions(
         init_min_num_inliers=config.init_min_num_inliers,
         init_max_error=config.init_max_error,
@@ -190,9 +192,10 @@ def _mapper_options(config: MapperConfig) -> pycolmap.IncrementalMapperOptions:
     )
 
 
-def _triangulation_options(
+def triangulator_options(
     config: MapperConfig, min_angle: float | None = None
 ) -> pycolmap.IncrementalTriangulatorOptions:
+    """pycolmap's triangulator options from ``config``; ``min_angle`` (degrees) replaces ``tri_min_angle``."""
     return pycolmap.IncrementalTriangulatorOptions(
         create_max_angle_error=config.tri_create_max_angle_error,
         continue_max_angle_error=config.tri_continue_max_angle_error,
@@ -207,7 +210,10 @@ def _triangulation_options(
     )
 
 
-def _ba_options(config: MapperConfig, scope: str, *, robust: bool = False) -> pycolmap.BundleAdjustmentOptions:
+def bundle_adjustment_options(
+    config: MapperConfig, scope: Literal["local", "global"], *, robust: bool = False
+) -> pycolmap.BundleAdjustmentOptions:
+    """pycolmap's bundle adjustment options for a local or global adjustment; ``robust``: soft-L1 loss."""
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = config.ba_refine_focal_length
     options.refine_principal_point = config.ba_refine_principal_point

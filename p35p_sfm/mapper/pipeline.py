@@ -10,14 +10,36 @@ from pathlib import Path
 import pycolmap
 
 from ..events import ModelFinished, Observer
-from .bundle import _GrowthSchedule, adjust_local_bundle, refine_globally
-from .initial_pair import InitOutcome, _initialize
+from .bundle import adjust_local_bundle, refine_globally
+from .initial_pair import InitOutcome, initialize_model
 from .options import MapperConfig
 from .registration import register_image, revisit_focals
 from .session import MappingSession, read_keypoints
 from .uncertainty import focal_sigmas
 
 logger = logging.getLogger(__name__)
+
+
+class _GrowthSchedule:
+    """When to run a global bundle adjustment: after relative or absolute growth of the model."""
+
+    def __init__(self, config: MapperConfig, rec: pycolmap.Reconstruction) -> None:
+        self.config = config
+        self.mark(rec)
+
+    def mark(self, rec: pycolmap.Reconstruction) -> None:
+        self.images = rec.num_reg_images()
+        self.points = rec.num_points3D()
+
+    def due(self, rec: pycolmap.Reconstruction) -> bool:
+        c = self.config
+        images, points = rec.num_reg_images(), rec.num_points3D()
+        return (
+            images >= c.ba_global_images_ratio * self.images
+            or images >= c.ba_global_images_freq + self.images
+            or points >= c.ba_global_points_ratio * self.points
+            or points >= c.ba_global_points_freq + self.points
+        )
 
 
 def _refine_globally(session: MappingSession, *, final: bool) -> None:
@@ -174,7 +196,7 @@ def _reconstruct_one(
     for _ in range(config.init_num_trials):
         rec = pycolmap.Reconstruction()
         session.begin_model(rec)
-        outcome = _initialize(session)
+        outcome = initialize_model(session)
         if outcome is InitOutcome.NO_PAIR_LEFT:
             session.end_model(discard=True)
             return None

@@ -46,7 +46,8 @@ class RegistrationResult:
     inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (N,)
 
 
-def _notify_registered(session: MappingSession, result: RegistrationResult) -> None:
+def notify_registered(session: MappingSession, result: RegistrationResult) -> None:
+    """Send the session's observers :class:`ImageRegistered` for a registered image."""
     session.notify(
         ImageRegistered(
             reconstruction=session.reconstruction,
@@ -113,12 +114,12 @@ def _focal_plan(session: MappingSession, camera: pycolmap.Camera, in_model: bool
     return [True]
 
 
-def _focal_is_trusted(session: MappingSession, camera: pycolmap.Camera) -> bool:
+def focal_is_trusted(session: MappingSession, camera: pycolmap.Camera) -> bool:
     """Whether registration would first try ``camera`` with its focal fixed."""
     return not _focal_plan(session, camera, _camera_in_model(session, camera))[0]
 
 
-def _ransac_options(
+def ransac_options(
     config: MapperConfig, camera: pycolmap.Camera, image_id: int, focal_prior: float = 0.0
 ) -> RansacOptions:
     """P3.5P RANSAC options for an image: plausible focal range of ``camera``, iterations capped
@@ -143,7 +144,7 @@ def _ransac_options(
     )
 
 
-def _set_focal(camera: pycolmap.Camera, focal: float) -> None:
+def set_focal(camera: pycolmap.Camera, focal: float) -> None:
     """Set the focal length and put the principal point at the image centre."""
     params = np.array(camera.params, dtype=np.float64)
     params[list(camera.focal_length_idxs())] = focal
@@ -167,12 +168,12 @@ def _estimate_with_unknown_focal(
         points3D,
         centre,
         max_error=config.abs_pose_max_error,
-        options=_ransac_options(config, camera, image_id, prior),
+        options=ransac_options(config, camera, image_id, prior),
     )
     if estimate is None:
         return None
     camera.params = params
-    _set_focal(camera, estimate.focal_length)
+    set_focal(camera, estimate.focal_length)
     return estimate.cam_from_world, np.asarray(estimate.inlier_mask, dtype=bool)
 
 
@@ -294,7 +295,7 @@ def register_image(session: MappingSession, image_id: int, *, estimate_focal: bo
     _continue_tracks(session, image_id, point2D_idxs[inlier_mask], point3D_ids[inlier_mask])
     session.mapper.triangulate_image(session.triangulation_options, image_id)
     result.registered = True
-    _notify_registered(session, result)
+    notify_registered(session, result)
     logger.info(
         "registered %s (%s, %d/%d inliers, focal %.1f ± %.1f %%): %d images, %d points",
         image.name,
@@ -383,7 +384,7 @@ def revisit_focals(session: MappingSession) -> list[int]:
         undistorted = focal * normalised + centre
         xyz = np.array([well_seen[point3D_ids[k]] for k in keep])
         # The observations passed bundle adjustment and filtering: nearly all are inliers.
-        options = dataclasses.replace(_ransac_options(config, camera, image_id), max_iterations=200)
+        options = dataclasses.replace(ransac_options(config, camera, image_id), max_iterations=200)
         estimate = estimate_pose_focal(undistorted, xyz, centre, max_error=config.abs_pose_max_error, options=options)
         if estimate is None or estimate.num_inliers < config.abs_pose_min_num_inliers:
             continue

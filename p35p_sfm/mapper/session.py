@@ -9,7 +9,7 @@ import pycolmap
 
 from ..events import Observer, notify
 from .observations import points2D_xy
-from .options import MapperConfig, _mapper_options, _triangulation_options
+from .options import MapperConfig, incremental_mapper_options, triangulator_options
 
 
 class MappingSession:
@@ -34,8 +34,8 @@ class MappingSession:
         self.config = config
         self.observers = tuple(observers)
         self.mapper = pycolmap.IncrementalMapper(database_cache)
-        self.mapper_options = _mapper_options(config)
-        self.triangulation_options = _triangulation_options(config)
+        self.mapper_options = incremental_mapper_options(config)
+        self.triangulation_options = triangulator_options(config)
         self._reconstruction: pycolmap.Reconstruction | None = None
         self._keypoints: dict[int, np.ndarray] = dict(keypoints or {})
         #: Frames registered by the mapper itself (the initial pair), which its counters know.

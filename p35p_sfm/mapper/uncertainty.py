@@ -33,7 +33,7 @@ import pyceres
 import pycolmap
 
 from .observations import point_positions, reprojection_errors
-from .options import MapperConfig, _ba_options
+from .options import MapperConfig, bundle_adjustment_options
 from .priors import add_intrinsics_priors, intrinsics_prior
 
 logger = logging.getLogger(__name__)
@@ -117,7 +117,7 @@ def focal_sigmas(
     # work on a copy holding only the registered images.
     rec = pycolmap.Reconstruction(rec)
     rec.tear_down()
-    options = _ba_options(config, "global")
+    options = bundle_adjustment_options(config, "global")
     ba_config = pycolmap.BundleAdjustmentConfig()
     for image_id in reg_image_ids:
         ba_config.add_image(image_id)
