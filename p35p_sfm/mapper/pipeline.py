@@ -42,7 +42,7 @@ class _GrowthSchedule:
         )
 
 
-def _refine_globally(session: MappingSession, *, final: bool) -> None:
+def _revisit_focals_and_refine(session: MappingSession, *, final: bool) -> None:
     """Global refinement, preceded by the focal re-estimates (``focal_revisit``) it continues from.
 
     ``final``: no image was left to register (see :func:`refine_globally`).
@@ -88,7 +88,7 @@ def _grow_model(session: MappingSession) -> None:
             if converged_since_last_registration:
                 break
             # A global refinement may rescue the failed images: retry them once after it.
-            _refine_globally(session, final=True)
+            _revisit_focals_and_refine(session, final=True)
             schedule.mark(rec)
             converged_since_last_registration = True
             epoch += 1
@@ -105,7 +105,7 @@ def _grow_model(session: MappingSession) -> None:
         # (robust, then plain, with the same merging, completion and filtering): the global
         # refinement waits until the model outgrows the bundle.
         if schedule.due(rec) and local.num_images < rec.num_reg_images():
-            _refine_globally(session, final=False)
+            _revisit_focals_and_refine(session, final=False)
             schedule.mark(rec)
             converged_since_last_registration = config.ba_global_growth_function_tolerance == 0
 
