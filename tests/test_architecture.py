@@ -34,6 +34,7 @@ LAYERS: dict[str, tuple[int, int]] = {
     "mapper.initial_pair": (1, 3),
     "mapper.pipeline": (1, 4),
     "mapper": (1, 5),
+    "register.options": (2, 0),
     "register.results": (2, 0),
     "register.working_database": (2, 1),
     "register.candidates": (2, 1),

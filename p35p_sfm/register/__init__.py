@@ -19,8 +19,9 @@ An image that does not belong (another scene, too few inliers) is reported as no
 and never enters the model.
 """
 
+from .options import RegisterConfig
 from .pipeline import expand_images, register_images, register_into, write_outputs
-from .results import ImageResult, RegisterConfig, RegisterResult
+from .results import ImageResult, RegisterResult
 
 __all__ = [
     "ImageResult",

@@ -1,5 +1,5 @@
-"""Which model images each new image is matched against (all, or the most similar by retrieval);
-the matching with geometric verification of those pairs is ``matching.match_pairs``."""
+"""The model images each new image is matched against, for models too large to match all of
+them: the most similar, by retrieval. The matching itself is :func:`p35p_sfm.matching.match_pairs`."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pycolmap
 
-from ..matching import match_pairs, train_visual_index
-from .results import RegisterConfig
+from ..matching import train_visual_index
+from .options import RegisterConfig
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +45,3 @@ def retrieve_candidates(
     for query, found in candidates.items():
         logger.info("image %d: %d candidates by retrieval (ids %s)", query, len(found), found)
     return candidates
-
-
-__all__ = ["match_pairs", "retrieve_candidates"]

@@ -28,9 +28,10 @@ from ..mapper import (
     register_image,
 )
 from ..mapper.observations import reprojection_errors
-from ..matching import MatchingConfig
-from .candidates import match_pairs, retrieve_candidates
-from .results import ImageResult, RegisterConfig, RegisterResult
+from ..matching import MatchingConfig, match_pairs
+from .candidates import retrieve_candidates
+from .options import RegisterConfig
+from .results import ImageResult, RegisterResult
 from .working_database import build_working_database, import_new_images
 
 logger = logging.getLogger(__name__)

@@ -17,7 +17,7 @@ import pycolmap
 from ..errors import PipelineError
 from ..features import FeaturesConfig, extract_features
 from ..mapper.observations import points2D_xy
-from .results import RegisterConfig
+from .options import RegisterConfig
 
 logger = logging.getLogger(__name__)
 
