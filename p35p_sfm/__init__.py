@@ -38,7 +38,7 @@ _EXPORTS = {
         "p35p_status",
     )
 }
-_EXPORTS.update({"register_images": ".register", "run_mapper": ".mapper", "reconstruct": ".reconstruct"})
+_EXPORTS.update({"register_images": ".register", "run_mapper": ".mapper", "reconstruct": ".pipeline"})
 
 __all__ = sorted(_EXPORTS)
 

@@ -152,7 +152,7 @@ def _close(observers: list, error: BaseException | None = None) -> None:
 
 def _reconstruct_command(args: argparse.Namespace) -> None:
     from .features import list_images
-    from .reconstruct import format_summary, reconstruct
+    from .pipeline import format_summary, reconstruct
 
     config = _parallel_config(args)
     image_dir = Path(args.image_dir)
@@ -206,7 +206,7 @@ def _register_command(args: argparse.Namespace) -> None:
 def _demo_command(args: argparse.Namespace) -> None:
     from .evaluate import evaluate_model
     from .io import atomic_outputs, load_model, write_json_atomic
-    from .reconstruct import format_summary, reconstruct
+    from .pipeline import format_summary, reconstruct
     from .synthetic import render_scene_images
 
     config = _with_shortcuts(args)

@@ -4,8 +4,10 @@ below, there are no import cycles, and the library does not pay for its heavy op
 from __future__ import annotations
 
 import ast
+import importlib
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import p35p_sfm
@@ -42,7 +44,7 @@ LAYERS: dict[str, tuple[int, int]] = {
     "register": (2, 3),
     "parallel": (2, 0),
     "config": (3, 0),
-    "reconstruct": (4, 0),
+    "pipeline": (4, 0),
     "evaluate": (5, 0),
     "plots": (5, 0),
     "viz.rerun_recorder": (5, 0),
@@ -134,7 +136,7 @@ def test_no_import_cycles() -> None:
 def test_library_imports_load_neither_rerun_nor_open3d(tmp_path: Path) -> None:
     script = (
         "import sys\n"
-        "import p35p_sfm, p35p_sfm.reconstruct, p35p_sfm.register, p35p_sfm.cli, p35p_sfm.config\n"
+        "import p35p_sfm, p35p_sfm.pipeline, p35p_sfm.register, p35p_sfm.cli, p35p_sfm.config\n"
         "p35p_sfm.estimate_pose_focal\n"
         "print(sorted(m for m in ('rerun', 'open3d', 'ray') if m in sys.modules))\n"
     )
@@ -142,3 +144,11 @@ def test_library_imports_load_neither_rerun_nor_open3d(tmp_path: Path) -> None:
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_every_lazy_export_is_what_it_promises_after_its_module_is_imported() -> None:
+    """A module named like the function it defines would replace it as the package's attribute
+    once imported (``p35p_sfm.reconstruct`` was the module after ``import p35p_sfm.reconstruct``)."""
+    for name in p35p_sfm.__all__:
+        importlib.import_module(getattr(p35p_sfm, name).__module__)
+        assert not isinstance(getattr(p35p_sfm, name), types.ModuleType), f"p35p_sfm.{name} is a module"

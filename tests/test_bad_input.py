@@ -508,7 +508,7 @@ from pathlib import Path
 import pycolmap
 
 import p35p_sfm.export
-import p35p_sfm.reconstruct
+import p35p_sfm.pipeline
 
 stage = os.environ.get("P35P_TEST_PAUSE_AT", "")
 marker = Path(os.environ.get("P35P_TEST_MARKER", "/nonexistent"))
@@ -533,7 +533,7 @@ def pause_after(owner, name):
 hooks = {
     "features": (pycolmap, "extract_features"),
     "matching": (pycolmap, "verify_matches"),
-    "mapping": (p35p_sfm.reconstruct, "run_mapper"),
+    "mapping": (p35p_sfm.pipeline, "run_mapper"),
     "writing": (p35p_sfm.export, "write_point_cloud"),
 }
 if stage:

@@ -94,7 +94,7 @@ def test_reconstruct_through_the_python_api(scene: dict[str, Path], tmp_path: Pa
         f"""
         import dataclasses
         from p35p_sfm.config import Config
-        from p35p_sfm.reconstruct import reconstruct
+        from p35p_sfm.pipeline import reconstruct
         config = Config()
         config = dataclasses.replace(config, features=dataclasses.replace(config.features, num_threads=2))
         summary = reconstruct({str(scene["out"] / "images")!r}, {str(out)!r}, config)

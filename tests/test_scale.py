@@ -19,7 +19,7 @@ from p35p_sfm.features import FeaturesConfig
 from p35p_sfm.mapper import MapperConfig
 from p35p_sfm.matching import MatchingConfig, looks_like_sequence
 from p35p_sfm.parallel import ParallelConfig, extract_features_parallel, match_features_parallel
-from p35p_sfm.reconstruct import reconstruct
+from p35p_sfm.pipeline import reconstruct
 from p35p_sfm.synthetic import overlapping_pairs, render_strip_images
 
 FEATURES = FeaturesConfig(num_threads=2)
