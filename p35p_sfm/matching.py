@@ -147,8 +147,7 @@ def train_visual_index(
     build.num_visual_words = num_words
     build.num_iterations = 10
     build.num_rounds = 1
-    # On 2 threads pycolmap's k-means gave another vocabulary each time (300 images: two runs,
-    # two vocabularies, 400 of ~7350 retrieved pairs different), and it was no faster (40 s vs 42 s).
+    # One thread: on two, pycolmap's k-means gives another vocabulary each run, and no faster (docs/scaling.md).
     build.num_threads = 1
     pycolmap.set_random_seed(seed)  # k-means' initial centres
     index.build(build, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, training))
@@ -248,11 +247,9 @@ def two_view_geometry_options(config: MatchingConfig) -> pycolmap.TwoViewGeometr
 def _vocabtree_options(config: MatchingConfig, vocabulary: str) -> pycolmap.VocabTreePairingOptions:
     options = pycolmap.VocabTreePairingOptions()
     options.num_images = config.vocabtree_num_images + 1  # the image itself is its best match
-    # One thread: pycolmap 4.2.1's concurrent vocabulary-tree queries do not always return
-    # the same neighbours (8 plans of one 8-image database differed in 7 of 25 trials on
-    # 2 threads, in none of 25 on one), and the plan must not vary between runs, steps or
-    # backends. At 300 images: 9 s to index every image, then 16 s of queries on the one thread
-    # (the Ray backend splits the queries among its workers).
+    # One thread: pycolmap 4.2.1's concurrent vocabulary-tree queries do not always return the
+    # same neighbours (docs/scaling.md), and the plan must not vary between runs, steps or
+    # backends. The Ray backend splits the queries among its workers instead.
     options.num_threads = 1
     options.vocab_tree_path = vocabulary
     return options

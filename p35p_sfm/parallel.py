@@ -224,8 +224,7 @@ def pair_shards(pairs: Sequence[tuple[int, int]], per_task: int, workers: int) -
     the local run reads each image once; in the plan's order (by first image) a shard of retrieval
     pairs touched most of the collection. The images are cut into blocks of consecutive ids, about
     as many block pairs as shards, and the pairs sorted by the blocks of their two images: a shard
-    then holds the pairs between a few blocks (300 retrieval-paired images: 1368 reads instead of
-    1718 at 1000 pairs a task, 2267 instead of 3475 at 400).
+    then holds the pairs between a few blocks, and its task reads fewer images (docs/scaling.md).
     """
     if not pairs:
         return []

@@ -428,9 +428,8 @@ def initialize_model(session: MappingSession) -> InitOutcome:
     adjust_global_bundle(session, refine_intrinsics=False)
     rec.normalize()
     mapper.filter_points(options)
-    # A pair that keeps fewer points than the inliers it was chosen for is thin structure
-    # for the next views' focal lengths (fountain-mixed-s2 at 1600 px: 66 points, the
-    # third view registered 45 % short): pass it over while the requirements are strict.
+    # A pair that keeps fewer points than the inliers it was chosen for is thin structure for
+    # the next views' focal lengths (docs/benchmarks.md): pass it over while the requirements are strict.
     min_points = max(config.abs_pose_min_num_inliers, options.init_min_num_inliers)
     if rec.num_reg_frames() < 2 or rec.num_points3D() < min_points:
         logger.info("initial pair %d + %d failed: %d points", image_id1, image_id2, rec.num_points3D())
