@@ -113,6 +113,51 @@ def register_images(
     matching = matching or MatchingConfig()
     mapper = dataclasses.replace(mapper or MapperConfig(), exif_focal=config.exif_focal)
     paths = [Path(p) for p in image_paths]
+    _check_inputs(reconstruction, database_path, paths, model_image_dir, database_out)
+
+    pycolmap.set_random_seed(mapper.seed)
+    timings: dict[str, float] = {}
+    results = [ImageResult(name=p.name, path=str(p), registered=False) for p in paths]
+    rec = pycolmap.Reconstruction(reconstruction)
+    # Unregistered images of the model play no part (and the output holds only registered ones).
+    rec.tear_down()
+    todo = _images_to_register(rec, paths, results)
+    if not todo:
+        notify(observers, ModelFinished(rec, 0))
+        return RegisterResult(rec, results, reconstruction.num_reg_images(), timings)
+    with tempfile.TemporaryDirectory(prefix="p35p-register-") as scratch_name:
+        scratch = Path(scratch_name)
+        working = scratch / "database.db"
+        start = time.perf_counter()
+        model_ids = build_working_database(rec, database_path, model_image_dir, working, features, config)
+        timings["model_features"] = time.perf_counter() - start
+
+        start = time.perf_counter()
+        todo = _add_new_images(todo, working, features)
+        timings["features"] = time.perf_counter() - start
+
+        if todo:
+            _match_new_images(rec, working, todo, model_ids, config, matching, scratch, timings)
+            start = time.perf_counter()
+            _register_all(rec, working, todo, model_ids, config, mapper, observers)
+            timings["registration"] = time.perf_counter() - start
+        else:
+            notify(observers, ModelFinished(rec, 0))
+
+        if database_out is not None:
+            with atomic_path(Path(database_out)) as tmp:
+                shutil.copyfile(working, tmp)
+    return RegisterResult(rec, results, reconstruction.num_reg_images(), timings)
+
+
+def _check_inputs(
+    reconstruction: pycolmap.Reconstruction,
+    database_path: Path | None,
+    paths: list[Path],
+    model_image_dir: Path | None,
+    database_out: Path | None,
+) -> None:
+    """Raise PipelineError before any work on the inputs :func:`register_images` cannot use."""
     if not paths:
         raise PipelineError("no images to register")
     names = [p.name for p in paths]
@@ -132,12 +177,11 @@ def register_images(
     if model_image_dir is not None and not Path(model_image_dir).is_dir():
         raise PipelineError(f"model image folder not found: {model_image_dir}")
 
-    pycolmap.set_random_seed(mapper.seed)
-    timings: dict[str, float] = {}
-    results = [ImageResult(name=p.name, path=str(p), registered=False) for p in paths]
-    rec = pycolmap.Reconstruction(reconstruction)
-    # Unregistered images of the model play no part (and the output holds only registered ones).
-    rec.tear_down()
+
+def _images_to_register(
+    rec: pycolmap.Reconstruction, paths: list[Path], results: list[ImageResult]
+) -> list[ImageResult]:
+    """The results of the images to register; the others' get their reason (in the model, no file)."""
     model_names = {image.name for image in rec.images.values()}
     todo = []
     for path, result in zip(paths, results):
@@ -147,50 +191,44 @@ def register_images(
             result.reason = "file not found"
         else:
             todo.append(result)
+    return todo
 
-    if not todo:
-        notify(observers, ModelFinished(rec, 0))
-        return RegisterResult(rec, results, reconstruction.num_reg_images(), timings)
-    with tempfile.TemporaryDirectory(prefix="p35p-register-") as scratch_name:
-        scratch = Path(scratch_name)
-        working = scratch / "database.db"
-        start = time.perf_counter()
-        model_ids = build_working_database(rec, database_path, model_image_dir, working, features, config)
-        timings["model_features"] = time.perf_counter() - start
 
-        start = time.perf_counter()
-        new_ids = import_new_images([Path(result.path) for result in todo], working, features)
-        for result in todo:
-            result.image_id = new_ids.get(result.name)
-            if result.image_id is None:
-                result.reason = "no features (unreadable, too small or blank image)"
-        todo = [result for result in todo if result.image_id is not None]
-        timings["features"] = time.perf_counter() - start
+def _add_new_images(todo: list[ImageResult], working: Path, features: FeaturesConfig) -> list[ImageResult]:
+    """Import the new images into the working database with their features; those with features
+    get their image id and are returned, the others their reason."""
+    new_ids = import_new_images([Path(result.path) for result in todo], working, features)
+    for result in todo:
+        result.image_id = new_ids.get(result.name)
+        if result.image_id is None:
+            result.reason = "no features (unreadable, too small or blank image)"
+    return [result for result in todo if result.image_id is not None]
 
-        if todo:
-            start = time.perf_counter()
-            query_ids = [result.image_id for result in todo]
-            if len(model_ids) > config.retrieval_min_images:
-                candidates = retrieve_candidates(working, sorted(model_ids), query_ids, config, scratch)
-                timings["retrieval"] = time.perf_counter() - start
-            else:
-                candidates = {i: sorted(model_ids) for i in query_ids}
-            start = time.perf_counter()
-            name_of = {i: rec.images[i].name for i in model_ids} | {r.image_id: r.name for r in todo}
-            pairs = [(name_of[q], name_of[c]) for q in query_ids for c in candidates[q]]
-            match_pairs(working, pairs, matching, scratch)
-            timings["matching"] = time.perf_counter() - start
 
-            start = time.perf_counter()
-            _register_all(rec, working, todo, model_ids, config, mapper, observers)
-            timings["registration"] = time.perf_counter() - start
-        else:
-            notify(observers, ModelFinished(rec, 0))
-
-        if database_out is not None:
-            with atomic_path(Path(database_out)) as tmp:
-                shutil.copyfile(working, tmp)
-    return RegisterResult(rec, results, reconstruction.num_reg_images(), timings)
+def _match_new_images(
+    rec: pycolmap.Reconstruction,
+    working: Path,
+    todo: list[ImageResult],
+    model_ids: set[int],
+    config: RegisterConfig,
+    matching: MatchingConfig,
+    scratch: Path,
+    timings: dict[str, float],
+) -> None:
+    """Match each new image with its candidate model images (all of them, or by retrieval for
+    models of more than ``retrieval_min_images``) and verify the matches; times both steps."""
+    start = time.perf_counter()
+    query_ids = [result.image_id for result in todo]
+    if len(model_ids) > config.retrieval_min_images:
+        candidates = retrieve_candidates(working, sorted(model_ids), query_ids, config, scratch)
+        timings["retrieval"] = time.perf_counter() - start
+    else:
+        candidates = {i: sorted(model_ids) for i in query_ids}
+    start = time.perf_counter()
+    name_of = {i: rec.images[i].name for i in model_ids} | {r.image_id: r.name for r in todo}
+    pairs = [(name_of[q], name_of[c]) for q in query_ids for c in candidates[q]]
+    match_pairs(working, pairs, matching, scratch)
+    timings["matching"] = time.perf_counter() - start
 
 
 def _register_all(
