@@ -262,7 +262,6 @@ def calibrate_initial_pair(
         trusted, the two-view geometry fails or no other image shares enough
         tracks with the pair.
     """
-    config = session.config
     rec = session.reconstruction
     camera1 = rec.cameras[rec.images[image_id1].camera_id]
     camera2 = rec.cameras[rec.images[image_id2].camera_id]
@@ -273,81 +272,108 @@ def calibrate_initial_pair(
     models = _two_view_models(session, image_id1, image_id2)
     if models is None:
         return None
-    fundamental, homography = models.fundamental, models.homography
-    planar = models.homography_ratio >= config.init_max_homography_ratio
-    inliers = np.asarray((homography if planar else fundamental)["inlier_mask"], dtype=bool)
-    matches, x1, x2 = models.matches[inliers], models.x1[inliers], models.x2[inliers]
+    planar = models.homography_ratio >= session.config.init_max_homography_ratio
+    inliers = np.asarray((models.homography if planar else models.fundamental)["inlier_mask"], dtype=bool)
     # A plane leaves one more focal free after three views: it takes a fourth to judge.
-    views = _scoring_views(session, image_id1, image_id2, matches[:, 0], count=2)
+    views = _scoring_views(session, image_id1, image_id2, models.matches[inliers][:, 0], count=2)
     if not views or (planar and len(views) < 2):
         return None
+    search = _FocalSearch(session.config, camera1, camera2, free1, free2, models, inliers, planar, views)
+    f1, f2, rotation, translation = search.run()
+    logger.info(
+        "initial pair focal lengths %.1f, %.1f (x max(w,h): %.2f, %.2f)%s, judged by images %s",
+        f1,
+        f2,
+        f1 / search.size1,
+        f2 / search.size2,
+        " on a plane" if planar else "",
+        [v.image_id for v in views],
+    )
+    return f1, f2, pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), translation)
 
-    size1 = max(camera1.width, camera1.height)
-    size2 = max(camera2.width, camera2.height)
-    shared = camera1.camera_id == camera2.camera_id
-    two_free = free1 and free2 and not shared and planar
 
-    def focals(coords: np.ndarray) -> tuple[float, float]:
+class _FocalSearch:
+    """The grid search of :func:`calibrate_initial_pair`: candidate focal pairs, the relative
+    poses each allows, and their cost in the scoring views."""
+
+    def __init__(
+        self,
+        config: MapperConfig,
+        camera1: pycolmap.Camera,
+        camera2: pycolmap.Camera,
+        free1: bool,
+        free2: bool,
+        models: _TwoViewModels,
+        inliers: np.ndarray,
+        planar: bool,
+        views: list[_ScoringView],
+    ) -> None:
+        self.config, self.camera1, self.camera2 = config, camera1, camera2
+        self.free1, self.free2, self.planar, self.views = free1, free2, planar, views
+        self.fundamental, self.homography = models.fundamental, models.homography
+        self.x1, self.x2 = models.x1[inliers], models.x2[inliers]
+        self.size1 = max(camera1.width, camera1.height)
+        self.size2 = max(camera2.width, camera2.height)
+        self.shared = camera1.camera_id == camera2.camera_id
+        self.two_free = free1 and free2 and not self.shared and planar
+        # Points in front of both cameras choose between decompositions: a few hundred vote as all would.
+        self.voters = np.linspace(0, len(self.x1) - 1, min(len(self.x1), 200)).astype(int)
+
+    def run(self) -> tuple[float, float, np.ndarray, np.ndarray]:
+        """The best focal pair on the grid (refined on a finer one) and its relative pose (R, t)."""
+        config = self.config
+        coords, (rotation, translation) = _grid_search(
+            self.cost,
+            2 if self.two_free else 1,
+            math.log(config.init_focal_search_min_ratio),
+            math.log(config.init_focal_search_max_ratio),
+            config.init_focal_search_steps if not self.two_free else (config.init_focal_search_steps + 1) // 2 + 3,
+        )
+        f1, f2 = self.focals(coords)
+        return f1, f2, rotation, translation
+
+    def focals(self, coords: np.ndarray) -> tuple[float, float]:
         """Candidate focal pair at search coordinates (log focal ratios of the free images)."""
-        if two_free:
+        size1, size2 = self.size1, self.size2
+        if self.two_free:
             return size1 * math.exp(coords[0]), size2 * math.exp(coords[1])
         f = math.exp(coords[0])
-        if shared:  # one camera for both images (single-camera mode): one focal
+        if self.shared:  # one camera for both images (single-camera mode): one focal
             return size1 * f, size1 * f
-        if not free1:
-            return camera1.mean_focal_length(), size2 * f
-        if not free2:
-            return size1 * f, camera2.mean_focal_length()
+        if not self.free1:
+            return self.camera1.mean_focal_length(), size2 * f
+        if not self.free2:
+            return size1 * f, self.camera2.mean_focal_length()
+        config = self.config
         return size1 * f, essential_focal(
-            fundamental["F"], size1 * f, config.min_focal_ratio * size2, config.max_focal_ratio * size2
+            self.fundamental["F"], size1 * f, config.min_focal_ratio * size2, config.max_focal_ratio * size2
         )
 
-    # Points in front of both cameras choose between decompositions: a few hundred vote as all would.
-    voters = np.linspace(0, len(x1) - 1, min(len(x1), 200)).astype(int)
-
-    def poses(f1: float, f2: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    def poses(self, f1: float, f2: float) -> list[tuple[np.ndarray, np.ndarray]]:
         """Relative poses (R, t) the two-view geometry allows for these focal lengths."""
-        n1, n2 = x1[voters] / f1, x2[voters] / f2
-        if not planar:
-            E = np.diag([f2, f2, 1.0]) @ fundamental["F"] @ np.diag([f1, f1, 1.0])
+        n1, n2 = self.x1[self.voters] / f1, self.x2[self.voters] / f2
+        if not self.planar:
+            E = np.diag([f2, f2, 1.0]) @ self.fundamental["F"] @ np.diag([f1, f1, 1.0])
             return [_relative_pose(E, n1, n2)]
         # A plane leaves two decompositions with the points in front; the views decide.
-        normalised = np.diag([1 / f2, 1 / f2, 1.0]) @ homography["H"] @ np.diag([f1, f1, 1.0])
+        normalised = np.diag([1 / f2, 1 / f2, 1.0]) @ self.homography["H"] @ np.diag([f1, f1, 1.0])
         _, rotations, translations, _ = cv2.decomposeHomographyMat(normalised, np.eye(3))
         candidates = [(r, t.ravel()) for r, t in zip(rotations, translations)]
         in_front = [np.isfinite(_triangulate_midpoint(r, t, n1, n2)[:, 0]).sum() for r, t in candidates]
         return [c for c, n in zip(candidates, in_front) if n >= 0.9 * max(in_front)]
 
-    def cost(coords: np.ndarray) -> tuple[float, tuple[np.ndarray, np.ndarray]]:
-        f1, f2 = focals(coords)
+    def cost(self, coords: np.ndarray) -> tuple[float, tuple[np.ndarray, np.ndarray]]:
+        """Summed :func:`_view_cost` of the views for the candidate at ``coords``, with its best pose."""
+        f1, f2 = self.focals(coords)
         best = None
-        for rotation, translation in poses(f1, f2):
+        for rotation, translation in self.poses(f1, f2):
             total = 0.0
-            for view in views:
-                points = _triangulate_midpoint(rotation, translation, x1[view.rows] / f1, x2[view.rows] / f2)
-                total += _view_cost(config, view, points)
+            for view in self.views:
+                points = _triangulate_midpoint(rotation, translation, self.x1[view.rows] / f1, self.x2[view.rows] / f2)
+                total += _view_cost(self.config, view, points)
             if best is None or total < best[0]:
                 best = (total, (rotation, translation))
         return best
-
-    coords, (rotation, translation) = _grid_search(
-        cost,
-        2 if two_free else 1,
-        math.log(config.init_focal_search_min_ratio),
-        math.log(config.init_focal_search_max_ratio),
-        config.init_focal_search_steps if not two_free else (config.init_focal_search_steps + 1) // 2 + 3,
-    )
-    f1, f2 = focals(coords)
-    logger.info(
-        "initial pair focal lengths %.1f, %.1f (x max(w,h): %.2f, %.2f)%s, judged by images %s",
-        f1,
-        f2,
-        f1 / size1,
-        f2 / size2,
-        " on a plane" if planar else "",
-        [v.image_id for v in views],
-    )
-    return f1, f2, pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), translation)
 
 
 # --------------------------------------------------------------------------- initialisation
