@@ -257,33 +257,10 @@ def register_image(session: MappingSession, image_id: int, *, estimate_focal: bo
     if len(point2D_idxs) < config.abs_pose_min_num_inliers:
         result.reason = f"{len(point2D_idxs)} 2D-3D correspondences < {config.abs_pose_min_num_inliers}"
         return result
-    min_inliers = max(config.abs_pose_min_num_inliers, config.abs_pose_min_inlier_ratio * len(point2D_idxs))
-
-    saved_params = np.array(camera.params)
-    reasons = []
-    for estimate in plan:
-        result.estimator = "p35p" if estimate else "p3p"
-        if estimate:
-            found = _estimate_with_unknown_focal(session, camera, image_id, points2D, points3D)
-        else:
-            found = _estimate_with_known_focal(session, camera, points2D, points3D, refine_intrinsics=not in_model)
-        if found is not None:
-            cam_from_world, inlier_mask = found
-            result.num_inliers, result.inlier_mask = int(inlier_mask.sum()), inlier_mask
-            result.focal_length = camera.mean_focal_length()
-            if result.num_inliers >= min_inliers:
-                if estimate:
-                    result.focal_sigma_ratio = _focal_sigma_ratio_of(
-                        camera, points2D[inlier_mask], points3D[inlier_mask], cam_from_world
-                    )
-                break
-            reasons.append(f"{result.estimator}: {result.num_inliers} inliers < {min_inliers:.0f}")
-        else:
-            reasons.append(f"{result.estimator}: no model")
-        camera.params = saved_params
-    else:
-        result.reason = "; ".join(reasons)
+    found = _estimate_pose(session, camera, image_id, plan, in_model, result)
+    if found is None:
         return result
+    cam_from_world, inlier_mask = found
 
     rec.frames[image.frame_id].set_cam_from_world(image.camera_id, cam_from_world)
     session.observation_manager.register_frame(image.frame_id)
@@ -308,6 +285,45 @@ def register_image(session: MappingSession, image_id: int, *, estimate_focal: bo
         rec.num_points3D(),
     )
     return result
+
+
+def _estimate_pose(
+    session: MappingSession,
+    camera: pycolmap.Camera,
+    image_id: int,
+    plan: list[bool],
+    in_model: bool,
+    result: RegistrationResult,
+) -> tuple[pycolmap.Rigid3d, np.ndarray] | None:
+    """Try the ``plan``'s estimators (:func:`_focal_plan`) on ``result``'s correspondences until one
+    finds enough inliers; fills ``result`` (its reason on failure, when the camera is restored)."""
+    config = session.config
+    points2D, points3D = result.points2D, result.points3D
+    min_inliers = max(config.abs_pose_min_num_inliers, config.abs_pose_min_inlier_ratio * result.num_correspondences)
+    saved_params = np.array(camera.params)
+    reasons = []
+    for estimate in plan:
+        result.estimator = "p35p" if estimate else "p3p"
+        if estimate:
+            found = _estimate_with_unknown_focal(session, camera, image_id, points2D, points3D)
+        else:
+            found = _estimate_with_known_focal(session, camera, points2D, points3D, refine_intrinsics=not in_model)
+        if found is not None:
+            cam_from_world, inlier_mask = found
+            result.num_inliers, result.inlier_mask = int(inlier_mask.sum()), inlier_mask
+            result.focal_length = camera.mean_focal_length()
+            if result.num_inliers >= min_inliers:
+                if estimate:
+                    result.focal_sigma_ratio = _focal_sigma_ratio_of(
+                        camera, points2D[inlier_mask], points3D[inlier_mask], cam_from_world
+                    )
+                return found
+            reasons.append(f"{result.estimator}: {result.num_inliers} inliers < {min_inliers:.0f}")
+        else:
+            reasons.append(f"{result.estimator}: no model")
+        camera.params = saved_params
+    result.reason = "; ".join(reasons)
+    return None
 
 
 def _continue_tracks(session: MappingSession, image_id: int, point2D_idxs: np.ndarray, point3D_ids: np.ndarray) -> None:
@@ -349,7 +365,6 @@ def revisit_focals(session: MappingSession) -> list[int]:
     Returns:
         The ids of the images whose focal length was reset.
     """
-    config = session.config
     rec = session.reconstruction
     per_camera: dict[int, int] = {}
     for i in rec.reg_image_ids():
@@ -360,54 +375,64 @@ def revisit_focals(session: MappingSession) -> list[int]:
         for point3D_id, point in rec.points3D.items()
         if point.track.length() >= _REVISIT_MIN_TRACK_LENGTH
     }
-    reset = []
-    for image_id in sorted(session.focal_sigma_ratio):
-        image = rec.images[image_id]
-        if not image.has_pose or per_camera.get(image.camera_id, 0) != 1:
-            continue
-        camera = rec.cameras[image.camera_id]
-        observed, point3D_ids = observed_point3D_ids(image)
-        point3D_ids = point3D_ids.tolist()
-        keep = [k for k, point3D_id in enumerate(point3D_ids) if point3D_id in well_seen]
-        idxs = observed[keep]
-        if len(idxs) < config.abs_pose_min_num_inliers:
-            continue
-        last = session.focal_evidence.get(image_id)
-        ratio = config.focal_revisit_evidence_ratio
-        if last is not None and ratio > 1 and len(idxs) < ratio * last:
-            continue
-        session.focal_evidence[image_id] = len(idxs)
-        focal = camera.mean_focal_length()
-        centre = np.array([camera.principal_point_x, camera.principal_point_y])
-        # Undistorted pixels at the current focal: P3.5P is a pinhole model.
-        normalised = camera.cam_from_img(session.keypoints(image_id)[idxs])
-        undistorted = focal * normalised + centre
-        xyz = np.array([well_seen[point3D_ids[k]] for k in keep])
-        # The observations passed bundle adjustment and filtering: nearly all are inliers.
-        options = dataclasses.replace(ransac_options(config, camera, image_id), max_iterations=200)
-        estimate = estimate_pose_focal(undistorted, xyz, centre, max_error=config.abs_pose_max_error, options=options)
-        if estimate is None or estimate.num_inliers < config.abs_pose_min_num_inliers:
-            continue
-        inliers = np.asarray(estimate.inlier_mask, dtype=bool)
-        sigma = relative_focal_sigma(
-            undistorted[inliers], xyz[inliers], estimate.cam_from_world, estimate.focal_length, centre
-        )
-        change = estimate.focal_length / focal - 1.0
-        if sigma <= config.focal_weak_sigma and abs(change) > max(config.focal_revisit_min_change, 3 * sigma):
-            params = np.array(camera.params, dtype=np.float64)
-            params[list(camera.focal_length_idxs())] = estimate.focal_length
-            camera.params = params
-            rec.frames[image.frame_id].set_cam_from_world(image.camera_id, estimate.cam_from_world)
-            reset.append(image_id)
-            logger.info(
-                "focal of %s reset %.1f -> %.1f (%+.1f %%, sigma %.1f %%, %d/%d inliers)",
-                image.name,
-                focal,
-                estimate.focal_length,
-                100 * change,
-                100 * sigma,
-                estimate.num_inliers,
-                len(idxs),
-            )
-        session.focal_sigma_ratio[image_id] = sigma
-    return reset
+    return [
+        image_id
+        for image_id in sorted(session.focal_sigma_ratio)
+        if rec.images[image_id].has_pose
+        and per_camera.get(rec.images[image_id].camera_id, 0) == 1
+        and _revisit_focal(session, image_id, well_seen)
+    ]
+
+
+def _revisit_focal(session: MappingSession, image_id: int, well_seen: dict[int, np.ndarray]) -> bool:
+    """Re-estimate one image's focal on its observations of ``well_seen`` points (positions by id)
+    when they are enough and grew enough (:func:`revisit_focals`); True when it was reset."""
+    config = session.config
+    rec = session.reconstruction
+    image = rec.images[image_id]
+    camera = rec.cameras[image.camera_id]
+    observed, point3D_ids = observed_point3D_ids(image)
+    point3D_ids = point3D_ids.tolist()
+    keep = [k for k, point3D_id in enumerate(point3D_ids) if point3D_id in well_seen]
+    idxs = observed[keep]
+    if len(idxs) < config.abs_pose_min_num_inliers:
+        return False
+    last = session.focal_evidence.get(image_id)
+    ratio = config.focal_revisit_evidence_ratio
+    if last is not None and ratio > 1 and len(idxs) < ratio * last:
+        return False
+    session.focal_evidence[image_id] = len(idxs)
+    focal = camera.mean_focal_length()
+    centre = np.array([camera.principal_point_x, camera.principal_point_y])
+    # Undistorted pixels at the current focal: P3.5P is a pinhole model.
+    normalised = camera.cam_from_img(session.keypoints(image_id)[idxs])
+    undistorted = focal * normalised + centre
+    xyz = np.array([well_seen[point3D_ids[k]] for k in keep])
+    # The observations passed bundle adjustment and filtering: nearly all are inliers.
+    options = dataclasses.replace(ransac_options(config, camera, image_id), max_iterations=200)
+    estimate = estimate_pose_focal(undistorted, xyz, centre, max_error=config.abs_pose_max_error, options=options)
+    if estimate is None or estimate.num_inliers < config.abs_pose_min_num_inliers:
+        return False
+    inliers = np.asarray(estimate.inlier_mask, dtype=bool)
+    sigma = relative_focal_sigma(
+        undistorted[inliers], xyz[inliers], estimate.cam_from_world, estimate.focal_length, centre
+    )
+    session.focal_sigma_ratio[image_id] = sigma
+    change = estimate.focal_length / focal - 1.0
+    if not (sigma <= config.focal_weak_sigma and abs(change) > max(config.focal_revisit_min_change, 3 * sigma)):
+        return False
+    params = np.array(camera.params, dtype=np.float64)
+    params[list(camera.focal_length_idxs())] = estimate.focal_length
+    camera.params = params
+    rec.frames[image.frame_id].set_cam_from_world(image.camera_id, estimate.cam_from_world)
+    logger.info(
+        "focal of %s reset %.1f -> %.1f (%+.1f %%, sigma %.1f %%, %d/%d inliers)",
+        image.name,
+        focal,
+        estimate.focal_length,
+        100 * change,
+        100 * sigma,
+        estimate.num_inliers,
+        len(idxs),
+    )
+    return True
