@@ -148,6 +148,38 @@ def prior_focal_length(
     return float(database_camera.mean_focal_length())
 
 
+def _bound_intrinsics(
+    problem: pyceres.Problem,
+    camera: pycolmap.Camera,
+    config: MapperConfig,
+    focal_idxs: Sequence[int],
+    extra_idxs: Sequence[int],
+) -> None:
+    """Bound the refined focal entries to the plausible range and the distortion entries to
+    ``±max_extra_param``, after clipping their values into those bounds."""
+    params = camera.params
+    size = max(camera.width, camera.height)
+    values = np.array(params)
+    lower, upper = config.min_focal_ratio * size, config.max_focal_ratio * size
+    clipped = False
+    for idx in focal_idxs:
+        if not lower <= values[idx] <= upper:
+            values[idx] = min(max(values[idx], lower), upper)
+            clipped = True
+    for idx in extra_idxs:
+        if abs(values[idx]) > config.max_extra_param:
+            values[idx] = math.copysign(config.max_extra_param, values[idx])
+            clipped = True
+    if clipped:
+        camera.params = values
+    for idx in focal_idxs:
+        problem.set_parameter_lower_bound(params, idx, lower)
+        problem.set_parameter_upper_bound(params, idx, upper)
+    for idx in extra_idxs:
+        problem.set_parameter_lower_bound(params, idx, -config.max_extra_param)
+        problem.set_parameter_upper_bound(params, idx, config.max_extra_param)
+
+
 def add_intrinsics_priors(
     problem: pyceres.Problem,
     rec: pycolmap.Reconstruction,
@@ -192,29 +224,7 @@ def add_intrinsics_priors(
             manifold = pyceres.SubsetManifold(len(params), sorted(constant))
             problem.set_manifold(params, manifold)
             report.manifolds.append(manifold)
-        size = max(camera.width, camera.height)
-        values = np.array(params)
-        lower, upper = config.min_focal_ratio * size, config.max_focal_ratio * size
-        clipped = False
-        for idx in focal_idxs:
-            if idx in constant:
-                continue
-            if not lower <= values[idx] <= upper:
-                values[idx] = min(max(values[idx], lower), upper)
-                clipped = True
-        for idx in extra:
-            if abs(values[idx]) > config.max_extra_param:
-                values[idx] = math.copysign(config.max_extra_param, values[idx])
-                clipped = True
-        if clipped:
-            camera.params = values
-        for idx in focal_idxs:
-            if idx not in constant:
-                problem.set_parameter_lower_bound(params, idx, lower)
-                problem.set_parameter_upper_bound(params, idx, upper)
-        for idx in extra:
-            problem.set_parameter_lower_bound(params, idx, -config.max_extra_param)
-            problem.set_parameter_upper_bound(params, idx, config.max_extra_param)
+        _bound_intrinsics(problem, camera, config, [i for i in focal_idxs if i not in constant], extra)
         database_camera = None
         if database_cache is not None and database_cache.exists_camera(camera_id):
             database_camera = database_cache.camera(camera_id)
