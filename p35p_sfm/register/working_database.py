@@ -153,6 +153,22 @@ def _copy_model_geometries(source: pycolmap.Database, db: pycolmap.Database, mod
     return count
 
 
+def _no_features_reason(
+    rec: pycolmap.Reconstruction, missing: list[int], has_database: bool, model_image_dir: Path | None
+) -> str:
+    """Why none of the model images got features (``missing``: all of them), for the error."""
+    absent = [
+        rec.images[i].name
+        for i in missing
+        if model_image_dir is not None and not (Path(model_image_dir) / rec.images[i].name).is_file()
+    ]
+    if not has_database and model_image_dir is None:
+        return "give the model's database or its image folder"
+    if absent:
+        return f"{len(absent)} of the model's {len(missing)} images are not in {model_image_dir} (e.g. {absent[0]})"
+    return "neither the database nor the image folder provided them"
+
+
 def build_working_database(
     rec: pycolmap.Reconstruction,
     database_path: Path | None,
@@ -200,20 +216,7 @@ def build_working_database(
                 hint,
             )
         if not found:
-            absent = [
-                rec.images[i].name
-                for i in missing
-                if model_image_dir is not None and not (Path(model_image_dir) / rec.images[i].name).is_file()
-            ]
-            if source is None and model_image_dir is None:
-                reason = "give the model's database or its image folder"
-            elif absent:
-                reason = (
-                    f"{len(absent)} of the model's {len(image_ids)} images are not in {model_image_dir} "
-                    f"(e.g. {absent[0]})"
-                )
-            else:
-                reason = "neither the database nor the image folder provided them"
+            reason = _no_features_reason(rec, missing, source is not None, model_image_dir)
             raise PipelineError(f"no features for any model image: {reason}")
         with pycolmap.Database.open(working) as db:
             _write_model_entities(db, rec, image_ids)
