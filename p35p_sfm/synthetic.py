@@ -245,6 +245,35 @@ def _fundamental(rec: pycolmap.Reconstruction, image_id1: int, image_id2: int) -
     return np.linalg.inv(k2).T @ cross @ cam2_from_cam1.rotation.matrix() @ np.linalg.inv(k1)
 
 
+def _write_scene_matches(
+    database: pycolmap.Database,
+    rec: pycolmap.Reconstruction,
+    rng: np.random.Generator,
+    outlier_ratio: float,
+    num_groups: int,
+    min_num_matches: int,
+) -> None:
+    """Replace the database's matches with verified matches of every pair in one group (see
+    :func:`synthesize_scene_database`), ``outlier_ratio`` of them wrong, and its fundamental matrix."""
+    database.clear_matches()
+    database.clear_two_view_geometries()
+    image_ids = sorted(rec.images)
+    group = {image_id: k * num_groups // len(image_ids) for k, image_id in enumerate(image_ids)}
+    for i, image_id1 in enumerate(image_ids):
+        for image_id2 in image_ids[i + 1 :]:
+            if group[image_id1] != group[image_id2]:
+                continue
+            matches, num_true = _scene_matches(rec, image_id1, image_id2, outlier_ratio, rng)
+            if num_true < min_num_matches:
+                continue
+            database.write_matches(image_id1, image_id2, matches)
+            geometry = pycolmap.TwoViewGeometry()
+            geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+            geometry.F = _fundamental(rec, image_id1, image_id2)
+            geometry.inlier_matches = matches
+            database.write_two_view_geometry(image_id1, image_id2, geometry)
+
+
 def synthesize_scene_database(
     database_path: Path,
     *,
@@ -311,23 +340,8 @@ def synthesize_scene_database(
             xy = points2D_xy(image)
             keypoints[:, :2] = xy + rng.normal(0.0, noise_px, xy.shape)
             database.update_keypoints(image_id, keypoints.astype(np.float32))
-        database.clear_matches()
-        database.clear_two_view_geometries()
-        image_ids = sorted(rec.images)
-        group = {image_id: k * num_groups // num_images for k, image_id in enumerate(image_ids)}
-        for i, image_id1 in enumerate(image_ids):
-            for image_id2 in image_ids[i + 1 :]:
-                if group[image_id1] != group[image_id2]:
-                    continue
-                matches, num_true = _scene_matches(rec, image_id1, image_id2, outlier_ratio, rng)
-                if num_true < min_num_matches:
-                    continue
-                database.write_matches(image_id1, image_id2, matches)
-                geometry = pycolmap.TwoViewGeometry()
-                geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
-                geometry.F = _fundamental(rec, image_id1, image_id2)
-                geometry.inlier_matches = matches
-                database.write_two_view_geometry(image_id1, image_id2, geometry)
+        _write_scene_matches(database, rec, rng, outlier_ratio, num_groups, min_num_matches)
+    image_ids = sorted(rec.images)
     logger.info(
         "synthetic database %s: %d images, %d points, focal factors %s",
         database_path,
