@@ -50,6 +50,49 @@ def _exact_scale(*arrays: np.ndarray) -> int:
     return int(np.frexp(largest)[1]) if 0.0 < largest < math.inf else 0
 
 
+def _inlier_set_violations(
+    R: np.ndarray, t: np.ndarray, focal: float, x_in: np.ndarray, X_in: np.ndarray, max_error: float
+) -> list[Violation]:
+    """What is wrong with the inliers of an estimate (principal-point-centred pixels ``x_in``,
+    points ``X_in``): behind the camera or beyond ``max_error``, or too few or collinear."""
+    found = []
+    e = _exact_scale(X_in, t)
+    with np.errstate(all="ignore"):
+        Xc = np.ldexp(X_in, -e) @ R.T + np.ldexp(t, -e)
+        error = np.linalg.norm(focal * Xc[:, :2] / Xc[:, 2:3] - x_in, axis=1)
+    # Rounding of the native normalisation: relative to the coordinates' magnitude.
+    tolerance = max_error * (1 + 1e-6) + 1e-9 * np.abs(x_in).max(initial=1.0)
+    if not (np.all(Xc[:, 2] > 0) and np.all(error <= tolerance)):
+        found.append(
+            Violation(
+                "inlier_violation",
+                {
+                    "what": "depth/error",
+                    "min_depth": float(Xc[:, 2].min(initial=math.inf)),
+                    "max_error": float(error.max(initial=0)),
+                    "threshold": max_error,
+                },
+            )
+        )
+    distinct = np.unique(X_in, axis=0)
+    scaled = np.ldexp(distinct, -_exact_scale(distinct))
+    centred = scaled - scaled.mean(axis=0)
+    spread = np.linalg.svd(centred, compute_uv=False)
+    if len(distinct) < 4 or not spread[1] > COLLINEAR_SPREAD * spread[0]:
+        found.append(
+            Violation(
+                "degenerate_model",
+                {
+                    "distinct_points": len(distinct),
+                    "spread": [float(v) for v in spread],
+                    "focal": focal,
+                    "num_inliers": len(X_in),
+                },
+            )
+        )
+    return found
+
+
 def estimate_violations(
     R: np.ndarray,
     t: np.ndarray,
@@ -96,41 +139,7 @@ def estimate_violations(
             )
         )
         return found
-    e = _exact_scale(X[mask], t)
-    with np.errstate(all="ignore"):
-        Xc = np.ldexp(X[mask], -e) @ R.T + np.ldexp(t, -e)
-        error = np.linalg.norm(focal * Xc[:, :2] / Xc[:, 2:3] - x[mask], axis=1)
-    # Rounding of the native normalisation: relative to the coordinates' magnitude.
-    tolerance = max_error * (1 + 1e-6) + 1e-9 * np.abs(x[mask]).max(initial=1.0)
-    if not (np.all(Xc[:, 2] > 0) and np.all(error <= tolerance)):
-        found.append(
-            Violation(
-                "inlier_violation",
-                {
-                    "what": "depth/error",
-                    "min_depth": float(Xc[:, 2].min(initial=math.inf)),
-                    "max_error": float(error.max(initial=0)),
-                    "threshold": max_error,
-                },
-            )
-        )
-    distinct = np.unique(X[mask], axis=0)
-    scaled = np.ldexp(distinct, -_exact_scale(distinct))
-    centred = scaled - scaled.mean(axis=0)
-    spread = np.linalg.svd(centred, compute_uv=False)
-    if len(distinct) < 4 or not spread[1] > COLLINEAR_SPREAD * spread[0]:
-        found.append(
-            Violation(
-                "degenerate_model",
-                {
-                    "distinct_points": len(distinct),
-                    "spread": [float(v) for v in spread],
-                    "focal": focal,
-                    "num_inliers": num_inliers,
-                },
-            )
-        )
-    return found
+    return found + _inlier_set_violations(R, t, focal, x[mask], X[mask], max_error)
 
 
 def assert_valid_estimate(
