@@ -317,10 +317,32 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace], None]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``p35p-sfm`` argument parser, one sub-command per entry of ``_COMMANDS``."""
+def _add_view_arguments(view: argparse.ArgumentParser) -> None:
+    """The arguments of ``view``: a COLMAP model into a rerun recording."""
     from .viz.options import RerunConfig
 
+    view.add_argument("model_dir", type=Path, help="COLMAP model (cameras/images/points3D)")
+    view.add_argument("--rrd", type=Path, required=True, metavar="FILE.rrd", help="recording to write")
+    view.add_argument("--images", type=Path, metavar="DIR", help="image directory (pictures in the recording)")
+    view.add_argument(
+        "--max-points",
+        type=int,
+        default=RerunConfig.max_points,
+        metavar="N",
+        help="3D points kept, a random subset beyond (default %(default)s)",
+    )
+    view.add_argument(
+        "--image-max-size",
+        type=int,
+        default=RerunConfig.image_max_size,
+        metavar="PX",
+        help="longest side of the image copies, 0: full size (default %(default)s)",
+    )
+    view.add_argument("--spawn", action="store_true", help="also open a rerun viewer")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``p35p-sfm`` argument parser, one sub-command per entry of ``_COMMANDS``."""
     parser = argparse.ArgumentParser(
         prog="p35p-sfm", description="Structure from motion for photos of unknown focal length."
     )
@@ -366,25 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--picture", type=Path, metavar="PNG", help="draw camera centres and focal errors here")
     ev.add_argument("--json", type=Path, metavar="OUT", help="also write the evaluation as JSON")
 
-    view = sub.add_parser("view", help="turn a COLMAP model into a rerun recording")
-    view.add_argument("model_dir", type=Path, help="COLMAP model (cameras/images/points3D)")
-    view.add_argument("--rrd", type=Path, required=True, metavar="FILE.rrd", help="recording to write")
-    view.add_argument("--images", type=Path, metavar="DIR", help="image directory (pictures in the recording)")
-    view.add_argument(
-        "--max-points",
-        type=int,
-        default=RerunConfig.max_points,
-        metavar="N",
-        help="3D points kept, a random subset beyond (default %(default)s)",
-    )
-    view.add_argument(
-        "--image-max-size",
-        type=int,
-        default=RerunConfig.image_max_size,
-        metavar="PX",
-        help="longest side of the image copies, 0: full size (default %(default)s)",
-    )
-    view.add_argument("--spawn", action="store_true", help="also open a rerun viewer")
+    _add_view_arguments(sub.add_parser("view", help="turn a COLMAP model into a rerun recording"))
 
     feat = sub.add_parser("features", help="this step alone: images → SIFT features in a database")
     feat.add_argument("image_dir", type=Path, help="folder of images")
