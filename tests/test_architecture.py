@@ -152,3 +152,19 @@ def test_every_lazy_export_is_what_it_promises_after_its_module_is_imported() ->
     for name in p35p_sfm.__all__:
         importlib.import_module(getattr(p35p_sfm, name).__module__)
         assert not isinstance(getattr(p35p_sfm, name), types.ModuleType), f"p35p_sfm.{name} is a module"
+
+
+#: Longest function (decorators and docstring included) the package may hold.
+MAX_FUNCTION_LINES = 80
+
+
+def test_no_function_is_longer_than_80_lines() -> None:
+    long = [
+        f"{path.relative_to(PACKAGE)}:{node.lineno} {node.name} ({length} lines)"
+        for path in sorted(PACKAGE.rglob("*.py"))
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+        and (length := node.end_lineno - min([node.lineno, *(d.lineno for d in node.decorator_list)]) + 1)
+        > MAX_FUNCTION_LINES
+    ]
+    assert not long, "split these along their steps:\n" + "\n".join(long)
