@@ -14,7 +14,7 @@ import pytest
 from p35p_sfm.geometry import relative_focal_sigma
 from p35p_sfm.mapper import MapperConfig, MappingSession, run_mapper
 from p35p_sfm.mapper.bundle import refine_globally
-from p35p_sfm.mapper.initial_pair import InitOutcome, _find_initial_pair, _initialize, pair_fixes_focals
+from p35p_sfm.mapper.initial_pair import InitOutcome, find_initial_pair, initialize_model, pair_fixes_focals
 from p35p_sfm.mapper.registration import revisit_focals
 from p35p_sfm.synthetic import synthesize_scene_database
 
@@ -63,13 +63,13 @@ def test_a_planar_pair_is_not_chosen_to_calibrate_two_unknown_focals(planar_and_
     assert {first1, first2} <= planar_ids
     assert not pair_fixes_focals(session, first1, first2)
 
-    image_id1, image_id2, _ = _find_initial_pair(session)
+    image_id1, image_id2, _ = find_initial_pair(session)
     assert not {image_id1, image_id2} & planar_ids
     assert pair_fixes_focals(session, image_id1, image_id2)
     session.end_model(discard=True)
     # With the check off (as before it existed), the model starts on the plane.
     unchecked = _session(database, MapperConfig(init_max_homography_ratio=100.0))
-    assert set(_find_initial_pair(unchecked)[:2]) <= planar_ids
+    assert set(find_initial_pair(unchecked)[:2]) <= planar_ids
     unchecked.end_model(discard=True)
 
 
@@ -78,7 +78,7 @@ def test_a_planar_pair_is_the_last_resort(planar_and_general, tmp_path: Path) ->
     planar_db = tmp_path / "planar.db"
     synthesize_scene_database(planar_db, num_images=5, num_points3D=500, planar=True, seed=3)
     session = _session(planar_db, MapperConfig(init_num_relaxations=1))
-    found = _find_initial_pair(session)
+    found = find_initial_pair(session)
     assert found is not None
     assert not pair_fixes_focals(session, found[0], found[1])
     session.end_model(discard=True)
@@ -94,11 +94,11 @@ def test_a_pair_that_keeps_fewer_points_than_its_inliers_is_passed_over(tmp_path
     # 350 inliers fall under the angle (294 points kept), none of them at the default 16°.
     strict = MapperConfig(init_min_tri_angle=70.0, init_min_num_inliers=300, init_num_relaxations=0)
     session = _session(database, strict)
-    assert _initialize(session) is InitOutcome.PAIR_FAILED
+    assert initialize_model(session) is InitOutcome.PAIR_FAILED
     assert 0 < session.reconstruction.num_points3D() < 300
     session.end_model(discard=True)
     session = _session(database, dataclasses.replace(strict, init_min_num_inliers=250))
-    assert _initialize(session) is InitOutcome.INITIALIZED
+    assert initialize_model(session) is InitOutcome.INITIALIZED
     session.end_model(discard=True)
     models = run_mapper(database, None, dataclasses.replace(strict, init_num_relaxations=1))
     assert len(models) == 1 and models[0].num_reg_images() == 6
@@ -152,13 +152,13 @@ def test_a_focal_registered_wrong_is_reset_once_the_model_has_grown(mapped_scene
     refinement.refine_focal_length = refinement.refine_extra_params = False
     answer = pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, camera, estimation, refinement)
     model.frames[image.frame_id].set_cam_from_world(image.camera_id, answer["cam_from_world"])
-    session.focal_sigma = {i: 0.001 for i in model.reg_image_ids()}
-    session.focal_sigma[image_id] = 0.2  # registered weak
+    session.focal_sigma_ratio = {i: 0.001 for i in model.reg_image_ids()}
+    session.focal_sigma_ratio[image_id] = 0.2  # registered weak
 
     reset = revisit_focals(session)
     assert reset == [image_id]
     assert camera.focal_length == pytest.approx(true_focal, rel=0.02)
-    assert session.focal_sigma[image_id] <= config.focal_weak_sigma  # released: no longer held
+    assert session.focal_sigma_ratio[image_id] <= config.focal_weak_sigma  # released: no longer held
     refine_globally(session)
     assert model.cameras[image.camera_id].focal_length == pytest.approx(true_focal, rel=0.01)
     session.end_model()
@@ -171,7 +171,7 @@ def test_revisiting_a_right_model_changes_nothing(mapped_scene) -> None:
         cache = pycolmap.DatabaseCache.create(db, pycolmap.DatabaseCacheOptions())
     session = MappingSession(cache, config)
     session.begin_model(model)
-    session.focal_sigma = {i: 0.2 for i in model.reg_image_ids()}
+    session.focal_sigma_ratio = {i: 0.2 for i in model.reg_image_ids()}
     before = {i: model.cameras[model.images[i].camera_id].focal_length for i in model.reg_image_ids()}
     assert revisit_focals(session) == []
     assert before == {i: model.cameras[model.images[i].camera_id].focal_length for i in model.reg_image_ids()}
@@ -196,7 +196,7 @@ def test_an_image_is_re_estimated_again_only_on_new_evidence(mapped_scene, monke
             cache = pycolmap.DatabaseCache.create(db, pycolmap.DatabaseCacheOptions())
         session = MappingSession(cache, dataclasses.replace(config, focal_revisit_evidence_ratio=ratio))
         session.begin_model(model)
-        session.focal_sigma = {i: 0.2 for i in model.reg_image_ids()}
+        session.focal_sigma_ratio = {i: 0.2 for i in model.reg_image_ids()}
         estimated.clear()
         revisit_focals(session)
         assert len(estimated) == 8  # first time: every image

@@ -19,8 +19,8 @@ import pycolmap
 
 from ..geometry import estimate_pose_focal
 from .bundle import adjust_global_bundle
-from .options import MapperConfig, _triangulation_options
-from .registration import RegistrationResult, _focal_is_trusted, _notify_registered, _ransac_options, _set_focal
+from .options import MapperConfig, triangulator_options
+from .registration import RegistrationResult, focal_is_trusted, notify_registered, ransac_options, set_focal
 from .session import MappingSession
 
 logger = logging.getLogger(__name__)
@@ -48,7 +48,7 @@ def _centred_keypoints(session: MappingSession, image_id: int) -> np.ndarray:
     return session.keypoints(image_id) - np.array([camera.principal_point_x, camera.principal_point_y])
 
 
-def _essential_focal(F: np.ndarray, focal1: float, min_focal2: float, max_focal2: float) -> float:
+def essential_focal(F: np.ndarray, focal1: float, min_focal2: float, max_focal2: float) -> float:
     """The focal of image 2 that makes ``K2ᵀ F K1`` closest to an essential matrix, in a range.
 
     ``F`` maps principal-point-centred pixels. With ``E = diag(f, f, 1) M``, ``M = F K1`` of
@@ -114,7 +114,7 @@ def _view_cost(config: MapperConfig, view: _ScoringView, points3D: np.ndarray) -
     if valid.sum() < config.abs_pose_min_num_inliers:
         return threshold2
     options = dataclasses.replace(
-        _ransac_options(config, view.camera, config.seed + view.image_id), max_iterations=_SCORING_VIEW_ITERATIONS
+        ransac_options(config, view.camera, view.image_id), max_iterations=_SCORING_VIEW_ITERATIONS
     )
     estimate = estimate_pose_focal(
         view.points2D[valid], points3D[valid], (0.0, 0.0), max_error=config.init_max_error, options=options
@@ -190,10 +190,6 @@ def _grid_search(cost, dims: int, low: float, high: float, steps: int) -> tuple[
     return best[1], best[2]
 
 
-#: A pair is planar (F meaningless) when a homography explains this share of the F inliers.
-_PLANAR_INLIER_RATIO = 0.8
-
-
 @dataclass
 class _TwoViewModels:
     """F and H of a pair's verified matches (principal-point-centred pixels)."""
@@ -249,7 +245,7 @@ def pair_fixes_focals(session: MappingSession, image_id1: int, image_id2: int) -
     camera2 = rec.cameras[rec.images[image_id2].camera_id]
     if camera1.camera_id == camera2.camera_id:
         return True
-    if _focal_is_trusted(session, camera1) or _focal_is_trusted(session, camera2):
+    if focal_is_trusted(session, camera1) or focal_is_trusted(session, camera2):
         return True
     models = _two_view_models(session, image_id1, image_id2)
     if models is None:
@@ -280,97 +276,124 @@ def calibrate_initial_pair(
         trusted, the two-view geometry fails or no other image shares enough
         tracks with the pair.
     """
-    config = session.config
     rec = session.reconstruction
     camera1 = rec.cameras[rec.images[image_id1].camera_id]
     camera2 = rec.cameras[rec.images[image_id2].camera_id]
-    free1 = not _focal_is_trusted(session, camera1)
-    free2 = not _focal_is_trusted(session, camera2)
+    free1 = not focal_is_trusted(session, camera1)
+    free2 = not focal_is_trusted(session, camera2)
     if not (free1 or free2):
         return None
     models = _two_view_models(session, image_id1, image_id2)
     if models is None:
         return None
-    fundamental, homography = models.fundamental, models.homography
-    planar = models.homography_ratio >= _PLANAR_INLIER_RATIO
-    inliers = np.asarray((homography if planar else fundamental)["inlier_mask"], dtype=bool)
-    matches, x1, x2 = models.matches[inliers], models.x1[inliers], models.x2[inliers]
+    planar = models.homography_ratio >= session.config.init_max_homography_ratio
+    inliers = np.asarray((models.homography if planar else models.fundamental)["inlier_mask"], dtype=bool)
     # A plane leaves one more focal free after three views: it takes a fourth to judge.
-    views = _scoring_views(session, image_id1, image_id2, matches[:, 0], count=2)
+    views = _scoring_views(session, image_id1, image_id2, models.matches[inliers][:, 0], count=2)
     if not views or (planar and len(views) < 2):
         return None
-
-    size1 = max(camera1.width, camera1.height)
-    size2 = max(camera2.width, camera2.height)
-    shared = camera1.camera_id == camera2.camera_id
-    two_free = free1 and free2 and not shared and planar
-
-    def focals(coords: np.ndarray) -> tuple[float, float]:
-        """Candidate focal pair at search coordinates (log focal ratios of the free images)."""
-        if two_free:
-            return size1 * math.exp(coords[0]), size2 * math.exp(coords[1])
-        f = math.exp(coords[0])
-        if shared:  # one camera for both images (single-camera mode): one focal
-            return size1 * f, size1 * f
-        if not free1:
-            return camera1.mean_focal_length(), size2 * f
-        if not free2:
-            return size1 * f, camera2.mean_focal_length()
-        return size1 * f, _essential_focal(
-            fundamental["F"], size1 * f, config.min_focal_ratio * size2, config.max_focal_ratio * size2
-        )
-
-    voters = np.linspace(0, len(x1) - 1, min(len(x1), _POSE_VOTERS)).astype(int)
-
-    def poses(f1: float, f2: float) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Relative poses (R, t) the two-view geometry allows for these focal lengths."""
-        n1, n2 = x1[voters] / f1, x2[voters] / f2
-        if not planar:
-            E = np.diag([f2, f2, 1.0]) @ fundamental["F"] @ np.diag([f1, f1, 1.0])
-            return [_relative_pose(E, n1, n2)]
-        # A plane leaves two decompositions with the points in front; the views decide.
-        normalised = np.diag([1 / f2, 1 / f2, 1.0]) @ homography["H"] @ np.diag([f1, f1, 1.0])
-        _, rotations, translations, _ = cv2.decomposeHomographyMat(normalised, np.eye(3))
-        candidates = [(r, t.ravel()) for r, t in zip(rotations, translations)]
-        in_front = [np.isfinite(_triangulate_midpoint(r, t, n1, n2)[:, 0]).sum() for r, t in candidates]
-        return [c for c, n in zip(candidates, in_front) if n >= 0.9 * max(in_front)]
-
-    def cost(coords: np.ndarray) -> tuple[float, tuple[np.ndarray, np.ndarray]]:
-        f1, f2 = focals(coords)
-        best = None
-        for rotation, translation in poses(f1, f2):
-            total = 0.0
-            for view in views:
-                points = _triangulate_midpoint(rotation, translation, x1[view.rows] / f1, x2[view.rows] / f2)
-                total += _view_cost(config, view, points)
-            if best is None or total < best[0]:
-                best = (total, (rotation, translation))
-        return best
-
-    coords, (rotation, translation) = _grid_search(
-        cost,
-        2 if two_free else 1,
-        math.log(config.init_focal_search_min_ratio),
-        math.log(config.init_focal_search_max_ratio),
-        config.init_focal_search_steps if not two_free else (config.init_focal_search_steps + 1) // 2 + 3,
-    )
-    f1, f2 = focals(coords)
+    search = _FocalSearch(session.config, camera1, camera2, free1, free2, models, inliers, planar, views)
+    f1, f2, rotation, translation = search.run()
     logger.info(
         "initial pair focal lengths %.1f, %.1f (x max(w,h): %.2f, %.2f)%s, judged by images %s",
         f1,
         f2,
-        f1 / size1,
-        f2 / size2,
+        f1 / search.size1,
+        f2 / search.size2,
         " on a plane" if planar else "",
         [v.image_id for v in views],
     )
     return f1, f2, pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), translation)
 
 
+class _FocalSearch:
+    """The grid search of :func:`calibrate_initial_pair`: candidate focal pairs, the relative
+    poses each allows, and their cost in the scoring views."""
+
+    def __init__(
+        self,
+        config: MapperConfig,
+        camera1: pycolmap.Camera,
+        camera2: pycolmap.Camera,
+        free1: bool,
+        free2: bool,
+        models: _TwoViewModels,
+        inliers: np.ndarray,
+        planar: bool,
+        views: list[_ScoringView],
+    ) -> None:
+        self.config, self.camera1, self.camera2 = config, camera1, camera2
+        self.free1, self.free2, self.planar, self.views = free1, free2, planar, views
+        self.fundamental, self.homography = models.fundamental, models.homography
+        self.x1, self.x2 = models.x1[inliers], models.x2[inliers]
+        self.size1 = max(camera1.width, camera1.height)
+        self.size2 = max(camera2.width, camera2.height)
+        self.shared = camera1.camera_id == camera2.camera_id
+        self.two_free = free1 and free2 and not self.shared and planar
+        # Points in front of both cameras choose between decompositions: a few hundred vote as all would.
+        self.voters = np.linspace(0, len(self.x1) - 1, min(len(self.x1), _POSE_VOTERS)).astype(int)
+
+    def run(self) -> tuple[float, float, np.ndarray, np.ndarray]:
+        """The best focal pair on the grid (refined on a finer one) and its relative pose (R, t)."""
+        config = self.config
+        coords, (rotation, translation) = _grid_search(
+            self.cost,
+            2 if self.two_free else 1,
+            math.log(config.init_focal_search_min_ratio),
+            math.log(config.init_focal_search_max_ratio),
+            config.init_focal_search_steps if not self.two_free else (config.init_focal_search_steps + 1) // 2 + 3,
+        )
+        f1, f2 = self.focals(coords)
+        return f1, f2, rotation, translation
+
+    def focals(self, coords: np.ndarray) -> tuple[float, float]:
+        """Candidate focal pair at search coordinates (log focal ratios of the free images)."""
+        size1, size2 = self.size1, self.size2
+        if self.two_free:
+            return size1 * math.exp(coords[0]), size2 * math.exp(coords[1])
+        f = math.exp(coords[0])
+        if self.shared:  # one camera for both images (single-camera mode): one focal
+            return size1 * f, size1 * f
+        if not self.free1:
+            return self.camera1.mean_focal_length(), size2 * f
+        if not self.free2:
+            return size1 * f, self.camera2.mean_focal_length()
+        config = self.config
+        return size1 * f, essential_focal(
+            self.fundamental["F"], size1 * f, config.min_focal_ratio * size2, config.max_focal_ratio * size2
+        )
+
+    def poses(self, f1: float, f2: float) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Relative poses (R, t) the two-view geometry allows for these focal lengths."""
+        n1, n2 = self.x1[self.voters] / f1, self.x2[self.voters] / f2
+        if not self.planar:
+            E = np.diag([f2, f2, 1.0]) @ self.fundamental["F"] @ np.diag([f1, f1, 1.0])
+            return [_relative_pose(E, n1, n2)]
+        # A plane leaves two decompositions with the points in front; the views decide.
+        normalised = np.diag([1 / f2, 1 / f2, 1.0]) @ self.homography["H"] @ np.diag([f1, f1, 1.0])
+        _, rotations, translations, _ = cv2.decomposeHomographyMat(normalised, np.eye(3))
+        candidates = [(r, t.ravel()) for r, t in zip(rotations, translations)]
+        in_front = [np.isfinite(_triangulate_midpoint(r, t, n1, n2)[:, 0]).sum() for r, t in candidates]
+        return [c for c, n in zip(candidates, in_front) if n >= 0.9 * max(in_front)]
+
+    def cost(self, coords: np.ndarray) -> tuple[float, tuple[np.ndarray, np.ndarray]]:
+        """Summed :func:`_view_cost` of the views for the candidate at ``coords``, with its best pose."""
+        f1, f2 = self.focals(coords)
+        best = None
+        for rotation, translation in self.poses(f1, f2):
+            total = 0.0
+            for view in self.views:
+                points = _triangulate_midpoint(rotation, translation, self.x1[view.rows] / f1, self.x2[view.rows] / f2)
+                total += _view_cost(self.config, view, points)
+            if best is None or total < best[0]:
+                best = (total, (rotation, translation))
+        return best
+
+
 # --------------------------------------------------------------------------- initialisation
 
 
-def _find_initial_pair(session: MappingSession) -> tuple[int, int, pycolmap.Rigid3d] | None:
+def find_initial_pair(session: MappingSession) -> tuple[int, int, pycolmap.Rigid3d] | None:
     """The next untried initial pair, relaxing the requirements when none is left.
 
     A pair that cannot fix its two unknown focal lengths (:func:`pair_fixes_focals`)
@@ -407,7 +430,7 @@ def _find_initial_pair(session: MappingSession) -> tuple[int, int, pycolmap.Rigi
 
 
 class InitOutcome(enum.Enum):
-    """What became of an attempt to start a model (:func:`_initialize`)."""
+    """What became of an attempt to start a model (:func:`initialize_model`)."""
 
     #: The pair is registered, triangulated and adjusted: grow the model from it.
     INITIALIZED = "initialized"
@@ -418,13 +441,14 @@ class InitOutcome(enum.Enum):
     NO_PAIR_LEFT = "no pair left"
 
 
-def _initialize(session: MappingSession) -> InitOutcome:
-    """Register, triangulate and bundle-adjust an initial pair."""
+def initialize_model(session: MappingSession) -> InitOutcome:
+    """Start the session's model: find an initial pair, set its focal lengths
+    (:func:`calibrate_initial_pair`), register, triangulate and bundle-adjust it."""
     config = session.config
     mapper = session.mapper
     rec = session.reconstruction
     options = session.mapper_options
-    pair = _find_initial_pair(session)
+    pair = find_initial_pair(session)
     if pair is None:
         return InitOutcome.NO_PAIR_LEFT
     image_id1, image_id2, cam2_from_cam1 = pair
@@ -432,11 +456,11 @@ def _initialize(session: MappingSession) -> InitOutcome:
     if calibration is not None:
         focal1, focal2, cam2_from_cam1 = calibration
         for image_id, focal in ((image_id1, focal1), (image_id2, focal2)):
-            _set_focal(rec.cameras[rec.images[image_id].camera_id], focal)
+            set_focal(rec.cameras[rec.images[image_id].camera_id], focal)
     # Positional: the binding's keyword names are wrong.
     mapper.register_initial_image_pair(options, image_id1, image_id2, cam2_from_cam1)
     session.mapper_frame_ids = {rec.images[i].frame_id for i in (image_id1, image_id2)}
-    init_tri = _triangulation_options(config, min_angle=options.init_min_tri_angle)
+    init_tri = triangulator_options(config, min_angle=options.init_min_tri_angle)
     for image_id in (image_id1, image_id2):
         mapper.triangulate_image(init_tri, image_id)
     # Two views hardly constrain focal lengths (not at all when the optical axes meet):
@@ -444,9 +468,8 @@ def _initialize(session: MappingSession) -> InitOutcome:
     adjust_global_bundle(session, refine_intrinsics=False)
     rec.normalize()
     mapper.filter_points(options)
-    # A pair that keeps fewer points than the inliers it was chosen for is thin structure
-    # for the next views' focal lengths (fountain-mixed-s2 at 1600 px: 66 points, the
-    # third view registered 45 % short): pass it over while the requirements are strict.
+    # A pair that keeps fewer points than the inliers it was chosen for is thin structure for
+    # the next views' focal lengths (docs/benchmarks.md): pass it over while the requirements are strict.
     min_points = max(config.abs_pose_min_num_inliers, options.init_min_num_inliers)
     if rec.num_reg_frames() < 2 or rec.num_points3D() < min_points:
         logger.info("initial pair %d + %d failed: %d points", image_id1, image_id2, rec.num_points3D())
@@ -454,7 +477,7 @@ def _initialize(session: MappingSession) -> InitOutcome:
     for image_id in (image_id1, image_id2):
         image = rec.images[image_id]
         xy = session.keypoints(image_id)[image.get_observation_point2D_idxs()]
-        _notify_registered(
+        notify_registered(
             session,
             RegistrationResult(
                 image_id=image_id,

@@ -32,8 +32,9 @@ class MapperConfig:
     init_focal_search_min_ratio: float = 0.35  # search range, multiples of max(width, height)
     init_focal_search_max_ratio: float = 6.0
     init_focal_search_steps: int = 15
-    # A pair of two unknown focal lengths whose homography explains this share of its fundamental
-    # matrix's inliers lies on one plane, which cannot fix both: used only when no other pair is left.
+    # A pair whose homography explains this share of its fundamental matrix's inliers lies on one
+    # plane: with two unknown focal lengths (which it cannot fix) used only when no other pair is
+    # left, and its focal lengths are searched from the homography.
     init_max_homography_ratio: float = 0.8
     # Registration of the next images
     abs_pose_max_error: float = 8.0  # pixels, RANSAC inlier threshold
@@ -171,7 +172,8 @@ class MapperConfig:
             raise ValueError("seed must be non-negative")
 
 
-def _mapper_options(config: MapperConfig) -> pycolmap.IncrementalMapperOptions:
+def incremental_mapper_options(config: MapperConfig) -> pycolmap.IncrementalMapperOptions:
+    """pycolmap's ``IncrementalMapper`` options (initial pair, next images, filtering) from ``config``."""
     return pycolmap.IncrementalMapperOptions(
         init_min_num_inliers=config.init_min_num_inliers,
         init_max_error=config.init_max_error,
@@ -193,9 +195,10 @@ def _mapper_options(config: MapperConfig) -> pycolmap.IncrementalMapperOptions:
     )
 
 
-def _triangulation_options(
+def triangulator_options(
     config: MapperConfig, min_angle: float | None = None
 ) -> pycolmap.IncrementalTriangulatorOptions:
+    """pycolmap's triangulator options from ``config``; ``min_angle`` (degrees) replaces ``tri_min_angle``."""
     return pycolmap.IncrementalTriangulatorOptions(
         create_max_angle_error=config.tri_create_max_angle_error,
         continue_max_angle_error=config.tri_continue_max_angle_error,
@@ -210,7 +213,10 @@ def _triangulation_options(
     )
 
 
-def _ba_options(config: MapperConfig, scope: str, *, robust: bool = False) -> pycolmap.BundleAdjustmentOptions:
+def bundle_adjustment_options(
+    config: MapperConfig, scope: Literal["local", "global"], *, robust: bool = False
+) -> pycolmap.BundleAdjustmentOptions:
+    """pycolmap's bundle adjustment options for a local or global adjustment; ``robust``: soft-L1 loss."""
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = config.ba_refine_focal_length
     options.refine_principal_point = config.ba_refine_principal_point

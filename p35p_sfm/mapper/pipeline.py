@@ -10,8 +10,8 @@ from pathlib import Path
 import pycolmap
 
 from ..events import ModelFinished, Observer
-from .bundle import _GrowthSchedule, adjust_local_bundle, refine_globally
-from .initial_pair import InitOutcome, _initialize
+from .bundle import adjust_local_bundle, refine_globally
+from .initial_pair import InitOutcome, initialize_model
 from .options import MapperConfig
 from .registration import register_image, revisit_focals
 from .session import MappingSession, read_keypoints
@@ -20,7 +20,29 @@ from .uncertainty import focal_sigmas
 logger = logging.getLogger(__name__)
 
 
-def _refine_globally(session: MappingSession, *, final: bool) -> None:
+class _GrowthSchedule:
+    """When to run a global bundle adjustment: after relative or absolute growth of the model."""
+
+    def __init__(self, config: MapperConfig, rec: pycolmap.Reconstruction) -> None:
+        self.config = config
+        self.mark(rec)
+
+    def mark(self, rec: pycolmap.Reconstruction) -> None:
+        self.images = rec.num_reg_images()
+        self.points = rec.num_points3D()
+
+    def due(self, rec: pycolmap.Reconstruction) -> bool:
+        c = self.config
+        images, points = rec.num_reg_images(), rec.num_points3D()
+        return (
+            images >= c.ba_global_images_ratio * self.images
+            or images >= c.ba_global_images_freq + self.images
+            or points >= c.ba_global_points_ratio * self.points
+            or points >= c.ba_global_points_freq + self.points
+        )
+
+
+def _revisit_focals_and_refine(session: MappingSession, *, final: bool) -> None:
     """Global refinement, preceded by the focal re-estimates (``focal_revisit``) it continues from.
 
     ``final``: no image was left to register (see :func:`refine_globally`).
@@ -66,7 +88,7 @@ def _grow_model(session: MappingSession) -> None:
             if converged_since_last_registration:
                 break
             # A global refinement may rescue the failed images: retry them once after it.
-            _refine_globally(session, final=True)
+            _revisit_focals_and_refine(session, final=True)
             schedule.mark(rec)
             converged_since_last_registration = True
             epoch += 1
@@ -83,7 +105,7 @@ def _grow_model(session: MappingSession) -> None:
         # (robust, then plain, with the same merging, completion and filtering): the global
         # refinement waits until the model outgrows the bundle.
         if schedule.due(rec) and local.num_images < rec.num_reg_images():
-            _refine_globally(session, final=False)
+            _revisit_focals_and_refine(session, final=False)
             schedule.mark(rec)
             converged_since_last_registration = config.ba_global_growth_function_tolerance == 0
 
@@ -174,7 +196,7 @@ def _reconstruct_one(
     for _ in range(config.init_num_trials):
         rec = pycolmap.Reconstruction()
         session.begin_model(rec)
-        outcome = _initialize(session)
+        outcome = initialize_model(session)
         if outcome is InitOutcome.NO_PAIR_LEFT:
             session.end_model(discard=True)
             return None

@@ -19,7 +19,7 @@ import pycolmap
 
 from ..events import ImageRegistered
 from ..geometry import RansacOptions, estimate_pose_focal, relative_focal_sigma
-from .observations import observed_point3D_ids, point3D_id_lookup
+from .observations import observed_point3D_ids, point3D_id_lookup, points3D_xyz
 from .options import MapperConfig
 from .session import MappingSession
 
@@ -44,13 +44,14 @@ class RegistrationResult:
     num_correspondences: int = 0
     num_inliers: int = 0
     focal_length: float = math.nan
-    focal_sigma: float = math.nan  # σ_f / f of a P3.5P focal (Gauss-Newton, on the inliers)
+    focal_sigma_ratio: float = math.nan  # σ_f / f of a P3.5P focal (Gauss-Newton, on the inliers)
     points2D: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (N, 2) pixels of the 2D-3D matches
-    points3D: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (N, 3) their 3D points, as matched
+    points3D: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (N, 3) their 3D points, before it joined
     inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (N,)
 
 
-def _notify_registered(session: MappingSession, result: RegistrationResult) -> None:
+def notify_registered(session: MappingSession, result: RegistrationResult) -> None:
+    """Send the session's observers :class:`ImageRegistered` for a registered image."""
     session.notify(
         ImageRegistered(
             reconstruction=session.reconstruction,
@@ -117,15 +118,16 @@ def _focal_plan(session: MappingSession, camera: pycolmap.Camera, in_model: bool
     return [True]
 
 
-def _focal_is_trusted(session: MappingSession, camera: pycolmap.Camera) -> bool:
+def focal_is_trusted(session: MappingSession, camera: pycolmap.Camera) -> bool:
     """Whether registration would first try ``camera`` with its focal fixed."""
     return not _focal_plan(session, camera, _camera_in_model(session, camera))[0]
 
 
-def _ransac_options(
-    config: MapperConfig, camera: pycolmap.Camera, seed: int, focal_prior: float = 0.0
+def ransac_options(
+    config: MapperConfig, camera: pycolmap.Camera, image_id: int, focal_prior: float = 0.0
 ) -> RansacOptions:
-    """P3.5P RANSAC options: plausible focal range of ``camera``, iterations capped for the min inlier ratio."""
+    """P3.5P RANSAC options for an image: plausible focal range of ``camera``, iterations capped
+    for the min inlier ratio, and a random stream of its own for each (``config.seed``, image)."""
     size = max(camera.width, camera.height)
     # Enough samples to find a model at the smallest acceptable inlier ratio; more
     # would only be spent on images that are then rejected for their ratio anyway.
@@ -137,7 +139,7 @@ def _ransac_options(
         min_iterations=min(50, max_iterations),
         max_iterations=max_iterations,
         min_num_inliers=config.abs_pose_min_num_inliers,
-        seed=seed,
+        seed=config.seed * 1_000_003 + image_id,
         min_focal=config.min_focal_ratio * size,
         max_focal=config.max_focal_ratio * size,
         focal_prior=focal_prior,
@@ -146,7 +148,7 @@ def _ransac_options(
     )
 
 
-def _set_focal(camera: pycolmap.Camera, focal: float) -> None:
+def set_focal(camera: pycolmap.Camera, focal: float) -> None:
     """Set the focal length and put the principal point at the image centre."""
     params = np.array(camera.params, dtype=np.float64)
     params[list(camera.focal_length_idxs())] = focal
@@ -170,16 +172,16 @@ def _estimate_with_unknown_focal(
         points3D,
         centre,
         max_error=config.abs_pose_max_error,
-        options=_ransac_options(config, camera, config.seed * 1_000_003 + image_id, prior),
+        options=ransac_options(config, camera, image_id, prior),
     )
     if estimate is None:
         return None
     camera.params = params
-    _set_focal(camera, estimate.focal_length)
+    set_focal(camera, estimate.focal_length)
     return estimate.cam_from_world, np.asarray(estimate.inlier_mask, dtype=bool)
 
 
-def _focal_sigma_of(
+def _focal_sigma_ratio_of(
     camera: pycolmap.Camera, points2D: np.ndarray, points3D: np.ndarray, cam_from_world: pycolmap.Rigid3d
 ) -> float:
     """σ_f / f of ``camera``'s focal from a pose fit on these inliers (distortion ignored)."""
@@ -252,16 +254,56 @@ def register_image(session: MappingSession, image_id: int, *, estimate_focal: bo
         return result
 
     point2D_idxs, point3D_ids = find_2d3d_correspondences(session, image_id)
+    points2D = session.keypoints(image_id)[point2D_idxs]
+    points3D = points3D_xyz(rec, point3D_ids)
     result.num_correspondences = len(point2D_idxs)
+    result.points2D, result.points3D = points2D, points3D
     if len(point2D_idxs) < config.abs_pose_min_num_inliers:
         result.reason = f"{len(point2D_idxs)} 2D-3D correspondences < {config.abs_pose_min_num_inliers}"
         return result
-    points2D = session.keypoints(image_id)[point2D_idxs]
-    model_points3D = rec.points3D
-    points3D = np.array([model_points3D[int(i)].xyz for i in point3D_ids])
-    result.points2D, result.points3D = points2D, points3D
-    min_inliers = max(config.abs_pose_min_num_inliers, config.abs_pose_min_inlier_ratio * len(point2D_idxs))
+    found = _estimate_pose(session, camera, image_id, plan, in_model, result)
+    if found is None:
+        return result
+    cam_from_world, inlier_mask = found
 
+    rec.frames[image.frame_id].set_cam_from_world(image.camera_id, cam_from_world)
+    session.observation_manager.register_frame(image.frame_id)
+    if math.isfinite(result.focal_sigma_ratio) or result.estimator == "p35p":
+        session.focal_sigma_ratio[image_id] = (
+            result.focal_sigma_ratio if math.isfinite(result.focal_sigma_ratio) else math.inf
+        )
+    session.focal_evidence.pop(image_id, None)  # a new registration: re-estimated next time
+    _continue_tracks(session, image_id, point2D_idxs[inlier_mask], point3D_ids[inlier_mask])
+    session.mapper.triangulate_image(session.triangulation_options, image_id)
+    result.registered = True
+    notify_registered(session, result)
+    logger.info(
+        "registered %s (%s, %d/%d inliers, focal %.1f ± %.1f %%): %d images, %d points",
+        image.name,
+        result.estimator,
+        result.num_inliers,
+        len(inlier_mask),
+        result.focal_length,
+        100 * result.focal_sigma_ratio,
+        rec.num_reg_images(),
+        rec.num_points3D(),
+    )
+    return result
+
+
+def _estimate_pose(
+    session: MappingSession,
+    camera: pycolmap.Camera,
+    image_id: int,
+    plan: list[bool],
+    in_model: bool,
+    result: RegistrationResult,
+) -> tuple[pycolmap.Rigid3d, np.ndarray] | None:
+    """Try the ``plan``'s estimators (:func:`_focal_plan`) on ``result``'s correspondences until one
+    finds enough inliers; fills ``result`` (its reason on failure, when the camera is restored)."""
+    config = session.config
+    points2D, points3D = result.points2D, result.points3D
+    min_inliers = max(config.abs_pose_min_num_inliers, config.abs_pose_min_inlier_ratio * result.num_correspondences)
     saved_params = np.array(camera.params)
     reasons = []
     for estimate in plan:
@@ -276,39 +318,16 @@ def register_image(session: MappingSession, image_id: int, *, estimate_focal: bo
             result.focal_length = camera.mean_focal_length()
             if result.num_inliers >= min_inliers:
                 if estimate:
-                    result.focal_sigma = _focal_sigma_of(
+                    result.focal_sigma_ratio = _focal_sigma_ratio_of(
                         camera, points2D[inlier_mask], points3D[inlier_mask], cam_from_world
                     )
-                break
+                return found
             reasons.append(f"{result.estimator}: {result.num_inliers} inliers < {min_inliers:.0f}")
         else:
             reasons.append(f"{result.estimator}: no model")
         camera.params = saved_params
-    else:
-        result.reason = "; ".join(reasons)
-        return result
-
-    rec.frames[image.frame_id].set_cam_from_world(image.camera_id, cam_from_world)
-    session.observation_manager.register_frame(image.frame_id)
-    if math.isfinite(result.focal_sigma) or result.estimator == "p35p":
-        session.focal_sigma[image_id] = result.focal_sigma if math.isfinite(result.focal_sigma) else math.inf
-    session.focal_evidence.pop(image_id, None)  # a new registration: re-estimated next time
-    _continue_tracks(session, image_id, point2D_idxs[inlier_mask], point3D_ids[inlier_mask])
-    session.mapper.triangulate_image(session.triangulation_options, image_id)
-    result.registered = True
-    _notify_registered(session, result)
-    logger.info(
-        "registered %s (%s, %d/%d inliers, focal %.1f ± %.1f %%): %d images, %d points",
-        image.name,
-        result.estimator,
-        result.num_inliers,
-        len(inlier_mask),
-        result.focal_length,
-        100 * result.focal_sigma,
-        rec.num_reg_images(),
-        rec.num_points3D(),
-    )
-    return result
+    result.reason = "; ".join(reasons)
+    return None
 
 
 def _continue_tracks(session: MappingSession, image_id: int, point2D_idxs: np.ndarray, point3D_ids: np.ndarray) -> None:
@@ -350,7 +369,6 @@ def revisit_focals(session: MappingSession) -> list[int]:
     Returns:
         The ids of the images whose focal length was reset.
     """
-    config = session.config
     rec = session.reconstruction
     per_camera: dict[int, int] = {}
     for i in rec.reg_image_ids():
@@ -361,55 +379,64 @@ def revisit_focals(session: MappingSession) -> list[int]:
         for point3D_id, point in rec.points3D.items()
         if point.track.length() >= _REVISIT_MIN_TRACK_LENGTH
     }
-    reset = []
-    for image_id in sorted(session.focal_sigma):
-        image = rec.images[image_id]
-        if not image.has_pose or per_camera.get(image.camera_id, 0) != 1:
-            continue
-        camera = rec.cameras[image.camera_id]
-        observed, point3D_ids = observed_point3D_ids(image)
-        point3D_ids = point3D_ids.tolist()
-        keep = [k for k, point3D_id in enumerate(point3D_ids) if point3D_id in well_seen]
-        idxs = observed[keep]
-        if len(idxs) < config.abs_pose_min_num_inliers:
-            continue
-        last = session.focal_evidence.get(image_id)
-        ratio = config.focal_revisit_evidence_ratio
-        if last is not None and ratio > 1 and len(idxs) < ratio * last:
-            continue
-        session.focal_evidence[image_id] = len(idxs)
-        focal = camera.mean_focal_length()
-        centre = np.array([camera.principal_point_x, camera.principal_point_y])
-        # Undistorted pixels at the current focal: P3.5P is a pinhole model.
-        normalised = camera.cam_from_img(session.keypoints(image_id)[idxs])
-        undistorted = focal * normalised + centre
-        xyz = np.array([well_seen[point3D_ids[k]] for k in keep])
-        options = dataclasses.replace(
-            _ransac_options(config, camera, config.seed * 1_000_003 + image_id), max_iterations=_REVISIT_ITERATIONS
-        )
-        estimate = estimate_pose_focal(undistorted, xyz, centre, max_error=config.abs_pose_max_error, options=options)
-        if estimate is None or estimate.num_inliers < config.abs_pose_min_num_inliers:
-            continue
-        inliers = np.asarray(estimate.inlier_mask, dtype=bool)
-        sigma = relative_focal_sigma(
-            undistorted[inliers], xyz[inliers], estimate.cam_from_world, estimate.focal_length, centre
-        )
-        change = estimate.focal_length / focal - 1.0
-        if sigma <= config.focal_weak_sigma and abs(change) > max(config.focal_revisit_min_change, 3 * sigma):
-            params = np.array(camera.params, dtype=np.float64)
-            params[list(camera.focal_length_idxs())] = estimate.focal_length
-            camera.params = params
-            rec.frames[image.frame_id].set_cam_from_world(image.camera_id, estimate.cam_from_world)
-            reset.append(image_id)
-            logger.info(
-                "focal of %s reset %.1f -> %.1f (%+.1f %%, sigma %.1f %%, %d/%d inliers)",
-                image.name,
-                focal,
-                estimate.focal_length,
-                100 * change,
-                100 * sigma,
-                estimate.num_inliers,
-                len(idxs),
-            )
-        session.focal_sigma[image_id] = sigma
-    return reset
+    return [
+        image_id
+        for image_id in sorted(session.focal_sigma_ratio)
+        if rec.images[image_id].has_pose
+        and per_camera.get(rec.images[image_id].camera_id, 0) == 1
+        and _revisit_focal(session, image_id, well_seen)
+    ]
+
+
+def _revisit_focal(session: MappingSession, image_id: int, well_seen: dict[int, np.ndarray]) -> bool:
+    """Re-estimate one image's focal on its observations of ``well_seen`` points (positions by id)
+    when they are enough and grew enough (:func:`revisit_focals`); True when it was reset."""
+    config = session.config
+    rec = session.reconstruction
+    image = rec.images[image_id]
+    camera = rec.cameras[image.camera_id]
+    observed, point3D_ids = observed_point3D_ids(image)
+    point3D_ids = point3D_ids.tolist()
+    keep = [k for k, point3D_id in enumerate(point3D_ids) if point3D_id in well_seen]
+    idxs = observed[keep]
+    if len(idxs) < config.abs_pose_min_num_inliers:
+        return False
+    last = session.focal_evidence.get(image_id)
+    ratio = config.focal_revisit_evidence_ratio
+    if last is not None and ratio > 1 and len(idxs) < ratio * last:
+        return False
+    session.focal_evidence[image_id] = len(idxs)
+    focal = camera.mean_focal_length()
+    centre = np.array([camera.principal_point_x, camera.principal_point_y])
+    # Undistorted pixels at the current focal: P3.5P is a pinhole model.
+    normalised = camera.cam_from_img(session.keypoints(image_id)[idxs])
+    undistorted = focal * normalised + centre
+    xyz = np.array([well_seen[point3D_ids[k]] for k in keep])
+    # The observations passed bundle adjustment and filtering: nearly all are inliers.
+    options = dataclasses.replace(ransac_options(config, camera, image_id), max_iterations=_REVISIT_ITERATIONS)
+    estimate = estimate_pose_focal(undistorted, xyz, centre, max_error=config.abs_pose_max_error, options=options)
+    if estimate is None or estimate.num_inliers < config.abs_pose_min_num_inliers:
+        return False
+    inliers = np.asarray(estimate.inlier_mask, dtype=bool)
+    sigma = relative_focal_sigma(
+        undistorted[inliers], xyz[inliers], estimate.cam_from_world, estimate.focal_length, centre
+    )
+    session.focal_sigma_ratio[image_id] = sigma
+    change = estimate.focal_length / focal - 1.0
+    if not (sigma <= config.focal_weak_sigma and abs(change) > max(config.focal_revisit_min_change, 3 * sigma)):
+        return False
+    params = np.array(camera.params, dtype=np.float64)
+    params[list(camera.focal_length_idxs())] = estimate.focal_length
+    camera.params = params
+    rec.frames[image.frame_id].set_cam_from_world(image.camera_id, estimate.cam_from_world)
+    logger.info(
+        "focal of %s reset %.1f -> %.1f (%+.1f %%, sigma %.1f %%, %d/%d inliers)",
+        image.name,
+        focal,
+        estimate.focal_length,
+        100 * change,
+        100 * sigma,
+        estimate.num_inliers,
+        len(idxs),
+    )
+    return True

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import TracebackType
@@ -42,7 +41,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from ..events import BundleAdjusted, Event, ImageRegistered, ModelFinished
+from ..geometry import rotation_angle_deg
 from ..io import atomic_path
+from ..mapper.observations import observed_xy
 from .options import RerunConfig
 
 logger = logging.getLogger(__name__)
@@ -140,7 +141,7 @@ class _LoggedCamera:
     """What was last logged for a camera, to decide whether it moved since."""
 
     name: str
-    rotation_xyzw: np.ndarray
+    rotation: np.ndarray  # (3, 3), cam_from_world
     center: np.ndarray
     focal: float
 
@@ -277,7 +278,7 @@ class RerunRecorder:
         first_time = image.image_id not in self._logged
         focal = camera.mean_focal_length() if focal is None else focal
         self._logged[image.image_id] = _LoggedCamera(
-            image.name, np.array(cam_from_world.rotation.quat), image.projection_center(), focal
+            image.name, cam_from_world.rotation.matrix(), image.projection_center(), focal
         )
         self.stream.log(focal_entity(image.name), rr.Scalars(focal))
         if not first_time:
@@ -329,8 +330,7 @@ class RerunRecorder:
         moved = 0
         for image, center in zip(images, centers):
             old = self._logged[image.image_id]
-            quat = np.array(image.cam_from_world().rotation.quat)
-            angle = 2.0 * math.degrees(math.acos(min(1.0, abs(float(quat @ old.rotation_xyzw)))))
+            angle = rotation_angle_deg(image.cam_from_world().rotation.matrix(), old.rotation)
             focal = rec.cameras[image.camera_id].mean_focal_length()
             if (
                 angle > ROTATION_TOLERANCE_DEG
@@ -488,7 +488,7 @@ def record_model(
     config = replace(config or RerunConfig(), path=Path(path), points_interval=len(images) + 1)
     with RerunRecorder(config, image_dir) as recorder:
         for step, image in enumerate(images, start=1):
-            xy = np.array([p.xy for p in image.get_observation_points2D()]).reshape(-1, 2)
+            xy = observed_xy(image)
             recorder(
                 ImageRegistered(
                     reconstruction=reconstruction,
