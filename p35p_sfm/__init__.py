@@ -38,7 +38,14 @@ _EXPORTS = {
         "p35p_status",
     )
 }
-_EXPORTS.update({"register_images": ".register", "run_mapper": ".mapper", "reconstruct": ".reconstruct"})
+_EXPORTS.update(
+    {
+        "incremental_mapping": ".dropin",
+        "register_images": ".register",
+        "run_mapper": ".mapper",
+        "reconstruct": ".reconstruct",
+    }
+)
 
 __all__ = sorted(_EXPORTS)
 

@@ -42,6 +42,7 @@ LAYERS: dict[str, tuple[int, int]] = {
     "parallel": (2, 0),
     "config": (3, 0),
     "reconstruct": (4, 0),
+    "dropin": (4, 0),
     "evaluate": (5, 0),
     "plots": (5, 0),
     "viz.rerun_recorder": (5, 0),
@@ -52,6 +53,7 @@ LAYERS: dict[str, tuple[int, int]] = {
     "testing.datasets": (6, 0),
     "testing.registration": (6, 0),
     "testing.reregistration": (6, 1),
+    "testing.foreign_database": (6, 0),
     "cli": (6, 0),
     "": (7, 0),  # the package itself re-exports lazily from every layer
 }

@@ -188,7 +188,13 @@ def adjust_global_bundle(
             ba_config.add_image(data_id.id)
     if len(ba_config.images) < 2:
         return False
-    ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    held_frames = set(reg_frame_ids) & session.held_frame_ids
+    for frame_id in held_frames:
+        ba_config.set_constant_rig_from_world_pose(frame_id)
+    if len(held_frames) < 2:  # two held poses fix the gauge themselves
+        ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    for camera_id in session.held_camera_ids & {rec.images[i].camera_id for i in ba_config.images}:
+        ba_config.set_constant_cam_intrinsics(camera_id)
     options = _ba_options(session.config, "global")
     options.ceres.solver_options.function_tolerance = function_tolerance
     if not refine_intrinsics:
@@ -266,7 +272,8 @@ def refine_globally(session: MappingSession, *, final: bool = True) -> None:
         tolerance = 0.0 if final else config.ba_global_growth_function_tolerance
         if not adjust_global_bundle(session, function_tolerance=tolerance):
             break
-        rec.normalize()
+        if not session.held_frame_ids:  # held poses keep the model's frame
+            rec.normalize()
         filtered = mapper.filter_points(session.mapper_options)
         num_filtered += filtered
         changed = mapper.complete_and_merge_tracks(tri_options) + filtered

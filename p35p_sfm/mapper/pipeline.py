@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 
 import pycolmap
 
+from ..errors import PipelineError
 from ..events import ModelFinished, Observer
 from .bundle import _GrowthSchedule, adjust_local_bundle, refine_globally
 from .initial_pair import InitOutcome, _initialize
@@ -104,6 +105,11 @@ def run_mapper(
     image_dir: Path | None,
     config: MapperConfig,
     observers: Sequence[Observer] = (),
+    *,
+    image_names: Collection[str] | None = None,
+    existing_model: pycolmap.Reconstruction | None = None,
+    fix_existing_frames: bool = False,
+    constant_camera_ids: Collection[int] = (),
 ) -> list[pycolmap.Reconstruction]:
     """Reconstruct the scene in a feature/match database, one model per connected part.
 
@@ -112,30 +118,49 @@ def run_mapper(
         image_dir: where the images are, for point colours (None: no colours).
         config: the mapper's knobs.
         observers: called with :mod:`p35p_sfm.events` as the models grow.
+        image_names: map only these database images (None: all).
+        existing_model: a model of this database (its image ids and names) to continue; it is
+            not modified: its copy grows into the first model.
+        fix_existing_frames: the existing model's poses stay fixed in every adjustment.
+        constant_camera_ids: cameras whose intrinsics stay fixed in every adjustment.
 
     Returns:
         The models in the order they were built (``ModelFinished.model_index``);
-        the first starts from the best initial pair and is usually the largest.
-        A model holds the database images it was built from (all images for
-        the first, those left over for later ones); only its registered images
-        have poses.
+        the first starts from the best initial pair (or the existing model) and is usually
+        the largest. A model holds only its registered images.
+
+    Raises:
+        PipelineError: an existing model whose images are not the database's.
     """
     database_path = Path(database_path)
     if not database_path.is_file():
         raise FileNotFoundError(f"no database at {database_path}")
     pycolmap.set_random_seed(config.seed)
     start = time.perf_counter()
+    names = None if image_names is None else set(image_names)
+    if names is not None and existing_model is not None:
+        names |= {image.name for image in existing_model.images.values()}
     with pycolmap.Database.open(database_path) as database:
-        cache = pycolmap.DatabaseCache.create(
-            database, pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches)
-        )
+        cache_options = pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches)
+        if names is not None:
+            cache_options.image_names = names
+        cache = pycolmap.DatabaseCache.create(database, cache_options)
         keypoints = read_keypoints(database, cache)
     logger.info("database %s: %d images, %d cameras", database_path, cache.num_images(), cache.num_cameras())
     models: list[pycolmap.Reconstruction] = []
     done: set[str] = set()
-    remaining: pycolmap.DatabaseCache | None = cache if cache.num_images() >= 2 else None
+    if existing_model is not None:
+        session = MappingSession(cache, config, observers, keypoints)
+        session.held_camera_ids = set(constant_camera_ids)
+        model = _continue_model(session, existing_model, image_dir, fix_existing_frames)
+        models.append(model)
+        done |= {model.images[i].name for i in model.reg_image_ids()}
+        remaining = _remaining_cache(cache, done, config) if config.multiple_models else None
+    else:
+        remaining = cache if cache.num_images() >= 2 else None
     while remaining is not None and len(models) < config.max_num_models:
         session = MappingSession(remaining, config, observers, keypoints)
+        session.held_camera_ids = set(constant_camera_ids)
         model = _reconstruct_one(session, image_dir, len(models))
         if model is None:
             break
@@ -154,6 +179,43 @@ def run_mapper(
         cache.num_images(),
     )
     return models
+
+
+def _check_model_of_database(model: pycolmap.Reconstruction, cache: pycolmap.DatabaseCache) -> None:
+    """The model's images must be the database's (ids and names), as COLMAP requires to continue."""
+    for image_id in model.reg_image_ids():
+        name = model.images[image_id].name
+        if not cache.exists_image(image_id):
+            raise PipelineError(f"image {name!r} (id {image_id}) of the input model is not in the database")
+        if cache.image(image_id).name != name:
+            raise PipelineError(
+                f"image id {image_id} is {name!r} in the input model but {cache.image(image_id).name!r} in the "
+                "database: the model was not built from this database"
+            )
+
+
+def _finish_model(session: MappingSession, rec: pycolmap.Reconstruction, image_dir: Path | None, index: int) -> None:
+    session.end_model(discard=False)
+    if image_dir is not None and session.config.extract_colors:
+        rec.extract_colors_for_all_images(str(image_dir))
+    session.notify(ModelFinished(rec, index, _focal_sigmas(session, rec)))
+    logger.info("model %d: %d images, %d points", index, rec.num_reg_images(), rec.num_points3D())
+
+
+def _continue_model(
+    session: MappingSession, existing: pycolmap.Reconstruction, image_dir: Path | None, fix_frames: bool
+) -> pycolmap.Reconstruction:
+    """Grow a copy of ``existing`` by the database's other images (model 0)."""
+    _check_model_of_database(existing, session.database_cache)
+    rec = pycolmap.Reconstruction(existing)
+    rec.tear_down()  # unregistered images play no part
+    session.begin_model(rec)
+    if fix_frames:
+        session.held_frame_ids = set(rec.reg_frame_ids())
+    logger.info("continuing a model of %d images, %d points", rec.num_reg_images(), rec.num_points3D())
+    _grow_model(session)
+    _finish_model(session, rec, image_dir, 0)
+    return rec
 
 
 def _focal_sigmas(session: MappingSession, rec: pycolmap.Reconstruction) -> dict[int, float]:
@@ -181,11 +243,7 @@ def _reconstruct_one(
         if outcome is InitOutcome.INITIALIZED:
             _grow_model(session)
             if rec.num_reg_images() >= config.min_model_size:
-                session.end_model(discard=False)
-                if image_dir is not None and config.extract_colors:
-                    rec.extract_colors_for_all_images(str(image_dir))
-                session.notify(ModelFinished(rec, model_index, _focal_sigmas(session, rec)))
-                logger.info("model %d: %d images, %d points", model_index, rec.num_reg_images(), rec.num_points3D())
+                _finish_model(session, rec, image_dir, model_index)
                 return rec
             logger.info("discarding a model of %d images (< %d)", rec.num_reg_images(), config.min_model_size)
         session.end_model(discard=True)
