@@ -306,8 +306,49 @@ def _view_command(args: argparse.Namespace) -> None:
     )
 
 
+def _mapper_command(args: argparse.Namespace) -> None:
+    from .dropin import incremental_mapping, options_from_colmap_flags
+
+    flags = {}
+    tokens = list(args.mapper_flags)
+    while tokens:
+        flag = tokens.pop(0)
+        if not flag.startswith("--Mapper.") or not tokens:
+            raise PipelineError(f"expected --Mapper.KEY VALUE, got {flag!r}")
+        flags[flag[len("--Mapper.") :]] = tokens.pop(0)
+    try:
+        options = options_from_colmap_flags(flags)
+    except ValueError as error:
+        raise PipelineError(str(error)) from None
+    if args.image_list_path is not None:
+        if not args.image_list_path.is_file():
+            raise PipelineError(f"image list not found: {args.image_list_path}")
+        options["image_names"] = [
+            line.strip() for line in args.image_list_path.read_text().splitlines() if line.strip()
+        ]
+    config = config_from_args(args)
+    try:
+        models = incremental_mapping(
+            args.database_path,
+            args.image_path,
+            args.output_path,
+            options,
+            input_path=args.input_path,
+            config=config.mapper,
+        )
+    except ValueError as error:
+        raise PipelineError(str(error)) from None
+    if not models:
+        raise PipelineError(f"no model could be built from {args.database_path}")
+    for index, model in models.items():
+        print(
+            f"model {index}: {model.num_reg_images()} images, {model.num_points3D()} points -> {args.output_path / str(index)}"
+        )
+
+
 _COMMANDS: dict[str, Callable[[argparse.Namespace], None]] = {
     "reconstruct": _reconstruct_command,
+    "mapper": _mapper_command,
     "register": _register_command,
     "demo": _demo_command,
     "evaluate": _evaluate_command,
@@ -330,6 +371,19 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("image_dir", type=Path, help="folder of images")
     rec.add_argument("output_dir", type=Path, help="output folder (database.db, sparse/<k>/, summary.json)")
     rec.add_argument("--database", type=Path, help="use this feature/match database instead of OUT/database.db")
+
+    mapper = sub.add_parser(
+        "mapper",
+        help="map an existing COLMAP database, flags as `colmap mapper` spells them",
+        description="colmap mapper's command line with our mapper: --Mapper.KEY VALUE as COLMAP spells it "
+        "(docs/pycolmap-and-hloc.md lists what each does here); --set mapper.KEY=VALUE for our own settings.",
+    )
+    mapper.add_argument("--database_path", type=Path, required=True, help="COLMAP database (any tool's; only read)")
+    mapper.add_argument("--image_path", type=Path, required=True, help="the images (for point colours)")
+    mapper.add_argument("--output_path", type=Path, required=True, help="models are written to OUTPUT_PATH/<k>/")
+    mapper.add_argument("--input_path", type=Path, help="a model of this database to continue (only read)")
+    mapper.add_argument("--image_list_path", type=Path, help="map only the images named in this file, one a line")
+    add_config_arguments(mapper)
 
     reg = sub.add_parser("register", help="place new photos of unknown focal into an existing model")
     reg.add_argument("model_dir", type=Path, help="COLMAP model directory, binary or text (only read)")
@@ -421,7 +475,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous_sigterm = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
     try:
-        args = build_parser().parse_args(argv)
+        parser = build_parser()
+        # `mapper` takes COLMAP's open set of --Mapper.KEY VALUE flags; they are read by its command.
+        args, extra = parser.parse_known_args(argv)
+        if extra and args.command != "mapper":
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
+        args.mapper_flags = extra
         return run_cli(lambda: _COMMANDS[args.command](args), log_handler=TqdmLogHandler())
     except KeyboardInterrupt as stop:
         print("\ninterrupted; outputs written so far are intact", file=sys.stderr)

@@ -144,11 +144,12 @@ FIELDS: dict[str, tuple[str, Any]] = {
 }
 
 
-def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+def flatten_options(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested options (``todict()`` form) as dotted field → value: ``mapper.init_max_error``."""
     flat: dict[str, Any] = {}
     for key, value in tree.items():
         if isinstance(value, Mapping):
-            flat.update(_flatten(value, f"{prefix}{key}."))
+            flat.update(flatten_options(value, f"{prefix}{key}."))
         else:
             flat[f"{prefix}{key}"] = value
     return flat
@@ -160,20 +161,20 @@ def _pycolmap_options(options: Options) -> tuple[dict[str, Any], set[str]]:
     A dict sets the keys it holds; an ``IncrementalPipelineOptions`` object sets the fields
     that differ from pycolmap's defaults (an object cannot tell a default set on purpose).
     """
-    defaults = _flatten(pycolmap.IncrementalPipelineOptions().todict())
+    defaults = flatten_options(pycolmap.IncrementalPipelineOptions().todict())
     if options is None:
         return defaults, set()
     if isinstance(options, pycolmap.IncrementalPipelineOptions):
-        values = _flatten(options.todict())
+        values = flatten_options(options.todict())
         return values, {key for key, value in values.items() if value != defaults[key]}
     if not isinstance(options, Mapping):
         raise TypeError(f"options must be a dict or pycolmap.IncrementalPipelineOptions, not {type(options).__name__}")
-    given = _flatten(options)
+    given = flatten_options(options)
     unknown = sorted(key for key in given if key not in defaults)
     if unknown:
         raise ValueError(f"unknown IncrementalPipelineOptions field(s): {', '.join(unknown)}")
     try:  # pycolmap checks the types
-        values = _flatten(pycolmap.IncrementalPipelineOptions(dict(options)).todict())
+        values = flatten_options(pycolmap.IncrementalPipelineOptions(dict(options)).todict())
     except (TypeError, ValueError, AttributeError, RuntimeError) as error:
         raise ValueError(f"invalid IncrementalPipelineOptions: {error}") from None
     return values, set(given)
@@ -333,3 +334,73 @@ def write_models(models: list[pycolmap.Reconstruction], output_path: Path) -> li
             path.mkdir(parents=True, exist_ok=True)
             model.write(str(path))
     return targets
+
+
+#: ``colmap mapper`` flags whose name is not the option field's (COLMAP's option manager).
+_COLMAP_FLAG_ALIASES = {"local_ba_min_tri_angle": "mapper.ba_local_min_tri_angle"}
+
+
+def options_from_colmap_flags(flags: Mapping[str, str]) -> dict[str, Any]:
+    """``IncrementalPipelineOptions`` in dict form from ``colmap mapper``'s ``--Mapper.KEY VALUE``
+    flags (``flags``: KEY → VALUE text), spelled as COLMAP spells them: a top-level field, a field
+    of ``mapper``, or ``tri_`` + a field of ``triangulation``.
+
+    Raises:
+        ValueError: a key no field answers to, or a value that is not of the field's type.
+    """
+    defaults = flatten_options(pycolmap.IncrementalPipelineOptions().todict())
+    options: dict[str, Any] = {}
+    for key, text in flags.items():
+        field = _COLMAP_FLAG_ALIASES.get(key)
+        if field is None:
+            candidates = [key, f"mapper.{key}"] + ([f"triangulation.{key[4:]}"] if key.startswith("tri_") else [])
+            field = next((name for name in candidates if name in defaults), None)
+        if field is None:
+            raise ValueError(f"unknown option --Mapper.{key}")
+        node = options
+        *parents, leaf = field.split(".")
+        for parent in parents:
+            node = node.setdefault(parent, {})
+        node[leaf] = _parse_flag(key, text, defaults[field])
+    return options
+
+
+def _parse_flag(key: str, text: str, default: Any) -> Any:
+    """``text`` as a value of ``default``'s type (booleans as COLMAP writes them: 1/0, true/false)."""
+    try:
+        if isinstance(default, bool):
+            lowered = text.strip().lower()
+            if lowered not in ("1", "0", "true", "false"):
+                raise ValueError(text)
+            return lowered in ("1", "true")
+        if isinstance(default, (set, list)):
+            return {int(item) for item in text.split(",") if item.strip()}
+        if isinstance(default, (int, float, str, Path)):
+            return type(default)(text)
+    except ValueError:
+        raise ValueError(f"--Mapper.{key}: cannot read {text!r} as a {type(default).__name__}") from None
+    raise ValueError(f"--Mapper.{key}: options of type {type(default).__name__} cannot be set from the command line")
+
+
+def fields_table() -> str:
+    """The Markdown table of :data:`FIELDS` that docs/pycolmap-and-hloc.md holds (tested)."""
+    defaults = flatten_options(pycolmap.IncrementalPipelineOptions().todict())
+    ours = MapperConfig()
+
+    def text(value: Any) -> str:
+        return {True: "true", False: "false"}[value] if isinstance(value, bool) else str(value)
+
+    rows = ["| field | pycolmap's default | here | ours while left at pycolmap's default |", "|---|---|---|---|"]
+    for key, (kind, target) in FIELDS.items():
+        ours_default = "—"
+        if kind == "config":
+            name = target[0] if isinstance(target, tuple) else target
+            what, ours_default = f"honoured: `mapper.{name}`", text(getattr(ours, name))
+        elif kind == "run":
+            what = f"honoured: {target}"
+        elif kind == "copy":
+            what = f"pycolmap overwrites it from `{target}`: must agree with it"
+        else:
+            what = f"**refused** when set: {target}"
+        rows.append(f"| `{key}` | {text(defaults[key])} | {what} | {ours_default} |")
+    return "\n".join(rows) + "\n"

@@ -221,6 +221,17 @@ def keypoint_counts(database_path: Path) -> dict[str, int]:
         }
 
 
+def holds_keypoints_only(database_path: Path) -> bool:
+    """Whether the database at ``database_path`` has keypoints but no descriptors for any image, as
+    other tools write it (hloc imports no descriptors): it can be mapped, not extended or matched."""
+    if not Path(database_path).is_file():
+        return False
+    with pycolmap.Database.open(database_path) as db:
+        ids = [image.image_id for image in db.read_all_images()]
+        has_keypoints = any(db.exists_keypoints(i) and db.num_keypoints_for_image(i) > 0 for i in ids)
+        return has_keypoints and not any(db.exists_descriptors(i) and db.num_descriptors_for_image(i) > 0 for i in ids)
+
+
 def _drop_focal_priors(database_path: Path) -> None:
     """Reset every camera with a focal prior to the default guess, marked as no prior."""
     factor = pycolmap.ImageReaderOptions().default_focal_length_factor

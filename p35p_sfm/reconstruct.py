@@ -28,7 +28,7 @@ from .config import Config
 from .errors import PipelineError
 from .events import Event, ImageRegistered, ModelFinished, Observer
 from .export import write_model_set
-from .features import Progress, keypoint_counts, list_images
+from .features import Progress, holds_keypoints_only, keypoint_counts, list_images
 from .io import atomic_outputs, json_text, recover_interrupted
 from .mapper import run_mapper
 from .parallel import extract_features_parallel, match_features_parallel, ray_session
@@ -158,26 +158,17 @@ def reconstruct(
     for target in (output_dir / "sparse", output_dir / "summary.json"):
         recover_interrupted(target)  # a previous run killed while writing
     timings: dict[str, float] = {}
-    # One Ray session for both fanned-out steps, ended before the mapper: its start is timed with
-    # the features, its end with the matching.
-    start = time.perf_counter()
-    try:
-        with ray_session(config.parallel):
-            names = extract_features_parallel(
-                image_dir, database_path, config.features, config.parallel, progress=progress
-            )
-            timings["features"] = time.perf_counter() - start
-            if len(names) < 2:
-                raise PipelineError(f"need at least 2 images with features in {image_dir}, found {len(names)}")
-            start = time.perf_counter()
-            match_features_parallel(database_path, config.matching, config.parallel, image_dir)
-    except BaseException:
-        # Leave no half-made output directory behind, unless it holds features worth reusing
-        # (an interrupted first run goes on from them next time).
-        if created and not _has_features(database_path, output_dir):
-            shutil.rmtree(output_dir, ignore_errors=True)
-        raise
-    timings["matching"] = time.perf_counter() - start
+    if holds_keypoints_only(database_path):
+        # Another tool's database (keypoints and matches, no descriptors): mapped as it is.
+        names = sorted(name for name, count in keypoint_counts(database_path).items() if count > 0)
+        logger.info(
+            "%s holds keypoints without descriptors (another tool's database): mapping its %d images "
+            "without extracting or matching",
+            database_path,
+            len(names),
+        )
+    else:
+        names = _extract_and_match(image_dir, output_dir, database_path, config, progress, created, timings)
 
     log = RegistrationLog()
     start = time.perf_counter()
@@ -205,6 +196,41 @@ def reconstruct(
         timings["writing"] = time.perf_counter() - start
         outputs.path(output_dir / "summary.json").write_text(json_text(summary.to_json()))
     return summary
+
+
+def _extract_and_match(
+    image_dir: Path,
+    output_dir: Path,
+    database_path: Path,
+    config: Config,
+    progress: Progress | None,
+    created: bool,
+    timings: dict[str, float],
+) -> list[str]:
+    """Features and matching into ``database_path``; the names of the images with features.
+
+    One Ray session for both fanned-out steps, ended before the mapper: its start is timed with
+    the features, its end with the matching.
+    """
+    start = time.perf_counter()
+    try:
+        with ray_session(config.parallel):
+            names = extract_features_parallel(
+                image_dir, database_path, config.features, config.parallel, progress=progress
+            )
+            timings["features"] = time.perf_counter() - start
+            if len(names) < 2:
+                raise PipelineError(f"need at least 2 images with features in {image_dir}, found {len(names)}")
+            start = time.perf_counter()
+            match_features_parallel(database_path, config.matching, config.parallel, image_dir)
+    except BaseException:
+        # Leave no half-made output directory behind, unless it holds features worth reusing
+        # (an interrupted first run goes on from them next time).
+        if created and not _has_features(database_path, output_dir):
+            shutil.rmtree(output_dir, ignore_errors=True)
+        raise
+    timings["matching"] = time.perf_counter() - start
+    return names
 
 
 def _has_features(database_path: Path, output_dir: Path) -> bool:

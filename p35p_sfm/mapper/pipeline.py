@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import logging
+import shutil
+import tempfile
 import time
 from collections.abc import Collection, Sequence
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 
 from ..errors import PipelineError
@@ -140,12 +143,10 @@ def run_mapper(
     names = None if image_names is None else set(image_names)
     if names is not None and existing_model is not None:
         names |= {image.name for image in existing_model.images.values()}
-    with pycolmap.Database.open(database_path) as database:
-        cache_options = pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches)
-        if names is not None:
-            cache_options.image_names = names
-        cache = pycolmap.DatabaseCache.create(database, cache_options)
-        keypoints = read_keypoints(database, cache)
+    cache_options = pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches)
+    if names is not None:
+        cache_options.image_names = names
+    cache, keypoints = _load_database(database_path, cache_options)
     logger.info("database %s: %d images, %d cameras", database_path, cache.num_images(), cache.num_cameras())
     models: list[pycolmap.Reconstruction] = []
     done: set[str] = set()
@@ -179,6 +180,66 @@ def run_mapper(
         cache.num_images(),
     )
     return models
+
+
+def _load_database(
+    database_path: Path, options: pycolmap.DatabaseCacheOptions
+) -> tuple[pycolmap.DatabaseCache, dict[int, np.ndarray]]:
+    """The database's cache and keypoints, after :func:`_check_database`.
+
+    Two-view geometries of UNDEFINED configuration (inlier matches written without a verification,
+    as hloc's ``skip_geometric_verification`` writes them) are skipped by pycolmap's cache; here
+    they count as the uncalibrated two-view inliers their producer meant, read from a scratch copy
+    (the database itself is never written).
+    """
+    with pycolmap.Database.open(database_path) as database:
+        _check_database(database, database_path)
+        pairs, geometries = database.read_two_view_geometries()
+        undefined = [
+            (pair, geometry)
+            for pair, geometry in zip(pairs, geometries)
+            if geometry.config == pycolmap.TwoViewGeometryConfiguration.UNDEFINED and len(geometry.inlier_matches)
+        ]
+        if not undefined:
+            cache = pycolmap.DatabaseCache.create(database, options)
+            return cache, read_keypoints(database, cache)
+    logger.info(
+        "%d two-view geometries in %s hold inlier matches without a verification: taken as verified",
+        len(undefined),
+        database_path,
+    )
+    with tempfile.TemporaryDirectory(prefix="p35p-database-") as scratch:
+        copy = Path(scratch) / "database.db"
+        shutil.copyfile(database_path, copy)
+        with pycolmap.Database.open(copy) as database:
+            for pair_id, geometry in undefined:
+                geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+                image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
+                database.update_two_view_geometry(image_id1, image_id2, geometry)
+            cache = pycolmap.DatabaseCache.create(database, options)
+            return cache, read_keypoints(database, cache)
+
+
+def _check_database(database: pycolmap.Database, path: Path) -> None:
+    """What the mapper needs of any tool's database: images, keypoints, two-view geometries.
+
+    Images without keypoints cannot be registered; they are named in the log, not an error.
+    """
+    images = database.read_all_images()
+    if not images:
+        raise PipelineError(f"the database {path} holds no images")
+    without = sorted(i.name for i in images if not database.exists_keypoints(i.image_id))
+    if len(without) == len(images):
+        raise PipelineError(f"the database {path} holds no keypoints: extract features first")
+    if without:
+        logger.warning(
+            "%d image(s) without keypoints in %s cannot be registered: %s", len(without), path, ", ".join(without)
+        )
+    if database.num_verified_image_pairs() == 0:
+        raise PipelineError(
+            f"the database {path} holds no two-view geometries (verified matches): run geometric verification "
+            "first (pycolmap.verify_matches, or `p35p-sfm matching`)"
+        )
 
 
 def _check_model_of_database(model: pycolmap.Reconstruction, cache: pycolmap.DatabaseCache) -> None:

@@ -87,9 +87,7 @@ def write_hloc_database(
         raise FileExistsError(f"{database_path} exists: hloc starts from an empty database")
     pycolmap.Database.open(database_path).close()
     names = sorted(keypoints)
-    pycolmap.import_images(
-        database_path, image_dir, camera_mode, image_names=names, options=image_options or {}
-    )
+    pycolmap.import_images(database_path, image_dir, camera_mode, image_names=names, options=image_options or {})
     with pycolmap.Database.open(database_path) as database:
         image_ids = {image.name: image.image_id for image in database.read_all_images()}
         for name in names:
