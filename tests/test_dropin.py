@@ -258,3 +258,18 @@ def test_colmap_style_command_line(scene, hloc_database, tmp_path, capsys):
     for flag, message in (("--Mapper.ba_use_gpu", "ba_use_gpu"), ("--Mapper.bogus", "--Mapper.bogus")):
         assert main([*base, flag, "1"]) == 1
         assert message in capsys.readouterr().err
+
+
+def test_register_into_a_model_of_another_tools_database(scene, hloc_database, tmp_path, capsys):
+    root, _ = scene
+    full = incremental_mapping(hloc_database, root / "images", tmp_path / "full")[0]
+    names = sorted(full.images[i].name for i in full.reg_image_ids())
+    model = tmp_path / "model"
+    model.mkdir()
+    model_without(full, names[-1]).write(model)
+    new_image = str(root / "images" / names[-1])
+    base = ["register", str(model), new_image, "--database", str(hloc_database)]
+    assert main([*base, "-o", str(tmp_path / "without_images")]) == 1
+    assert "without descriptors" in capsys.readouterr().err
+    assert main([*base, "-o", str(tmp_path / "out"), "--model-images", str(root / "images")]) == 0
+    assert pycolmap.Reconstruction(tmp_path / "out" / "sparse" / "0").num_reg_images() == 8

@@ -15,7 +15,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import PipelineError
-from ..features import FeaturesConfig, extract_features
+from ..features import FeaturesConfig, extract_features, holds_keypoints_only
 from .results import RegisterConfig
 
 logger = logging.getLogger(__name__)
@@ -156,6 +156,13 @@ def _copy_model_geometries(source: pycolmap.Database, db: pycolmap.Database, mod
     return count
 
 
+_FOREIGN_FEATURES = (
+    "the database holds another tool's keypoints without descriptors, which our SIFT cannot be matched to: "
+    "register with the features that tool made, or give the model's images (--model-images) so that "
+    "descriptors are computed at the model's 2D points"
+)
+
+
 def build_working_database(
     rec: pycolmap.Reconstruction,
     database_path: Path | None,
@@ -192,16 +199,17 @@ def build_working_database(
                     model_from_source[ids[image.name]] = image_id
             logger.info("features of %d of %d model images from %s", len(found), len(image_ids), database_path)
         missing = [i for i in image_ids if i not in found]
+        foreign = source is not None and holds_keypoints_only(copy)
         if missing and model_image_dir is not None:
             scratch = working.with_name("model_features.db")
             found.update(_extract_model_features(rec, missing, model_image_dir, features, config, scratch))
         elif missing:
-            hint = "" if source is None else f" (the database {database_path} does not hold their 2D points)"
-            logger.warning(
-                "%d model images have no features%s; pass the model's image folder to extract them",
-                len(missing),
-                hint,
-            )
+            if foreign:
+                advice = _FOREIGN_FEATURES
+            else:
+                held = "" if source is None else f"the database {database_path} does not hold their 2D points; "
+                advice = f"{held}pass the model's image folder to extract them"
+            logger.warning("%d model images have no features: %s", len(missing), advice)
         if not found:
             absent = [
                 rec.images[i].name
@@ -215,6 +223,8 @@ def build_working_database(
                     f"{len(absent)} of the model's {len(image_ids)} images are not in {model_image_dir} "
                     f"(e.g. {absent[0]})"
                 )
+            elif foreign:
+                reason = _FOREIGN_FEATURES
             else:
                 reason = "neither the database nor the image folder provided them"
             raise PipelineError(f"no features for any model image: {reason}")
