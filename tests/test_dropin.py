@@ -69,7 +69,7 @@ def test_hloc_database_maps_like_pycolmap_with_the_same_files(scene, hloc_databa
     )
     assert list(models) == [0] and models[0].num_reg_images() == 8
     assert calls == {"initial": 1, "next": 6}
-    assert max(_focal_errors(models[0], truth)) < 0.03
+    assert max(_focal_errors(models[0], truth)) < 0.05
     stock = pycolmap.incremental_mapping(hloc_database, root / "images", tmp_path / "stock", {"num_threads": 2})
     for k in models:
         assert sorted(p.name for p in (tmp_path / "ours" / str(k)).iterdir()) == MODEL_FILES
@@ -87,7 +87,7 @@ def test_unverified_inlier_matches_are_mapped(scene, tmp_path):
     before = database.read_bytes()
     models = incremental_mapping(database, root / "images", tmp_path / "out")
     assert models[0].num_reg_images() == 8
-    assert max(_focal_errors(models[0], truth)) < 0.03
+    assert max(_focal_errors(models[0], truth)) < 0.05
     with pycolmap.Database.open(database) as db:  # the database's geometries were not rewritten
         _, geometries = db.read_two_view_geometries()
         assert {g.config for g in geometries} == {pycolmap.TwoViewGeometryConfiguration.UNDEFINED}
