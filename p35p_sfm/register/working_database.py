@@ -15,7 +15,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import PipelineError
-from ..features import FeaturesConfig, extract_features
+from ..features import FeaturesConfig, extract_features, holds_keypoints_only
 from ..mapper.observations import points2D_xy
 from .options import RegisterConfig
 
@@ -153,8 +153,19 @@ def _copy_model_geometries(source: pycolmap.Database, db: pycolmap.Database, mod
     return count
 
 
+_FOREIGN_FEATURES = (
+    "the database holds another tool's keypoints without descriptors, which our SIFT cannot be matched to: "
+    "register with the features that tool made, or give the model's images (--model-images) so that "
+    "descriptors are computed at the model's 2D points"
+)
+
+
 def _no_features_reason(
-    rec: pycolmap.Reconstruction, missing: list[int], has_database: bool, model_image_dir: Path | None
+    rec: pycolmap.Reconstruction,
+    missing: list[int],
+    has_database: bool,
+    model_image_dir: Path | None,
+    foreign: bool,
 ) -> str:
     """Why none of the model images got features (``missing``: all of them), for the error."""
     absent = [
@@ -166,6 +177,8 @@ def _no_features_reason(
         return "give the model's database or its image folder"
     if absent:
         return f"{len(absent)} of the model's {len(missing)} images are not in {model_image_dir} (e.g. {absent[0]})"
+    if foreign:
+        return _FOREIGN_FEATURES
     return "neither the database nor the image folder provided them"
 
 
@@ -205,18 +218,19 @@ def build_working_database(
                     model_from_source[ids[image.name]] = image_id
             logger.info("features of %d of %d model images from %s", len(found), len(image_ids), database_path)
         missing = [i for i in image_ids if i not in found]
+        foreign = source is not None and holds_keypoints_only(copy)
         if missing and model_image_dir is not None:
             scratch = working.with_name("model_features.db")
             found.update(_extract_model_features(rec, missing, model_image_dir, features, config, scratch))
         elif missing:
-            hint = "" if source is None else f" (the database {database_path} does not hold their 2D points)"
-            logger.warning(
-                "%d model images have no features%s; pass the model's image folder to extract them",
-                len(missing),
-                hint,
-            )
+            if foreign:
+                advice = _FOREIGN_FEATURES
+            else:
+                held = "" if source is None else f"the database {database_path} does not hold their 2D points; "
+                advice = f"{held}pass the model's image folder to extract them"
+            logger.warning("%d model images have no features: %s", len(missing), advice)
         if not found:
-            reason = _no_features_reason(rec, missing, source is not None, model_image_dir)
+            reason = _no_features_reason(rec, missing, source is not None, model_image_dir, foreign)
             raise PipelineError(f"no features for any model image: {reason}")
         with pycolmap.Database.open(working) as db:
             _write_model_entities(db, rec, image_ids)
