@@ -330,9 +330,9 @@ def write_models(models: list[pycolmap.Reconstruction], output_path: Path) -> li
     output_path.mkdir(parents=True, exist_ok=True)
     with atomic_outputs() as outputs:
         for model, target in zip(models, targets):
-            path = outputs.path(target, directory=True)
-            path.mkdir(parents=True, exist_ok=True)
-            model.write(str(path))
+            tmp = outputs.path(target, directory=True)
+            tmp.mkdir(parents=True, exist_ok=True)
+            model.write(str(tmp))
     return targets
 
 

@@ -797,6 +797,8 @@ def test_every_output_goes_through_atomic_writes() -> None:
         ("matching.py", "index.write(path)"),  # a vocabulary in the scratch directory
         ("matching.py", "pairs_path.write_text("),  # scratch directory
         ("parallel.py", "shutil.copyfile(snapshot, database)"),  # a task's scratch database
+        ("pipeline.py", "shutil.copyfile(database_path, copy)"),  # the mapper's scratch database
+        ("foreign_database.py", "pairs_path.write_text("),  # scratch directory
         ("cli.py", "tqdm.write("),  # a log line to stderr
     }
     writes = re.compile(
