@@ -417,6 +417,16 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace], None]] = {
 }
 
 
+def _add_mapper_arguments(mapper: argparse.ArgumentParser) -> None:
+    """``colmap mapper``'s path flags; its ``--Mapper.KEY VALUE`` flags are read by the command."""
+    mapper.add_argument("--database_path", type=Path, required=True, help="COLMAP database (any tool's; only read)")
+    mapper.add_argument("--image_path", type=Path, required=True, help="the images (for point colours)")
+    mapper.add_argument("--output_path", type=Path, required=True, help="models are written to OUTPUT_PATH/<k>/")
+    mapper.add_argument("--input_path", type=Path, help="a model of this database to continue (only read)")
+    mapper.add_argument("--image_list_path", type=Path, help="map only the images named in this file, one a line")
+    add_config_arguments(mapper)
+
+
 def _add_view_arguments(view: argparse.ArgumentParser) -> None:
     """The arguments of ``view``: a COLMAP model into a rerun recording."""
     from .viz.options import RerunConfig
@@ -453,18 +463,14 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("output_dir", type=Path, help="output folder (database.db, sparse/<k>/, summary.json)")
     rec.add_argument("--database", type=Path, help="use this feature/match database instead of OUT/database.db")
 
-    mapper = sub.add_parser(
-        "mapper",
-        help="map an existing COLMAP database, flags as `colmap mapper` spells them",
-        description="colmap mapper's command line with our mapper: --Mapper.KEY VALUE as COLMAP spells it "
-        "(docs/pycolmap-and-hloc.md lists what each does here); --set mapper.KEY=VALUE for our own settings.",
+    _add_mapper_arguments(
+        sub.add_parser(
+            "mapper",
+            help="map an existing COLMAP database, flags as `colmap mapper` spells them",
+            description="colmap mapper's command line with our mapper: --Mapper.KEY VALUE as COLMAP spells it "
+            "(docs/pycolmap-and-hloc.md lists what each does here); --set mapper.KEY=VALUE for our own settings.",
+        )
     )
-    mapper.add_argument("--database_path", type=Path, required=True, help="COLMAP database (any tool's; only read)")
-    mapper.add_argument("--image_path", type=Path, required=True, help="the images (for point colours)")
-    mapper.add_argument("--output_path", type=Path, required=True, help="models are written to OUTPUT_PATH/<k>/")
-    mapper.add_argument("--input_path", type=Path, help="a model of this database to continue (only read)")
-    mapper.add_argument("--image_list_path", type=Path, help="map only the images named in this file, one a line")
-    add_config_arguments(mapper)
 
     reg = sub.add_parser("register", help="place new photos of unknown focal into an existing model")
     reg.add_argument("model_dir", type=Path, help="COLMAP model directory, binary or text (only read)")
