@@ -158,7 +158,7 @@ def test_a_focal_registered_wrong_is_reset_once_the_model_has_grown(mapped_scene
     reset = revisit_focals(session)
     assert reset == [image_id]
     assert camera.focal_length == pytest.approx(true_focal, rel=0.02)
-    assert session.focal_sigma_ratio[image_id] <= config.focal_weak_sigma  # released: no longer held
+    assert session.focal_sigma_ratio[image_id] <= config.focal_weak_sigma_ratio  # released: no longer held
     refine_globally(session)
     assert model.cameras[image.camera_id].focal_length == pytest.approx(true_focal, rel=0.01)
     session.end_model()

@@ -10,7 +10,7 @@ to the bit.
 
 Measured 2026-12-18 (benchmark, two threads): stock pycolmap ends with a worst focal error of
 13.5 %; our mapper without holding weakly determined focal lengths in local bundle adjustment
-(``focal_weak_sigma`` off) 12.5 %; our mapper as configured 1.9 %. The bound is the target for
+(``focal_weak_sigma_ratio`` off) 12.5 %; our mapper as configured 1.9 %. The bound is the target for
 such scenes, 3 %; the second test keeps the scene one that needs the hold (if the mapper without
 it ever passes here, the scene no longer tests anything).
 """
@@ -39,7 +39,7 @@ THREADS = 1  # repeatable
 SEED = 2  # far_warps(lund-door, 2): DSC_0002, DSC_0003, DSC_0004
 FOCAL_ERROR_MAX = 0.03  # the target for internet-like scenes
 CONFIG = MapperConfig(num_threads=THREADS, extract_colors=False, seed=0)
-WITHOUT_HOLD = dataclasses.replace(CONFIG, focal_weak_sigma=100.0)  # no P3.5P focal is ever held
+WITHOUT_HOLD = dataclasses.replace(CONFIG, focal_weak_sigma_ratio=100.0)  # no P3.5P focal is ever held
 
 
 @pytest.fixture(scope="module")

@@ -46,13 +46,13 @@ class MapperConfig:
     ransac_max_iterations: int = 10000
     # Focal length
     exif_focal: ExifFocal = "trust"  # "trust": fixed-focal registration; "soft": P3.5P with a prior; "ignore"
-    exif_focal_sigma: float = 0.1  # relative standard deviation of the EXIF prior in "soft" mode
+    exif_focal_sigma_ratio: float = 0.1  # relative standard deviation of the EXIF prior in "soft" mode
     min_focal_ratio: float = 0.1  # plausible focal range, multiples of max(width, height)
     max_focal_ratio: float = 10.0
     max_extra_param: float = 1.0  # larger distortion parameters mark a camera as bogus
     # Focal lengths committed on evidence: a P3.5P focal with σ_f / f above this (Gauss-Newton
     # covariance of the pose + focal fit) is weak: held in local BA until a re-estimate is sure.
-    focal_weak_sigma: float = 0.02
+    focal_weak_sigma_ratio: float = 0.02
     focal_revisit: bool = True  # re-estimate focal lengths (P3.5P on the grown model) before global BA
     focal_revisit_min_change: float = 0.03  # relative change (and > 3 σ) that resets a focal length
     # An image's focal is re-estimated again once its well-seen observations grew by this; 1: always.
@@ -126,13 +126,13 @@ class MapperConfig:
             "ba_global_max_refinements",
             "max_num_models",
             "filter_max_reproj_error",
-            "exif_focal_sigma",
+            "exif_focal_sigma_ratio",
             "init_max_reg_trials",
             "init_num_trials",
             "ba_distortion_prior_sigma",
             "focal_sigma_flag_ratio",
             "init_max_homography_ratio",
-            "focal_weak_sigma",
+            "focal_weak_sigma_ratio",
             "focal_revisit_min_change",
         )
         for name in positive:

@@ -5,7 +5,7 @@ its ``.problem`` is a ``pyceres.Problem`` once pyceres is imported. Before it is
 :func:`add_intrinsics_priors` adds, for every camera whose parameters the problem refines:
 
 - a prior on the focal length (relative σ), centred on the EXIF focal, for cameras with an EXIF
-  focal in ``exif_focal = "soft"`` mode (σ = ``exif_focal_sigma``, a relative σ);
+  focal in ``exif_focal = "soft"`` mode (σ = ``exif_focal_sigma_ratio``, a relative σ);
 - a zero-mean prior on each distortion parameter (σ = ``ba_distortion_prior_sigma``);
 - bounds: focal length in ``[min_focal_ratio, max_focal_ratio] · max(w, h)``, distortion
   parameters in ``±max_extra_param``;
@@ -234,7 +234,7 @@ def add_intrinsics_priors(
         linear = [(i, 0.0, config.ba_distortion_prior_sigma) for i in extra]
         if prior_focal is None and not linear:
             continue
-        cost = intrinsics_prior(np.array(params), focal_idxs, prior_focal, config.exif_focal_sigma, linear)
+        cost = intrinsics_prior(np.array(params), focal_idxs, prior_focal, config.exif_focal_sigma_ratio, linear)
         problem.add_residual_block(cost, None, [params])
         report.costs.append(cost)
         report.num_focal_priors += prior_focal is not None

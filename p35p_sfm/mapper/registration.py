@@ -143,7 +143,7 @@ def ransac_options(
         min_focal=config.min_focal_ratio * size,
         max_focal=config.max_focal_ratio * size,
         focal_prior=focal_prior,
-        focal_prior_sigma=config.exif_focal_sigma,
+        focal_prior_sigma=config.exif_focal_sigma_ratio,
         refinement_error_factor=config.abs_pose_refinement_error_factor,
     )
 
@@ -356,7 +356,7 @@ def revisit_focals(session: MappingSession) -> list[int]:
     with another registered image), P3.5P runs again on its
     observations of points that two other images also see (so fixed mostly by
     evidence other than its own), undistorted with the camera's current radial
-    term. Where the re-estimate is sure (σ_f / f at most ``focal_weak_sigma``)
+    term. Where the re-estimate is sure (σ_f / f at most ``focal_weak_sigma_ratio``)
     and moves the focal by more than ``focal_revisit_min_change`` and 3 σ, the
     camera takes it and the frame its pose: the next bundle adjustment continues
     from there. Every re-estimate also updates the image's σ_f / f, so weak
@@ -423,7 +423,7 @@ def _revisit_focal(session: MappingSession, image_id: int, well_seen: dict[int, 
     )
     session.focal_sigma_ratio[image_id] = sigma
     change = estimate.focal_length / focal - 1.0
-    if not (sigma <= config.focal_weak_sigma and abs(change) > max(config.focal_revisit_min_change, 3 * sigma)):
+    if not (sigma <= config.focal_weak_sigma_ratio and abs(change) > max(config.focal_revisit_min_change, 3 * sigma)):
         return False
     params = np.array(camera.params, dtype=np.float64)
     params[list(camera.focal_length_idxs())] = estimate.focal_length

@@ -76,9 +76,9 @@ class MappingSession:
         self.mapper_frame_ids = set()
 
     def weak_focal_camera_ids(self) -> set[int]:
-        """Cameras of images whose focal is not yet sure (σ_f / f above ``config.focal_weak_sigma``)."""
+        """Cameras of images whose focal is not yet sure (σ_f / f above ``config.focal_weak_sigma_ratio``)."""
         rec = self.reconstruction
-        limit = self.config.focal_weak_sigma
+        limit = self.config.focal_weak_sigma_ratio
         return {
             rec.images[i].camera_id for i, sigma in self.focal_sigma_ratio.items() if sigma > limit and i in rec.images
         }
