@@ -94,12 +94,17 @@ def test_unverified_inlier_matches_are_mapped(scene, tmp_path):
     assert len(database.read_bytes()) == len(before)
 
 
-def test_one_camera_for_all_images(scene, tmp_path):
+@pytest.mark.parametrize(
+    "camera_mode", [pycolmap.CameraMode.SINGLE, pycolmap.CameraMode.PER_FOLDER, pycolmap.CameraMode.PER_IMAGE]
+)
+def test_every_camera_mode_of_import_images(scene, tmp_path, camera_mode):
     root, _ = scene
-    database = tmp_path / "single.db"
-    hloc_style_database(database, root / "images", max_keypoints=4000, camera_mode=pycolmap.CameraMode.SINGLE)
+    database = tmp_path / "database.db"
+    hloc_style_database(database, root / "images", max_keypoints=4000, camera_mode=camera_mode)
     models = incremental_mapping(database, root / "images", tmp_path / "out")
-    assert models and len(models[0].cameras) == 1 and models[0].num_reg_images() >= 3
+    assert models and models[0].num_reg_images() >= 3
+    expected = 8 if camera_mode == pycolmap.CameraMode.PER_IMAGE else 1  # one folder here
+    assert len(models[0].cameras) == min(expected, models[0].num_reg_images())
 
 
 def test_options_as_dict_and_object():
