@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import pycolmap
@@ -52,7 +52,17 @@ class ModelFinished:
     focal_sigmas: dict[int, float] = field(default_factory=dict)
 
 
-Event = ImageRegistered | BundleAdjusted | PointsFiltered | ModelFinished
+@dataclass(frozen=True)
+class ModelsJoined:
+    """Two finished models were tried for joining into one (``mapper.merge``)."""
+
+    #: The joined model; None when the two were left apart (``report["reason"]`` says why).
+    reconstruction: pycolmap.Reconstruction | None
+    model_indices: tuple[int, int]  # ModelFinished.model_index of the two; the joined model keeps the first
+    report: dict[str, Any] = field(default_factory=dict)  # JoinReport.to_dict(): correspondences, inliers, Sim(3)
+
+
+Event = ImageRegistered | BundleAdjusted | PointsFiltered | ModelFinished | ModelsJoined
 Observer = Callable[[Event], None]
 
 

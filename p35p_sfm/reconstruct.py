@@ -26,7 +26,7 @@ import pycolmap
 
 from .config import Config
 from .errors import PipelineError
-from .events import Event, ImageRegistered, ModelFinished, Observer
+from .events import Event, ImageRegistered, ModelFinished, ModelsJoined, Observer
 from .export import write_model_set
 from .features import Progress, holds_keypoints_only, keypoint_counts, list_images
 from .io import atomic_outputs, json_text, recover_interrupted
@@ -47,12 +47,13 @@ class RegistrationStats:
 
 
 class RegistrationLog:
-    """Observer keeping the last registration report of each image, and the σ of its focal
-    length in the finished model, by name."""
+    """Observer keeping the last registration report of each image, the σ of its focal
+    length in the finished model, by name, and the attempts to join models."""
 
     def __init__(self) -> None:
         self.by_name: dict[str, RegistrationStats] = {}
         self.focal_sigma: dict[str, float] = {}
+        self.joins: list[dict[str, Any]] = []
 
     def __call__(self, event: Event) -> None:
         if isinstance(event, ModelFinished):
@@ -61,6 +62,8 @@ class RegistrationLog:
                 image = rec.images[image_id]
                 if image.camera_id in event.focal_sigmas:
                     self.focal_sigma[image.name] = event.focal_sigmas[image.camera_id]
+        elif isinstance(event, ModelsJoined):
+            self.joins.append({"models": list(event.model_indices), **event.report})
         elif isinstance(event, ImageRegistered):
             name = event.reconstruction.images[event.image_id].name
             self.by_name[name] = RegistrationStats(
@@ -78,6 +81,8 @@ class ReconstructionSummary:
     models: list[dict[str, Any]] = field(default_factory=list)
     unregistered: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)  # files in the folder without features (see the log)
+    #: Attempts to join two models (build indices, joined or why not, correspondences, Sim(3)).
+    joined: list[dict[str, Any]] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -188,6 +193,7 @@ def reconstruct(
         models=[_model_report(m, log, config.mapper.focal_sigma_flag_ratio) for m in models],
         unregistered=sorted(set(names) - registered),
         skipped=sorted(set(list_images(image_dir, database_path)) - set(names)),
+        joined=log.joins,
         timings=timings,
     )
     # The models and their summary replace the previous ones together.
@@ -269,6 +275,13 @@ def format_summary(summary: ReconstructionSummary) -> str:
                 f"  focal length poorly determined (σ_f/f > {100 * model['focal_sigma_flag_ratio']:.1f} %): "
                 + ", ".join(model["focal_flagged"])
             )
+    for join in summary.joined:
+        models = " and ".join(str(k) for k in join["models"])
+        lines.append(
+            f"models {models} joined ({join['num_inliers']} Sim(3) inliers of {join['num_correspondences']})"
+            if join["joined"]
+            else f"models {models} left apart: {join['reason']}"
+        )
     if summary.unregistered:
         lines.append(f"not registered: {', '.join(summary.unregistered)}")
     if summary.skipped:

@@ -243,6 +243,18 @@ def _fundamental(rec: pycolmap.Reconstruction, image_id1: int, image_id2: int) -
     return np.linalg.inv(k2).T @ cross @ cam2_from_cam1.rotation.matrix() @ np.linalg.inv(k1)
 
 
+def _write_verified_pair(
+    database: pycolmap.Database, rec: pycolmap.Reconstruction, image_id1: int, image_id2: int, matches: np.ndarray
+) -> None:
+    """The matches of an image pair, all verified inliers of the true fundamental matrix."""
+    database.write_matches(image_id1, image_id2, matches)
+    geometry = pycolmap.TwoViewGeometry()
+    geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+    geometry.F = _fundamental(rec, image_id1, image_id2)
+    geometry.inlier_matches = matches
+    database.write_two_view_geometry(image_id1, image_id2, geometry)
+
+
 def synthesize_scene_database(
     database_path: Path,
     *,
@@ -320,12 +332,7 @@ def synthesize_scene_database(
                 matches, num_true = _scene_matches(rec, image_id1, image_id2, outlier_ratio, rng)
                 if num_true < min_num_matches:
                     continue
-                database.write_matches(image_id1, image_id2, matches)
-                geometry = pycolmap.TwoViewGeometry()
-                geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
-                geometry.F = _fundamental(rec, image_id1, image_id2)
-                geometry.inlier_matches = matches
-                database.write_two_view_geometry(image_id1, image_id2, geometry)
+                _write_verified_pair(database, rec, image_id1, image_id2, matches)
     logger.info(
         "synthetic database %s: %d images, %d points, focal factors %s",
         database_path,
@@ -553,3 +560,87 @@ def overlapping_pairs(rec: pycolmap.Reconstruction, min_shared: int = 15) -> set
         for (a, b), count in shared.items()
         if count >= min_shared
     }
+
+
+def synthesize_strip_database(
+    database_path: Path,
+    *,
+    num_images: int = 20,
+    cut: int | None = None,
+    cut_matches: int = 25,
+    cut_span: int = 1,
+    width: int = 640,
+    height: int = 480,
+    points_per_image: int = 250,
+    overlap: float = 5.0,
+    noise_px: float = 0.5,
+    outlier_ratio: float = 0.1,
+    min_num_matches: int = 15,
+    seed: int = 0,
+) -> pycolmap.Reconstruction:
+    """A feature/match database of :func:`render_strip_images`' wall (not rendered); its ground truth.
+
+    With ``cut`` the strip links weakly in one place: of the image pairs that straddle the
+    boundary between the ``cut`` leftmost images and the others, only those at most ``cut_span``
+    places apart along the strip keep matches, ``cut_matches`` of their true ones each (plus the
+    share of wrong ones): too few for an image of one side to register into a model of the
+    other, enough to show they belong together. Without it every overlapping pair is matched
+    (the same scene, unsplit).
+
+    Keypoints, cameras and matches as in :func:`synthesize_scene_database` (Gaussian noise of
+    ``noise_px``, ``outlier_ratio`` wrong matches per pair, default focal guess without a prior,
+    pairs with fewer than ``min_num_matches`` true matches left out). An existing file at
+    ``database_path`` is replaced.
+    """
+    if cut is not None and not 0 < cut < num_images:
+        raise ValueError(f"cut must be between 1 and {num_images - 1}, got {cut}")
+    database_path = Path(database_path)
+    truth = render_strip_images(
+        database_path.parent,
+        num_images=num_images,
+        width=width,
+        height=height,
+        points_per_image=points_per_image,
+        overlap=overlap,
+        seed=seed,
+        render=False,
+    )
+    rng = np.random.default_rng(seed + 1)
+    # Position along the wall (left to right) of each image.
+    rank = {
+        image_id: k
+        for k, image_id in enumerate(sorted(truth.images, key=lambda i: truth.images[i].projection_center()[0]))
+    }
+    prior = default_prior_focal(width, height)
+    database_path.unlink(missing_ok=True)
+    with pycolmap.Database.open(database_path) as database:
+        for camera_id in sorted(truth.cameras):
+            camera = pycolmap.Camera.create_from_model_name(camera_id, "SIMPLE_RADIAL", prior, width, height)
+            camera.has_prior_focal_length = False
+            database.write_camera(camera, use_camera_id=True)
+        for rig_id in sorted(truth.rigs):
+            database.write_rig(truth.rigs[rig_id], use_rig_id=True)
+        for image_id in sorted(truth.images):
+            image = truth.images[image_id]
+            database.write_image(
+                pycolmap.Image(name=image.name, camera_id=image.camera_id, image_id=image_id), use_image_id=True
+            )
+            database.write_frame(truth.frames[image.frame_id], use_frame_id=True)
+            xy = np.array([p.xy for p in image.points2D]).reshape(-1, 2)
+            database.write_keypoints(image_id, (xy + rng.normal(0.0, noise_px, xy.shape)).astype(np.float32))
+        image_ids = sorted(truth.images)
+        for i, image_id1 in enumerate(image_ids):
+            for image_id2 in image_ids[i + 1 :]:
+                left, right = sorted((rank[image_id1], rank[image_id2]))
+                crosses = cut is not None and left < cut <= right
+                if crosses and right - left > cut_span:
+                    continue
+                matches, num_true = _scene_matches(truth, image_id1, image_id2, outlier_ratio, rng)
+                if num_true < min_num_matches:
+                    continue
+                if crosses:
+                    true = rng.choice(num_true, min(cut_matches, num_true), replace=False)
+                    wrong = num_true + np.arange(int(round(len(true) * (len(matches) - num_true) / num_true)))
+                    matches = matches[np.concatenate([true, wrong])]
+                _write_verified_pair(database, truth, image_id1, image_id2, matches)
+    return truth

@@ -24,6 +24,7 @@ the loop (``controllers/incremental_pipeline``); each imports only those listed 
 - :mod:`.bundle`: local and global bundle adjustment, frame filtering;
 - :mod:`.observations`: bulk reads of a model's observations;
 - :mod:`.initial_pair`: the initial pair's focal lengths and its registration;
+- :mod:`.merge`: two models of one database joined into one (:func:`join_models`);
 - :mod:`.pipeline`: the loop, one model after another (:func:`run_mapper`).
 
 The steps the ``register`` feature reuses on an existing model are :func:`register_image`,
@@ -33,6 +34,7 @@ The steps the ``register`` feature reuses on an existing model are :func:`regist
 
 from .bundle import LocalBundleReport, adjust_given_model, adjust_global_bundle, adjust_local_bundle, refine_globally
 from .initial_pair import calibrate_initial_pair
+from .merge import JoinReport, JoinResult, join_models
 from .options import EXIF_FOCAL_MODES, MapperConfig
 from .pipeline import run_mapper
 from .registration import RegistrationResult, find_2d3d_correspondences, register_image
@@ -41,6 +43,8 @@ from .uncertainty import focal_sigmas
 
 __all__ = [
     "EXIF_FOCAL_MODES",
+    "JoinReport",
+    "JoinResult",
     "LocalBundleReport",
     "MapperConfig",
     "MappingSession",
@@ -51,6 +55,7 @@ __all__ = [
     "calibrate_initial_pair",
     "find_2d3d_correspondences",
     "focal_sigmas",
+    "join_models",
     "read_keypoints",
     "refine_globally",
     "register_image",

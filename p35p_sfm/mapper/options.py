@@ -97,6 +97,8 @@ class MapperConfig:
     multiple_models: bool = True
     max_num_models: int = 50
     min_model_size: int = 3  # smaller models are discarded
+    join_models: bool = True  # after mapping, join models that verified matches link (mapper.merge)
+    join_min_inliers: int = 6  # 3D-3D correspondences a join's Sim(3) needs as inliers
     # Run
     extract_colors: bool = True
     num_threads: int = 2  # -1: all cores
@@ -129,6 +131,7 @@ class MapperConfig:
             "init_max_homography_ratio",
             "focal_weak_sigma",
             "focal_revisit_min_change",
+            "join_min_inliers",
         )
         for name in positive:
             if not getattr(self, name) > 0:

@@ -13,9 +13,10 @@ import numpy as np
 import pycolmap
 
 from ..errors import PipelineError
-from ..events import ModelFinished, Observer
+from ..events import ModelFinished, ModelsJoined, Observer, notify
 from .bundle import _GrowthSchedule, adjust_local_bundle, refine_globally
 from .initial_pair import InitOutcome, _initialize
+from .merge import join_models, models_linked
 from .options import MapperConfig
 from .registration import register_image, revisit_focals
 from .session import MappingSession, read_keypoints
@@ -128,9 +129,10 @@ def run_mapper(
         constant_camera_ids: cameras whose intrinsics stay fixed in every adjustment.
 
     Returns:
-        The models in the order they were built (``ModelFinished.model_index``);
-        the first starts from the best initial pair (or the existing model) and is usually
-        the largest. A model holds only its registered images.
+        The models in the order they were built (``ModelFinished.model_index``), those joined
+        into another (``config.join_models``) left out; the first starts from the best initial
+        pair (or the existing model) and is usually the largest. A model holds only its
+        registered images.
 
     Raises:
         PipelineError: an existing model whose images are not the database's.
@@ -172,6 +174,9 @@ def run_mapper(
         # A fresh cache (and mapper) without the registered images: the next model
         # cannot start from, or re-register, images a model already holds.
         remaining = _remaining_cache(cache, done, config)
+    if config.join_models and len(models) > 1:
+        held_frames = set(models[0].reg_frame_ids()) if existing_model is not None and fix_existing_frames else set()
+        models = _join_all(models, cache, config, observers, keypoints, image_dir, held_frames, constant_camera_ids)
     logger.info(
         "mapping done in %.1f s: %d model(s), %s images registered of %d",
         time.perf_counter() - start,
@@ -180,6 +185,73 @@ def run_mapper(
         cache.num_images(),
     )
     return models
+
+
+def _join_all(
+    models: list[pycolmap.Reconstruction],
+    cache: pycolmap.DatabaseCache,
+    config: MapperConfig,
+    observers: Sequence[Observer],
+    keypoints: dict[int, np.ndarray],
+    image_dir: Path | None,
+    held_frame_ids: set[int],
+    held_camera_ids: Collection[int],
+) -> list[pycolmap.Reconstruction]:
+    """Join the models that verified matches link, largest first, until no join holds.
+
+    Each joined model replaces the larger of its two (the first model when its frames are held:
+    the joined model keeps its frame) and is announced by :class:`ModelsJoined` and a new
+    :class:`ModelFinished` under that model's index; every attempt is a :class:`ModelsJoined`.
+    """
+    indexed = dict(enumerate(models))
+    graph = cache.correspondence_graph
+    tried: set[tuple[frozenset[int], frozenset[int]]] = set()
+    joined = True
+    while joined:
+        joined = False
+        order = sorted(indexed, key=lambda k: (k != 0 or not held_frame_ids, -indexed[k].num_reg_images(), k))
+        for x, a in enumerate(order):
+            for b in order[x + 1 :]:
+                model_a, model_b = indexed[a], indexed[b]
+                key = (frozenset(model_a.reg_image_ids()), frozenset(model_b.reg_image_ids()))
+                if key in tried or not models_linked(model_a, model_b, graph):
+                    continue
+                tried.add(key)
+                result = join_models(
+                    model_a,
+                    model_b,
+                    cache,
+                    config,
+                    keypoints=keypoints,
+                    observers=observers,
+                    held_frame_ids=held_frame_ids & set(model_a.reg_frame_ids()),
+                    held_camera_ids=held_camera_ids,
+                )
+                notify(observers, ModelsJoined(result.model, (a, b), result.report.to_dict()))
+                if result.model is None:
+                    continue
+                rec = result.model
+                if image_dir is not None and config.extract_colors:
+                    rec.extract_colors_for_all_images(str(image_dir))
+                notify(
+                    observers,
+                    ModelFinished(rec, a, focal_sigmas(rec, config, cache) if config.focal_uncertainty else {}),
+                )
+                logger.info(
+                    "model %d: %d images, %d points (models %d and %d joined)",
+                    a,
+                    rec.num_reg_images(),
+                    rec.num_points3D(),
+                    a,
+                    b,
+                )
+                indexed[a] = rec
+                del indexed[b]
+                joined = True
+                break
+            if joined:
+                break
+    return [indexed[k] for k in sorted(indexed)]
 
 
 def _load_database(

@@ -1,0 +1,136 @@
+"""Joining models (mapper.merge): a split strip joined into one, unrelated models left apart, and
+two halves of one model cut apart given back whole."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from p35p_sfm.evaluate import evaluate_model
+from p35p_sfm.events import ModelsJoined
+from p35p_sfm.mapper import MapperConfig, join_models, run_mapper
+from p35p_sfm.mapper.merge import estimate_model_alignment, find_model_correspondences
+from p35p_sfm.synthetic import synthesize_scene_database, synthesize_strip_database
+
+pycolmap.logging.minloglevel = 2
+
+CONFIG = MapperConfig(extract_colors=False)
+NUM_IMAGES = 40
+
+
+def _cache(database: Path, config: MapperConfig = CONFIG) -> pycolmap.DatabaseCache:
+    with pycolmap.Database.open(database) as db:
+        return pycolmap.DatabaseCache.create(db, pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches))
+
+
+def _map(database: Path, config: MapperConfig = CONFIG) -> tuple[list[pycolmap.Reconstruction], list[ModelsJoined]]:
+    joins: list[ModelsJoined] = []
+    models = run_mapper(database, None, config, [lambda e: joins.append(e) if isinstance(e, ModelsJoined) else None])
+    return models, joins
+
+
+@pytest.fixture(scope="module")
+def unsplit(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, pycolmap.Reconstruction]:
+    database = tmp_path_factory.mktemp("unsplit") / "database.db"
+    return database, synthesize_strip_database(database, num_images=NUM_IMAGES, seed=0)
+
+
+def test_split_strip_is_joined_as_accurate_as_unsplit(tmp_path: Path, unsplit) -> None:
+    database = tmp_path / "database.db"
+    truth = synthesize_strip_database(database, num_images=NUM_IMAGES, cut=NUM_IMAGES // 2, seed=0)
+    # Without joining the weak cut splits the strip.
+    apart, _ = _map(database, MapperConfig(extract_colors=False, join_models=False))
+    assert len(apart) == 2 and sum(m.num_reg_images() for m in apart) == NUM_IMAGES
+
+    models, joins = _map(database)
+    assert [m.num_reg_images() for m in models] == [NUM_IMAGES]
+    assert len(joins) == 1 and joins[0].report["joined"] and joins[0].reconstruction is models[0]
+    report = joins[0].report
+    assert report["num_inliers"] >= CONFIG.join_min_inliers and report["num_image_pairs"] >= 1
+    assert report["sim3_residual"] < 0.05
+    assert report["joint_reprojection_error"] <= 1.1 * max(report["reprojection_errors"])
+
+    joined = evaluate_model(models[0], truth).summary()
+    whole_models, _ = _map(unsplit[0])
+    assert [m.num_reg_images() for m in whole_models] == [NUM_IMAGES]
+    whole = evaluate_model(whole_models[0], unsplit[1]).summary()
+    for key in ("rotation_error_deg_median", "center_error_median"):
+        assert joined[key] <= 1.1 * whole[key], (key, joined[key], whole[key])
+
+
+def test_models_without_verified_matches_stay_apart(tmp_path: Path) -> None:
+    database = tmp_path / "database.db"
+    synthesize_scene_database(database, num_images=12, num_groups=2, seed=3)
+    models, joins = _map(database)
+    assert sorted(m.num_reg_images() for m in models) == [6, 6]
+    assert joins == []  # nothing links them: no attempt
+    result = join_models(models[0], models[1], _cache(database), CONFIG)
+    assert result.model is None and not result.report.joined
+    assert result.report.num_image_pairs == 0 and result.report.num_correspondences == 0
+
+
+def test_models_whose_sim3_does_not_hold_stay_apart(tmp_path: Path) -> None:
+    database = tmp_path / "database.db"
+    synthesize_scene_database(database, num_images=12, num_groups=2, seed=3)
+    # Verified matches between the groups that are wrong: random keypoints paired.
+    rng = np.random.default_rng(0)
+    with pycolmap.Database.open(database) as db:
+        for image_id1, image_id2 in ((1, 7), (2, 8), (3, 9)):
+            n = min(db.read_keypoints(image_id1).shape[0], db.read_keypoints(image_id2).shape[0])
+            matches = np.stack([rng.permutation(n)[:60], rng.permutation(n)[:60]], axis=1).astype(np.uint32)
+            db.write_matches(image_id1, image_id2, matches)
+            geometry = pycolmap.TwoViewGeometry()
+            geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+            geometry.inlier_matches = matches
+            db.write_two_view_geometry(image_id1, image_id2, geometry)
+    models, joins = _map(database)
+    assert sorted(m.num_reg_images() for m in models) == [6, 6]
+    assert len(joins) == 1 and joins[0].reconstruction is None
+    report = joins[0].report
+    assert not report["joined"] and report["num_correspondences"] > 0
+    # A few chance inliers among the wrong matches, too few or too small a share of them.
+    assert "Sim(3)" in report["reason"], report["reason"]
+
+
+def _part(model: pycolmap.Reconstruction, keep: set[int]) -> pycolmap.Reconstruction:
+    part = pycolmap.Reconstruction(model)
+    for image_id in model.reg_image_ids():
+        if image_id not in keep:
+            part.deregister_frame(model.images[image_id].frame_id)
+    return part
+
+
+@pytest.mark.parametrize("shared", [0, 2])
+def test_halves_of_one_model_join_back_whole(unsplit, shared: int) -> None:
+    database, truth = unsplit
+    (whole,), _ = _map(database)
+    order = sorted(whole.reg_image_ids(), key=lambda i: whole.images[i].projection_center()[0])
+    half = len(order) // 2
+    model_a = _part(whole, set(order[: half + shared]))
+    model_b = _part(whole, set(order[half:]))
+    # The second half in a frame and scale of its own.
+    model_b.transform(pycolmap.Sim3d(3.0, pycolmap.Rotation3d(np.array([0.3, -0.2, 0.9])), np.array([5.0, -1.0, 2.0])))
+
+    correspondences = find_model_correspondences(model_a, model_b, _cache(database).correspondence_graph)
+    assert correspondences.num_shared_images == shared
+    a_from_b, inliers = estimate_model_alignment(correspondences)
+    # Wrong matches give a distinct point pair each, a true point pair is found by many image
+    # pairs once: many outliers among the distinct pairs.
+    assert inliers.sum() > 50 and a_from_b.scale == pytest.approx(1 / 3, rel=0.01)
+
+    result = join_models(model_a, model_b, _cache(database), CONFIG)
+    assert result.report.joined, result.report.reason
+    joined = result.model
+    assert joined.num_reg_images() == NUM_IMAGES
+    # The whole model again: the same poses (in A's frame, which is the whole's) ...
+    against_whole = evaluate_model(joined, whole).summary()
+    extent = np.ptp([whole.images[i].projection_center() for i in order], axis=0).max()
+    assert against_whole["rotation_error_deg_max"] < 0.2
+    assert against_whole["center_error_max"] < 0.01 * extent
+    # ... and the same accuracy.
+    before, after = evaluate_model(whole, truth).summary(), evaluate_model(joined, truth).summary()
+    for key in ("rotation_error_deg_median", "center_error_median", "focal_error_median"):
+        assert after[key] <= 1.1 * before[key] + 1e-3, (key, after[key], before[key])
