@@ -33,6 +33,12 @@ per image), so only the mapping stage differs. Scenes (from ``../shared/datasets
   guess 1.2·max(w, h); the others unchanged (EXIF not used). Rows ``<scene>-sN``.
 - ``sacre-coeur``: ten internet photos, no EXIF, no ground truth: images registered, 3D points,
   mean reprojection error, and how the mappers' focal lengths agree, image by image.
+- ``split``: a synthetic strip of 40 images along a wall (a database, no pictures:
+  ``p35p_sfm.synthetic.synthesize_strip_database``, one row per ``--seeds`` value) whose two
+  halves link only through the three image pairs next to the middle, 25 true matches each
+  (``split-sN``): incremental mapping splits it there and our mapper joins the models
+  (``mapper.join_models``); ``split-sN-whole``: the same strip with every overlapping pair
+  matched, the accuracy a joined model should reach.
   (All made by ``p35p_sfm.testing.datasets``; images under ``DIR/<size>/<row>/images``.)
 
 For each scene and mapper: images registered (largest model, and in all models), number of
@@ -76,6 +82,7 @@ from p35p_sfm.evaluate import evaluate_model, load_ground_truth
 from p35p_sfm.events import ModelFinished, Observer
 from p35p_sfm.io import write_json_atomic
 from p35p_sfm.mapper import MapperConfig, run_mapper
+from p35p_sfm.synthetic import synthesize_strip_database
 from p35p_sfm.testing.datasets import (
     FOUNTAIN,
     IMAGE_SUFFIXES,
@@ -104,11 +111,14 @@ SCENES = (
     "fountain-far",
     "lund-door-far",
     "sacre-coeur",
+    "split",
 )
 MAPPERS = ("ours", "stock", "global")
 #: Share of a model's tracks ``--track-spread`` leaves out per trial: about as many as ours' and
 #: stock's models differ by on the mixed lund-door scenes (0.3–0.6 %).
 TRACK_SPREAD_SHARE = 0.005
+#: Images of the ``split`` scene's strip, cut in the middle.
+SPLIT_NUM_IMAGES = 40
 
 
 # --------------------------------------------------------------------------- running the mappers
@@ -333,8 +343,12 @@ def bench_scene(
     args: argparse.Namespace,
     *,
     use_exif_focal: bool = True,
+    database: Path | None = None,
 ) -> dict[str, Any]:
     """Database once, then ``args.repeats`` runs of each of ``args.mappers`` on copies of it.
+
+    ``database``: a ready database of ``truth`` (synthetic, no pictures: ``image_dir`` empty)
+    instead of one built from the images.
 
     The order of the mappers turns round from one repeat to the next. Each run is measured;
     the summary of a mapper is the median over its runs of every figure (the fewest images
@@ -343,10 +357,17 @@ def bench_scene(
     without ground truth (see :func:`measure`).
     """
     work.mkdir(parents=True, exist_ok=True)
-    database = work / "database.db"
-    reused = database.is_file()  # then features and matching are found done, and their times mean nothing
-    steps = build_database(image_dir, database, args.max_image_size, args.num_threads, use_exif_focal=use_exif_focal)
-    num_images = sum(path.suffix.lower() in IMAGE_SUFFIXES for path in image_dir.iterdir())
+    if database is not None:
+        shutil.copyfile(database, work / "database.db")
+        database = work / "database.db"
+        reused, steps, num_images = False, {"synthetic": True}, truth.num_images()
+    else:
+        database = work / "database.db"
+        reused = database.is_file()  # then features and matching are found done, and their times mean nothing
+        steps = build_database(
+            image_dir, database, args.max_image_size, args.num_threads, use_exif_focal=use_exif_focal
+        )
+        num_images = sum(path.suffix.lower() in IMAGE_SUFFIXES for path in image_dir.iterdir())
     methods = list(args.mappers)
     for method in methods:
         shutil.copyfile(database, work / f"{method}.db")
@@ -587,6 +608,15 @@ def bench_variants(
             truth = prepare_warped(folder / "images", reference, warps, work / label)
             row = bench_scene(work / label / "images", truth, work / label, args, use_exif_focal=False)
             yield label, row | {"seed": seed, "warps": {n: dataclasses.asdict(w) for n, w in warps.items()}}
+    elif scene == "split":
+        for seed in args.seeds:
+            for label, cut in ((f"split-s{seed}", SPLIT_NUM_IMAGES // 2), (f"split-s{seed}-whole", None)):
+                print(f"{label} ...", file=sys.stderr, flush=True)
+                (work / label / "images").mkdir(parents=True, exist_ok=True)
+                synthetic = work / label / "synthetic.db"
+                truth = synthesize_strip_database(synthetic, num_images=SPLIT_NUM_IMAGES, cut=cut, seed=seed)
+                row = bench_scene(work / label / "images", truth, work / label, args, database=synthetic)
+                yield label, row | {"seed": seed, "cut": cut}
     elif scene == "sacre-coeur":
         print(f"{scene} ...", file=sys.stderr, flush=True)
         yield scene, bench_scene(folder / "images", None, work / scene, args) | {"ground_truth": False}
@@ -683,7 +713,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     for scene in args.scenes:
         name = FOUNTAIN if scene.startswith("fountain") else SACRE_COEUR if scene == "sacre-coeur" else LUND_DOOR
-        folder = find_scene(name, data)
+        folder = data if scene == "split" else find_scene(name, data)  # split: synthetic, no data
         if folder is None:
             print(f"{scene}: not found at {data / name} (set P35P_DATA); skipped", file=sys.stderr)
             continue

@@ -3,6 +3,7 @@ two halves of one model cut apart given back whole."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -11,8 +12,10 @@ import pytest
 
 from p35p_sfm.evaluate import evaluate_model
 from p35p_sfm.events import ModelsJoined
+from p35p_sfm.io import json_text
 from p35p_sfm.mapper import MapperConfig, join_models, run_mapper
 from p35p_sfm.mapper.merge import estimate_model_alignment, find_model_correspondences
+from p35p_sfm.reconstruct import ReconstructionSummary, RegistrationLog
 from p35p_sfm.synthetic import synthesize_scene_database, synthesize_strip_database
 
 pycolmap.logging.minloglevel = 2
@@ -134,3 +137,16 @@ def test_halves_of_one_model_join_back_whole(unsplit, shared: int) -> None:
     before, after = evaluate_model(whole, truth).summary(), evaluate_model(joined, truth).summary()
     for key in ("rotation_error_deg_median", "center_error_median", "focal_error_median"):
         assert after[key] <= 1.1 * before[key] + 1e-3, (key, after[key], before[key])
+
+
+def test_join_attempts_go_into_the_summary(tmp_path: Path) -> None:
+    database = tmp_path / "database.db"
+    synthesize_strip_database(database, num_images=NUM_IMAGES, cut=NUM_IMAGES // 2, seed=0)
+    log = RegistrationLog()
+    models = run_mapper(database, None, CONFIG, [log])
+    summary = ReconstructionSummary(image_dir="", output_dir="", num_images=NUM_IMAGES, joined=log.joins)
+    (joined,) = json.loads(json_text(summary.to_json()))["joined"]
+    assert joined["models"] == [0, 1] and joined["joined"] and joined["num_registered"] == NUM_IMAGES
+    assert joined["num_inliers"] >= CONFIG.join_min_inliers and joined["sim3_residual"] < 0.05
+    # The joined model's σ_f replace those of the two models.
+    assert set(log.focal_sigma) == {models[0].images[i].name for i in models[0].reg_image_ids()}

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Collection, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -116,12 +116,23 @@ class JoinResult:
     report: JoinReport
 
 
-def models_linked(
-    model_a: pycolmap.Reconstruction, model_b: pycolmap.Reconstruction, graph: pycolmap.CorrespondenceGraph
-) -> bool:
-    """Whether the models share an image or some verified matches link an image of each."""
-    ids_a, ids_b = set(model_a.reg_image_ids()), set(model_b.reg_image_ids())
-    return bool(ids_a & ids_b) or bool(_cross_pairs(ids_a, ids_b, graph))
+def linked_models(
+    models: Mapping[int, pycolmap.Reconstruction], graph: pycolmap.CorrespondenceGraph
+) -> set[tuple[int, int]]:
+    """Keys ``(k, m)``, ``k < m``, of the models that share an image or whose images some verified
+    matches link (one pass over the correspondence graph's image pairs)."""
+    owners: dict[int, set[int]] = {}
+    for key, model in models.items():
+        for image_id in model.reg_image_ids():
+            owners.setdefault(image_id, set()).add(key)
+    linked: set[tuple[int, int]] = set()
+    for keys in owners.values():
+        linked.update((k, m) for k in keys for m in keys if k < m)
+    for pair_id, count in graph.num_matches_between_all_images().items():
+        i, j = pycolmap.pair_id_to_image_pair(pair_id)
+        if count and i in owners and j in owners:
+            linked.update((min(k, m), max(k, m)) for k in owners[i] for m in owners[j] if k != m)
+    return linked
 
 
 def _cross_pairs(ids_a: set[int], ids_b: set[int], graph: pycolmap.CorrespondenceGraph) -> list[tuple[int, int]]:

@@ -16,7 +16,7 @@ from ..errors import PipelineError
 from ..events import ModelFinished, ModelsJoined, Observer, notify
 from .bundle import _GrowthSchedule, adjust_local_bundle, refine_globally
 from .initial_pair import InitOutcome, _initialize
-from .merge import join_models, models_linked
+from .merge import join_models, linked_models
 from .options import MapperConfig
 from .registration import register_image, revisit_focals
 from .session import MappingSession, read_keypoints
@@ -210,11 +210,12 @@ def _join_all(
     while joined:
         joined = False
         order = sorted(indexed, key=lambda k: (k != 0 or not held_frame_ids, -indexed[k].num_reg_images(), k))
+        linked = linked_models(indexed, graph)
         for x, a in enumerate(order):
             for b in order[x + 1 :]:
                 model_a, model_b = indexed[a], indexed[b]
                 key = (frozenset(model_a.reg_image_ids()), frozenset(model_b.reg_image_ids()))
-                if key in tried or not models_linked(model_a, model_b, graph):
+                if key in tried or (min(a, b), max(a, b)) not in linked:
                     continue
                 tried.add(key)
                 result = join_models(
