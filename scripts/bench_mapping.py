@@ -35,7 +35,7 @@ per image), so only the mapping stage differs. Scenes (from ``../shared/datasets
   mean reprojection error, and how the mappers' focal lengths agree, image by image.
 - ``split``: a synthetic strip of 40 images along a wall (a database, no pictures:
   ``p35p_sfm.synthetic.synthesize_strip_database``, one row per ``--seeds`` value) whose two
-  halves link only through the three image pairs next to the middle, 25 true matches each
+  halves link only through the two images next to the middle, 25 true matches (and 3 wrong)
   (``split-sN``): incremental mapping splits it there and our mapper joins the models
   (``mapper.join_models``); ``split-sN-whole``: the same strip with every overlapping pair
   matched, the accuracy a joined model should reach.
