@@ -150,3 +150,24 @@ def test_join_attempts_go_into_the_summary(tmp_path: Path) -> None:
     assert joined["num_inliers"] >= CONFIG.join_min_inliers and joined["sim3_residual"] < 0.05
     # The joined model's σ_f replace those of the two models.
     assert set(log.focal_sigma) == {models[0].images[i].name for i in models[0].reg_image_ids()}
+
+
+def test_a_continued_model_with_held_frames_stays_first_and_in_place(tmp_path: Path) -> None:
+    database = tmp_path / "database.db"
+    synthesize_strip_database(database, num_images=NUM_IMAGES, cut=NUM_IMAGES // 2, seed=0)
+    apart, _ = _map(database, MapperConfig(extract_colors=False, join_models=False))
+    existing = min(apart, key=lambda m: m.num_reg_images())  # either half: it cannot grow across the cut
+    joins: list[ModelsJoined] = []
+    models = run_mapper(
+        database,
+        None,
+        CONFIG,
+        [lambda e: joins.append(e) if isinstance(e, ModelsJoined) else None],
+        existing_model=existing,
+        fix_existing_frames=True,
+    )
+    assert [m.num_reg_images() for m in models] == [NUM_IMAGES]
+    assert len(joins) == 1 and joins[0].model_indices == (0, 1)
+    for image_id in existing.reg_image_ids():
+        held, now = existing.images[image_id].cam_from_world(), models[0].images[image_id].cam_from_world()
+        assert np.allclose(held.matrix(), now.matrix(), atol=1e-9)

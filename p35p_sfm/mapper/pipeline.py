@@ -176,7 +176,17 @@ def run_mapper(
         remaining = _remaining_cache(cache, done, config)
     if config.join_models and len(models) > 1:
         held_frames = set(models[0].reg_frame_ids()) if existing_model is not None and fix_existing_frames else set()
-        models = _join_all(models, cache, config, observers, keypoints, image_dir, held_frames, constant_camera_ids)
+        models = _join_all(
+            models,
+            cache,
+            config,
+            observers,
+            keypoints,
+            image_dir,
+            continued=existing_model is not None,
+            held_frame_ids=held_frames,
+            held_camera_ids=constant_camera_ids,
+        )
     logger.info(
         "mapping done in %.1f s: %d model(s), %s images registered of %d",
         time.perf_counter() - start,
@@ -194,14 +204,18 @@ def _join_all(
     observers: Sequence[Observer],
     keypoints: dict[int, np.ndarray],
     image_dir: Path | None,
+    *,
+    continued: bool,
     held_frame_ids: set[int],
     held_camera_ids: Collection[int],
 ) -> list[pycolmap.Reconstruction]:
     """Join the models that verified matches link, largest first, until no join holds.
 
-    Each joined model replaces the larger of its two (the first model when its frames are held:
-    the joined model keeps its frame) and is announced by :class:`ModelsJoined` and a new
-    :class:`ModelFinished` under that model's index; every attempt is a :class:`ModelsJoined`.
+    Each joined model replaces the larger of its two (model 0 when it is ``continued`` from an
+    existing model: the joined model keeps its place and frame) and is announced by
+    :class:`ModelsJoined` and a new :class:`ModelFinished` under that model's index; every
+    attempt is a :class:`ModelsJoined`. ``held_frame_ids`` (model 0's) and ``held_camera_ids``
+    stay fixed.
     """
     indexed = dict(enumerate(models))
     graph = cache.correspondence_graph
@@ -209,7 +223,7 @@ def _join_all(
     joined = True
     while joined:
         joined = False
-        order = sorted(indexed, key=lambda k: (k != 0 or not held_frame_ids, -indexed[k].num_reg_images(), k))
+        order = sorted(indexed, key=lambda k: (k != 0 or not continued, -indexed[k].num_reg_images(), k))
         linked = linked_models(indexed, graph)
         for x, a in enumerate(order):
             for b in order[x + 1 :]:
