@@ -131,13 +131,14 @@ class MapperConfig:
             "init_max_homography_ratio",
             "focal_weak_sigma",
             "focal_revisit_min_change",
-            "join_min_inliers",
         )
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.abs_pose_min_num_inliers < 4:
             raise ValueError("abs_pose_min_num_inliers must be at least 4")
+        if self.join_min_inliers < 3:
+            raise ValueError("join_min_inliers must be at least 3 (a Sim(3) from fewer is not determined)")
         if self.ba_local_num_images < 2:
             raise ValueError("ba_local_num_images must be at least 2")
         if self.ba_global_images_ratio <= 1 or self.ba_global_points_ratio <= 1:
