@@ -100,6 +100,8 @@ class MapperConfig:
     multiple_models: bool = True
     max_num_models: int = 50
     min_model_size: int = 3  # smaller models are discarded
+    join_models: bool = True  # after mapping, join models that verified matches link (mapper.merge)
+    join_min_inliers: int = 6  # 3D-3D correspondences a join's Sim(3) needs as inliers
     # Run
     extract_colors: bool = True
     # -1: all cores. A fixed default here (all cores in [features] and [matching], whose results do
@@ -140,6 +142,8 @@ class MapperConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.abs_pose_min_num_inliers < 4:
             raise ValueError("abs_pose_min_num_inliers must be at least 4")
+        if self.join_min_inliers < 3:
+            raise ValueError("join_min_inliers must be at least 3 (a Sim(3) from fewer is not determined)")
         if self.ba_local_num_images < 2:
             raise ValueError("ba_local_num_images must be at least 2")
         if self.ba_global_images_ratio <= 1 or self.ba_global_points_ratio <= 1:

@@ -6,16 +6,17 @@ import logging
 import shutil
 import tempfile
 import time
-from collections.abc import Collection, Sequence
+from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 
 from ..errors import PipelineError
-from ..events import ModelFinished, Observer
+from ..events import ModelFinished, ModelsJoined, Observer, notify
 from .bundle import adjust_local_bundle, refine_globally
 from .initial_pair import InitOutcome, initialize_model
+from .merge import join_models, linked_models
 from .options import MapperConfig
 from .registration import register_image, revisit_focals
 from .session import MappingSession, read_keypoints
@@ -150,9 +151,10 @@ def run_mapper(
         constant_camera_ids: cameras whose intrinsics stay fixed in every adjustment.
 
     Returns:
-        The models in the order they were built (``ModelFinished.model_index``);
-        the first starts from the best initial pair (or the existing model) and is usually
-        the largest. A model holds only its registered images.
+        The models in the order they were built (``ModelFinished.model_index``), those joined
+        into another (``config.join_models``) left out; the first starts from the best initial
+        pair (or the existing model) and is usually the largest. A model holds only its
+        registered images.
 
     Raises:
         PipelineError: an existing model whose images are not the database's.
@@ -170,21 +172,57 @@ def run_mapper(
         cache_options.image_names = names
     cache, keypoints = _load_database(database_path, cache_options)
     logger.info("database %s: %d images, %d cameras", database_path, cache.num_images(), cache.num_cameras())
+
+    def new_session(database_cache: pycolmap.DatabaseCache) -> MappingSession:
+        session = MappingSession(database_cache, config, observers, keypoints)
+        session.held_camera_ids = set(constant_camera_ids)
+        return session
+
+    models = _build_models(cache, config, new_session, image_dir, existing_model, fix_existing_frames)
+    if config.join_models and len(models) > 1:
+        held_frames = set(models[0].reg_frame_ids()) if existing_model is not None and fix_existing_frames else set()
+        models = _join_all(
+            models,
+            cache,
+            config,
+            observers,
+            keypoints,
+            image_dir,
+            continued=existing_model is not None,
+            held_frame_ids=held_frames,
+            held_camera_ids=constant_camera_ids,
+        )
+    logger.info(
+        "mapping done in %.1f s: %d model(s), %s images registered of %d",
+        time.perf_counter() - start,
+        len(models),
+        "+".join(str(m.num_reg_images()) for m in models),
+        cache.num_images(),
+    )
+    return models
+
+
+def _build_models(
+    cache: pycolmap.DatabaseCache,
+    config: MapperConfig,
+    new_session: Callable[[pycolmap.DatabaseCache], MappingSession],
+    image_dir: Path | None,
+    existing_model: pycolmap.Reconstruction | None,
+    fix_existing_frames: bool,
+) -> list[pycolmap.Reconstruction]:
+    """One model after another (an existing one continued first), each from the images no model
+    holds yet, until none can start or ``max_num_models`` are built."""
     models: list[pycolmap.Reconstruction] = []
     done: set[str] = set()
     if existing_model is not None:
-        session = MappingSession(cache, config, observers, keypoints)
-        session.held_camera_ids = set(constant_camera_ids)
-        model = _continue_model(session, existing_model, image_dir, fix_existing_frames)
+        model = _continue_model(new_session(cache), existing_model, image_dir, fix_existing_frames)
         models.append(model)
         done |= {model.images[i].name for i in model.reg_image_ids()}
         remaining = _remaining_cache(cache, done, config) if config.multiple_models else None
     else:
         remaining = cache if cache.num_images() >= 2 else None
     while remaining is not None and len(models) < config.max_num_models:
-        session = MappingSession(remaining, config, observers, keypoints)
-        session.held_camera_ids = set(constant_camera_ids)
-        model = _reconstruct_one(session, image_dir, len(models))
+        model = _reconstruct_one(new_session(remaining), image_dir, len(models))
         if model is None:
             break
         models.append(model)
@@ -194,14 +232,79 @@ def run_mapper(
         # A fresh cache (and mapper) without the registered images: the next model
         # cannot start from, or re-register, images a model already holds.
         remaining = _remaining_cache(cache, done, config)
-    logger.info(
-        "mapping done in %.1f s: %d model(s), %s images registered of %d",
-        time.perf_counter() - start,
-        len(models),
-        "+".join(str(m.num_reg_images()) for m in models),
-        cache.num_images(),
-    )
     return models
+
+
+def _join_all(
+    models: list[pycolmap.Reconstruction],
+    cache: pycolmap.DatabaseCache,
+    config: MapperConfig,
+    observers: Sequence[Observer],
+    keypoints: dict[int, np.ndarray],
+    image_dir: Path | None,
+    *,
+    continued: bool,
+    held_frame_ids: set[int],
+    held_camera_ids: Collection[int],
+) -> list[pycolmap.Reconstruction]:
+    """Join the models that verified matches link, largest first, until no join holds.
+
+    Each joined model replaces the larger of its two (model 0 when it is ``continued`` from an
+    existing model: the joined model keeps its place and frame) and is announced by
+    :class:`ModelsJoined` and a new :class:`ModelFinished` under that model's index; every
+    attempt is a :class:`ModelsJoined`. ``held_frame_ids`` (model 0's) and ``held_camera_ids``
+    stay fixed.
+    """
+    indexed = dict(enumerate(models))
+    graph = cache.correspondence_graph
+    tried: set[tuple[frozenset[int], frozenset[int]]] = set()
+    joined = True
+    while joined:
+        joined = False
+        order = sorted(indexed, key=lambda k: (k != 0 or not continued, -indexed[k].num_reg_images(), k))
+        linked = linked_models(indexed, graph)
+        for x, a in enumerate(order):
+            for b in order[x + 1 :]:
+                model_a, model_b = indexed[a], indexed[b]
+                key = (frozenset(model_a.reg_image_ids()), frozenset(model_b.reg_image_ids()))
+                if key in tried or (min(a, b), max(a, b)) not in linked:
+                    continue
+                tried.add(key)
+                result = join_models(
+                    model_a,
+                    model_b,
+                    cache,
+                    config,
+                    keypoints=keypoints,
+                    observers=observers,
+                    held_frame_ids=held_frame_ids & set(model_a.reg_frame_ids()),
+                    held_camera_ids=held_camera_ids,
+                )
+                notify(observers, ModelsJoined(result.model, (a, b), result.report.to_dict()))
+                if result.model is None:
+                    continue
+                rec = result.model
+                if image_dir is not None and config.extract_colors:
+                    rec.extract_colors_for_all_images(str(image_dir))
+                notify(
+                    observers,
+                    ModelFinished(rec, a, focal_sigmas(rec, config, cache) if config.focal_uncertainty else {}),
+                )
+                logger.info(
+                    "model %d: %d images, %d points (models %d and %d joined)",
+                    a,
+                    rec.num_reg_images(),
+                    rec.num_points3D(),
+                    a,
+                    b,
+                )
+                indexed[a] = rec
+                del indexed[b]
+                joined = True
+                break
+            if joined:
+                break
+    return [indexed[k] for k in sorted(indexed)]
 
 
 def _load_database(
