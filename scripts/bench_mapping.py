@@ -84,6 +84,7 @@ from p35p_sfm.testing.datasets import (
     build_database,
     crop_ground_truth,
     data_root,
+    distant_warps,
     far_warps,
     find_scene,
     mixed_warps,
@@ -103,6 +104,8 @@ SCENES = (
     "lund-door-mixed",
     "fountain-far",
     "lund-door-far",
+    "fountain-distant",
+    "lund-door-distant",
     "sacre-coeur",
 )
 MAPPERS = ("ours", "stock", "global")
@@ -302,6 +305,46 @@ def track_spread(
     }
 
 
+def focal_spread(model: pycolmap.Reconstruction, trials: int, num_threads: int) -> dict[str, Any]:
+    """An empirical σ_f to check the stated one against: ``model`` (ours) re-adjusted ``trials``
+    times from half of its tracks (a random half per trial, seeded by the trial's index), with
+    our mapper's priors and bounds (:data:`MAPPER_OVERRIDES`). A half-sample estimate has twice
+    the variance of the full one and shares half of it, so about the full one it varies by σ_f:
+    ``focal_sd`` is the sd of the half-sample focals per image (pixels), ``focal_sd_ratio`` that
+    over the focal."""
+    from p35p_sfm.mapper.options import _ba_options
+    from p35p_sfm.mapper.priors import add_intrinsics_priors
+
+    config = MapperConfig(num_threads=num_threads, **MAPPER_OVERRIDES)
+    options = _ba_options(config, "global")
+    options.print_summary = False
+    options.ceres.solver_options.max_num_iterations = 100
+    ids = np.array(sorted(model.points3D))
+    focals: dict[str, list[float]] = {}
+    for trial in range(trials):
+        rec = pycolmap.Reconstruction(model)
+        for point3D_id in np.random.default_rng(1000 + trial).choice(ids, len(ids) // 2, replace=False):
+            rec.delete_point3D(int(point3D_id))
+        ba_config = pycolmap.BundleAdjustmentConfig()
+        for image_id in rec.reg_image_ids():
+            ba_config.add_image(image_id)
+        ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+        for _ in range(3):
+            adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec)
+            priors = add_intrinsics_priors(adjuster.problem, rec, config, options)
+            adjuster.solve()
+            del priors
+        for name, focal in focal_lengths(rec).items():
+            focals.setdefault(name, []).append(focal)
+    sd = {name: statistics.stdev(values) for name, values in focals.items() if len(values) > 1}
+    base = focal_lengths(model)
+    return {
+        "trials": trials,
+        "focal_sd": sd,
+        "focal_sd_ratio": {name: value / base[name] for name, value in sd.items() if name in base},
+    }
+
+
 def _true_params(camera: pycolmap.Camera, true_camera: pycolmap.Camera) -> np.ndarray:
     """``camera``'s params with the truth's focal length and distortion, principal point at the centre.
 
@@ -377,6 +420,8 @@ def bench_scene(
         oracle = oracle_model(last["ours"], truth, args.num_threads)
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
         row["oracle"] = summarize([measure([oracle], truth, num_images) | {"wall_s": wall, "cpu_s": cpu}])
+    if args.focal_spread and "ours" in last:
+        row["ours"]["focal_spread"] = focal_spread(last["ours"], args.focal_spread, args.num_threads)
     if args.track_spread and truth is not None:
         for method, model in last.items():
             row[method]["track_spread"] = track_spread(
@@ -572,18 +617,20 @@ def bench_variants(
 ) -> Iterator[tuple[str, dict[str, Any]]]:
     """(row label, :func:`bench_scene` row) of ``scene``.
 
-    One row per fraction for the cropped/zoomed lund-door, one per seed for the mixed and far
-    variants.
+    One row per fraction for the cropped/zoomed lund-door, one per seed for the mixed, far and
+    distant variants.
     """
-    if scene.endswith(("-mixed", "-far")):
+    if scene.endswith(("-mixed", "-far", "-distant")):
         reference = load_ground_truth(folder if scene.startswith("fountain") else folder / "colmap_ground_truth")
         for seed in args.seeds:
             label = f"{scene}-s{seed}"
             print(f"{label} ...", file=sys.stderr, flush=True)
             if scene.endswith("-mixed"):
                 warps = mixed_warps([image.name for image in reference.images.values() if image.has_pose], seed)
-            else:
+            elif scene.endswith("-far"):
                 warps = far_warps(reference, seed)
+            else:
+                warps = distant_warps(reference, seed)
             truth = prepare_warped(folder / "images", reference, warps, work / label)
             row = bench_scene(work / label / "images", truth, work / label, args, use_exif_focal=False)
             yield label, row | {"seed": seed, "warps": {n: dataclasses.asdict(w) for n, w in warps.items()}}
@@ -662,6 +709,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         metavar="K",
         help=f"also adjust each mapper's model to convergence, then K times without a random "
         f"{100 * TRACK_SPREAD_SHARE:g} %% of its tracks: the spread of the centre median (default 0: not done)",
+    )
+    parser.add_argument(
+        "--focal-spread",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also re-adjust ours' model K times from a random half of its tracks: an empirical σ_f "
+        "per image to check the stated one against (default 0: not done)",
     )
     parser.add_argument("--tag", default="", help="report name suffix: bench_mapping_<size>_<tag>.json")
     parser.add_argument("-v", "--verbose", action="store_true")

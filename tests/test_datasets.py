@@ -1,4 +1,4 @@
-"""The cropped, mixed and far variants' image writers (no dataset needed: made-up pictures)."""
+"""The cropped, mixed, far and distant variants' image writers (no dataset needed: made-up pictures)."""
 
 from __future__ import annotations
 
@@ -10,6 +10,8 @@ import pycolmap
 import pytest
 
 from p35p_sfm.testing.datasets import (
+    DISTANT_K1,
+    DISTANT_ZOOM,
     FAR_COUNT,
     FAR_FOCAL,
     MIXED_K1,
@@ -17,6 +19,7 @@ from p35p_sfm.testing.datasets import (
     Warp,
     crop_ground_truth,
     crop_window,
+    distant_warps,
     far_warps,
     mixed_warps,
     undistort_radial,
@@ -228,3 +231,35 @@ def test_far_warps_make_a_few_images_distant_views_and_keep_their_radial_term() 
             assert warp.k1 == -0.03
         chosen |= set(warps)
     assert len(chosen) > 6  # the seed picks the images
+
+
+def test_distant_warps_zoom_a_few_images_with_their_own_k1_and_an_off_centre_principal_point() -> None:
+    truth = pycolmap.Reconstruction()
+    cameras = {1: [2435.0, 648, 968, -0.03], 2: [2435.0, 630, 980, -0.03]}  # at the centre / off it
+    for camera_id, params in cameras.items():
+        truth.add_camera_with_trivial_rig(
+            pycolmap.Camera(camera_id=camera_id, model="SIMPLE_RADIAL", width=1296, height=1936, params=params)
+        )
+    for image_id in range(1, 13):
+        image = pycolmap.Image(name=f"{image_id:02d}.jpg", camera_id=1 + image_id % 2, image_id=image_id)
+        truth.add_image_with_trivial_frame(image, pycolmap.Rigid3d())
+    offsets = []
+    for seed in range(8):
+        warps = distant_warps(truth, seed)
+        assert warps == distant_warps(truth, seed)
+        assert FAR_COUNT[0] <= len(warps) <= FAR_COUNT[1]
+        for name, warp in warps.items():
+            assert DISTANT_ZOOM[0] <= warp.zoom <= DISTANT_ZOOM[1]
+            assert DISTANT_K1[0] <= warp.k1 <= DISTANT_K1[1]
+            original = truth.find_image_with_name(name).camera
+            camera = warped_camera(original, warp)
+            if original.camera_id == 2:  # a real camera's offset is kept (and moved by the zoom)
+                assert warp.principal_offset == (0.0, 0.0)
+            else:
+                offsets.append(warp.principal_offset)
+            assert camera.principal_point_x - 648 == pytest.approx(
+                warp.zoom * (original.principal_point_x + warp.principal_offset[0] - 648)
+            )
+            assert camera.params[3] == warp.k1
+    offsets = np.abs(np.array(offsets))
+    assert offsets.max() <= 0.01 * 1296 and offsets.max() > 3  # tens of pixels at 3000 px

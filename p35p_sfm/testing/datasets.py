@@ -23,7 +23,10 @@ with exact ground truth. In the mixed variant (:func:`mixed_warps`) every image 
 its centre by its own factor (log-uniform in 1–3×) and given its own radial distortion (k1 in
 [−0.1, 0.05], SIMPLE_RADIAL on the zoomed focal); in the far variant (:func:`far_warps`) two or
 three images become narrow central crops at full size (distant views with a focal length 3–5×
-the guess), the others stay. Both are drawn from a seed. The original's own distortion
+the guess), the others stay. In the distant variant (:func:`distant_warps`) two or three
+images are zoomed 2–4× about the centre onto a distant, nearly planar part of the scene, with
+k1 drawn on the zoomed focal and a principal point offset as a real camera's (±1 % of the
+width), moved by the zoom. All are drawn from a seed. The original's own distortion
 (lund-door's k = −0.034) is removed in the same resampling: a warped image's camera has exactly
 the drawn k1 (the far crops keep the original's k1, so their pixels are a plain crop).
 """
@@ -208,6 +211,14 @@ MIXED_K1 = (-0.1, 0.05)
 FAR_COUNT = (2, 3)
 #: ... and their focal length, as a multiple of the default guess 1.2·max(w, h) (log-uniform).
 FAR_FOCAL = (3.0, 5.0)
+#: Distant variant: how many images become zoomed distant views (inclusive range), their zoom
+#: (log-uniform), their k1 on the zoomed focal (uniform) ...
+DISTANT_COUNT = (2, 3)
+DISTANT_ZOOM = (2.0, 4.0)
+DISTANT_K1 = (-0.08, 0.04)
+#: ... and the camera's principal point offset from the centre before the zoom, per axis
+#: (uniform, share of the image width: tens of pixels at 3000 px, as a real camera's).
+DISTANT_PRINCIPAL_OFFSET = 0.01
 
 
 @dataclass(frozen=True)
@@ -221,6 +232,8 @@ class Warp:
 
     zoom: float
     k1: float
+    #: The camera's principal point offset (pixels of the original, x and y) before the zoom moves it.
+    principal_offset: tuple[float, float] = (0.0, 0.0)
 
 
 def warped_camera(camera: pycolmap.Camera, warp: Warp, camera_id: int | None = None) -> pycolmap.Camera:
@@ -228,13 +241,15 @@ def warped_camera(camera: pycolmap.Camera, warp: Warp, camera_id: int | None = N
 
     Its focal length is ``warp.zoom`` times the mean of the original's (a PINHOLE original with
     fx ≠ fy is resampled to square pixels: :func:`warp_image` maps through both), its principal
-    point the original's moved away from the image centre (w/2, h/2) by the zoom, and its
-    radial term ``warp.k1``: the original's distortion, if any, is not kept but replaced.
+    point the original's plus ``warp.principal_offset`` moved away from the image centre
+    (w/2, h/2) by the zoom, and its radial term ``warp.k1``: the original's distortion, if any,
+    is not kept but replaced.
     """
     zoom = warp.zoom
     if not zoom > 0:
         raise ValueError(f"zoom must be positive, got {zoom}")
-    cx, cy = camera.principal_point_x, camera.principal_point_y
+    cx = camera.principal_point_x + warp.principal_offset[0]
+    cy = camera.principal_point_y + warp.principal_offset[1]
     width, height = camera.width, camera.height
     params = [
         zoom * camera.mean_focal_length(),
@@ -314,6 +329,13 @@ def mixed_warps(
     return warps
 
 
+def _draw_images(truth: pycolmap.Reconstruction, rng: np.random.Generator, count: tuple[int, int]) -> list[str]:
+    """Names of ``count`` (inclusive range) posed images of ``truth`` drawn by ``rng``, sorted."""
+    names = sorted(image.name for image in truth.images.values() if image.has_pose)
+    chosen = rng.choice(names, size=min(len(names), int(rng.integers(count[0], count[1] + 1))), replace=False)
+    return sorted(str(n) for n in chosen)
+
+
 def far_warps(
     truth: pycolmap.Reconstruction,
     seed: int,
@@ -328,14 +350,47 @@ def far_warps(
     a zoom of that focal over its own, and keeps its radial term (0 for a camera without one):
     its pixels are the original's, cropped about the centre and resampled, nothing else.
     """
-    names = sorted(image.name for image in truth.images.values() if image.has_pose)
     rng = np.random.default_rng(seed)
-    chosen = rng.choice(names, size=min(len(names), int(rng.integers(count[0], count[1] + 1))), replace=False)
     warps = {}
-    for name in sorted(str(n) for n in chosen):
+    for name in _draw_images(truth, rng, count):
         camera = truth.find_image_with_name(name).camera
         target = float(np.exp(rng.uniform(np.log(focal[0]), np.log(focal[1])))) * 1.2 * max(camera.width, camera.height)
         warps[name] = Warp(zoom=target / camera.mean_focal_length(), k1=radial_term(camera))
+    return warps
+
+
+def distant_warps(
+    truth: pycolmap.Reconstruction,
+    seed: int,
+    *,
+    count: tuple[int, int] = DISTANT_COUNT,
+    zoom: tuple[float, float] = DISTANT_ZOOM,
+    k1: tuple[float, float] = DISTANT_K1,
+    principal_offset: float = DISTANT_PRINCIPAL_OFFSET,
+) -> dict[str, Warp]:
+    """Warps making a few images of ``truth`` distant views of the middle of the scene, zoomed.
+
+    Like the held-out courtyard's most zoomed photos: ``count`` (inclusive range) images drawn
+    from ``numpy.random.default_rng(seed)``, each zoomed log-uniformly in ``zoom`` about its
+    centre (a distant, nearly planar part of the scene fills it), with k1 uniform in ``k1`` on
+    the zoomed focal, and a principal point off the centre as a real camera's, moved by the
+    zoom: the original's where it has one off the centre (fountain-P11's calibrated cameras,
+    15–17 px at 3072 px), else (a reference that holds it at the centre, as lund-door's) an
+    offset uniform in ±``principal_offset``·width per axis. The other images stay.
+    """
+    rng = np.random.default_rng(seed)
+    warps = {}
+    for name in _draw_images(truth, rng, count):
+        camera = truth.find_image_with_name(name).camera
+        factor = float(np.exp(rng.uniform(np.log(zoom[0]), np.log(zoom[1]))))
+        radial = float(rng.uniform(*k1))
+        offset = rng.uniform(-principal_offset, principal_offset, size=2) * camera.width
+        off_centre = max(
+            abs(camera.principal_point_x - camera.width / 2), abs(camera.principal_point_y - camera.height / 2)
+        )
+        if off_centre >= 1.0:
+            offset[:] = 0.0
+        warps[name] = Warp(zoom=factor, k1=radial, principal_offset=(float(offset[0]), float(offset[1])))
     return warps
 
 
