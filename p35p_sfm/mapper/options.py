@@ -81,7 +81,10 @@ class MapperConfig:
     ba_global_growth_function_tolerance: float = 1e-5
     # Intrinsics priors and bounds in every bundle adjustment (mapper.priors)
     ba_priors: bool = True  # false: no priors, bounds or observability rule (stock behaviour)
-    ba_distortion_prior_sigma: float = 0.1  # σ of the zero-mean prior on each distortion parameter
+    ba_distortion_prior_sigma: float = 0.1  # σ of the zero-mean prior on each distortion parameter ...
+    # ... or, where more, what moves the image corner by this share of its radius (a long lens's
+    # pincushion on a narrow field is a large k1: mapper.priors.distortion_prior_sigmas)
+    ba_distortion_corner_sigma: float = 0.02
     ba_distortion_min_radius: float = 0.5  # distortion refined once enough observations lie this far out ...
     ba_distortion_min_observations: int = (
         0  # ... (fraction of the half-diagonal), at least this many; 0: always (measured best)
@@ -145,6 +148,10 @@ class MapperConfig:
             raise ValueError("init_max_forward_motion must be in [0, 1]")
         if self.num_threads == 0 or self.num_threads < -1:
             raise ValueError("num_threads must be -1 (all cores) or positive")
+        if not 0 <= self.ba_distortion_corner_sigma < math.inf:
+            raise ValueError(
+                f"ba_distortion_corner_sigma must be finite and non-negative, got {self.ba_distortion_corner_sigma}"
+            )
         if self.ba_distortion_min_radius < 0 or self.ba_distortion_min_observations < 0:
             raise ValueError("ba_distortion_min_radius and ba_distortion_min_observations must be non-negative")
         if not 1 <= self.abs_pose_refinement_error_factor < math.inf:

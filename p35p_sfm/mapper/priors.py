@@ -6,7 +6,8 @@ its ``.problem`` is a ``pyceres.Problem`` once pyceres is imported. Before it is
 
 - a prior on the focal length (relative σ), centred on the EXIF focal, for cameras with an EXIF
   focal in ``exif_focal = "soft"`` mode (σ = ``exif_focal_sigma``, a relative σ);
-- a zero-mean prior on each distortion parameter (σ = ``ba_distortion_prior_sigma``);
+- a zero-mean prior on each distortion parameter (σ = ``ba_distortion_prior_sigma``, or more
+  for a narrow field: :func:`distortion_prior_sigmas`);
 - bounds: focal length in ``[min_focal_ratio, max_focal_ratio] · max(w, h)``, distortion
   parameters in ``±max_extra_param``;
 - the distortion held at its prior value (0) until it is observable
@@ -77,6 +78,8 @@ class PriorReport:
     num_focal_priors: int = 0
     num_distortion_priors: int = 0
     num_distortion_held: int = 0  # cameras whose distortion stayed at its prior value
+    #: σ of each distortion prior (by params index) per camera.
+    distortion_sigmas: dict[int, dict[int, float]] = field(default_factory=dict)
     #: Params entries held constant, per camera the problem refines (its tangent space is the rest).
     constant_idxs: dict[int, set[int]] = field(default_factory=dict)
     #: The prior cost functions and manifolds, kept alive while the problem uses them.
@@ -121,6 +124,35 @@ def distortion_observable(
     return _far_observations(rec, image_ids, config.ba_distortion_min_radius, enough) >= enough
 
 
+#: Radial parameters whose displacement at normalised radius r goes as r**power (the leading
+#: terms; the others keep the plain σ).
+_RADIAL_POWERS = {"k": 2, "k1": 2, "k2": 4}
+
+
+def distortion_prior_sigmas(camera: pycolmap.Camera, extra: list[int], config: MapperConfig) -> dict[int, float]:
+    """σ of the zero-mean prior on each distortion parameter ``extra`` of one camera, by index.
+
+    What a lens may have, on a physical scale: ``ba_distortion_prior_sigma`` (σ_0, normalised
+    coordinates) or, where that is less, what displaces the image corner by
+    ``ba_distortion_corner_sigma`` of its radius (k1 r_c² = that share, r_c the corner's
+    normalised radius). A digital zoom keeps a lens's k1 (σ_0 holds), but a long lens's own few
+    per cent of pincushion at the corner of a narrow field is a k1 of 0.2 or more in its
+    normalised coordinates: σ_0 alone would pull such a focal down with its k1 (the long-focal
+    internet photos of sacre-coeur, 2–3 %).
+    """
+    sigma0 = config.ba_distortion_prior_sigma
+    corner = 0.5 * math.hypot(camera.width, camera.height) / camera.mean_focal_length()
+    names = [name.strip() for name in camera.params_info.split(",")]
+    sigmas = {}
+    for idx in extra:
+        power = _RADIAL_POWERS.get(names[idx]) if idx < len(names) else None
+        sigma = sigma0
+        if power is not None and config.ba_distortion_corner_sigma > 0 and corner > 0:
+            sigma = max(sigma0, config.ba_distortion_corner_sigma / corner**power)
+        sigmas[idx] = sigma
+    return sigmas
+
+
 def _distortion_idxs(camera: pycolmap.Camera) -> list[int]:
     if camera.model.name in _NON_ZERO_MEAN_MODELS:
         return []
@@ -160,7 +192,8 @@ def add_intrinsics_priors(
     ``database_cache`` gives the EXIF focal lengths (the cameras as imported); without it no
     camera has a focal prior. Cameras that are constant in the problem are left alone.
     A camera whose distortion is not observable gets distortion 0 (its prior value), held
-    constant. Values outside the bounds are clipped into them first.
+    constant. Values outside the bounds are clipped into them first. Each distortion prior's
+    σ is :func:`distortion_prior_sigmas`'.
     """
     report = PriorReport()
     images_by_camera: dict[int, list[int]] | None = None
@@ -221,7 +254,10 @@ def add_intrinsics_priors(
         prior_focal = None
         if not set(focal_idxs) & constant:
             prior_focal = prior_focal_length(camera, database_camera, config)
-        linear = [(i, 0.0, config.ba_distortion_prior_sigma) for i in extra]
+        spreads = distortion_prior_sigmas(camera, extra, config)
+        if extra:
+            report.distortion_sigmas[camera_id] = spreads
+        linear = [(i, 0.0, spreads[i]) for i in extra]
         if prior_focal is None and not linear:
             continue
         cost = intrinsics_prior(np.array(params), focal_idxs, prior_focal, config.exif_focal_sigma, linear)

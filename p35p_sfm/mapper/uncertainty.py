@@ -31,7 +31,7 @@ import pycolmap
 
 from .observations import point_positions, reprojection_errors
 from .options import MapperConfig, _ba_options
-from .priors import add_intrinsics_priors, intrinsics_prior
+from .priors import PriorReport, add_intrinsics_priors, intrinsics_prior
 
 logger = logging.getLogger(__name__)
 
@@ -48,11 +48,44 @@ def residual_variance(rec: pycolmap.Reconstruction) -> float:
     return total / count if count else 1.0
 
 
+#: σ_f / f of the prior that every refined focal gets in the σ_f problem. A narrow view of a flat,
+#: distant wall trades its focal against its depth (nearly) exactly: without a prior the
+#: covariance of the whole model is not defined (every σ_f would be lost); with it, that focal's
+#: σ_f says "unknown" (≈ 100 %) and the others change by a part in 10⁴ or less. Where 100 % leaves
+#: the problem too ill-conditioned for the covariance, 10 % is tried ...
+_OPEN_FOCAL_SIGMAS = (1.0, 0.1)
+#: ... and a σ_f that is then this share of the prior's or more is the prior's, not the images':
+#: reported as the first (100 %).
+_OPEN_SHARE = 0.7
+
+
+def _add_open_focal_priors(
+    problem: pyceres.Problem,
+    rec: pycolmap.Reconstruction,
+    camera_ids: set[int],
+    priors: PriorReport,
+    sigma_ratio: float,
+) -> list[pyceres.CostFunction]:
+    """A prior of relative σ ``sigma_ratio`` about its value on the focal of each of ``camera_ids``
+    whose focal the problem refines (see :data:`_OPEN_FOCAL_SIGMA`); the cost functions."""
+    costs = []
+    for camera_id in sorted(camera_ids):
+        camera = rec.cameras[camera_id]
+        focal_idxs = [int(i) for i in camera.focal_length_idxs()]
+        if set(focal_idxs) & priors.constant_idxs[camera_id]:
+            continue
+        cost = intrinsics_prior(np.array(camera.params), focal_idxs, camera.mean_focal_length(), sigma_ratio)
+        problem.add_residual_block(cost, None, [camera.params])
+        costs.append(cost)
+    return costs
+
+
 def _add_principal_point_priors(
     problem: pyceres.Problem, rec: pycolmap.Reconstruction, camera_ids: set[int], sigma_ratio: float
 ) -> list[pyceres.CostFunction]:
     """A prior on the principal point of each of ``camera_ids`` (cameras the problem refines),
-    centred on its value, σ = ``sigma_ratio``·max(w, h).
+    centred on its value, σ = ``sigma_ratio``·max(w, h) times the zoom the focal suggests
+    (focal / max(w, h), at least 1).
 
     The adjustments hold the principal point at the image centre; the true one is elsewhere by
     an unknown amount, and a focal length that trades off against it (a narrow field of view)
@@ -63,7 +96,10 @@ def _add_principal_point_priors(
     for camera_id in sorted(camera_ids):
         camera = rec.cameras[camera_id]
         params = camera.params
-        sigma = sigma_ratio * max(camera.width, camera.height)
+        size = max(camera.width, camera.height)
+        # A digital zoom about the centre moves a principal point away from it by the zoom:
+        # taken as the focal over max(w, h), a full-frame camera's at most.
+        sigma = sigma_ratio * size * max(1.0, camera.mean_focal_length() / size)
         linear = [(int(i), float(params[i]), sigma) for i in camera.principal_point_idxs()]
         cost = intrinsics_prior(np.array(params), [], None, 1.0, linear)
         problem.add_residual_block(cost, None, [params])
@@ -109,14 +145,18 @@ def focal_sigmas(
     pp_sigma = 0.0 if config.ba_refine_principal_point else config.focal_sigma_principal_point
     if pp_sigma > 0:
         options.refine_principal_point = True
-    adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec)
-    priors = add_intrinsics_priors(adjuster.problem, rec, config, options, database_cache)
     scale = max(1.0, residual_variance(rec))
-    if pp_sigma > 0:
-        # σ in the problem such that, after the scaling below, it is σ_pp itself.
+    for open_sigma in _OPEN_FOCAL_SIGMAS:
+        adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec)
+        priors = add_intrinsics_priors(adjuster.problem, rec, config, options, database_cache)
         refined = variable_cameras & priors.constant_idxs.keys()  # those add_intrinsics_priors found refined
-        priors.costs += _add_principal_point_priors(adjuster.problem, rec, refined, pp_sigma / math.sqrt(scale))
-    covariance = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), rec, adjuster)
+        # σ in the problem such that, after the scaling below, it is the σ asked for.
+        priors.costs += _add_open_focal_priors(adjuster.problem, rec, refined, priors, open_sigma / math.sqrt(scale))
+        if pp_sigma > 0:
+            priors.costs += _add_principal_point_priors(adjuster.problem, rec, refined, pp_sigma / math.sqrt(scale))
+        covariance = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), rec, adjuster)
+        if covariance is not None:
+            break
     if covariance is None:
         logger.warning("focal uncertainty: the covariance of the final adjustment could not be computed")
         return {}
@@ -136,5 +176,8 @@ def focal_sigmas(
         weights[idxs] = 1.0 / len(idxs)
         variance = float(weights @ block @ weights) * scale
         if variance >= 0 and math.isfinite(variance):
-            sigmas[camera_id] = math.sqrt(variance)
+            sigma = math.sqrt(variance)
+            if open_sigma < _OPEN_FOCAL_SIGMAS[0] and sigma >= _OPEN_SHARE * open_sigma * camera.mean_focal_length():
+                sigma = _OPEN_FOCAL_SIGMAS[0] * camera.mean_focal_length()  # the prior's, not the images'
+            sigmas[camera_id] = sigma
     return sigmas
