@@ -312,28 +312,16 @@ def focal_spread(model: pycolmap.Reconstruction, trials: int, num_threads: int) 
     the variance of the full one and shares half of it, so about the full one it varies by σ_f:
     ``focal_sd`` is the sd of the half-sample focals per image (pixels), ``focal_sd_ratio`` that
     over the focal."""
-    from p35p_sfm.mapper.options import _ba_options
-    from p35p_sfm.mapper.priors import add_intrinsics_priors
+    from p35p_sfm.mapper.priors import adjust_with_priors
 
     config = MapperConfig(num_threads=num_threads, **MAPPER_OVERRIDES)
-    options = _ba_options(config, "global")
-    options.print_summary = False
-    options.ceres.solver_options.max_num_iterations = 100
     ids = np.array(sorted(model.points3D))
     focals: dict[str, list[float]] = {}
     for trial in range(trials):
         rec = pycolmap.Reconstruction(model)
         for point3D_id in np.random.default_rng(1000 + trial).choice(ids, len(ids) // 2, replace=False):
             rec.delete_point3D(int(point3D_id))
-        ba_config = pycolmap.BundleAdjustmentConfig()
-        for image_id in rec.reg_image_ids():
-            ba_config.add_image(image_id)
-        ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-        for _ in range(3):
-            adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec)
-            priors = add_intrinsics_priors(adjuster.problem, rec, config, options)
-            adjuster.solve()
-            del priors
+        adjust_with_priors(rec, config, max_iterations=100)
         for name, focal in focal_lengths(rec).items():
             focals.setdefault(name, []).append(focal)
     sd = {name: statistics.stdev(values) for name, values in focals.items() if len(values) > 1}

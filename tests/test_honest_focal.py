@@ -15,8 +15,7 @@ import pycolmap
 import pytest
 
 from p35p_sfm.mapper import MapperConfig
-from p35p_sfm.mapper.options import _ba_options
-from p35p_sfm.mapper.priors import add_intrinsics_priors, distortion_prior_sigmas
+from p35p_sfm.mapper.priors import adjust_with_priors, distortion_prior_sigmas
 from p35p_sfm.mapper.uncertainty import focal_sigmas
 
 WIDTH, HEIGHT = 1024, 768
@@ -103,29 +102,13 @@ def far_scene(seed: int, scene: FarScene) -> tuple[pycolmap.Reconstruction, pyco
     return model, truth
 
 
-def adjust(rec: pycolmap.Reconstruction, config: MapperConfig) -> None:
-    """Global adjustments with our priors and bounds until converged (three rounds)."""
-    options = _ba_options(config, "global")
-    options.ceres.solver_options.max_num_iterations = 200
-    options.ceres.solver_options.num_threads = 1
-    ba_config = pycolmap.BundleAdjustmentConfig()
-    for image_id in rec.reg_image_ids():
-        ba_config.add_image(image_id)
-    ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    for _ in range(3):
-        adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec)
-        priors = add_intrinsics_priors(adjuster.problem, rec, config, options)
-        adjuster.solve()
-        del priors  # its cost functions had to outlive the solve
-
-
 def _far_view_outcomes(scene: FarScene, config: MapperConfig, seeds: range) -> list[dict[str, float | bool]]:
     """Per seed: the far view's relative focal error, σ_f / f, whether 3 σ_f covers the error,
     and the coverage of the six wide views."""
     outcomes = []
     for seed in seeds:
         model, truth = far_scene(seed, scene)
-        adjust(model, config)
+        adjust_with_priors(model, dataclasses.replace(config, num_threads=1))
         sigmas = focal_sigmas(model, dataclasses.replace(config, num_threads=1))
         errors = {i: model.cameras[i].params[0] / truth.cameras[i].params[0] - 1 for i in truth.cameras}
         focal = model.cameras[FAR].params[0]

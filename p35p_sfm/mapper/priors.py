@@ -31,7 +31,7 @@ import pyceres  # also registers ceres::Problem with pycolmap's bindings
 import pycolmap
 
 from .observations import observed_xy
-from .options import MapperConfig
+from .options import MapperConfig, _ba_options
 
 #: Camera models whose extra parameters are not zero at "no distortion" (no zero-mean prior).
 _NON_ZERO_MEAN_MODELS = {"FOV"}
@@ -266,3 +266,23 @@ def add_intrinsics_priors(
         report.num_focal_priors += prior_focal is not None
         report.num_distortion_priors += bool(extra)
     return report
+
+
+def adjust_with_priors(
+    rec: pycolmap.Reconstruction, config: MapperConfig, *, rounds: int = 3, max_iterations: int = 200
+) -> None:
+    """Global adjustments of all of ``rec`` (gauge: two camera poses) with these priors and bounds,
+    ``rounds`` times from where the last stopped, outside any mapping session: for checks and
+    benchmarks that re-adjust a finished model (the mapper's own are in :mod:`.bundle`)."""
+    options = _ba_options(config, "global")
+    options.print_summary = False
+    options.ceres.solver_options.max_num_iterations = max_iterations
+    ba_config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        ba_config.add_image(image_id)
+    ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    for _ in range(rounds):
+        adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec)
+        priors = add_intrinsics_priors(adjuster.problem, rec, config, options)
+        adjuster.solve()
+        del priors  # its cost functions had to outlive the solve
