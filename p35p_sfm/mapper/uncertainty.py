@@ -16,8 +16,13 @@ below one pixel, feature noise is not the only error there is).
 The adjustments hold each principal point at the image centre, which the true one is not;
 with the focal fixed to it the covariance would count feature noise alone. σ_f is instead
 taken from the problem in which the principal point is free under a prior centred on its
-value (σ = ``focal_sigma_principal_point``·max(w, h)): the focal's trade-off against it,
-large for a narrow field of view, is then part of the stated uncertainty.
+value (σ = ``focal_sigma_principal_point``·max(w, h), times the zoom the focal suggests: a
+digital zoom moves it away from the centre): the focal's trade-off against it, large for a
+narrow field of view, is then part of the stated uncertainty.
+
+Every refined focal also has a prior of relative σ 100 % in that problem: a focal the images
+leave open (a narrow view of a flat, distant wall: focal against depth) then has σ_f ≈ f
+instead of making the whole covariance undefined.
 """
 
 from __future__ import annotations
