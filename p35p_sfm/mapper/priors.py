@@ -78,8 +78,6 @@ class PriorReport:
     num_focal_priors: int = 0
     num_distortion_priors: int = 0
     num_distortion_held: int = 0  # cameras whose distortion stayed at its prior value
-    #: σ of each distortion prior (by params index) per camera.
-    distortion_sigmas: dict[int, dict[int, float]] = field(default_factory=dict)
     #: Params entries held constant, per camera the problem refines (its tangent space is the rest).
     constant_idxs: dict[int, set[int]] = field(default_factory=dict)
     #: The prior cost functions and manifolds, kept alive while the problem uses them.
@@ -135,10 +133,10 @@ def distortion_prior_sigmas(camera: pycolmap.Camera, extra: list[int], config: M
     What a lens may have, on a physical scale: ``ba_distortion_prior_sigma`` (σ_0, normalised
     coordinates) or, where that is less, what displaces the image corner by
     ``ba_distortion_corner_sigma`` of its radius (k1 r_c² = that share, r_c the corner's
-    normalised radius). A digital zoom keeps a lens's k1 (σ_0 holds), but a long lens's own few
-    per cent of pincushion at the corner of a narrow field is a k1 of 0.2 or more in its
-    normalised coordinates: σ_0 alone would pull such a focal down with its k1 (the long-focal
-    internet photos of sacre-coeur, 2–3 %).
+    normalised radius). A digital zoom keeps a lens's k1 (σ_0 holds), but a long lens's own
+    pincushion, about 1 % at the corner of its narrow field, is a k1 of 0.1–0.2 or more in its
+    normalised coordinates: σ_0 alone pulls such a focal down with its k1 (sacre-coeur's
+    long-focal internet photos, about 2 %: docs/log/honest-focal.md).
     """
     sigma0 = config.ba_distortion_prior_sigma
     corner = 0.5 * math.hypot(camera.width, camera.height) / camera.mean_focal_length()
@@ -193,7 +191,7 @@ def add_intrinsics_priors(
     camera has a focal prior. Cameras that are constant in the problem are left alone.
     A camera whose distortion is not observable gets distortion 0 (its prior value), held
     constant. Values outside the bounds are clipped into them first. Each distortion prior's
-    σ is :func:`distortion_prior_sigmas`'.
+    σ is :func:`distortion_prior_sigmas`'s.
     """
     report = PriorReport()
     images_by_camera: dict[int, list[int]] | None = None
@@ -255,8 +253,6 @@ def add_intrinsics_priors(
         if not set(focal_idxs) & constant:
             prior_focal = prior_focal_length(camera, database_camera, config)
         spreads = distortion_prior_sigmas(camera, extra, config)
-        if extra:
-            report.distortion_sigmas[camera_id] = spreads
         linear = [(i, 0.0, spreads[i]) for i in extra]
         if prior_focal is None and not linear:
             continue

@@ -72,7 +72,7 @@ def _add_open_focal_priors(
     sigma_ratio: float,
 ) -> list[pyceres.CostFunction]:
     """A prior of relative σ ``sigma_ratio`` about its value on the focal of each of ``camera_ids``
-    whose focal the problem refines (see :data:`_OPEN_FOCAL_SIGMA`); the cost functions."""
+    whose focal the problem refines (see :data:`_OPEN_FOCAL_SIGMAS`); the cost functions."""
     costs = []
     for camera_id in sorted(camera_ids):
         camera = rec.cameras[camera_id]
