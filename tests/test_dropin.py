@@ -94,17 +94,27 @@ def test_unverified_inlier_matches_are_mapped(scene, tmp_path):
     assert len(database.read_bytes()) == len(before)
 
 
+@pytest.fixture(scope="module")
+def one_camera_scene(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, pycolmap.Reconstruction]:
+    """Eight images of one camera (one focal length), as one camera per folder or collection assumes."""
+    root = tmp_path_factory.mktemp("one_camera")
+    truth = render_scene_images(
+        root / "images", num_images=8, width=800, height=600, num_points3D=400, focal_factors=[1.5], seed=1
+    )
+    return root, truth
+
+
 @pytest.mark.parametrize(
     "camera_mode", [pycolmap.CameraMode.SINGLE, pycolmap.CameraMode.PER_FOLDER, pycolmap.CameraMode.PER_IMAGE]
 )
-def test_every_camera_mode_of_import_images(scene, tmp_path, camera_mode):
-    root, _ = scene
+def test_every_camera_mode_of_import_images(one_camera_scene, tmp_path, camera_mode):
+    root, truth = one_camera_scene
     database = tmp_path / "database.db"
     hloc_style_database(database, root / "images", max_keypoints=4000, camera_mode=camera_mode)
     models = incremental_mapping(database, root / "images", tmp_path / "out")
-    assert models and models[0].num_reg_images() >= 3
-    expected = 8 if camera_mode == pycolmap.CameraMode.PER_IMAGE else 1  # one folder here
-    assert len(models[0].cameras) == min(expected, models[0].num_reg_images())
+    assert models and models[0].num_reg_images() == 8
+    assert len(models[0].cameras) == (8 if camera_mode == pycolmap.CameraMode.PER_IMAGE else 1)  # one folder here
+    assert max(_focal_errors(models[0], truth)) < 0.05
 
 
 def test_options_as_dict_and_object():
