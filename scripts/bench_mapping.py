@@ -60,7 +60,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import logging
+import pickle
 import shutil
 import statistics
 import sys
@@ -72,10 +74,16 @@ from typing import Any
 import numpy as np
 import pycolmap
 
+from p35p_sfm import incremental_mapping
 from p35p_sfm.evaluate import evaluate_model, load_ground_truth
 from p35p_sfm.events import ModelFinished, Observer
 from p35p_sfm.io import write_json_atomic
 from p35p_sfm.mapper import MapperConfig, run_mapper
+from p35p_sfm.testing.foreign_database import (
+    HLOC_VERIFICATION,
+    hloc_style_matches,
+    write_hloc_database,
+)
 from p35p_sfm.testing.datasets import (
     FOUNTAIN,
     IMAGE_SUFFIXES,
@@ -105,7 +113,8 @@ SCENES = (
     "lund-door-far",
     "sacre-coeur",
 )
-MAPPERS = ("ours", "stock", "global")
+MAPPERS = ("ours", "dropin", "stock", "global")
+DEFAULT_MAPPERS = ("ours", "stock", "global")
 #: Share of a model's tracks ``--track-spread`` leaves out per trial: about as many as ours' and
 #: stock's models differ by on the mixed lund-door scenes (0.3–0.6 %).
 TRACK_SPREAD_SHARE = 0.005
@@ -163,12 +172,28 @@ def run_pycolmap(
     return sorted(models.values(), key=lambda m: -m.num_reg_images()), wall, cpu
 
 
+def run_dropin(
+    database: Path, image_dir: Path, output: Path, num_threads: int, seed: int = 0
+) -> tuple[list[pycolmap.Reconstruction], float, float]:
+    """Ours through ``p35p_sfm.incremental_mapping`` with the options ``stock`` gets (and
+    :data:`MAPPER_OVERRIDES`): models (largest first), wall and CPU seconds."""
+    shutil.rmtree(output, ignore_errors=True)
+    options = {"num_threads": num_threads, "random_seed": seed, "extract_colors": False}
+    config = MapperConfig(**MAPPER_OVERRIDES) if MAPPER_OVERRIDES else None
+    wall, cpu = time.perf_counter(), time.process_time()
+    models = incremental_mapping(database, image_dir, output, options, config=config)
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    return sorted(models.values(), key=lambda m: -m.num_reg_images()), wall, cpu
+
+
 def run_mapper_named(
     method: str, database: Path, image_dir: Path, work: Path, num_threads: int, observers: Sequence[Observer] = ()
 ) -> tuple[list[pycolmap.Reconstruction], float, float]:
     """One of :data:`MAPPERS` on ``database``: models (largest first), wall and CPU seconds."""
     if method == "ours":
         return run_ours(database, num_threads, observers=observers)
+    if method == "dropin":
+        return run_dropin(database, image_dir, work / "dropin_sparse", num_threads)
     return run_pycolmap(method, database, image_dir, work / f"{method}_sparse", num_threads)
 
 
@@ -333,8 +358,10 @@ def bench_scene(
     args: argparse.Namespace,
     *,
     use_exif_focal: bool = True,
+    database: Path | None = None,
+    oracle: bool = True,
 ) -> dict[str, Any]:
-    """Database once, then ``args.repeats`` runs of each of ``args.mappers`` on copies of it.
+    """Database once (``database``: one built already, else ours in ``work``), then ``args.repeats`` runs of each of ``args.mappers`` on copies of it.
 
     The order of the mappers turns round from one repeat to the next. Each run is measured;
     the summary of a mapper is the median over its runs of every figure (the fewest images
@@ -343,9 +370,14 @@ def bench_scene(
     without ground truth (see :func:`measure`).
     """
     work.mkdir(parents=True, exist_ok=True)
-    database = work / "database.db"
-    reused = database.is_file()  # then features and matching are found done, and their times mean nothing
-    steps = build_database(image_dir, database, args.max_image_size, args.num_threads, use_exif_focal=use_exif_focal)
+    if database is None:
+        database = work / "database.db"
+        reused = database.is_file()  # then features and matching are found done, and their times mean nothing
+        steps = build_database(
+            image_dir, database, args.max_image_size, args.num_threads, use_exif_focal=use_exif_focal
+        )
+    else:
+        reused, steps = True, {}
     num_images = sum(path.suffix.lower() in IMAGE_SUFFIXES for path in image_dir.iterdir())
     methods = list(args.mappers)
     for method in methods:
@@ -372,7 +404,7 @@ def bench_scene(
     row: dict[str, Any] = {"database": {**steps, "max_image_size": args.max_image_size, "reused": reused}}
     for method in methods:
         row[method] = summarize(runs[method])
-    if "ours" in last and truth is not None:
+    if oracle and "ours" in last and truth is not None:
         wall, cpu = time.perf_counter(), time.process_time()
         oracle = oracle_model(last["ours"], truth, args.num_threads)
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
@@ -585,20 +617,20 @@ def bench_variants(
             else:
                 warps = far_warps(reference, seed)
             truth = prepare_warped(folder / "images", reference, warps, work / label)
-            row = bench_scene(work / label / "images", truth, work / label, args, use_exif_focal=False)
-            yield label, row | {"seed": seed, "warps": {n: dataclasses.asdict(w) for n, w in warps.items()}}
+            extra = {"seed": seed, "warps": {n: dataclasses.asdict(w) for n, w in warps.items()}}
+            yield from bench_styles(label, work / label / "images", truth, work / label, args, False, extra)
     elif scene == "sacre-coeur":
         print(f"{scene} ...", file=sys.stderr, flush=True)
-        yield scene, bench_scene(folder / "images", None, work / scene, args) | {"ground_truth": False}
+        yield from bench_styles(scene, folder / "images", None, work / scene, args)
     elif scene == "fountain":
         print(f"{scene} ...", file=sys.stderr, flush=True)
-        yield scene, bench_scene(folder / "images", load_ground_truth(folder), work / scene, args)
+        yield from bench_styles(scene, folder / "images", load_ground_truth(folder), work / scene, args)
     elif scene == "fountain-cropped":
         print(f"{scene} ...", file=sys.stderr, flush=True)
         images = work / scene / "images"
         cropped = write_cropped_images(folder / "images", images)
         truth = crop_ground_truth(load_ground_truth(folder), cropped)
-        yield scene, bench_scene(images, truth, work / scene, args) | {"cropped_images": cropped}
+        yield from bench_styles(scene, images, truth, work / scene, args, extra={"cropped_images": cropped})
     elif scene in ("lund-door-cropped", "lund-door-zoomed"):
         reference = load_ground_truth(folder / "colmap_ground_truth")
         zoom = scene == "lund-door-zoomed"
@@ -608,11 +640,223 @@ def bench_variants(
             images = work / label / "images"
             names = write_cropped_images(folder / "images", images, lambda _: True, fraction=fraction, zoom=zoom)
             truth = crop_ground_truth(reference, names, fraction=fraction, zoom=zoom)
-            yield label, bench_scene(images, truth, work / label, args) | {"fraction": fraction, "zoom": zoom}
+            extra = {"fraction": fraction, "zoom": zoom}
+            yield from bench_styles(label, images, truth, work / label, args, extra=extra)
     else:
         print(f"{scene} ...", file=sys.stderr, flush=True)
         truth = load_ground_truth(folder / "colmap_ground_truth")
-        yield scene, bench_scene(folder / "images", truth, work / scene, args, use_exif_focal=scene == "lund-door")
+        yield from bench_styles(scene, folder / "images", truth, work / scene, args, scene == "lund-door")
+
+# --------------------------------------------------------------------------- other tools' databases
+
+#: ``--database-style``: ``ours`` (our features and matching, :func:`build_database`), or as
+#: other tools build a database: hloc's import (:mod:`p35p_sfm.testing.foreign_database`) of
+#: OpenCV SIFT features matched by mutual nearest neighbours, or pycolmap's own SIFT and
+#: exhaustive matcher with its default options.
+DATABASE_STYLES = ("ours", "hloc-sift4k", "hloc-rootsift4k", "hloc-rootsift8k", "hloc-ratio0.7", "pycolmap-sift")
+#: hloc-like styles: (keypoints per image, RootSIFT, ratio test).
+HLOC_STYLES = {
+    "hloc-sift4k": (4000, False, 0.85),
+    "hloc-rootsift4k": (4000, True, 0.85),
+    "hloc-rootsift8k": (8000, True, 0.85),
+    "hloc-ratio0.7": (8000, True, 0.7),
+}
+
+
+def bench_styles(
+    label: str,
+    image_dir: Path,
+    truth: pycolmap.Reconstruction | None,
+    work: Path,
+    args: argparse.Namespace,
+    use_exif_focal: bool = True,
+    extra: dict[str, Any] | None = None,
+) -> Iterator[tuple[str, dict[str, Any]]]:
+    """The rows of one scene, one per ``args.styles`` database: ``label`` on ours, and
+    ``label/<style>/v<k>`` on each of the ``args.verifications`` databases of another style.
+
+    Without ground truth (sacre-coeur) the foreign rows are measured against
+    :func:`pseudo_truth`.
+    """
+    extra = dict(extra or {})
+    if truth is None:
+        extra["ground_truth"] = False
+    for style in args.styles:
+        if style == "ours":
+            yield label, bench_scene(image_dir, truth, work, args, use_exif_focal=use_exif_focal) | extra
+            continue
+        reference = truth if truth is not None else pseudo_truth(image_dir, work, args)
+        for seed in range(args.verifications):
+            name = f"{label}/{style}/v{seed}"
+            print(f"{name} ...", file=sys.stderr, flush=True)
+            database = foreign_database(style, seed, image_dir, work / style, args)
+            row = bench_scene(image_dir, reference, database.parent, args, database=database, oracle=False)
+            yield name, row | {"scene": label, "style": style, "verification_seed": seed, "pseudo_truth": truth is None}
+
+
+def pseudo_truth(image_dir: Path, work: Path, args: argparse.Namespace) -> pycolmap.Reconstruction:
+    """The reference of a scene without ground truth: the global mapper's model on our
+    database (seed 0; kept in ``work/reference``), where on sacre-coeur the three mappers agree
+    on every focal within 1.5 % (../shared/datasets/README.md)."""
+    folder = work / "reference"
+    if not (folder / "images.bin").is_file():
+        work.mkdir(parents=True, exist_ok=True)
+        database = work / "reference.db"
+        if not database.is_file():
+            build_database(image_dir, work / "database.db", args.max_image_size, args.num_threads)
+            shutil.copyfile(work / "database.db", database)
+        models, _, _ = run_pycolmap("global", database, image_dir, work / "reference_sparse", args.num_threads)
+        folder.mkdir(exist_ok=True)
+        models[0].write(folder)
+    return pycolmap.Reconstruction(folder)
+
+
+def foreign_database(style: str, seed: int, image_dir: Path, folder: Path, args: argparse.Namespace) -> Path:
+    """``folder/v<seed>/database.db`` built in ``style`` (kept for later runs), its two-view
+    geometries verified with RANSAC seed ``seed``; the features and raw matches are shared by
+    the seeds (``folder/matches.pkl``, ``folder/matched.db``)."""
+    path = folder / f"v{seed}" / "database.db"
+    if path.is_file():
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    names = sorted(p.name for p in image_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    scratch = path.with_name("building.db")
+    scratch.unlink(missing_ok=True)
+    if style == "pycolmap-sift":
+        shutil.copyfile(_pycolmap_matched(image_dir, folder, args), scratch)
+        with pycolmap.Database.open(scratch) as database:
+            database.clear_two_view_geometries()
+        pairs = path.with_name("pairs.txt")
+        pairs.write_text("".join(f"{a} {b}\n" for a, b in itertools.combinations(names, 2)))
+        options = pycolmap.TwoViewGeometryOptions()
+        options.ransac.random_seed = seed
+        pycolmap.verify_matches(scratch, pairs, options=options)
+    else:
+        keypoints, matches = _hloc_matches(style, image_dir, names, folder, args)
+        verification = {"ransac": {**HLOC_VERIFICATION["ransac"], "random_seed": seed}}
+        write_hloc_database(scratch, image_dir, keypoints, matches, verification_options=verification)
+    scratch.rename(path)
+    return path
+
+
+def _hloc_matches(
+    style: str, image_dir: Path, names: Sequence[str], folder: Path, args: argparse.Namespace
+) -> tuple[dict[str, np.ndarray], dict[tuple[str, str], np.ndarray]]:
+    cache = folder / "matches.pkl"
+    if cache.is_file():
+        with cache.open("rb") as file:
+            return pickle.load(file)
+    max_keypoints, root, ratio = HLOC_STYLES[style]
+    found = hloc_style_matches(
+        image_dir, names, max_keypoints=max_keypoints, max_image_size=args.max_image_size, ratio=ratio, root=root
+    )
+    folder.mkdir(parents=True, exist_ok=True)
+    with (folder / "matches.tmp").open("wb") as file:
+        pickle.dump(found, file)
+    (folder / "matches.tmp").rename(cache)
+    return found
+
+
+def _pycolmap_matched(image_dir: Path, folder: Path, args: argparse.Namespace) -> Path:
+    """A database of pycolmap's SIFT (CPU, ``max_image_size``) and exhaustive matching, all its
+    options at their defaults (one camera per image)."""
+    path = folder / "matched.db"
+    if path.is_file():
+        return path
+    folder.mkdir(parents=True, exist_ok=True)
+    scratch = folder / "matching.db"
+    scratch.unlink(missing_ok=True)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = args.max_image_size
+    extraction.num_threads = args.num_threads
+    pycolmap.extract_features(
+        scratch, image_dir, camera_mode=pycolmap.CameraMode.PER_IMAGE, extraction_options=extraction,
+        device=pycolmap.Device.cpu,
+    )
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = args.num_threads
+    pycolmap.match_exhaustive(scratch, matching_options=matching, device=pycolmap.Device.cpu)
+    scratch.rename(path)
+    return path
+
+
+def is_broken(run: dict[str, Any]) -> bool:
+    """A model that is no reconstruction of the scene: none, focal median > 10 % or rotation
+    median > 2°."""
+    focal, rotation = run.get("focal_error_median"), run.get("rotation_error_deg_median")
+    return focal is None or rotation is None or focal > 0.10 or rotation > 2.0
+
+
+def foreign_summary(scenes: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per scene and style (and per scene over all styles): for each mapper the databases, broken
+    models (:func:`is_broken`), medians over the databases of the focal median, worst focal,
+    centre median and images registered; and the databases where ours (and the drop-in) broke
+    while stock held, or had a worse centre median than stock."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for row in scenes.values():
+        if "style" in row:
+            groups.setdefault(f"{row['scene']} {row['style']}", []).append(row)
+            groups.setdefault(f"{row['scene']} all", []).append(row)
+    summary = {}
+    for group, rows in groups.items():
+        entry: dict[str, Any] = {"databases": len(rows)}
+        for method in MAPPERS:
+            runs = [row[method] for row in rows if method in row]
+            if not runs:
+                continue
+
+            def median(key: str) -> float | None:
+                values = [run[key] for run in runs if run.get(key) is not None]
+                return statistics.median(values) if values else None
+
+            entry[method] = {
+                "broken": sum(is_broken(run) for run in runs),
+                "focal_error_median": median("focal_error_median"),
+                "focal_error_max": median("focal_error_max"),
+                "center_error_median": median("center_error_median"),
+                "num_registered": median("num_registered"),
+                "num_ground_truth": median("num_ground_truth"),
+            }
+            if method in ("ours", "dropin") and all("stock" in row for row in rows):
+                entry[method]["broken_where_stock_sound"] = sum(
+                    is_broken(row[method]) and not is_broken(row["stock"]) for row in rows
+                )
+                entry[method]["fewer_registered_than_stock"] = sum(
+                    row[method]["num_registered"] < row["stock"]["num_registered"] for row in rows
+                )
+        summary[group] = entry
+    return summary
+
+
+def format_foreign_summary(summary: dict[str, dict[str, Any]]) -> str:
+    header = (
+        f"{'scene / style':<36} {'mapper':<6} {'dbs':>3} {'broken':>6} {'focal med %':>11} {'worst %':>8} "
+        f"{'centre med':>10} {'reg':>5} {'broken, stock sound':>19}"
+    )
+    lines = [header, "-" * len(header)]
+    for group, entry in summary.items():
+        for method in MAPPERS:
+            r = entry.get(method)
+            if r is None:
+                continue
+
+            def fmt(value: float | None, scale: float, spec: str) -> str:
+                return "-" if value is None else format(scale * value, spec)
+
+            lines.append(
+                f"{group:<36} {method:<6} {entry['databases']:>3} {r['broken']:>6} "
+                f"{fmt(r['focal_error_median'], 100, '.2f'):>11} {fmt(r['focal_error_max'], 100, '.1f'):>8} "
+                f"{fmt(r['center_error_median'], 1000, '.1f'):>10} "
+                f"{fmt(r['num_registered'], 1, 'g'):>2}/{fmt(r['num_ground_truth'], 1, 'g'):<2} "
+                f"{r.get('broken_where_stock_sound', ''):>19}"
+            )
+    lines.append(
+        "broken: no model, focal median > 10 % or rotation median > 2°; medians over the databases of each\n"
+        "run's figure; centre: 1e-3 ground-truth units; sacre-coeur against the global mapper's model on our\n"
+        "database (no ground truth)."
+    )
+    return "\n".join(lines)
+
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -644,7 +888,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="mixed and far variants: one row per seed (default 0 1 2)",
     )
     parser.add_argument(
-        "--mappers", nargs="+", choices=MAPPERS, default=list(MAPPERS), help="mappers to run (default: all three)"
+        "--mappers",
+        nargs="+",
+        choices=MAPPERS,
+        default=list(DEFAULT_MAPPERS),
+        help="mappers to run (default: ours stock global; dropin: ours through p35p_sfm.incremental_mapping)",
+    )
+    parser.add_argument(
+        "--database-style",
+        dest="styles",
+        nargs="+",
+        choices=DATABASE_STYLES,
+        default=["ours"],
+        help="how each scene's database is built (default: ours); the others as other tools build "
+        "them, --verifications databases each",
+    )
+    parser.add_argument(
+        "--verifications",
+        type=int,
+        default=2,
+        metavar="N",
+        help="foreign database styles: databases per style and scene, verified with RANSAC seeds 0..N-1 (default 2)",
     )
     parser.add_argument(
         "--set",
@@ -695,6 +959,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"no scene found in {data} (set P35P_DATA to the datasets folder)", file=sys.stderr)
         return 1
     print(format_table(report))
+    if any(style != "ours" for style in args.styles):
+        report["foreign_summary"] = foreign_summary(report["scenes"])
+        print(format_foreign_summary(report["foreign_summary"]))
     report["mapper_overrides"] = MAPPER_OVERRIDES
     path = args.out / f"bench_mapping_{args.max_image_size}{'_' + args.tag if args.tag else ''}.json"
     write_json_atomic(path, report)

@@ -50,18 +50,26 @@ def opencv_sift_features(
 
 
 def mutual_nearest_neighbours(descriptors0: np.ndarray, descriptors1: np.ndarray, ratio: float = 0.85) -> np.ndarray:
-    """(M, 2) indices of mutual nearest neighbours that pass the distance ratio test."""
+    """(M, 2) indices of mutual nearest neighbours that pass the distance ratio test.
+
+    OpenCV's brute-force matcher, both ways: no N0 × N1 distance matrix in Python (1.5 GB
+    of temporaries at 8 000 keypoints).
+    """
     if len(descriptors0) < 2 or len(descriptors1) < 2:
         return np.zeros((0, 2), np.uint32)
-    d0, d1 = descriptors0.astype(np.float64), descriptors1.astype(np.float64)
-    squared = (d0**2).sum(1)[:, None] + (d1**2).sum(1)[None, :] - 2 * d0 @ d1.T
-    distances = np.sqrt(np.maximum(squared, 0))
-    nearest = np.argsort(distances, axis=1)[:, :2]
-    rows = np.arange(len(d0))
-    best, second = distances[rows, nearest[:, 0]], distances[rows, nearest[:, 1]]
-    back = np.argmin(distances, axis=0)
-    keep = (back[nearest[:, 0]] == rows) & (best <= ratio * second)
-    return np.stack([rows[keep], nearest[keep, 0]], axis=1).astype(np.uint32)
+    d0, d1 = np.ascontiguousarray(descriptors0, np.float32), np.ascontiguousarray(descriptors1, np.float32)
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    forward = matcher.knnMatch(d0, d1, k=2)
+    backward = matcher.match(d1, d0)
+    back = np.full(len(d1), -1, np.int64)
+    for match in backward:
+        back[match.queryIdx] = match.trainIdx
+    pairs = [
+        (m[0].queryIdx, m[0].trainIdx)
+        for m in forward
+        if len(m) == 2 and m[0].distance <= ratio * m[1].distance and back[m[0].trainIdx] == m[0].queryIdx
+    ]
+    return np.array(pairs, np.uint32).reshape(-1, 2)
 
 
 def write_hloc_database(
@@ -114,15 +122,35 @@ def hloc_style_database(
     max_keypoints: int = 8000,
     max_image_size: int = 1600,
     ratio: float = 0.85,
+    root: bool = True,
     **options: Any,
 ) -> dict[str, int]:
-    """OpenCV RootSIFT + mutual nearest neighbours over every pair, written by
-    :func:`write_hloc_database` (``options`` go to it); image ids by name."""
+    """OpenCV SIFT (RootSIFT when ``root``) + mutual nearest neighbours over every pair, written
+    by :func:`write_hloc_database` (``options`` go to it); image ids by name."""
+    keypoints, matches = hloc_style_matches(
+        image_dir, names, max_keypoints=max_keypoints, max_image_size=max_image_size, ratio=ratio, root=root
+    )
+    return write_hloc_database(database_path, image_dir, keypoints, matches, **options)
+
+
+def hloc_style_matches(
+    image_dir: Path,
+    names: Sequence[str] | None = None,
+    *,
+    max_keypoints: int = 8000,
+    max_image_size: int = 1600,
+    ratio: float = 0.85,
+    root: bool = True,
+) -> tuple[dict[str, np.ndarray], dict[tuple[str, str], np.ndarray]]:
+    """The keypoints (by image name) and raw matches (by name pair, every pair) that
+    :func:`hloc_style_database` writes: computed once, they make databases that differ only in
+    their verification (:func:`write_hloc_database` with a seeded ``verification_options``)."""
     names = sorted(names if names is not None else (p.name for p in Path(image_dir).iterdir() if p.is_file()))
-    features = opencv_sift_features(image_dir, names, max_keypoints=max_keypoints, max_image_size=max_image_size)
+    features = opencv_sift_features(
+        image_dir, names, max_keypoints=max_keypoints, max_image_size=max_image_size, root=root
+    )
     matches = {
         (a, b): mutual_nearest_neighbours(features[a][1], features[b][1], ratio)
         for a, b in itertools.combinations(names, 2)
     }
-    keypoints = {name: xy for name, (xy, _) in features.items()}
-    return write_hloc_database(database_path, image_dir, keypoints, matches, **options)
+    return {name: xy for name, (xy, _) in features.items()}, matches
