@@ -79,11 +79,6 @@ from p35p_sfm.evaluate import evaluate_model, load_ground_truth
 from p35p_sfm.events import ModelFinished, Observer
 from p35p_sfm.io import write_json_atomic
 from p35p_sfm.mapper import MapperConfig, run_mapper
-from p35p_sfm.testing.foreign_database import (
-    HLOC_VERIFICATION,
-    hloc_style_matches,
-    write_hloc_database,
-)
 from p35p_sfm.testing.datasets import (
     FOUNTAIN,
     IMAGE_SUFFIXES,
@@ -97,6 +92,11 @@ from p35p_sfm.testing.datasets import (
     mixed_warps,
     prepare_warped,
     write_cropped_images,
+)
+from p35p_sfm.testing.foreign_database import (
+    HLOC_VERIFICATION,
+    hloc_style_matches,
+    write_hloc_database,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -647,15 +647,26 @@ def bench_variants(
         truth = load_ground_truth(folder / "colmap_ground_truth")
         yield from bench_styles(scene, folder / "images", truth, work / scene, args, scene == "lund-door")
 
+
 # --------------------------------------------------------------------------- other tools' databases
 
 #: ``--database-style``: ``ours`` (our features and matching, :func:`build_database`), or as
 #: other tools build a database: hloc's import (:mod:`p35p_sfm.testing.foreign_database`) of
 #: OpenCV SIFT features matched by mutual nearest neighbours, or pycolmap's own SIFT and
 #: exhaustive matcher with its default options.
-DATABASE_STYLES = ("ours", "hloc-sift4k", "hloc-rootsift4k", "hloc-rootsift8k", "hloc-ratio0.7", "pycolmap-sift")
-#: hloc-like styles: (keypoints per image, RootSIFT, ratio test).
+DATABASE_STYLES = (
+    "ours",
+    "hloc-thin",
+    "hloc-sift4k",
+    "hloc-rootsift4k",
+    "hloc-rootsift8k",
+    "hloc-ratio0.7",
+    "pycolmap-sift",
+)
+#: hloc-like styles: (keypoints per image, RootSIFT, ratio test). ``hloc-thin``: the fewest
+#: matches, where on sacre-coeur ours broke most often before the false-start rules.
 HLOC_STYLES = {
+    "hloc-thin": (3000, True, 0.8),
     "hloc-sift4k": (4000, False, 0.85),
     "hloc-rootsift4k": (4000, True, 0.85),
     "hloc-rootsift8k": (8000, True, 0.85),
@@ -770,7 +781,10 @@ def _pycolmap_matched(image_dir: Path, folder: Path, args: argparse.Namespace) -
     extraction.max_image_size = args.max_image_size
     extraction.num_threads = args.num_threads
     pycolmap.extract_features(
-        scratch, image_dir, camera_mode=pycolmap.CameraMode.PER_IMAGE, extraction_options=extraction,
+        scratch,
+        image_dir,
+        camera_mode=pycolmap.CameraMode.PER_IMAGE,
+        extraction_options=extraction,
         device=pycolmap.Device.cpu,
     )
     matching = pycolmap.FeatureMatchingOptions()
@@ -805,7 +819,7 @@ def foreign_summary(scenes: dict[str, dict[str, Any]]) -> dict[str, dict[str, An
             if not runs:
                 continue
 
-            def median(key: str) -> float | None:
+            def median(key: str, runs: list[dict[str, Any]] = runs) -> float | None:
                 values = [run[key] for run in runs if run.get(key) is not None]
                 return statistics.median(values) if values else None
 
@@ -856,7 +870,6 @@ def format_foreign_summary(summary: dict[str, dict[str, Any]]) -> str:
         "database (no ground truth)."
     )
     return "\n".join(lines)
-
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -285,6 +285,19 @@ def calibrate_initial_pair(
     views = _scoring_views(session, image_id1, image_id2, matches[:, 0], count=2)
     if not views or (planar and len(views) < 2):
         return None
+    # A few dozen tracks in a third view, from noisy matches, let a wrong focal pair score best
+    # (hloc-style sacre-coeur: 8075 px, +297 %, on 62 + 129 tracks): such a pair starts from
+    # the database focal, as stock's does, and the adjustments calibrate it.
+    num_tracks = sum(len(view.rows) for view in views)
+    if num_tracks < config.init_calibration_min_tracks:
+        logger.info(
+            "initial pair %d + %d: %d tracks in the judging views < %d, focal lengths left as they are",
+            image_id1,
+            image_id2,
+            num_tracks,
+            config.init_calibration_min_tracks,
+        )
+        return None
 
     size1 = max(camera1.width, camera1.height)
     size2 = max(camera2.width, camera2.height)
@@ -343,13 +356,14 @@ def calibrate_initial_pair(
     )
     f1, f2 = focals(coords)
     logger.info(
-        "initial pair focal lengths %.1f, %.1f (x max(w,h): %.2f, %.2f)%s, judged by images %s",
+        "initial pair focal lengths %.1f, %.1f (x max(w,h): %.2f, %.2f)%s, judged by images %s (%s tracks)",
         f1,
         f2,
         f1 / size1,
         f2 / size2,
         " on a plane" if planar else "",
         [v.image_id for v in views],
+        [len(v.rows) for v in views],
     )
     return f1, f2, pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), translation)
 
@@ -361,24 +375,26 @@ def _find_initial_pair(session: MappingSession) -> tuple[int, int, pycolmap.Rigi
     """The next untried initial pair, relaxing the requirements when none is left.
 
     A pair that cannot fix its two unknown focal lengths (:func:`pair_fixes_focals`)
-    is passed over while another pair is left, relaxed or not.
+    is passed over while another pair is left, relaxed or not; once none is, the planar
+    pairs passed over are tried in the order they were offered (remembered by the session:
+    the mapper offers a pair once per relaxation, and the relaxations may have run out in an
+    earlier call).
     """
     mapper = session.mapper
     options = session.mapper_options
     check = session.config.init_calibrate_focal
-    planar: tuple[int, int, pycolmap.Rigid3d] | None = None  # the first planar pair: the last resort
     while True:
         found = mapper.find_initial_image_pair(options, -1, -1)  # -1: let the mapper choose
         if found is not None:
             (image_id1, image_id2), cam2_from_cam1 = found
             if not check or pair_fixes_focals(session, image_id1, image_id2):
                 return image_id1, image_id2, cam2_from_cam1
-            # The mapper does not offer a pair twice: keep it in case no better one is left.
             logger.info("initial pair %d + %d: planar, cannot fix two focal lengths", image_id1, image_id2)
-            planar = planar or (image_id1, image_id2, cam2_from_cam1)
+            if all(pair[:2] != (image_id1, image_id2) for pair in session.planar_pairs):
+                session.planar_pairs.append((image_id1, image_id2, cam2_from_cam1))
             continue
         if session.init_relaxations >= session.config.init_num_relaxations:
-            return planar
+            return session.planar_pairs.pop(0) if session.planar_pairs else None
         # Like stock COLMAP: halve the minimum inliers, then the minimum angle, in turn.
         session.init_relaxations += 1
         if session.init_relaxations % 2 == 1:
@@ -427,8 +443,11 @@ def _initialize(session: MappingSession) -> InitOutcome:
     for image_id in (image_id1, image_id2):
         mapper.triangulate_image(init_tri, image_id)
     # Two views hardly constrain focal lengths (not at all when the optical axes meet):
-    # refined here they wander off; the third image and global BA calibrate them.
-    adjust_global_bundle(session, refine_intrinsics=False)
+    # refined here calibrated ones wander off; the third image and global BA calibrate them.
+    # A pair left at the database's guess is refined as stock refines it: held at a wrong
+    # focal, its points miss the filter's threshold and the pair is lost.
+    refine = calibration is None and config.init_refine_uncalibrated
+    adjust_global_bundle(session, refine_intrinsics=refine)
     rec.normalize()
     mapper.filter_points(options)
     # A pair that keeps fewer points than the inliers it was chosen for is thin structure

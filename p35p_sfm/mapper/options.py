@@ -30,6 +30,10 @@ class MapperConfig:
     init_focal_search_min_ratio: float = 0.35  # search range, multiples of max(width, height)
     init_focal_search_max_ratio: float = 6.0
     init_focal_search_steps: int = 15
+    # Tracks the judging views share with the pair, in all, below which its focal lengths are
+    # not searched (too thin to tell candidates apart): they start from the database's.
+    init_calibration_min_tracks: int = 200
+    init_refine_uncalibrated: bool = True  # the initial adjustment refines a pair left uncalibrated
     # A pair of two unknown focal lengths whose homography explains this share of its fundamental
     # matrix's inliers lies on one plane, which cannot fix both: used only when no other pair is left.
     init_max_homography_ratio: float = 0.8
@@ -97,6 +101,10 @@ class MapperConfig:
     multiple_models: bool = True
     max_num_models: int = 50
     min_model_size: int = 3  # smaller models are discarded
+    # A model that stops below this many images and below this share of the images left is a
+    # false start: set aside while another initial pair is left, kept only if none grows larger.
+    model_restart_size: int = 10  # 0: never
+    model_restart_share: float = 0.8
     # Run
     extract_colors: bool = True
     num_threads: int = 2  # -1: all cores
@@ -145,6 +153,10 @@ class MapperConfig:
             raise ValueError("init_max_forward_motion must be in [0, 1]")
         if self.num_threads == 0 or self.num_threads < -1:
             raise ValueError("num_threads must be -1 (all cores) or positive")
+        if self.init_calibration_min_tracks < 0 or self.model_restart_size < 0:
+            raise ValueError("init_calibration_min_tracks and model_restart_size must be non-negative")
+        if not 0 <= self.model_restart_share <= 1:
+            raise ValueError(f"model_restart_share must be in [0, 1], got {self.model_restart_share}")
         if self.ba_distortion_min_radius < 0 or self.ba_distortion_min_observations < 0:
             raise ValueError("ba_distortion_min_radius and ba_distortion_min_observations must be non-negative")
         if not 1 <= self.abs_pose_refinement_error_factor < math.inf:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import shutil
 import tempfile
 import time
@@ -291,21 +292,48 @@ def _reconstruct_one(
 ) -> pycolmap.Reconstruction | None:
     """Build one model; discard bad starts and too small models and try another pair.
 
-    None when no initial pair is left (or ``init_num_trials`` starts failed).
+    A model that stops short of :func:`_restart_size` images is a false start (a thin
+    initial pair that the other images cannot register into): kept aside while another pair
+    is left and finished only when no later start grows larger, so that its images are not
+    taken from a better start. None when no initial pair is left (or ``init_num_trials``
+    starts failed) and nothing was set aside.
     """
     config = session.config
+    restart_size = _restart_size(session)
+    aside: pycolmap.Reconstruction | None = None
     for _ in range(config.init_num_trials):
         rec = pycolmap.Reconstruction()
         session.begin_model(rec)
         outcome = _initialize(session)
         if outcome is InitOutcome.NO_PAIR_LEFT:
             session.end_model(discard=True)
-            return None
+            break
         if outcome is InitOutcome.INITIALIZED:
             _grow_model(session)
-            if rec.num_reg_images() >= config.min_model_size:
+            size = rec.num_reg_images()
+            if size >= max(config.min_model_size, restart_size):
                 _finish_model(session, rec, image_dir, model_index)
                 return rec
-            logger.info("discarding a model of %d images (< %d)", rec.num_reg_images(), config.min_model_size)
+            if size < config.min_model_size:
+                logger.info("discarding a model of %d images (< %d)", size, config.min_model_size)
+            elif aside is None or size > aside.num_reg_images():
+                aside = pycolmap.Reconstruction(rec)
+                logger.info(
+                    "setting aside a model of %d images (< %d): trying another initial pair", size, restart_size
+                )
         session.end_model(discard=True)
-    return None
+    if aside is None:
+        return None
+    logger.info("no start grew beyond %d images: keeping the model set aside", aside.num_reg_images())
+    session.begin_model(aside)
+    _finish_model(session, aside, image_dir, model_index)
+    return aside
+
+
+def _restart_size(session: MappingSession) -> int:
+    """Images below which a finished model is a false start (``model_restart_size``, at most
+    ``model_restart_share`` of the images the session's database holds; stock COLMAP's
+    rule for its ``min_model_size``)."""
+    config = session.config
+    share = math.ceil(config.model_restart_share * session.database_cache.num_images())
+    return min(config.model_restart_size, share)

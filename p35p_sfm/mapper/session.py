@@ -41,6 +41,8 @@ class MappingSession:
         self.mapper_frame_ids: set[int] = set()
         #: How often the initial-pair requirements have been relaxed.
         self.init_relaxations = 0
+        #: Planar initial pairs passed over, not yet tried: the last resort (image ids, pose).
+        self.planar_pairs: list[tuple[int, int, pycolmap.Rigid3d]] = []
         #: σ_f / f of the focal each P3.5P-registered image got (or its last re-estimate).
         self.focal_sigma: dict[int, float] = {}
         #: Well-seen observations (``revisit_focals``) of each image at its last focal re-estimate.
