@@ -288,8 +288,12 @@ def calibrate_initial_pair(
     # A few dozen tracks in a third view, from noisy matches, let a wrong focal pair score best
     # (hloc-style sacre-coeur: 8075 px, +297 %, on 62 + 129 tracks): such a pair starts from
     # the database focal, as stock's does, and the adjustments calibrate it.
+    # Only where the evidence is thin twice over: a pair below the strict inlier requirement
+    # (chosen after a relaxation) or planar with two unknowns; clean small scenes share few
+    # tracks too but calibrate well.
     num_tracks = sum(len(view.rows) for view in views)
-    if num_tracks < config.init_calibration_min_tracks:
+    thin_pair = len(x1) < config.init_min_num_inliers or (planar and free1 and free2 and not shared)
+    if thin_pair and num_tracks < config.init_calibration_min_tracks:
         logger.info(
             "initial pair %d + %d: %d tracks in the judging views < %d, focal lengths left as they are",
             image_id1,
