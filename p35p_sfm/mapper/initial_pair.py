@@ -292,7 +292,9 @@ def calibrate_initial_pair(
     # (chosen after a relaxation) or planar with two unknowns; clean small scenes share few
     # tracks too but calibrate well.
     num_tracks = sum(len(view.rows) for view in views)
-    thin_pair = len(x1) < config.init_min_num_inliers or (planar and free1 and free2 and not shared)
+    thin_pair = len(x1) < config.init_min_num_inliers or (
+        planar and free1 and free2 and camera1.camera_id != camera2.camera_id
+    )
     if thin_pair and num_tracks < config.init_calibration_min_tracks:
         logger.info(
             "initial pair %d + %d: %d tracks in the judging views < %d, focal lengths left as they are",
