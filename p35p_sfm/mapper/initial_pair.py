@@ -253,6 +253,39 @@ def pair_fixes_focals(session: MappingSession, image_id1: int, image_id2: int) -
     return models.homography_ratio < session.config.init_max_homography_ratio
 
 
+def _too_thin_to_calibrate(
+    session: MappingSession,
+    image_id1: int,
+    image_id2: int,
+    num_inliers: int,
+    planar_two_unknowns: bool,
+    views: list,
+) -> bool:
+    """Whether the pair's focal lengths are left as the database has them, as stock's are.
+
+    A few dozen tracks in the judging views, from noisy matches, let a wrong focal pair score
+    best (docs/log/foreign-databases.md); only where the evidence is thin twice over: a pair below
+    the strict inlier requirement (chosen after a relaxation) or planar with two unknown focal
+    lengths, and fewer than ``init_calibration_min_tracks`` tracks. Clean small scenes share few
+    tracks too but calibrate well.
+    """
+    config = session.config
+    rec = session.reconstruction
+    shared = rec.images[image_id1].camera_id == rec.images[image_id2].camera_id
+    thin_pair = num_inliers < config.init_min_num_inliers or (planar_two_unknowns and not shared)
+    num_tracks = sum(len(view.rows) for view in views)
+    if not (thin_pair and num_tracks < config.init_calibration_min_tracks):
+        return False
+    logger.info(
+        "initial pair %d + %d: %d tracks in the judging views < %d, focal lengths left as they are",
+        image_id1,
+        image_id2,
+        num_tracks,
+        config.init_calibration_min_tracks,
+    )
+    return True
+
+
 def calibrate_initial_pair(
     session: MappingSession, image_id1: int, image_id2: int
 ) -> tuple[float, float, pycolmap.Rigid3d] | None:
@@ -292,16 +325,19 @@ def calibrate_initial_pair(
     views = _scoring_views(session, image_id1, image_id2, models.matches[inliers][:, 0], count=2)
     if not views or (planar and len(views) < 2):
         return None
+    if _too_thin_to_calibrate(session, image_id1, image_id2, int(inliers.sum()), planar and free1 and free2, views):
+        return None
     search = _FocalSearch(session.config, camera1, camera2, free1, free2, models, inliers, planar, views)
     f1, f2, rotation, translation = search.run()
     logger.info(
-        "initial pair focal lengths %.1f, %.1f (x max(w,h): %.2f, %.2f)%s, judged by images %s",
+        "initial pair focal lengths %.1f, %.1f (x max(w,h): %.2f, %.2f)%s, judged by images %s (%s tracks)",
         f1,
         f2,
         f1 / search.size1,
         f2 / search.size2,
         " on a plane" if planar else "",
         [v.image_id for v in views],
+        [len(v.rows) for v in views],
     )
     return f1, f2, pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), translation)
 
@@ -397,24 +433,26 @@ def find_initial_pair(session: MappingSession) -> tuple[int, int, pycolmap.Rigid
     """The next untried initial pair, relaxing the requirements when none is left.
 
     A pair that cannot fix its two unknown focal lengths (:func:`pair_fixes_focals`)
-    is passed over while another pair is left, relaxed or not.
+    is passed over while another pair is left, relaxed or not; once none is, the planar
+    pairs passed over are tried in the order they were offered (remembered by the session:
+    the mapper offers a pair once per relaxation, and the relaxations may have run out in an
+    earlier call).
     """
     mapper = session.mapper
     options = session.mapper_options
     check = session.config.init_calibrate_focal
-    planar: tuple[int, int, pycolmap.Rigid3d] | None = None  # the first planar pair: the last resort
     while True:
         found = mapper.find_initial_image_pair(options, -1, -1)  # -1: let the mapper choose
         if found is not None:
             (image_id1, image_id2), cam2_from_cam1 = found
             if not check or pair_fixes_focals(session, image_id1, image_id2):
                 return image_id1, image_id2, cam2_from_cam1
-            # The mapper does not offer a pair twice: keep it in case no better one is left.
             logger.info("initial pair %d + %d: planar, cannot fix two focal lengths", image_id1, image_id2)
-            planar = planar or (image_id1, image_id2, cam2_from_cam1)
+            if all(pair[:2] != (image_id1, image_id2) for pair in session.planar_pairs):
+                session.planar_pairs.append((image_id1, image_id2, cam2_from_cam1))
             continue
         if session.init_relaxations >= session.config.init_num_relaxations:
-            return planar
+            return session.planar_pairs.pop(0) if session.planar_pairs else None
         # Like stock COLMAP: halve the minimum inliers, then the minimum angle, in turn.
         session.init_relaxations += 1
         if session.init_relaxations % 2 == 1:
@@ -464,8 +502,11 @@ def initialize_model(session: MappingSession) -> InitOutcome:
     for image_id in (image_id1, image_id2):
         mapper.triangulate_image(init_tri, image_id)
     # Two views hardly constrain focal lengths (not at all when the optical axes meet):
-    # refined here they wander off; the third image and global BA calibrate them.
-    adjust_global_bundle(session, refine_intrinsics=False)
+    # refined here calibrated ones wander off; the third image and global BA calibrate them.
+    # A pair left at the database's guess is refined as stock refines it: held at a wrong
+    # focal, its points miss the filter's threshold and the pair is lost.
+    refine = calibration is None and config.init_refine_uncalibrated
+    adjust_global_bundle(session, refine_intrinsics=refine)
     rec.normalize()
     mapper.filter_points(options)
     # A pair that keeps fewer points than the inliers it was chosen for is thin structure for
