@@ -18,7 +18,7 @@ import pycolmap
 
 from ..events import BundleAdjusted, PointsFiltered
 from .options import bundle_adjustment_options
-from .priors import add_intrinsics_priors
+from .priors import solve_with_priors
 from .session import MappingSession
 
 logger = logging.getLogger(__name__)
@@ -58,12 +58,7 @@ def _solve(
     session: MappingSession, options: pycolmap.BundleAdjustmentOptions, ba_config: pycolmap.BundleAdjustmentConfig
 ):
     """pycolmap's adjuster with our intrinsics priors and bounds (:mod:`.priors`) added; its summary."""
-    rec = session.reconstruction
-    adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec)
-    priors = add_intrinsics_priors(adjuster.problem, rec, session.config, options, session.database_cache)
-    summary = adjuster.solve()
-    del priors  # its cost functions had to outlive the solve
-    return summary
+    return solve_with_priors(session.reconstruction, session.config, options, ba_config, session.database_cache)
 
 
 #: Longest track a local bundle adjustment moves beyond its images' own points (as stock COLMAP).

@@ -11,6 +11,7 @@ import dataclasses
 import enum
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -259,20 +260,18 @@ def _too_thin_to_calibrate(
     image_id2: int,
     num_inliers: int,
     planar_two_unknowns: bool,
-    views: list,
+    views: Sequence[_ScoringView],
 ) -> bool:
     """Whether the pair's focal lengths are left as the database has them, as stock's are.
 
     A few dozen tracks in the judging views, from noisy matches, let a wrong focal pair score
     best (docs/log/foreign-databases.md); only where the evidence is thin twice over: a pair below
     the strict inlier requirement (chosen after a relaxation) or planar with two unknown focal
-    lengths, and fewer than ``init_calibration_min_tracks`` tracks. Clean small scenes share few
-    tracks too but calibrate well.
+    lengths (two cameras), and fewer than ``init_calibration_min_tracks`` tracks. Clean small
+    scenes share few tracks too but calibrate well.
     """
     config = session.config
-    rec = session.reconstruction
-    shared = rec.images[image_id1].camera_id == rec.images[image_id2].camera_id
-    thin_pair = num_inliers < config.init_min_num_inliers or (planar_two_unknowns and not shared)
+    thin_pair = num_inliers < config.init_min_num_inliers or planar_two_unknowns
     num_tracks = sum(len(view.rows) for view in views)
     if not (thin_pair and num_tracks < config.init_calibration_min_tracks):
         return False
@@ -325,7 +324,8 @@ def calibrate_initial_pair(
     views = _scoring_views(session, image_id1, image_id2, models.matches[inliers][:, 0], count=2)
     if not views or (planar and len(views) < 2):
         return None
-    if _too_thin_to_calibrate(session, image_id1, image_id2, int(inliers.sum()), planar and free1 and free2, views):
+    two_unknowns = free1 and free2 and camera1.camera_id != camera2.camera_id
+    if _too_thin_to_calibrate(session, image_id1, image_id2, int(inliers.sum()), planar and two_unknowns, views):
         return None
     search = _FocalSearch(session.config, camera1, camera2, free1, free2, models, inliers, planar, views)
     f1, f2, rotation, translation = search.run()

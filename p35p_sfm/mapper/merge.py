@@ -37,9 +37,9 @@ import pycolmap
 
 from ..events import Observer
 from .bundle import refine_globally
-from .observations import point3D_id_lookup
+from .observations import point3D_id_lookup, points3D_xyz
 from .options import MapperConfig
-from .session import MappingSession
+from .session import MappingSession, image_not_of_database
 
 logger = logging.getLogger(__name__)
 
@@ -187,8 +187,8 @@ def find_model_correspondences(
     _, first, votes = np.unique(table[:, :2], axis=0, return_index=True, return_counts=True)
     order = np.argsort(first)
     table, votes = table[first[order]], votes[order]
-    xyz_a = _positions(model_a, table[:, 0])
-    xyz_b = _positions(model_b, table[:, 1])
+    xyz_a = points3D_xyz(model_a, table[:, 0])
+    xyz_b = points3D_xyz(model_b, table[:, 1])
     return ModelCorrespondences(
         point3D_ids_a=table[:, 0].astype(np.uint64),
         point3D_ids_b=table[:, 1].astype(np.uint64),
@@ -205,11 +205,6 @@ def find_model_correspondences(
 
 def _column(keep: np.ndarray, image_id: int) -> np.ndarray:
     return np.full(int(keep.sum()), image_id, dtype=np.uint64)
-
-
-def _positions(model: pycolmap.Reconstruction, point3D_ids: np.ndarray) -> np.ndarray:
-    points3D = model.points3D
-    return np.array([points3D[int(i)].xyz for i in point3D_ids], dtype=np.float64).reshape(-1, 3)
 
 
 def _depths(model: pycolmap.Reconstruction, xyz: np.ndarray, image_ids: np.ndarray) -> np.ndarray:
@@ -349,16 +344,6 @@ def _observation_counts(model: pycolmap.Reconstruction) -> dict[int, int]:
     return {i: model.images[i].num_points3D for i in model.reg_image_ids()}
 
 
-def _image_not_of_database(database_cache: pycolmap.DatabaseCache, *models: pycolmap.Reconstruction) -> str | None:
-    """Why the models are not of this database (an image id or name that is not its), or None."""
-    for model in models:
-        for image_id in model.reg_image_ids():
-            name = model.images[image_id].name
-            if not database_cache.exists_image(image_id) or database_cache.image(image_id).name != name:
-                return f"image {name!r} is not the database's image {image_id}"
-    return None
-
-
 def _checked_alignment(
     correspondences: ModelCorrespondences, config: MapperConfig, found: dict[str, Any]
 ) -> tuple[tuple[pycolmap.Sim3d, np.ndarray] | None, str]:
@@ -411,7 +396,7 @@ def join_models(
         logger.info("models of %d and %d images left apart: %s", *sizes, reason)
         return JoinResult(None, None, JoinReport(False, reason, sizes, reprojection_errors=errors, **fields))
 
-    mismatch = _image_not_of_database(database_cache, model_a, model_b)
+    mismatch = image_not_of_database(database_cache, model_a, model_b)
     if mismatch:
         return apart(mismatch)
     correspondences = find_model_correspondences(model_a, model_b, database_cache.correspondence_graph)

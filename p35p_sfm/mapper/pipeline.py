@@ -20,7 +20,7 @@ from .initial_pair import InitOutcome, initialize_model
 from .merge import join_models, linked_models
 from .options import MapperConfig
 from .registration import register_image, revisit_focals
-from .session import MappingSession, read_keypoints
+from .session import MappingSession, image_not_of_database, read_keypoints
 from .uncertainty import focal_sigmas
 
 logger = logging.getLogger(__name__)
@@ -285,20 +285,8 @@ def _join_all(
                 if result.model is None:
                     continue
                 rec = result.model
-                if image_dir is not None and config.extract_colors:
-                    rec.extract_colors_for_all_images(str(image_dir))
-                notify(
-                    observers,
-                    ModelFinished(rec, a, focal_sigmas(rec, config, cache) if config.focal_uncertainty else {}),
-                )
-                logger.info(
-                    "model %d: %d images, %d points (models %d and %d joined)",
-                    a,
-                    rec.num_reg_images(),
-                    rec.num_points3D(),
-                    a,
-                    b,
-                )
+                logger.info("models %d and %d joined into model %d", a, b, a)
+                _announce_model(rec, a, config, cache, image_dir, observers)
                 indexed[a] = rec
                 del indexed[b]
                 joined = True
@@ -368,24 +356,25 @@ def _check_database(database: pycolmap.Database, path: Path) -> None:
         )
 
 
-def _check_model_of_database(model: pycolmap.Reconstruction, cache: pycolmap.DatabaseCache) -> None:
-    """The model's images must be the database's (ids and names), as COLMAP requires to continue."""
-    for image_id in model.reg_image_ids():
-        name = model.images[image_id].name
-        if not cache.exists_image(image_id):
-            raise PipelineError(f"image {name!r} (id {image_id}) of the input model is not in the database")
-        if cache.image(image_id).name != name:
-            raise PipelineError(
-                f"image id {image_id} is {name!r} in the input model but {cache.image(image_id).name!r} in the "
-                "database: the model was not built from this database"
-            )
-
-
 def _finish_model(session: MappingSession, rec: pycolmap.Reconstruction, image_dir: Path | None, index: int) -> None:
     session.end_model(discard=False)
-    if image_dir is not None and session.config.extract_colors:
+    _announce_model(rec, index, session.config, session.database_cache, image_dir, session.observers)
+
+
+def _announce_model(
+    rec: pycolmap.Reconstruction,
+    index: int,
+    config: MapperConfig,
+    cache: pycolmap.DatabaseCache,
+    image_dir: Path | None,
+    observers: Sequence[Observer],
+) -> None:
+    """A finished model: its point colours, then :class:`ModelFinished` with σ_f per camera
+    (empty when ``focal_uncertainty`` is off)."""
+    if image_dir is not None and config.extract_colors:
         rec.extract_colors_for_all_images(str(image_dir))
-    session.notify(ModelFinished(rec, index, _focal_sigmas(session, rec)))
+    sigmas = focal_sigmas(rec, config, cache) if config.focal_uncertainty else {}
+    notify(observers, ModelFinished(rec, index, sigmas))
     logger.info("model %d: %d images, %d points", index, rec.num_reg_images(), rec.num_points3D())
 
 
@@ -393,7 +382,9 @@ def _continue_model(
     session: MappingSession, existing: pycolmap.Reconstruction, image_dir: Path | None, fix_frames: bool
 ) -> pycolmap.Reconstruction:
     """Grow a copy of ``existing`` by the database's other images (model 0)."""
-    _check_model_of_database(existing, session.database_cache)
+    mismatch = image_not_of_database(session.database_cache, existing)
+    if mismatch:
+        raise PipelineError(f"the input model was not built from this database: {mismatch}")
     rec = pycolmap.Reconstruction(existing)
     rec.tear_down()  # unregistered images play no part
     session.begin_model(rec)
@@ -403,13 +394,6 @@ def _continue_model(
     _grow_model(session)
     _finish_model(session, rec, image_dir, 0)
     return rec
-
-
-def _focal_sigmas(session: MappingSession, rec: pycolmap.Reconstruction) -> dict[int, float]:
-    """σ_f per camera of the finished model ``rec`` (empty when ``focal_uncertainty`` is off)."""
-    if not session.config.focal_uncertainty:
-        return {}
-    return focal_sigmas(rec, session.config, session.database_cache)
 
 
 def _reconstruct_one(

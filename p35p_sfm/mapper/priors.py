@@ -274,6 +274,21 @@ def add_intrinsics_priors(
     return report
 
 
+def solve_with_priors(
+    rec: pycolmap.Reconstruction,
+    config: MapperConfig,
+    options: pycolmap.BundleAdjustmentOptions,
+    ba_config: pycolmap.BundleAdjustmentConfig,
+    database_cache: pycolmap.DatabaseCache | None = None,
+) -> pycolmap.BundleAdjustmentSummary:
+    """pycolmap's adjuster for ``ba_config`` with these priors and bounds added, solved; its summary."""
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec)
+    priors = add_intrinsics_priors(adjuster.problem, rec, config, options, database_cache)
+    summary = adjuster.solve()
+    del priors  # its cost functions had to outlive the solve
+    return summary
+
+
 def adjust_with_priors(
     rec: pycolmap.Reconstruction, config: MapperConfig, *, rounds: int = 3, max_iterations: int = 200
 ) -> None:
@@ -288,7 +303,4 @@ def adjust_with_priors(
         ba_config.add_image(image_id)
     ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     for _ in range(rounds):
-        adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, ba_config, rec)
-        priors = add_intrinsics_priors(adjuster.problem, rec, config, options)
-        adjuster.solve()
-        del priors  # its cost functions had to outlive the solve
+        solve_with_priors(rec, config, options, ba_config)

@@ -128,3 +128,14 @@ class MappingSession:
 def read_keypoints(database: pycolmap.Database, cache: pycolmap.DatabaseCache) -> dict[int, np.ndarray]:
     """(N, 2) keypoint positions of every image in ``cache``, as its 2D points hold them."""
     return {image_id: database.read_keypoints(image_id)[:, :2].astype(np.float64) for image_id in cache.images}
+
+
+def image_not_of_database(cache: pycolmap.DatabaseCache, *models: pycolmap.Reconstruction) -> str | None:
+    """Why the models are not of the database of ``cache`` (a registered image whose id is not
+    the database's, or names another image there), or None: ids must agree to continue or join."""
+    for model in models:
+        for image_id in model.reg_image_ids():
+            name = model.images[image_id].name
+            if not cache.exists_image(image_id) or cache.image(image_id).name != name:
+                return f"image {name!r} is not the database's image {image_id}"
+    return None
