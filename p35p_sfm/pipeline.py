@@ -268,7 +268,8 @@ def format_summary(summary: ReconstructionSummary) -> str:
     for join in summary.joined:
         models = " and ".join(str(k) for k in join["models"])
         lines.append(
-            f"models {models} joined ({join['num_inliers']} Sim(3) inliers of {join['num_correspondences']})"
+            f"models {models} joined ({join['num_inliers']} + {join['num_2d3d_inliers']} Sim(3) inliers of "
+            f"{join['num_correspondences']} 3D-3D + {join['num_2d3d_correspondences']} 2D-3D correspondences)"
             if join["joined"]
             else f"models {models} left apart: {join['reason']}"
         )

@@ -119,7 +119,8 @@ def test_halves_of_one_model_join_back_whole(unsplit, shared: int) -> None:
 
     correspondences = find_model_correspondences(model_a, model_b, _cache(database).correspondence_graph)
     assert correspondences.num_shared_images == shared
-    a_from_b, inliers = estimate_model_alignment(correspondences)
+    alignment = estimate_model_alignment(correspondences)
+    a_from_b, inliers = alignment.a_from_b, alignment.inliers
     # Wrong matches give a distinct point pair each, a true point pair is found by many image
     # pairs once: many outliers among the distinct pairs.
     assert inliers.sum() > 50 and a_from_b.scale == pytest.approx(1 / 3, rel=0.01)

@@ -6,15 +6,18 @@ one database may belong together. :func:`join_models` takes any two such models:
 
 1. correspondences: the database's verified 2D-2D matches between an image of one model and an
    image of the other (and the 2D points of images both models hold) whose 2D points both models
-   triangulated give 3D-3D correspondences through the models' tracks
+   triangulated give 3D-3D correspondences through the models' tracks; those triangulated by one
+   model only give 2D-3D ones, an image of one model seeing a point of the other
    (:func:`find_model_correspondences`);
-2. a robust Sim(3) ``a_from_b`` (RANSAC over three correspondences with local refinement; an
-   error is a distance relative to the point's depth, so no threshold depends on the models'
-   arbitrary scales: :func:`estimate_model_alignment`), which needs ``join_min_inliers`` inliers
-   holding a share of the matches;
+2. a robust Sim(3) ``a_from_b`` (RANSAC over three 3D-3D correspondences with local refinement
+   on both kinds; a 3D-3D error is a distance relative to the point's depth, so no threshold
+   depends on the models' arbitrary scales, a 2D-3D one the reprojection error in the observing
+   image: :func:`estimate_model_alignment`), which needs ``join_min_inliers`` inliers of both
+   kinds holding a share of the matches;
 3. one model of both: the second's frames and points moved by the Sim(3), the corresponding
-   points merged, then the global refinement of the mapper (track completion and merging by
-   pycolmap's triangulator, retriangulation, adjustments with our intrinsics priors, filtering);
+   points merged and the 2D-3D inliers added to their tracks, then the global refinement of the
+   mapper (track completion and merging by pycolmap's triangulator, retriangulation,
+   adjustments with our intrinsics priors, filtering);
 4. kept only if no image lost its registration or fell below ``abs_pose_min_num_inliers``
    observations (unless it had fewer before), ``join_min_inliers`` points are still seen from
    both models (a wrong Sim(3) leaves the models side by side, each fitting itself), and the
@@ -46,6 +49,9 @@ logger = logging.getLogger(__name__)
 #: A 3D-3D correspondence is a Sim(3) inlier when the points lie within this share of their depth
 #: (distance to the camera that matched them) apart, in both models' scales.
 _MAX_RELATIVE_ERROR = 0.05
+#: A 2D-3D correspondence is a Sim(3) inlier when the point projects within this many pixels of its
+#: 2D point (the registration's RANSAC threshold, ``abs_pose_max_error``).
+_MAX_REPROJECTION_ERROR = 8.0
 #: The joined model's mean reprojection error may exceed the larger of the models' own by this
 #: factor (its cross-model observations are new and a little worse).
 _REPROJECTION_TOLERANCE = 1.1
@@ -58,8 +64,32 @@ _LOCAL_REFINEMENTS = 3
 
 
 @dataclass(frozen=True)
+class CrossObservations:
+    """2D-3D correspondences between two models: a 2D point of one model's image matched to a point
+    that only the other model triangulated (one row each, distinct).
+
+    Each row holds the observing image's viewing ray in its own model (centre, unit direction in
+    that model's world frame, focal length for pixel errors), so that a Sim(3) is scored by the
+    reprojection error of the other model's point in that image.
+    """
+
+    in_b: np.ndarray  # (N,) bool: a B image sees an A point (else an A image sees a B point)
+    image_ids: np.ndarray  # (N,) the observing image
+    point2D_idxs: np.ndarray  # (N,) its 2D point
+    point3D_ids: np.ndarray  # (N,) uint64, the other model's point
+    xyz: np.ndarray  # (N, 3) that point, in the other model's frame
+    centres: np.ndarray  # (N, 3) the observing camera's centre, in its model's frame
+    directions: np.ndarray  # (N, 3) unit ray of the 2D point (undistorted), in its model's frame
+    focal_lengths: np.ndarray  # (N,) of the observing camera, pixels
+
+    def __len__(self) -> int:
+        return len(self.image_ids)
+
+
+@dataclass(frozen=True)
 class ModelCorrespondences:
-    """3D-3D correspondences between two models (one row each, distinct point pairs).
+    """3D-3D correspondences between two models (one row each, distinct point pairs), and the 2D-3D
+    ones (``observations``).
 
     A true point pair is found by every matched image pair that sees it, a wrong match gives a
     pair of its own: ``votes`` weigh the pairs.
@@ -78,6 +108,7 @@ class ModelCorrespondences:
     num_image_pairs: int  # image pairs across the models with verified matches
     num_matches: int  # their verified matches, plus the 2D points of images in both models
     num_shared_images: int
+    observations: CrossObservations
 
     def __len__(self) -> int:
         return len(self.point3D_ids_a)
@@ -94,8 +125,10 @@ class JoinReport:
     num_image_pairs: int = 0
     num_matches: int = 0
     num_correspondences: int = 0  # 3D-3D
-    num_inliers: int = 0  # of the Sim(3)
-    inlier_share: float | None = None  # of the correspondences' votes (matches) its inliers hold
+    num_inliers: int = 0  # 3D-3D inliers of the Sim(3)
+    num_2d3d_correspondences: int = 0  # a 2D point of one model's image, a point only the other triangulated
+    num_2d3d_inliers: int = 0  # of the Sim(3) (reprojection error), added to the points' tracks
+    inlier_share: float | None = None  # of the correspondences' votes (matches) its inliers of both kinds hold
     sim3_residual: float | None = None  # median relative error (distance / depth) of its inliers
     sim3_scale: float | None = None  # of a_from_b
     reprojection_errors: tuple[float, float] = (0.0, 0.0)  # the models' own mean, pixels
@@ -153,36 +186,49 @@ def _cross_pairs(ids_a: set[int], ids_b: set[int], graph: pycolmap.Correspondenc
     return sorted(pairs)
 
 
+def _cross_matches(
+    model_a: pycolmap.Reconstruction, model_b: pycolmap.Reconstruction, graph: pycolmap.CorrespondenceGraph
+) -> tuple[np.ndarray, int, int, int]:
+    """Rows (point A, point B, image A, image B, 2D point A, 2D point B) of the cross-model matches
+    that either model triangulated (``INVALID_POINT3D_ID`` where one did not); how many image pairs,
+    matches and shared images gave them."""
+    ids_a, ids_b = set(model_a.reg_image_ids()), set(model_b.reg_image_ids())
+    lookups: dict[tuple[int, int], np.ndarray] = {}
+
+    def lookup(side: int, image_id: int) -> np.ndarray:
+        if (side, image_id) not in lookups:
+            lookups[side, image_id] = point3D_id_lookup((model_a, model_b)[side].images[image_id])
+        return lookups[side, image_id]
+
+    invalid = np.uint64(pycolmap.INVALID_POINT3D_ID)
+    rows: list[np.ndarray] = [np.zeros((0, 6), np.uint64)]
+    num_matches = 0
+    pairs = _cross_pairs(ids_a, ids_b, graph)
+    shared = sorted(ids_a & ids_b)
+    matched = [(i, j, graph.extract_matches_between_images(i, j).astype(np.int64)) for i, j in pairs]
+    matched += [(i, i, np.repeat(np.arange(model_a.images[i].num_points2D()), 2).reshape(-1, 2)) for i in shared]
+    for i, j, matches in matched:
+        num_matches += len(matches)
+        pa, pb = lookup(0, i)[matches[:, 0]], lookup(1, j)[matches[:, 1]]
+        keep = (pa != invalid) | (pb != invalid)
+        rows.append(
+            np.stack(
+                [pa[keep], pb[keep], _column(keep, i), _column(keep, j), *matches[keep].T.astype(np.uint64)], axis=1
+            )
+        )
+    return np.concatenate(rows), len(pairs), num_matches, len(shared)
+
+
 def find_model_correspondences(
     model_a: pycolmap.Reconstruction, model_b: pycolmap.Reconstruction, graph: pycolmap.CorrespondenceGraph
 ) -> ModelCorrespondences:
-    """3D-3D correspondences of two models of the database whose correspondence graph is ``graph``."""
-    ids_a, ids_b = set(model_a.reg_image_ids()), set(model_b.reg_image_ids())
-    lookup_a: dict[int, np.ndarray] = {}
-    lookup_b: dict[int, np.ndarray] = {}
-
-    def lookup(model: pycolmap.Reconstruction, cache: dict[int, np.ndarray], image_id: int) -> np.ndarray:
-        if image_id not in cache:
-            cache[image_id] = point3D_id_lookup(model.images[image_id])
-        return cache[image_id]
-
+    """3D-3D and 2D-3D correspondences of two models of the database whose correspondence graph is
+    ``graph``."""
+    table, num_image_pairs, num_matches, num_shared = _cross_matches(model_a, model_b, graph)
     invalid = np.uint64(pycolmap.INVALID_POINT3D_ID)
-    rows: list[np.ndarray] = []  # (point A, point B, image A, image B)
-    num_matches = 0
-    pairs = _cross_pairs(ids_a, ids_b, graph)
-    for i, j in pairs:
-        matches = graph.extract_matches_between_images(i, j).astype(np.int64)
-        num_matches += len(matches)
-        pa, pb = lookup(model_a, lookup_a, i)[matches[:, 0]], lookup(model_b, lookup_b, j)[matches[:, 1]]
-        keep = (pa != invalid) & (pb != invalid)
-        rows.append(np.stack([pa[keep], pb[keep], _column(keep, i), _column(keep, j)], axis=1))
-    shared = sorted(ids_a & ids_b)
-    for i in shared:
-        pa, pb = lookup(model_a, lookup_a, i), lookup(model_b, lookup_b, i)
-        num_matches += len(pa)
-        keep = (pa != invalid) & (pb != invalid)
-        rows.append(np.stack([pa[keep], pb[keep], _column(keep, i), _column(keep, i)], axis=1))
-    table = np.concatenate(rows) if rows else np.zeros((0, 4), np.uint64)
+    both = (table[:, 0] != invalid) & (table[:, 1] != invalid)
+    observations = _cross_observations(model_a, model_b, table[~both])
+    table = table[both]
     # One row per point pair (the first image pair that found it gives the depths).
     _, first, votes = np.unique(table[:, :2], axis=0, return_index=True, return_counts=True)
     order = np.argsort(first)
@@ -197,10 +243,52 @@ def find_model_correspondences(
         depth_a=_depths(model_a, xyz_a, table[:, 2]),
         depth_b=_depths(model_b, xyz_b, table[:, 3]),
         votes=votes,
-        num_image_pairs=len(pairs),
+        num_image_pairs=num_image_pairs,
         num_matches=num_matches,
-        num_shared_images=len(shared),
+        num_shared_images=num_shared,
+        observations=observations,
     )
+
+
+def _cross_observations(
+    model_a: pycolmap.Reconstruction, model_b: pycolmap.Reconstruction, table: np.ndarray
+) -> CrossObservations:
+    """The one-sided rows of :func:`_cross_matches` as 2D-3D correspondences (distinct)."""
+    in_b = table[:, 0] != np.uint64(pycolmap.INVALID_POINT3D_ID)  # A triangulated it: a B image sees it
+    # (in B, observing image, its 2D point, the other model's point)
+    rows = np.stack(
+        [
+            in_b,
+            np.where(in_b, table[:, 3], table[:, 2]),
+            np.where(in_b, table[:, 5], table[:, 4]),
+            np.where(in_b, table[:, 0], table[:, 1]),
+        ],
+        axis=1,
+    ).astype(np.uint64)
+    rows = np.unique(rows, axis=0).reshape(-1, 4)
+    in_b = rows[:, 0].astype(bool)
+    xyz = np.zeros((len(rows), 3))
+    centres, directions, focals = np.zeros((len(rows), 3)), np.zeros((len(rows), 3)), np.zeros(len(rows))
+    for side, (observing, other) in enumerate(((model_a, model_b), (model_b, model_a))):
+        select = in_b == bool(side)
+        xyz[select] = points3D_xyz(other, rows[select, 3])
+        for image_id in np.unique(rows[select, 1]):
+            at = select & (rows[:, 1] == image_id)
+            image = observing.images[int(image_id)]
+            centres[at], directions[at], focals[at] = _rays(image, rows[at, 2].astype(np.int64))
+    return CrossObservations(
+        in_b, rows[:, 1].astype(np.int64), rows[:, 2].astype(np.int64), rows[:, 3], xyz, centres, directions, focals
+    )
+
+
+def _rays(image: pycolmap.Image, point2D_idxs: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Centre, unit viewing rays (world frame) of the given 2D points, and the focal length."""
+    camera = image.camera
+    xy = np.array([image.points2D[int(k)].xy for k in point2D_idxs]).reshape(-1, 2)
+    rays = np.column_stack([np.asarray(camera.cam_from_img(xy)).reshape(-1, 2), np.ones(len(xy))])
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    pose = image.cam_from_world()
+    return image.projection_center(), rays @ pose.rotation.matrix(), camera.mean_focal_length()
 
 
 def _column(keep: np.ndarray, image_id: int) -> np.ndarray:
@@ -223,29 +311,94 @@ def _relative_errors(sim3: pycolmap.Sim3d, correspondences: ModelCorrespondences
     return distance / np.maximum(depth, 1e-12)
 
 
-def _fit(correspondences: ModelCorrespondences, rows: np.ndarray) -> pycolmap.Sim3d | None:
-    sim3 = pycolmap.estimate_sim3d(correspondences.xyz_b[rows], correspondences.xyz_a[rows])
-    if sim3 is None or not (math.isfinite(sim3.scale) and sim3.scale > 0):
+def _moved_into_observing_frame(sim3: pycolmap.Sim3d, observations: CrossObservations) -> np.ndarray:
+    """(N, 3) each observed point in the frame of the model whose image observes it."""
+    forward, backward = sim3.matrix(), sim3.inverse().matrix()
+    moved = np.empty_like(observations.xyz)
+    for matrix, select in ((forward, ~observations.in_b), (backward, observations.in_b)):
+        moved[select] = observations.xyz[select] @ matrix[:, :3].T + matrix[:, 3]
+    return moved
+
+
+def _reprojection_errors(sim3: pycolmap.Sim3d, observations: CrossObservations) -> tuple[np.ndarray, np.ndarray]:
+    """Angular errors of the 2D-3D correspondences, in pixels of the observing image (inf behind
+    the camera), and each moved point's nearest point on its ray."""
+    offset = _moved_into_observing_frame(sim3, observations) - observations.centres
+    along = np.einsum("ij,ij->i", offset, observations.directions)
+    across = np.linalg.norm(offset - along[:, None] * observations.directions, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        errors = np.where(along > 0, observations.focal_lengths * across / along, np.inf)
+    nearest = observations.centres + np.maximum(along, 0)[:, None] * observations.directions
+    return errors, nearest
+
+
+def _fit(
+    correspondences: ModelCorrespondences,
+    rows: np.ndarray,
+    observation_rows: np.ndarray | None = None,
+    sim3: pycolmap.Sim3d | None = None,
+) -> pycolmap.Sim3d | None:
+    """Least-squares ``a_from_b`` on the 3D-3D ``rows`` and, given the current ``sim3``, the 2D-3D
+    ``observation_rows``: each point paired with the nearest point on its ray (point-to-ray
+    distances are minimised by repeated fits)."""
+    source, target = [correspondences.xyz_b[rows]], [correspondences.xyz_a[rows]]
+    if observation_rows is not None and len(observation_rows) and sim3 is not None:
+        observations = correspondences.observations
+        _, nearest = _reprojection_errors(sim3, observations)
+        in_b = observations.in_b[observation_rows]
+        on_ray, xyz = nearest[observation_rows], observations.xyz[observation_rows]
+        source += [xyz[~in_b], on_ray[in_b]]
+        target += [on_ray[~in_b], xyz[in_b]]
+    fitted = pycolmap.estimate_sim3d(np.concatenate(source), np.concatenate(target))
+    if fitted is None or not (math.isfinite(fitted.scale) and fitted.scale > 0):
         return None
-    return sim3
+    return fitted
+
+
+@dataclass(frozen=True)
+class ModelAlignment:
+    """A robust ``a_from_b`` and its inliers among the 3D-3D and the 2D-3D correspondences."""
+
+    a_from_b: pycolmap.Sim3d
+    inliers: np.ndarray  # (N,) bool, of the 3D-3D correspondences
+    observation_inliers: np.ndarray  # (M,) bool, of the 2D-3D ones
+
+    @property
+    def num_inliers(self) -> int:
+        return int(self.inliers.sum() + self.observation_inliers.sum())
+
+
+def _inliers(
+    sim3: pycolmap.Sim3d,
+    correspondences: ModelCorrespondences,
+    max_relative_error: float,
+    max_reprojection_error: float,
+) -> ModelAlignment:
+    errors, _ = _reprojection_errors(sim3, correspondences.observations)
+    return ModelAlignment(
+        sim3, _relative_errors(sim3, correspondences) < max_relative_error, errors < max_reprojection_error
+    )
 
 
 def estimate_model_alignment(
     correspondences: ModelCorrespondences,
     max_relative_error: float = _MAX_RELATIVE_ERROR,
+    max_reprojection_error: float = _MAX_REPROJECTION_ERROR,
     seed: int = 0,
-) -> tuple[pycolmap.Sim3d, np.ndarray] | None:
-    """Robust ``a_from_b`` from 3D-3D correspondences: (Sim(3), inlier mask), None below 3 inliers.
+) -> ModelAlignment | None:
+    """Robust ``a_from_b`` from 3D-3D and 2D-3D correspondences; None below 3 inliers.
 
-    RANSAC over minimal samples of three, each better model refined on its inliers (least
-    squares, ``_LOCAL_REFINEMENTS`` times); an inlier lies within ``max_relative_error`` of its
-    depth (:func:`_relative_errors`), a scale-free test.
+    RANSAC over minimal samples of three 3D-3D correspondences, each better model (more inliers of
+    both kinds) refined on its inliers (least squares, 2D-3D ones by their point-to-ray distance,
+    ``_LOCAL_REFINEMENTS`` times); a 3D-3D inlier lies within ``max_relative_error`` of its depth
+    (:func:`_relative_errors`), a scale-free test; a 2D-3D inlier projects within
+    ``max_reprojection_error`` pixels of its 2D point.
     """
     n = len(correspondences)
     if n < 3:
         return None
     rng = np.random.default_rng(seed)
-    best: tuple[pycolmap.Sim3d, np.ndarray] | None = None
+    best: ModelAlignment | None = None
     best_count = 2
     iterations, k = _RANSAC_MAX_ITERATIONS, 0
     while k < iterations:
@@ -253,22 +406,31 @@ def estimate_model_alignment(
         sim3 = _fit(correspondences, rng.choice(n, 3, replace=False))
         if sim3 is None:
             continue
-        inliers = _relative_errors(sim3, correspondences) < max_relative_error
-        if inliers.sum() <= best_count:
+        found = _inliers(sim3, correspondences, max_relative_error, max_reprojection_error)
+        if found.num_inliers <= best_count:
             continue
         for _ in range(_LOCAL_REFINEMENTS):
-            refined = _fit(correspondences, np.flatnonzero(inliers))
+            refined = _fit(
+                correspondences,
+                np.flatnonzero(found.inliers),
+                np.flatnonzero(found.observation_inliers),
+                found.a_from_b,
+            )
             if refined is None:
                 break
-            refined_inliers = _relative_errors(refined, correspondences) < max_relative_error
-            if refined_inliers.sum() < inliers.sum():
+            refined_found = _inliers(refined, correspondences, max_relative_error, max_reprojection_error)
+            if refined_found.num_inliers < found.num_inliers:
                 break
-            sim3, inliers = refined, refined_inliers
-        best, best_count = (sim3, inliers), int(inliers.sum())
-        ratio = best_count / n
+            found = refined_found
+        best, best_count = found, found.num_inliers
+        # Samples are drawn from the 3D-3D correspondences: their inlier ratio sets the iterations.
+        ratio = found.inliers.sum() / n
         if ratio >= 1:
             break
-        iterations = min(_RANSAC_MAX_ITERATIONS, math.ceil(math.log(1 - _RANSAC_CONFIDENCE) / math.log(1 - ratio**3)))
+        if ratio > 0:
+            iterations = min(
+                _RANSAC_MAX_ITERATIONS, math.ceil(math.log(1 - _RANSAC_CONFIDENCE) / math.log(1 - ratio**3))
+            )
     return best
 
 
@@ -340,30 +502,69 @@ def _merge_corresponding(
     return count
 
 
+def _add_observations(
+    session: MappingSession,
+    observations: CrossObservations,
+    inliers: np.ndarray,
+    ids_a: dict[int, int],
+    ids_b: dict[int, int],
+) -> int:
+    """Add the Sim(3)-inlier 2D-3D correspondences to their points' tracks (a 2D point once, a
+    point once per image): the tracks completion would add them only within its tighter
+    threshold, and they tie the models together in the first adjustment. How many."""
+    rec = session.reconstruction
+    manager = session.observation_manager
+    count = 0
+    for row in np.flatnonzero(inliers):
+        point3D_id = (ids_a if observations.in_b[row] else ids_b).get(int(observations.point3D_ids[row]))
+        image_id, point2D_idx = int(observations.image_ids[row]), int(observations.point2D_idxs[row])
+        if point3D_id is None or point3D_id not in rec.points3D:
+            continue
+        if rec.images[image_id].points2D[point2D_idx].has_point3D():
+            continue
+        if any(e.image_id == image_id for e in rec.points3D[point3D_id].track.elements):
+            continue
+        manager.add_observation(point3D_id, pycolmap.TrackElement(image_id, point2D_idx))
+        count += 1
+    return count
+
+
 def _observation_counts(model: pycolmap.Reconstruction) -> dict[int, int]:
     return {i: model.images[i].num_points3D for i in model.reg_image_ids()}
 
 
 def _checked_alignment(
     correspondences: ModelCorrespondences, config: MapperConfig, found: dict[str, Any]
-) -> tuple[tuple[pycolmap.Sim3d, np.ndarray] | None, str]:
-    """The robust Sim(3) (``a_from_b``, inlier mask) when it holds, else None and why.
+) -> tuple[ModelAlignment | None, str]:
+    """The robust Sim(3) when it holds, else None and why.
 
-    Adds what it measured to ``found`` (inliers, their share of the matches, residual, scale).
+    It needs ``join_min_inliers`` inliers of both kinds, holding ``_MIN_INLIER_SHARE`` of the
+    votes (a 3D-3D correspondence's matches, one for a 2D-3D one). Adds what it measured to
+    ``found`` (inliers, their share, residual, scale).
     """
-    if len(correspondences) < config.join_min_inliers:
-        return None, f"{len(correspondences)} 3D-3D correspondences (< {config.join_min_inliers})"
-    alignment = estimate_model_alignment(correspondences, seed=config.seed)
-    found["num_inliers"] = 0 if alignment is None else int(alignment[1].sum())
-    if alignment is None or found["num_inliers"] < config.join_min_inliers:
-        return None, f"{found['num_inliers']} Sim(3) inliers (< {config.join_min_inliers})"
-    a_from_b, inliers = alignment
-    found["inlier_share"] = float(correspondences.votes[inliers].sum() / correspondences.votes.sum())
+    total = len(correspondences) + len(correspondences.observations)
+    if len(correspondences) < 3 or total < config.join_min_inliers:
+        return None, (
+            f"{len(correspondences)} 3D-3D and {len(correspondences.observations)} 2D-3D correspondences "
+            f"(< 3, or < {config.join_min_inliers} in all)"
+        )
+    alignment = estimate_model_alignment(
+        correspondences, max_reprojection_error=config.abs_pose_max_error, seed=config.seed
+    )
+    if alignment is not None:
+        found["num_inliers"] = int(alignment.inliers.sum())
+        found["num_2d3d_inliers"] = int(alignment.observation_inliers.sum())
+    if alignment is None or alignment.num_inliers < config.join_min_inliers:
+        count = 0 if alignment is None else alignment.num_inliers
+        return None, f"{count} Sim(3) inliers (< {config.join_min_inliers})"
+    votes = correspondences.votes[alignment.inliers].sum() + found["num_2d3d_inliers"]
+    found["inlier_share"] = float(votes / (correspondences.votes.sum() + len(correspondences.observations)))
     if found["inlier_share"] < _MIN_INLIER_SHARE:
         share = 100 * found["inlier_share"]
         return None, f"Sim(3) inliers hold {share:.0f} % of the matches (< {100 * _MIN_INLIER_SHARE:.0f} %)"
-    found["sim3_residual"] = float(np.median(_relative_errors(a_from_b, correspondences)[inliers]))
-    found["sim3_scale"] = float(a_from_b.scale)
+    residuals = _relative_errors(alignment.a_from_b, correspondences)[alignment.inliers]
+    found["sim3_residual"] = float(np.median(residuals)) if len(residuals) else None
+    found["sim3_scale"] = float(alignment.a_from_b.scale)
     return alignment, ""
 
 
@@ -405,28 +606,34 @@ def join_models(
         "num_image_pairs": correspondences.num_image_pairs,
         "num_matches": correspondences.num_matches,
         "num_correspondences": len(correspondences),
+        "num_2d3d_correspondences": len(correspondences.observations),
     }
     alignment, reason = _checked_alignment(correspondences, config, found)
     if alignment is None:
         return apart(reason, **found)
-    a_from_b, inliers = alignment
+    a_from_b = alignment.a_from_b
     session = MappingSession(database_cache, config, observers, keypoints)
     session.held_frame_ids = set(held_frame_ids)
     session.held_camera_ids = set(held_camera_ids)
     rec = pycolmap.Reconstruction()
     session.begin_model(rec)
     ids_a, ids_b = _assemble(session, model_a, model_b, a_from_b)
-    num_merged = _merge_corresponding(session, correspondences, inliers, ids_a, ids_b)
+    # Observations first: merging changes the points' ids.
+    num_added = _add_observations(session, correspondences.observations, alignment.observation_inliers, ids_a, ids_b)
+    num_merged = _merge_corresponding(session, correspondences, alignment.inliers, ids_a, ids_b)
     logger.info(
-        "joining models of %d and %d images: %d 3D-3D correspondences over %d image pairs, %d Sim(3) inliers "
-        "(median error %.1f %% of depth, scale %.3g), %d points merged",
+        "joining models of %d and %d images: %d 3D-3D and %d 2D-3D correspondences over %d image pairs, "
+        "%d + %d Sim(3) inliers (median 3D-3D error %s of depth, scale %.3g), %d points merged, %d observations added",
         *sizes,
         len(correspondences),
+        len(correspondences.observations),
         correspondences.num_image_pairs,
         found["num_inliers"],
-        100 * found["sim3_residual"],
+        found["num_2d3d_inliers"],
+        "-" if found["sim3_residual"] is None else f"{100 * found['sim3_residual']:.1f} %",
         a_from_b.scale,
         num_merged,
+        num_added,
     )
     refine_globally(session, final=True)
     session.end_model(discard=False)
