@@ -62,7 +62,17 @@ class ModelsJoined:
     report: dict[str, Any] = field(default_factory=dict)  # JoinReport.to_dict(): correspondences, inliers, Sim(3)
 
 
-Event = ImageRegistered | BundleAdjusted | PointsFiltered | ModelFinished | ModelsJoined
+@dataclass(frozen=True)
+class UnregisteredRetried:
+    """The images no model held were tried once more against a joined model (``mapper.merge``)."""
+
+    reconstruction: pycolmap.Reconstruction
+    model_index: int  # ModelFinished.model_index of the joined model
+    tried: tuple[str, ...]  # image names
+    registered: tuple[str, ...]  # those now in the model
+
+
+Event = ImageRegistered | BundleAdjusted | PointsFiltered | ModelFinished | ModelsJoined | UnregisteredRetried
 Observer = Callable[[Event], None]
 
 

@@ -26,7 +26,7 @@ import pycolmap
 
 from .config import Config
 from .errors import PipelineError
-from .events import Event, ImageRegistered, ModelFinished, ModelsJoined, Observer
+from .events import Event, ImageRegistered, ModelFinished, ModelsJoined, Observer, UnregisteredRetried
 from .export import write_model_set
 from .features import Progress, holds_keypoints_only, keypoint_counts, list_images
 from .io import atomic_outputs, json_text, recover_interrupted
@@ -54,6 +54,7 @@ class RegistrationLog:
         self.by_name: dict[str, RegistrationStats] = {}
         self.focal_sigma: dict[str, float] = {}
         self.joins: list[dict[str, Any]] = []
+        self.retried: list[dict[str, Any]] = []
 
     def __call__(self, event: Event) -> None:
         if isinstance(event, ModelFinished):
@@ -64,6 +65,10 @@ class RegistrationLog:
                     self.focal_sigma[image.name] = event.focal_sigmas[image.camera_id]
         elif isinstance(event, ModelsJoined):
             self.joins.append({"models": list(event.model_indices), **event.report})
+        elif isinstance(event, UnregisteredRetried):
+            self.retried.append(
+                {"model": event.model_index, "tried": list(event.tried), "registered": list(event.registered)}
+            )
         elif isinstance(event, ImageRegistered):
             name = event.reconstruction.images[event.image_id].name
             self.by_name[name] = RegistrationStats(
@@ -83,6 +88,8 @@ class ReconstructionSummary:
     skipped: list[str] = field(default_factory=list)  # files in the folder without features (see the log)
     #: Attempts to join two models (build indices, joined or why not, correspondences, Sim(3)).
     joined: list[dict[str, Any]] = field(default_factory=list)
+    #: The images no model held, tried once more against a joined model (its index, which, which registered).
+    retried: list[dict[str, Any]] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -184,6 +191,7 @@ def reconstruct(
         unregistered=sorted(set(names) - registered),
         skipped=sorted(set(list_images(image_dir, database_path)) - set(names)),
         joined=log.joins,
+        retried=log.retried,
         timings=timings,
     )
     # The models and their summary replace the previous ones together.
@@ -272,6 +280,11 @@ def format_summary(summary: ReconstructionSummary) -> str:
             f"{join['num_correspondences']} 3D-3D + {join['num_2d3d_correspondences']} 2D-3D correspondences)"
             if join["joined"]
             else f"models {models} left apart: {join['reason']}"
+        )
+    for retry in summary.retried:
+        lines.append(
+            f"images no model held, tried again against model {retry['model']}: "
+            f"{len(retry['registered'])} of {len(retry['tried'])} registered"
         )
     if summary.unregistered:
         lines.append(f"not registered: {', '.join(summary.unregistered)}")

@@ -124,6 +124,8 @@ def test_halves_of_one_model_join_back_whole(unsplit, shared: int) -> None:
     # Wrong matches give a distinct point pair each, a true point pair is found by many image
     # pairs once: many outliers among the distinct pairs.
     assert inliers.sum() > 50 and a_from_b.scale == pytest.approx(1 / 3, rel=0.01)
+    # Cross matches one half triangulated and the other did not: seen, where the Sim(3) puts them.
+    assert len(correspondences.observations) > 20 and alignment.observation_inliers.mean() > 0.8
 
     result = join_models(model_a, model_b, _cache(database), CONFIG)
     assert result.report.joined, result.report.reason
@@ -172,3 +174,78 @@ def test_a_continued_model_with_held_frames_stays_first_and_in_place(tmp_path: P
     for image_id in existing.reg_image_ids():
         held, now = existing.images[image_id].cam_from_world(), models[0].images[image_id].cam_from_world()
         assert np.allclose(held.matrix(), now.matrix(), atol=1e-9)
+
+
+def test_weakest_link_is_joined_through_2d3d_correspondences(tmp_path: Path) -> None:
+    database = tmp_path / "database.db"
+    # 15 matches across the cut (the fewest a pair keeps): 4 of its 6 3D-3D correspondences fit,
+    # too few alone; the cross matches triangulated on one side only make up the rest.
+    synthesize_strip_database(database, num_images=NUM_IMAGES, cut=NUM_IMAGES // 2, cut_matches=15, seed=2)
+    models, joins = _map(database)
+    assert [m.num_reg_images() for m in models] == [NUM_IMAGES]
+    (join,) = joins
+    report = join.report
+    assert report["joined"], report["reason"]
+    assert report["num_inliers"] < CONFIG.join_min_inliers <= report["num_inliers"] + report["num_2d3d_inliers"]
+
+
+def _cut_pair(truth: pycolmap.Reconstruction, left: int) -> tuple[int, int]:
+    """The image ids at places ``left`` and ``left + 1`` along the strip."""
+    order = sorted(truth.images, key=lambda i: truth.images[i].projection_center()[0])
+    return order[left], order[left + 1]
+
+
+def test_strip_linked_by_wrong_matches_stays_apart(tmp_path: Path) -> None:
+    database = tmp_path / "database.db"
+    truth = synthesize_strip_database(database, num_images=NUM_IMAGES, cut=NUM_IMAGES // 2, seed=0)
+    image_id1, image_id2 = sorted(_cut_pair(truth, NUM_IMAGES // 2 - 1))
+    rng = np.random.default_rng(0)
+    with pycolmap.Database.open(database) as db:
+        geometry = db.read_two_view_geometry(image_id1, image_id2)
+        n = min(db.read_keypoints(image_id1).shape[0], db.read_keypoints(image_id2).shape[0])
+        geometry.inlier_matches = np.stack([rng.permutation(n)[:40], rng.permutation(n)[:40]], axis=1).astype(np.uint32)
+        db.update_two_view_geometry(image_id1, image_id2, geometry)
+    models, joins = _map(database)
+    assert sorted(m.num_reg_images() for m in models) == [NUM_IMAGES // 2] * 2
+    (join,) = joins
+    report = join.report
+    assert not report["joined"] and "Sim(3)" in report["reason"], report["reason"]
+    assert report["num_2d3d_correspondences"] > 0 and report["num_2d3d_inliers"] <= 1
+
+
+def _bridged_strip(database: Path, keep: int = 22) -> str:
+    """A split strip (cut after 20 images, pairs up to two places across it matched) whose 21st
+    image matches each side only through ``keep`` of its keypoints: too few to register into
+    either part, enough for both together. Its name."""
+    truth = synthesize_strip_database(database, num_images=NUM_IMAGES, cut=NUM_IMAGES // 2, cut_span=2, seed=0)
+    order = sorted(truth.images, key=lambda i: truth.images[i].projection_center()[0])
+    bridge, left = order[NUM_IMAGES // 2], set(order[: NUM_IMAGES // 2])
+    with pycolmap.Database.open(database) as db:
+        pairs = {}
+        for pair_id, geometry in zip(*db.read_two_view_geometries()):
+            ids = pycolmap.pair_id_to_image_pair(pair_id)
+            if bridge in ids:
+                other = ids[1] if ids[0] == bridge else ids[0]
+                pairs[other] = (ids, geometry, geometry.inlier_matches[:, ids.index(bridge)])
+        kept_left = pairs[order[NUM_IMAGES // 2 - 1]][2][:keep]
+        right = pairs[order[NUM_IMAGES // 2 + 1]][2]
+        kept_right = right[~np.isin(right, kept_left)][:keep]
+        for other, (ids, geometry, keypoints) in pairs.items():
+            geometry.inlier_matches = geometry.inlier_matches[
+                np.isin(keypoints, kept_left if other in left else kept_right)
+            ]
+            db.update_two_view_geometry(*ids, geometry)
+    return truth.images[bridge].name
+
+
+def test_images_no_model_held_are_retried_against_the_joined_model(tmp_path: Path) -> None:
+    database = tmp_path / "database.db"
+    bridge = _bridged_strip(database)
+    log = RegistrationLog()
+    models = run_mapper(database, None, CONFIG, [log])
+    assert [m.num_reg_images() for m in models] == [NUM_IMAGES]
+    assert len(log.joins) == 1 and log.joins[0]["num_registered"] == NUM_IMAGES - 1
+    summary = ReconstructionSummary(image_dir="", output_dir="", num_images=NUM_IMAGES, retried=log.retried)
+    (retried,) = json.loads(json_text(summary.to_json()))["retried"]
+    assert retried == {"model": log.joins[0]["models"][0], "tried": [bridge], "registered": [bridge]}
+    assert bridge in log.by_name and bridge in log.focal_sigma

@@ -14,7 +14,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import PipelineError
-from ..events import ModelFinished, ModelsJoined, Observer, notify
+from ..events import ModelFinished, ModelsJoined, Observer, UnregisteredRetried, notify
 from .bundle import adjust_local_bundle, refine_globally
 from .initial_pair import InitOutcome, initialize_model
 from .merge import join_models, linked_models
@@ -155,7 +155,8 @@ def run_mapper(
         The models in the order they were built (``ModelFinished.model_index``), those joined
         into another (``config.join_models``) left out; the first starts from the best initial
         pair (or the existing model) and is usually the largest. A model holds only its
-        registered images.
+        registered images. After the joins, the images no model holds are tried once more
+        against each joined model (:class:`UnregisteredRetried`).
 
     Raises:
         PipelineError: an existing model whose images are not the database's.
@@ -182,17 +183,20 @@ def run_mapper(
     models = _build_models(cache, config, new_session, image_dir, existing_model, fix_existing_frames)
     if config.join_models and len(models) > 1:
         held_frames = set(models[0].reg_frame_ids()) if existing_model is not None and fix_existing_frames else set()
-        models = _join_all(
+        indexed, joined = _join_all(
             models,
             cache,
             config,
             observers,
             keypoints,
-            image_dir,
             continued=existing_model is not None,
             held_frame_ids=held_frames,
             held_camera_ids=constant_camera_ids,
         )
+        for key in sorted(joined, key=lambda k: -indexed[k].num_reg_images()):
+            _register_unregistered(indexed, key, cache, config, new_session, held_frames if key == 0 else set())
+            _announce_model(indexed[key], key, config, cache, image_dir, observers)
+        models = [indexed[k] for k in sorted(indexed)]
     logger.info(
         "mapping done in %.1f s: %d model(s), %s images registered of %d",
         time.perf_counter() - start,
@@ -242,23 +246,25 @@ def _join_all(
     config: MapperConfig,
     observers: Sequence[Observer],
     keypoints: dict[int, np.ndarray],
-    image_dir: Path | None,
     *,
     continued: bool,
     held_frame_ids: set[int],
     held_camera_ids: Collection[int],
-) -> list[pycolmap.Reconstruction]:
+) -> tuple[dict[int, pycolmap.Reconstruction], set[int]]:
     """Join the models that verified matches link, largest first, until no join holds.
 
     Each joined model replaces the larger of its two (model 0 when it is ``continued`` from an
-    existing model: the joined model keeps its place and frame) and is announced by
-    :class:`ModelsJoined` and a new :class:`ModelFinished` under that model's index; every
-    attempt is a :class:`ModelsJoined`. ``held_frame_ids`` (model 0's) and ``held_camera_ids``
-    stay fixed.
+    existing model: the joined model keeps its place and frame); every attempt is a
+    :class:`ModelsJoined`. ``held_frame_ids`` (model 0's) and ``held_camera_ids`` stay fixed.
+
+    Returns:
+        The models left by their build index, and the indices of those that are joined models
+        (not yet announced by :class:`ModelFinished`).
     """
     indexed = dict(enumerate(models))
     graph = cache.correspondence_graph
     tried: set[tuple[frozenset[int], frozenset[int]]] = set()
+    joined_keys: set[int] = set()
     joined = True
     while joined:
         joined = False
@@ -284,16 +290,45 @@ def _join_all(
                 notify(observers, ModelsJoined(result.model, (a, b), result.report.to_dict()))
                 if result.model is None:
                     continue
-                rec = result.model
                 logger.info("models %d and %d joined into model %d", a, b, a)
-                _announce_model(rec, a, config, cache, image_dir, observers)
-                indexed[a] = rec
+                indexed[a] = result.model
                 del indexed[b]
+                joined_keys.discard(b)
+                joined_keys.add(a)
                 joined = True
                 break
             if joined:
                 break
-    return [indexed[k] for k in sorted(indexed)]
+    return indexed, joined_keys
+
+
+def _register_unregistered(
+    models: dict[int, pycolmap.Reconstruction],
+    key: int,
+    cache: pycolmap.DatabaseCache,
+    config: MapperConfig,
+    new_session: Callable[[pycolmap.DatabaseCache], MappingSession],
+    held_frame_ids: set[int],
+) -> None:
+    """Try the images no model holds once more against the joined model ``models[key]`` (grown in
+    place by the mapper's registration, triangulation and adjustments): an image whose matches
+    to either part were too few may register into both. Sends :class:`UnregisteredRetried`."""
+    held = {model.images[i].name for model in models.values() for i in model.reg_image_ids()}
+    left = {image.name for image in cache.images.values()} - held
+    if not left:
+        return
+    rec = models[key]
+    names = left | {rec.images[i].name for i in rec.reg_image_ids()}
+    options = pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches, image_names=names)
+    session = new_session(pycolmap.DatabaseCache.create_from_cache(cache, options))
+    before = set(rec.reg_image_ids())
+    session.begin_model(rec)
+    session.held_frame_ids = held_frame_ids
+    _grow_model(session)
+    session.end_model(discard=False)
+    registered = sorted(rec.images[i].name for i in set(rec.reg_image_ids()) - before)
+    logger.info("%d of %d unregistered image(s) registered into joined model %d", len(registered), len(left), key)
+    notify(session.observers, UnregisteredRetried(rec, key, tuple(sorted(left)), tuple(registered)))
 
 
 def _load_database(
