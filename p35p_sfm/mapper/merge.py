@@ -568,6 +568,37 @@ def _checked_alignment(
     return alignment, ""
 
 
+def _fill_joined(
+    session: MappingSession,
+    model_a: pycolmap.Reconstruction,
+    model_b: pycolmap.Reconstruction,
+    correspondences: ModelCorrespondences,
+    alignment: ModelAlignment,
+    found: dict[str, Any],
+) -> None:
+    """The session's (empty) model gets A and the moved B, the 2D-3D inliers added to their
+    points' tracks and the 3D-3D inlier pairs merged (``found``: what the alignment measured)."""
+    ids_a, ids_b = _assemble(session, model_a, model_b, alignment.a_from_b)
+    # Observations first: merging changes the points' ids.
+    num_added = _add_observations(session, correspondences.observations, alignment.observation_inliers, ids_a, ids_b)
+    num_merged = _merge_corresponding(session, correspondences, alignment.inliers, ids_a, ids_b)
+    logger.info(
+        "joining models of %d and %d images: %d 3D-3D and %d 2D-3D correspondences over %d image pairs, "
+        "%d + %d Sim(3) inliers (median 3D-3D error %s of depth, scale %.3g), %d points merged, %d observations added",
+        model_a.num_reg_images(),
+        model_b.num_reg_images(),
+        len(correspondences),
+        len(correspondences.observations),
+        correspondences.num_image_pairs,
+        found["num_inliers"],
+        found["num_2d3d_inliers"],
+        "-" if found["sim3_residual"] is None else f"{100 * found['sim3_residual']:.1f} %",
+        alignment.a_from_b.scale,
+        num_merged,
+        num_added,
+    )
+
+
 def join_models(
     model_a: pycolmap.Reconstruction,
     model_b: pycolmap.Reconstruction,
@@ -611,30 +642,12 @@ def join_models(
     alignment, reason = _checked_alignment(correspondences, config, found)
     if alignment is None:
         return apart(reason, **found)
-    a_from_b = alignment.a_from_b
     session = MappingSession(database_cache, config, observers, keypoints)
     session.held_frame_ids = set(held_frame_ids)
     session.held_camera_ids = set(held_camera_ids)
     rec = pycolmap.Reconstruction()
     session.begin_model(rec)
-    ids_a, ids_b = _assemble(session, model_a, model_b, a_from_b)
-    # Observations first: merging changes the points' ids.
-    num_added = _add_observations(session, correspondences.observations, alignment.observation_inliers, ids_a, ids_b)
-    num_merged = _merge_corresponding(session, correspondences, alignment.inliers, ids_a, ids_b)
-    logger.info(
-        "joining models of %d and %d images: %d 3D-3D and %d 2D-3D correspondences over %d image pairs, "
-        "%d + %d Sim(3) inliers (median 3D-3D error %s of depth, scale %.3g), %d points merged, %d observations added",
-        *sizes,
-        len(correspondences),
-        len(correspondences.observations),
-        correspondences.num_image_pairs,
-        found["num_inliers"],
-        found["num_2d3d_inliers"],
-        "-" if found["sim3_residual"] is None else f"{100 * found['sim3_residual']:.1f} %",
-        a_from_b.scale,
-        num_merged,
-        num_added,
-    )
+    _fill_joined(session, model_a, model_b, correspondences, alignment, found)
     refine_globally(session, final=True)
     session.end_model(discard=False)
     found |= {
@@ -652,7 +665,7 @@ def join_models(
         rec.num_points3D(),
         found["joint_reprojection_error"],
     )
-    return JoinResult(rec, a_from_b, JoinReport(True, "joined", sizes, reprojection_errors=errors, **found))
+    return JoinResult(rec, alignment.a_from_b, JoinReport(True, "joined", sizes, reprojection_errors=errors, **found))
 
 
 def _worse_than_apart(
