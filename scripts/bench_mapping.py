@@ -35,7 +35,8 @@ per image), so only the mapping stage differs. Scenes (from ``../shared/datasets
   mean reprojection error, and how the mappers' focal lengths agree, image by image.
 - ``split``: a synthetic strip of 40 images along a wall (a database, no pictures:
   ``p35p_sfm.synthetic.synthesize_strip_database``, one row per ``--seeds`` value) whose two
-  halves link only through the two images next to the middle, 25 true matches (and 3 wrong)
+  halves link only through the two images next to the middle, 25 true matches (and 3 wrong;
+  ``--cut-matches``, rows ``split-mM-sN`` when not 25)
   (``split-sN``): incremental mapping splits it there and our mapper joins the models
   (``mapper.join_models``); ``split-sN-whole``: the same strip with every overlapping pair
   matched, the accuracy a joined model should reach.
@@ -131,6 +132,8 @@ DEFAULT_MAPPERS = ("ours", "stock", "global")
 TRACK_SPREAD_SHARE = 0.005
 #: Images of the ``split`` scene's strip, cut in the middle.
 SPLIT_NUM_IMAGES = 40
+#: True matches its cut keeps (``synthesize_strip_database``'s default).
+SPLIT_CUT_MATCHES = 25
 
 
 # --------------------------------------------------------------------------- running the mappers
@@ -672,13 +675,16 @@ def bench_variants(
             yield from bench_styles(label, work / label / "images", truth, work / label, args, False, extra)
     elif scene == "split":
         for seed in args.seeds:
-            for label, cut in ((f"split-s{seed}", SPLIT_NUM_IMAGES // 2), (f"split-s{seed}-whole", None)):
+            name = "split" if args.cut_matches == SPLIT_CUT_MATCHES else f"split-m{args.cut_matches}"
+            for label, cut in ((f"{name}-s{seed}", SPLIT_NUM_IMAGES // 2), (f"split-s{seed}-whole", None)):
                 print(f"{label} ...", file=sys.stderr, flush=True)
                 (work / label / "images").mkdir(parents=True, exist_ok=True)
                 synthetic = work / label / "synthetic.db"
-                truth = synthesize_strip_database(synthetic, num_images=SPLIT_NUM_IMAGES, cut=cut, seed=seed)
+                truth = synthesize_strip_database(
+                    synthetic, num_images=SPLIT_NUM_IMAGES, cut=cut, cut_matches=args.cut_matches, seed=seed
+                )
                 row = bench_scene(work / label / "images", truth, work / label, args, database=synthetic)
-                yield label, row | {"seed": seed, "cut": cut}
+                yield label, row | {"seed": seed, "cut": cut, "cut_matches": args.cut_matches if cut else None}
     elif scene == "sacre-coeur":
         print(f"{scene} ...", file=sys.stderr, flush=True)
         yield from bench_styles(scene, folder / "images", None, work / scene, args)
@@ -951,6 +957,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=[0.3],
         metavar="F",
         help="lund-door-cropped/-zoomed: share of each side kept (default 0.3)",
+    )
+    parser.add_argument(
+        "--cut-matches",
+        type=int,
+        default=SPLIT_CUT_MATCHES,
+        metavar="M",
+        help=f"split: true matches kept across the cut (default {SPLIT_CUT_MATCHES}; below 15 the pair is dropped)",
     )
     parser.add_argument(
         "--seeds",
