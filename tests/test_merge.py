@@ -249,3 +249,19 @@ def test_images_no_model_held_are_retried_against_the_joined_model(tmp_path: Pat
     (retried,) = json.loads(json_text(summary.to_json()))["retried"]
     assert retried == {"model": log.joins[0]["models"][0], "tried": [bridge], "registered": [bridge]}
     assert bridge in log.by_name and bridge in log.focal_sigma
+
+
+def test_link_without_three_3d3d_correspondences_is_joined_by_registering_an_image(tmp_path: Path) -> None:
+    database = tmp_path / "database.db"
+    # 10 matches across the cut (pairs of 8 kept): one 3D-3D correspondence, too few to sample a
+    # Sim(3) from; the image next to the cut registers into the other half by its 2D-3D ones.
+    config = MapperConfig(extract_colors=False, min_num_matches=8)
+    synthesize_strip_database(
+        database, num_images=NUM_IMAGES, cut=NUM_IMAGES // 2, cut_matches=10, min_num_matches=8, seed=1
+    )
+    models, joins = _map(database, config)
+    assert [m.num_reg_images() for m in models] == [NUM_IMAGES]
+    (join,) = joins
+    report = join.report
+    assert report["joined"], report["reason"]
+    assert report["num_correspondences"] < 3 and report["num_2d3d_inliers"] >= config.join_min_inliers

@@ -59,6 +59,12 @@ _REPROJECTION_TOLERANCE = 1.1
 #: matches are a few of many.
 _MIN_INLIER_SHARE = 0.3
 _RANSAC_CONFIDENCE = 0.9999
+#: 2D-3D correspondences (and P3P inliers) an image needs to be registered into the other model
+#: for a Sim(3) hypothesis: three for P3P, two more to check it.
+_MIN_REGISTRATION_MATCHES = 5
+#: Images registered into the other model for hypotheses, and scale candidates per image.
+_MAX_REGISTERED_IMAGES = 10
+_MAX_SCALE_CANDIDATES = 30
 _RANSAC_MAX_ITERATIONS = 2000
 _LOCAL_REFINEMENTS = 3
 
@@ -81,6 +87,8 @@ class CrossObservations:
     centres: np.ndarray  # (N, 3) the observing camera's centre, in its model's frame
     directions: np.ndarray  # (N, 3) unit ray of the 2D point (undistorted), in its model's frame
     focal_lengths: np.ndarray  # (N,) of the observing camera, pixels
+    #: ``cam_from_world`` of each observing image in its own model, by (``in_b``, image id).
+    poses: dict[tuple[bool, int], pycolmap.Rigid3d]
 
     def __len__(self) -> int:
         return len(self.image_ids)
@@ -269,6 +277,7 @@ def _cross_observations(
     in_b = rows[:, 0].astype(bool)
     xyz = np.zeros((len(rows), 3))
     centres, directions, focals = np.zeros((len(rows), 3)), np.zeros((len(rows), 3)), np.zeros(len(rows))
+    poses = {}
     for side, (observing, other) in enumerate(((model_a, model_b), (model_b, model_a))):
         select = in_b == bool(side)
         xyz[select] = points3D_xyz(other, rows[select, 3])
@@ -276,8 +285,17 @@ def _cross_observations(
             at = select & (rows[:, 1] == image_id)
             image = observing.images[int(image_id)]
             centres[at], directions[at], focals[at] = _rays(image, rows[at, 2].astype(np.int64))
+            poses[bool(side), int(image_id)] = image.cam_from_world()
     return CrossObservations(
-        in_b, rows[:, 1].astype(np.int64), rows[:, 2].astype(np.int64), rows[:, 3], xyz, centres, directions, focals
+        in_b,
+        rows[:, 1].astype(np.int64),
+        rows[:, 2].astype(np.int64),
+        rows[:, 3],
+        xyz,
+        centres,
+        directions,
+        focals,
+        poses,
     )
 
 
@@ -380,6 +398,122 @@ def _inliers(
     )
 
 
+def _refined(
+    found: ModelAlignment,
+    correspondences: ModelCorrespondences,
+    max_relative_error: float,
+    max_reprojection_error: float,
+) -> ModelAlignment:
+    """``found`` refined on its inliers of both kinds while that keeps as many inliers."""
+    for _ in range(_LOCAL_REFINEMENTS):
+        refined = _fit(
+            correspondences, np.flatnonzero(found.inliers), np.flatnonzero(found.observation_inliers), found.a_from_b
+        )
+        if refined is None:
+            break
+        refined_found = _inliers(refined, correspondences, max_relative_error, max_reprojection_error)
+        if refined_found.num_inliers < found.num_inliers:
+            break
+        found = refined_found
+    return found
+
+
+def _registered_image_hypotheses(
+    correspondences: ModelCorrespondences, max_reprojection_error: float, seed: int
+) -> list[pycolmap.Sim3d]:
+    """``a_from_b`` hypotheses from registering each observing image into the other model.
+
+    An image with ``_MIN_REGISTRATION_MATCHES`` 2D-3D correspondences is registered by P3P
+    (pycolmap's LO-RANSAC, the camera its own model gives it); its poses in both frames fix the
+    Sim(3) but for a scale about its centre, taken from each other correspondence in turn
+    (:func:`_scale_candidates`). Needs no three 3D-3D correspondences.
+    """
+    observations = correspondences.observations
+    hypotheses = []
+    options = pycolmap.AbsolutePoseEstimationOptions()
+    options.estimate_focal_length = False
+    options.ransac.max_error = max_reprojection_error
+    options.ransac.random_seed = seed
+    by_image = {
+        key: np.flatnonzero((observations.in_b == key[0]) & (observations.image_ids == key[1]))
+        for key in observations.poses
+    }
+    # The best-seen images (a few suffice: each gives a hypothesis for every scale candidate).
+    for in_b, image_id in sorted(by_image, key=lambda key: (-len(by_image[key]), key))[:_MAX_REGISTERED_IMAGES]:
+        rows = by_image[in_b, image_id]
+        if len(rows) < _MIN_REGISTRATION_MATCHES:
+            break
+        own_pose = observations.poses[in_b, image_id]
+        focal = float(observations.focal_lengths[rows[0]])
+        bearings = observations.directions[rows] @ own_pose.rotation.matrix().T
+        # An ideal pinhole with the image's focal: the rays are undistorted already.
+        camera = pycolmap.Camera.create_from_model_name(0, "SIMPLE_PINHOLE", focal, int(2 * focal), int(2 * focal))
+        camera.params = [focal, focal, focal]
+        pixels = focal * bearings[:, :2] / bearings[:, 2:] + focal
+        answer = pycolmap.estimate_absolute_pose(pixels, observations.xyz[rows], camera, options)
+        if answer is None or answer["num_inliers"] < _MIN_REGISTRATION_MATCHES:
+            continue
+        other_pose = answer["cam_from_world"]
+        # own = c + s·M·(other − c_other): the image's centre and orientation agree in both frames.
+        rotation = own_pose.rotation.matrix().T @ other_pose.rotation.matrix()
+        centre, other_centre = observations.centres[rows[0]], -other_pose.rotation.matrix().T @ other_pose.translation
+        for scale in _scale_candidates(correspondences, in_b, image_id, centre, other_centre, rotation, seed):
+            own_from_other = pycolmap.Sim3d(
+                np.column_stack([scale * rotation, centre - scale * rotation @ other_centre])
+            )
+            hypotheses.append(own_from_other.inverse() if in_b else own_from_other)
+    return hypotheses
+
+
+def _scale_candidates(
+    correspondences: ModelCorrespondences,
+    in_b: bool,
+    image_id: int,
+    centre: np.ndarray,
+    other_centre: np.ndarray,
+    rotation: np.ndarray,
+    seed: int,
+) -> np.ndarray:
+    """Scales ``s`` of own = ``centre`` + s·``rotation``·(other − ``other_centre``) (own: the model
+    of the registered image, B when ``in_b``), one from each correspondence: a 3D-3D one by the
+    points' distances from the image's centre, a 2D-3D one of another image by the point nearest
+    its ray."""
+    xyz_own, xyz_other = (
+        (correspondences.xyz_b, correspondences.xyz_a) if in_b else (correspondences.xyz_a, correspondences.xyz_b)
+    )
+    scales = [
+        np.linalg.norm(xyz_own - centre, axis=1) / np.maximum(np.linalg.norm(xyz_other - other_centre, axis=1), 1e-12)
+    ]
+    observations = correspondences.observations
+    others = (observations.image_ids != image_id) | (observations.in_b != in_b)
+    ray_centres, ray_directions = observations.centres[others], observations.directions[others]
+    # A point of the other model seen from the own model's images moves with s along v from the
+    # centre; a point of the own model seen from the other's moves with 1 / s (the same, inverted).
+    seen_from_own = observations.in_b[others] == in_b
+    offsets = observations.xyz[others]
+    v = np.where(
+        seen_from_own[:, None],
+        (offsets - other_centre) @ rotation.T,
+        (offsets - centre) @ rotation,
+    )
+    base = np.where(seen_from_own[:, None], centre, other_centre) - ray_centres
+
+    def across(x: np.ndarray) -> np.ndarray:  # the part of x perpendicular to each ray
+        return x - np.einsum("ij,ij->i", x, ray_directions)[:, None] * ray_directions
+
+    pv, pb = across(v), across(base)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -np.einsum("ij,ij->i", pv, pb) / np.einsum("ij,ij->i", pv, pv)
+        scales.append(np.where(seen_from_own, t, 1 / t))
+    candidates = np.concatenate(scales)
+    candidates = candidates[np.isfinite(candidates) & (candidates > 0)]
+    # Many correspondences (large overlaps): their median and a random few are enough.
+    if len(candidates) > _MAX_SCALE_CANDIDATES:
+        chosen = np.random.default_rng(seed).choice(candidates, _MAX_SCALE_CANDIDATES - 1, replace=False)
+        candidates = np.append(chosen, np.median(candidates))
+    return candidates
+
+
 def estimate_model_alignment(
     correspondences: ModelCorrespondences,
     max_relative_error: float = _MAX_RELATIVE_ERROR,
@@ -388,19 +522,23 @@ def estimate_model_alignment(
 ) -> ModelAlignment | None:
     """Robust ``a_from_b`` from 3D-3D and 2D-3D correspondences; None below 3 inliers.
 
-    RANSAC over minimal samples of three 3D-3D correspondences, each better model (more inliers of
-    both kinds) refined on its inliers (least squares, 2D-3D ones by their point-to-ray distance,
-    ``_LOCAL_REFINEMENTS`` times); a 3D-3D inlier lies within ``max_relative_error`` of its depth
-    (:func:`_relative_errors`), a scale-free test; a 2D-3D inlier projects within
-    ``max_reprojection_error`` pixels of its 2D point.
+    RANSAC over minimal samples of three 3D-3D correspondences, and the hypotheses of the images
+    one model's 2D-3D correspondences register into the other (:func:`_registered_image_hypotheses`);
+    each better model (more inliers of both kinds) refined on its inliers (least squares, 2D-3D
+    ones by their point-to-ray distance, ``_LOCAL_REFINEMENTS`` times). A 3D-3D inlier lies
+    within ``max_relative_error`` of its depth (:func:`_relative_errors`), a scale-free test; a
+    2D-3D inlier projects within ``max_reprojection_error`` pixels of its 2D point.
     """
-    n = len(correspondences)
-    if n < 3:
-        return None
-    rng = np.random.default_rng(seed)
     best: ModelAlignment | None = None
     best_count = 2
-    iterations, k = _RANSAC_MAX_ITERATIONS, 0
+    for sim3 in _registered_image_hypotheses(correspondences, max_reprojection_error, seed):
+        found = _inliers(sim3, correspondences, max_relative_error, max_reprojection_error)
+        if found.num_inliers > best_count:
+            found = _refined(found, correspondences, max_relative_error, max_reprojection_error)
+            best, best_count = found, found.num_inliers
+    n = len(correspondences)
+    rng = np.random.default_rng(seed)
+    iterations, k = (_RANSAC_MAX_ITERATIONS if n >= 3 else 0), 0
     while k < iterations:
         k += 1
         sim3 = _fit(correspondences, rng.choice(n, 3, replace=False))
@@ -409,19 +547,7 @@ def estimate_model_alignment(
         found = _inliers(sim3, correspondences, max_relative_error, max_reprojection_error)
         if found.num_inliers <= best_count:
             continue
-        for _ in range(_LOCAL_REFINEMENTS):
-            refined = _fit(
-                correspondences,
-                np.flatnonzero(found.inliers),
-                np.flatnonzero(found.observation_inliers),
-                found.a_from_b,
-            )
-            if refined is None:
-                break
-            refined_found = _inliers(refined, correspondences, max_relative_error, max_reprojection_error)
-            if refined_found.num_inliers < found.num_inliers:
-                break
-            found = refined_found
+        found = _refined(found, correspondences, max_relative_error, max_reprojection_error)
         best, best_count = found, found.num_inliers
         # Samples are drawn from the 3D-3D correspondences: their inlier ratio sets the iterations.
         ratio = found.inliers.sum() / n
@@ -543,10 +669,10 @@ def _checked_alignment(
     ``found`` (inliers, their share, residual, scale).
     """
     total = len(correspondences) + len(correspondences.observations)
-    if len(correspondences) < 3 or total < config.join_min_inliers:
+    if total < config.join_min_inliers:
         return None, (
             f"{len(correspondences)} 3D-3D and {len(correspondences.observations)} 2D-3D correspondences "
-            f"(< 3, or < {config.join_min_inliers} in all)"
+            f"(< {config.join_min_inliers})"
         )
     alignment = estimate_model_alignment(
         correspondences, max_reprojection_error=config.abs_pose_max_error, seed=config.seed
