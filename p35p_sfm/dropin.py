@@ -59,8 +59,11 @@ FIELDS: dict[str, tuple[str, Any]] = {
     "init_image_id1": ("refused", "the initial pair is chosen by its focal-length evidence"),
     "init_image_id2": ("refused", "the initial pair is chosen by its focal-length evidence"),
     "init_num_trials": ("config", "init_num_trials"),
-    "structure_less_registration_fallback": ("refused", "no structure-less registration (2D-2D only)"),
-    "structure_less_registration_only": ("refused", "no structure-less registration (2D-2D only)"),
+    "structure_less_registration_fallback": ("config", "structure_less_fallback"),
+    "structure_less_registration_only": (
+        "refused",
+        "images register from 3D points first, from 2D-2D matches only as the fallback",
+    ),
     "extract_colors": ("config", "extract_colors"),
     "num_threads": ("config", "num_threads"),
     "random_seed": ("config", ("seed", _seed)),

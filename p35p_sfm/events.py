@@ -24,7 +24,7 @@ class ImageRegistered:
     points2D: np.ndarray  # (N, 2) pixel positions of the 2D-3D matches tried
     inlier_mask: np.ndarray  # (N,) bool, which of them were inliers
     focal_length: float
-    estimator: str  # "p35p" (unknown focal) or "p3p" (trusted focal) or "initial-pair"
+    estimator: str  # "p35p" (unknown focal), "p3p" (trusted focal), "structure-less" or "initial-pair"
 
 
 @dataclass(frozen=True)

@@ -58,8 +58,8 @@ also adjusted to convergence and then re-adjusted K times without a random 0.5 %
 Prints a table and writes ``DIR/bench_mapping_<size>.json`` (DIR: ``--out``, default
 ``build/bench_mapping``). Databases are kept in ``DIR/<size>/<scene>/database.db`` and reused
 by later runs (delete DIR to start afresh; a mixed or far row's images and database are made
-again when its warps change); so are the largest models, ``<mapper>_model``, for inspection. With ``--repeats N`` each mapper runs N times (alternating)
-and every figure is the median over the runs.
+again when its warps change); so are the largest models, ``<mapper>_model``, for inspection. With ``--repeats N`` each mapper runs N times (alternating;
+run k with random seed k) and every figure is the median over the runs.
 """
 
 from __future__ import annotations
@@ -200,14 +200,21 @@ def run_dropin(
 
 
 def run_mapper_named(
-    method: str, database: Path, image_dir: Path, work: Path, num_threads: int, observers: Sequence[Observer] = ()
+    method: str,
+    database: Path,
+    image_dir: Path,
+    work: Path,
+    num_threads: int,
+    observers: Sequence[Observer] = (),
+    seed: int = 0,
 ) -> tuple[list[pycolmap.Reconstruction], float, float]:
-    """One of :data:`MAPPERS` on ``database``: models (largest first), wall and CPU seconds."""
+    """One of :data:`MAPPERS` on ``database`` with random ``seed``: models (largest first), wall
+    and CPU seconds."""
     if method == "ours":
-        return run_ours(database, num_threads, observers=observers)
+        return run_ours(database, num_threads, seed, observers=observers)
     if method == "dropin":
-        return run_dropin(database, image_dir, work / "dropin_sparse", num_threads)
-    return run_pycolmap(method, database, image_dir, work / f"{method}_sparse", num_threads)
+        return run_dropin(database, image_dir, work / "dropin_sparse", num_threads, seed)
+    return run_pycolmap(method, database, image_dir, work / f"{method}_sparse", num_threads, seed)
 
 
 def measure(
@@ -436,8 +443,10 @@ def bench_scene(
         for method in methods[shift:] + methods[:shift]:
             finished: list[ModelFinished] = []
             observers = [lambda e, finished=finished: finished.append(e) if isinstance(e, ModelFinished) else None]
+            # Repeat k runs every mapper with random seed k: the repeats sample the spread of a
+            # mapper on one database, which on thin databases is large (docs/log/foreign-databases.md).
             models, wall, cpu = run_mapper_named(
-                method, work / f"{method}.db", image_dir, work, args.num_threads, observers
+                method, work / f"{method}.db", image_dir, work, args.num_threads, observers, seed=repeat
             )
             runs[method].append(measure(models, truth, num_images) | {"wall_s": wall, "cpu_s": cpu})
             if method == "ours" and models and truth is not None:
@@ -861,11 +870,17 @@ def is_broken(run: dict[str, Any]) -> bool:
     return focal is None or rotation is None or focal > 0.10 or rotation > 2.0
 
 
+def mostly_broken(summary: dict[str, Any]) -> bool:
+    """Whether most of the runs in a mapper's :func:`summarize` are :func:`is_broken`."""
+    runs = summary["runs"]
+    return 2 * sum(is_broken(run) for run in runs) > len(runs)
+
+
 def foreign_summary(scenes: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per scene and style (and per scene over all styles): for each mapper the databases, broken
-    models (:func:`is_broken`), medians over the databases of the focal median, worst focal,
-    centre median and images registered; and the databases where ours (and the drop-in) broke
-    while stock held, or had a worse centre median than stock."""
+    runs (:func:`is_broken`, over every repeat), medians over the databases of the focal median,
+    worst focal, centre median and images registered; and the databases where ours (and the
+    drop-in) broke on most repeats while stock held on most, or registered fewer than stock."""
     groups: dict[str, list[dict[str, Any]]] = {}
     for row in scenes.values():
         if "style" in row:
@@ -884,7 +899,8 @@ def foreign_summary(scenes: dict[str, dict[str, Any]]) -> dict[str, dict[str, An
                 return statistics.median(values) if values else None
 
             entry[method] = {
-                "broken": sum(is_broken(run) for run in runs),
+                "runs": sum(len(run["runs"]) for run in runs),
+                "broken": sum(is_broken(r) for run in runs for r in run["runs"]),
                 "focal_error_median": median("focal_error_median"),
                 "focal_error_max": median("focal_error_max"),
                 "center_error_median": median("center_error_median"),
@@ -892,8 +908,9 @@ def foreign_summary(scenes: dict[str, dict[str, Any]]) -> dict[str, dict[str, An
                 "num_ground_truth": median("num_ground_truth"),
             }
             if method in ("ours", "dropin") and all("stock" in row for row in rows):
+                # Per database: broken on most of its runs, where stock is sound on most of its own.
                 entry[method]["broken_where_stock_sound"] = sum(
-                    is_broken(row[method]) and not is_broken(row["stock"]) for row in rows
+                    mostly_broken(row[method]) and not mostly_broken(row["stock"]) for row in rows
                 )
                 entry[method]["fewer_registered_than_stock"] = sum(
                     row[method]["num_registered"] < row["stock"]["num_registered"] for row in rows
@@ -904,7 +921,7 @@ def foreign_summary(scenes: dict[str, dict[str, Any]]) -> dict[str, dict[str, An
 
 def format_foreign_summary(summary: dict[str, dict[str, Any]]) -> str:
     header = (
-        f"{'scene / style':<36} {'mapper':<6} {'dbs':>3} {'broken':>6} {'focal med %':>11} {'worst %':>8} "
+        f"{'scene / style':<36} {'mapper':<6} {'dbs':>3} {'broken runs':>11} {'focal med %':>11} {'worst %':>8} "
         f"{'centre med':>10} {'reg':>5} {'broken, stock sound':>19}"
     )
     lines = [header, "-" * len(header)]
@@ -918,14 +935,16 @@ def format_foreign_summary(summary: dict[str, dict[str, Any]]) -> str:
                 return "-" if value is None else format(scale * value, spec)
 
             lines.append(
-                f"{group:<36} {method:<6} {entry['databases']:>3} {r['broken']:>6} "
+                f"{group:<36} {method:<6} {entry['databases']:>3} {str(r['broken']) + '/' + str(r['runs']):>11} "
                 f"{fmt(r['focal_error_median'], 100, '.2f'):>11} {fmt(r['focal_error_max'], 100, '.1f'):>8} "
                 f"{fmt(r['center_error_median'], 1000, '.1f'):>10} "
                 f"{fmt(r['num_registered'], 1, 'g'):>2}/{fmt(r['num_ground_truth'], 1, 'g'):<2} "
                 f"{r.get('broken_where_stock_sound', ''):>19}"
             )
     lines.append(
-        "broken: no model, focal median > 10 % or rotation median > 2°; medians over the databases of each\n"
+        "broken: no model, focal median > 10 % or rotation median > 2°, counted over every run (repeat k\n"
+        "has random seed k); broken, stock sound: databases where most runs broke and most of stock's held;\n"
+        "medians over the databases of each\n"
         "run's figure; centre: 1e-3 ground-truth units; sacre-coeur against the global mapper's model on our\n"
         "database (no ground truth)."
     )
@@ -942,7 +961,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="working and output folder (default build/bench_mapping)",
     )
     parser.add_argument("--num-threads", type=int, default=2)
-    parser.add_argument("--repeats", type=int, default=1, help="mapping runs per mapper; times are medians")
+    parser.add_argument(
+        "--repeats", type=int, default=1, help="mapping runs per mapper, run k with random seed k; figures are medians"
+    )
     parser.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES))
     parser.add_argument(
         "--fractions",

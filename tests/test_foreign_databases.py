@@ -20,6 +20,7 @@ import pycolmap
 import pytest
 
 from p35p_sfm import incremental_mapping
+from p35p_sfm.events import ImageRegistered
 from p35p_sfm.mapper import MapperConfig, run_mapper
 from p35p_sfm.testing.datasets import SACRE_COEUR, find_scene
 from p35p_sfm.testing.foreign_database import HLOC_VERIFICATION, hloc_style_matches, write_hloc_database
@@ -76,6 +77,27 @@ def test_thin_hloc_database_gives_one_sound_model(dataset_root, tmp_path) -> Non
     # Before: models of 3 + 4 (or 3 + 7) images, the largest with focal errors of 79-123 %.
     assert sizes[0] == max(sizes) >= 9, f"models of {sizes} images"
     errors = _focal_errors(models[0])
+    assert statistics.median(errors) < 0.10, f"focal errors {sorted(round(100 * e, 1) for e in errors)} %"
+
+
+def test_thinnest_hloc_database_grows_through_structure_less_registration(dataset_root, tmp_path) -> None:
+    # 3 000 keypoints, ratio 0.8 (bench_mapping's hloc-thin, verification seed 0): most images
+    # see 30-50 triangulated points of their several hundred matches to the registered images.
+    images = _images(dataset_root)
+    database = _database(tmp_path / "thinnest.db", images, max_keypoints=3000, ratio=0.8)
+    estimators: list[str] = []
+
+    def observer(event) -> None:
+        if isinstance(event, ImageRegistered):
+            estimators.append(event.estimator)
+
+    models = run_mapper(database, None, MapperConfig(num_threads=1, extract_colors=False), [observer])
+    # Without the fallback (structure_less_fallback=false): a largest model of 4 images, focal
+    # errors up to 233 %; stock pycolmap registers all ten only through its own fallback.
+    assert "structure-less" in estimators
+    largest = max(models, key=lambda m: m.num_reg_images())
+    assert largest.num_reg_images() == 10, f"models of {[m.num_reg_images() for m in models]} images"
+    errors = _focal_errors(largest)
     assert statistics.median(errors) < 0.10, f"focal errors {sorted(round(100 * e, 1) for e in errors)} %"
 
 

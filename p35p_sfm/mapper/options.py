@@ -46,6 +46,10 @@ class MapperConfig:
     abs_pose_min_num_inliers: int = 30
     abs_pose_min_inlier_ratio: float = 0.25
     max_reg_trials: int = 3  # attempts per image and model; retried only after the model changed
+    # When no image registers from 2D-3D matches, register one from its 2D-2D matches with the
+    # registered images (pycolmap's structure-less resectioning at the database focal, which its
+    # pose refinement then refines): on thin databases most matches are not yet triangulated.
+    structure_less_fallback: bool = True
     ransac_confidence: float = 0.9999
     ransac_max_iterations: int = 10000
     # Focal length

@@ -19,7 +19,7 @@ from .bundle import adjust_local_bundle, refine_globally
 from .initial_pair import InitOutcome, initialize_model
 from .merge import join_models, linked_models
 from .options import MapperConfig
-from .registration import register_image, revisit_focals
+from .registration import RegistrationResult, register_image, register_image_structure_less, revisit_focals
 from .session import MappingSession, image_not_of_database, read_keypoints
 from .uncertainty import focal_sigmas
 
@@ -67,29 +67,17 @@ def _grow_model(session: MappingSession) -> None:
     """
     config = session.config
     rec = session.reconstruction
-    mapper = session.mapper
-    trials: dict[int, int] = {}
-    failed_at: dict[int, int] = {}  # image -> model epoch of its last failure
+    trials: dict[tuple[int, bool], int] = {}  # (image, structure-less) -> attempts
+    failed_at: dict[tuple[int, bool], int] = {}  # (image, structure-less) -> model epoch of its last failure
     epoch = 0  # grows whenever the model changes enough to retry failed images
     schedule = _GrowthSchedule(config, rec)
     # Whether a global refinement ran to convergence since the last registration: those
     # while the model grows stop early unless their tolerance is 0.
     converged_since_last_registration = True
     while True:
-        candidates = [
-            image_id
-            for image_id in mapper.find_next_images(session.mapper_options, False)
-            if trials.get(image_id, 0) < config.max_reg_trials and failed_at.get(image_id, -1) < epoch
-        ]
-        registered = None
-        for image_id in candidates:
-            trials[image_id] = trials.get(image_id, 0) + 1
-            result = register_image(session, image_id)
-            if result.registered:
-                registered = result
-                break
-            failed_at[image_id] = epoch
-            logger.debug("image %d not registered: %s", image_id, result.reason)
+        registered = _register_next(session, trials, failed_at, epoch, structure_less=False)
+        if registered is None and config.structure_less_fallback:
+            registered = _register_next(session, trials, failed_at, epoch, structure_less=True)
         if registered is None:
             if converged_since_last_registration:
                 break
@@ -114,6 +102,32 @@ def _grow_model(session: MappingSession) -> None:
             _revisit_focals_and_refine(session, final=False)
             schedule.mark(rec)
             converged_since_last_registration = config.ba_global_growth_function_tolerance == 0
+
+
+def _register_next(
+    session: MappingSession,
+    trials: dict[tuple[int, bool], int],
+    failed_at: dict[tuple[int, bool], int],
+    epoch: int,
+    *,
+    structure_less: bool,
+) -> RegistrationResult | None:
+    """Register the first of pycolmap's next images that joins (from 2D-3D matches, or from 2D-2D
+    ones when ``structure_less``), each tried at most ``max_reg_trials`` times and once per model
+    ``epoch``; None when none joined."""
+    config = session.config
+    register = register_image_structure_less if structure_less else register_image
+    for image_id in session.mapper.find_next_images(session.mapper_options, structure_less):
+        key = (image_id, structure_less)
+        if trials.get(key, 0) >= config.max_reg_trials or failed_at.get(key, -1) >= epoch:
+            continue
+        trials[key] = trials.get(key, 0) + 1
+        result = register(session, image_id)
+        if result.registered:
+            return result
+        failed_at[key] = epoch
+        logger.debug("image %d not registered: %s", image_id, result.reason)
+    return None
 
 
 def _remaining_cache(

@@ -19,7 +19,7 @@ import pycolmap
 
 from ..events import ImageRegistered
 from ..geometry import RansacOptions, estimate_pose_focal, relative_focal_sigma
-from .observations import observed_point3D_ids, point3D_id_lookup, points3D_xyz
+from .observations import observations, observed_point3D_ids, point3D_id_lookup, points3D_xyz
 from .options import MapperConfig
 from .session import MappingSession
 
@@ -40,7 +40,7 @@ class RegistrationResult:
     image_id: int
     registered: bool
     reason: str  # why it failed; "" on success
-    estimator: str  # "p35p" (focal estimated) or "p3p" (focal trusted)
+    estimator: str  # "p35p" (focal estimated), "p3p" (focal trusted) or "structure-less" (2D-2D)
     num_correspondences: int = 0
     num_inliers: int = 0
     focal_length: float = math.nan
@@ -283,6 +283,62 @@ def register_image(session: MappingSession, image_id: int, *, estimate_focal: bo
         result.estimator,
         result.num_inliers,
         len(inlier_mask),
+        result.focal_length,
+        100 * result.focal_sigma_ratio,
+        rec.num_reg_images(),
+        rec.num_points3D(),
+    )
+    return result
+
+
+def register_image_structure_less(session: MappingSession, image_id: int) -> RegistrationResult:
+    """Register one image from its 2D-2D matches with the registered images (no 3D points needed).
+
+    pycolmap's structure-less resectioning (a generalized relative pose against the registered
+    images, Sampson error) at the database focal, then its pose refinement on the points it
+    continued or triangulated, which refines the focal length too, as stock's fallback does.
+    Only for an image whose camera no registered image shares: pycolmap's mapper resets a camera
+    its own counters have not seen registered, and ours registered it. The focal's σ_f / f is
+    then that of a pose + focal fit on the image's observations, so :func:`revisit_focals` and
+    the weak-focal hold treat it as a P3.5P focal. On failure the model is unchanged.
+    """
+    rec = session.reconstruction
+    image = rec.images[image_id]
+    camera = rec.cameras[image.camera_id]
+    result = RegistrationResult(image_id=image_id, registered=False, reason="", estimator="structure-less")
+    if image.has_pose or _camera_in_model(session, camera) or rec.num_reg_images() < 2:
+        result.reason = "not eligible for structure-less registration"
+        return result
+    saved_params = np.array(camera.params)
+    if not session.mapper.register_next_structure_less_image(session.mapper_options, image_id):
+        camera.params = saved_params
+        result.reason = "structure-less: no pose"
+        return result
+    config = session.config
+    if camera.has_bogus_params(config.min_focal_ratio, config.max_focal_ratio, config.max_extra_param):
+        # The refinement ran off (a negative or huge focal): undone now rather than filtered later.
+        result.reason = f"structure-less: implausible focal {camera.mean_focal_length():.1f}"
+        session.observation_manager.deregister_frame(image.frame_id)
+        camera.params = saved_params
+        return result
+    session.mapper_frame_ids.add(image.frame_id)  # registered by the mapper: its counters know it
+    session.mapper.triangulate_image(session.triangulation_options, image_id)
+    _, point3D_ids, points2D = observations(image)
+    points3D = points3D_xyz(rec, point3D_ids)
+    result.registered = True
+    result.num_correspondences = result.num_inliers = len(point3D_ids)
+    result.points2D, result.points3D = points2D, points3D
+    result.inlier_mask = np.ones(len(point3D_ids), dtype=bool)
+    result.focal_length = camera.mean_focal_length()
+    # On the points it continued and triangulated: weak (held) until a revisit where they are few.
+    result.focal_sigma_ratio = _focal_sigma_ratio_of(camera, points2D, points3D, image.cam_from_world())
+    session.focal_sigma_ratio[image_id] = result.focal_sigma_ratio
+    session.focal_evidence.pop(image_id, None)
+    notify_registered(session, result)
+    logger.info(
+        "registered %s (structure-less, %d observations, focal %.1f ± %.1f %%): %d images, %d points",
+        image.name,
+        result.num_inliers,
         result.focal_length,
         100 * result.focal_sigma_ratio,
         rec.num_reg_images(),
