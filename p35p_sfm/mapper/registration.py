@@ -296,17 +296,20 @@ def register_image_structure_less(session: MappingSession, image_id: int) -> Reg
 
     pycolmap's structure-less resectioning (a generalized relative pose against the registered
     images, Sampson error) at the database focal, then its pose refinement on the points it
-    continued or triangulated, which refines the focal length too, as stock's fallback does.
-    Only for an image whose camera no registered image shares: pycolmap's mapper resets a camera
-    its own counters have not seen registered, and ours registered it. The focal's σ_f / f is
-    then that of a pose + focal fit on the image's observations, so :func:`revisit_focals` and
-    the weak-focal hold treat it as a P3.5P focal. On failure the model is unchanged.
+    continued or triangulated, which refines the focal length too, as stock's fallback does (a
+    camera the mapper registered before, e.g. the initial pair's shared one, is kept as it is).
+    Not for an image whose camera is shared only with images ours registered. The focal's σ_f / f
+    is that of a pose + focal fit on the image's observations, so :func:`revisit_focals` and the
+    weak-focal hold treat it as a P3.5P focal. On failure the model is unchanged.
     """
     rec = session.reconstruction
     image = rec.images[image_id]
     camera = rec.cameras[image.camera_id]
     result = RegistrationResult(image_id=image_id, registered=False, reason="", estimator="structure-less")
-    if image.has_pose or _camera_in_model(session, camera) or rec.num_reg_images() < 2:
+    # pycolmap's mapper resets (and refines) a camera its own counters have not seen registered,
+    # and keeps one they have: a camera shared with images that ours registered must stay out.
+    counted = session.mapper.num_reg_images_per_camera.get(image.camera_id, 0) > 0
+    if image.has_pose or rec.num_reg_images() < 2 or (_camera_in_model(session, camera) and not counted):
         result.reason = "not eligible for structure-less registration"
         return result
     saved_params = np.array(camera.params)
