@@ -312,15 +312,29 @@ def register_image_structure_less(session: MappingSession, image_id: int) -> Reg
     if image.has_pose or rec.num_reg_images() < 2 or (_camera_in_model(session, camera) and not counted):
         result.reason = "not eligible for structure-less registration"
         return result
+    # For images that see too few 3D points, not for those whose many 2D-3D matches held no pose:
+    # their 2D-2D matches come from the same matching, and a RANSAC over wrong ones runs to its
+    # cap (15-35 s an image on a stray photo's 190 correspondences).
+    if not _few_but_consistent_3d_matches(session, camera, image_id):
+        result.reason = "structure-less: its 2D-3D matches are many, or agree on no pose"
+        return result
+    attempt = (image_id, frozenset(rec.reg_image_ids()))
+    if attempt in session.structure_less_failed:
+        result.reason = "structure-less: failed before against the same images"
+        return result
     saved_params = np.array(camera.params)
-    if not session.mapper.register_next_structure_less_image(session.mapper_options, image_id):
+    options = pycolmap.IncrementalMapperOptions(session.mapper_options.todict())
+    options.abs_pose_min_inlier_ratio = max(options.abs_pose_min_inlier_ratio, _STRUCTURE_LESS_MIN_INLIER_RATIO)
+    if not session.mapper.register_next_structure_less_image(options, image_id):
         camera.params = saved_params
+        session.structure_less_failed.add(attempt)
         result.reason = "structure-less: no pose"
         return result
     config = session.config
     if camera.has_bogus_params(config.min_focal_ratio, config.max_focal_ratio, config.max_extra_param):
         # The refinement ran off (a negative or huge focal): undone now rather than filtered later.
         result.reason = f"structure-less: implausible focal {camera.mean_focal_length():.1f}"
+        session.structure_less_failed.add(attempt)
         session.observation_manager.deregister_frame(image.frame_id)
         camera.params = saved_params
         return result
@@ -348,6 +362,34 @@ def register_image_structure_less(session: MappingSession, image_id: int) -> Reg
         rec.num_points3D(),
     )
     return result
+
+
+def _few_but_consistent_3d_matches(session: MappingSession, camera: pycolmap.Camera, image_id: int) -> bool:
+    """Whether the image's 2D-3D matches are too few for a registration (< 2 × the inliers one
+    needs) yet agree on a pose: what a photo of the scene that sees little of the model shows.
+
+    Structure-less registration is for such images. An image whose many 2D-3D matches held no
+    pose, or whose few agree on none, is not of this scene or not yet seen: its 2D-2D matches
+    come from the same matching, and pycolmap's structure-less RANSAC over wrong ones runs to its
+    cap (15-35 s an image on a stray photo's 190 correspondences, against ms here).
+    """
+    config = session.config
+    point2D_idxs, point3D_ids = find_2d3d_correspondences(session, image_id)
+    if len(point2D_idxs) >= 2 * config.abs_pose_min_num_inliers:
+        return False
+    if len(point2D_idxs) < _STRUCTURE_LESS_MIN_AGREEING:
+        return False
+    options = dataclasses.replace(
+        ransac_options(config, camera, image_id), min_num_inliers=_STRUCTURE_LESS_MIN_AGREEING
+    )
+    estimate = estimate_pose_focal(
+        session.keypoints(image_id)[point2D_idxs],
+        points3D_xyz(session.reconstruction, point3D_ids),
+        (camera.width / 2.0, camera.height / 2.0),
+        max_error=config.abs_pose_max_error,
+        options=options,
+    )
+    return estimate is not None and estimate.num_inliers >= _STRUCTURE_LESS_MIN_AGREEING
 
 
 def _estimate_pose(
@@ -402,6 +444,15 @@ def _continue_tracks(session: MappingSession, image_id: int, point2D_idxs: np.nd
         used3D.add(point3D_id)
         manager.add_observation(point3D_id, pycolmap.TrackElement(image_id, point2D_idx))
         triangulator.add_modified_point3D(point3D_id)
+
+
+#: Inlier share assumed by the structure-less RANSAC, which sets its trials (pycolmap derives the
+#: cap from it): 0.25 allows ~38 000 samples of its 6-point generalized solver, 15-35 s on a stray
+#: photo's wrong matches; 0.5, ~600. Verified 2D-2D matches of a photo of the scene are mostly inliers.
+_STRUCTURE_LESS_MIN_INLIER_RATIO = 0.5
+#: 2D-3D matches that must agree on a P3.5P pose before a structure-less registration is tried
+#: (a chance consensus of 12 within 8 px on a stray photo is out of reach).
+_STRUCTURE_LESS_MIN_AGREEING = 12
 
 
 #: Fewest observations (each on a track seen by two other images) a focal re-estimate needs.

@@ -54,6 +54,9 @@ class MappingSession:
         self.held_camera_ids: set[int] = set()
         #: Frames whose poses every local adjustment keeps fixed (``register``: the given model's).
         self.held_frame_ids: set[int] = set()
+        #: Structure-less registrations that failed: (image, the registered images then). Kept
+        #: across the model's restarts, which grow the same images again (each attempt costs ~1 s).
+        self.structure_less_failed: set[tuple[int, frozenset[int]]] = set()
 
     # -- model lifetime
     def begin_model(self, reconstruction: pycolmap.Reconstruction) -> None:
