@@ -9,6 +9,13 @@ shard's rows in one SQLite transaction, so a shard lands whole or not at all. A 
 or whose worker dies is retried (Ray's ``max_retries``). What the database holds is never redone:
 an interrupted run goes on from it, as the local path does.
 
+Partitioned mapping (:func:`map_clusters`) runs our whole mapper on each cluster of
+:mod:`partition` as a task reading the shared database; each task keeps its cluster's model(s)
+under the output folder (renamed into place when whole), so a rerun maps only the clusters
+missing, and a cluster whose mapping fails or whose worker dies past its retries is reported by
+name instead of ending the run. It runs on Ray whatever ``backend`` says (the embedded Ray by
+default).
+
 With ``backend = "local"`` the steps run as they always did, in this process. Ray is imported
 only here, inside the functions that need it. :func:`ray_session` keeps one Ray session for
 several steps and ends it after them (``reconstruct`` does, before the mapper).
@@ -16,19 +23,32 @@ several steps and ends it after them (``reconstruct`` does, before the mapper).
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import os
 import shutil
 import sqlite3
 import tempfile
+import time
+import uuid
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
+
+import pycolmap
 
 from .features import FeaturesConfig, Progress, extract_features, extract_in_database, import_images
+from .io import load_model
 from .matching import MatchingConfig, match_features, match_pairs, plan_missing_pairs, retrieve_pairs
+from .partition import Cluster, partition_database
+
+if TYPE_CHECKING:
+    # The mapper (and with it the native core) is imported by the mapping tasks only: a worker
+    # running a features or matching task does not load it.
+    from .mapper import MapperConfig, MergeReport
 
 logger = logging.getLogger(__name__)
 
@@ -306,6 +326,17 @@ def write_rows(database_path: Path, rows: Rows) -> None:
         db.close()
 
 
+def _backup(database_path: Path, copy: Path) -> None:
+    """A consistent copy of an SQLite database (its write-ahead log included), read-only on it."""
+    source = sqlite3.connect(f"file:{Path(database_path)}?mode=ro", uri=True, timeout=60)
+    target = sqlite3.connect(copy)
+    try:
+        source.backup(target)
+    finally:
+        source.close()
+        target.close()
+
+
 def _features_snapshot(database_path: Path, snapshot: Path) -> None:
     """A copy of the database without its matches: what the matching tasks start from."""
     snapshot.unlink(missing_ok=True)
@@ -325,12 +356,14 @@ def run_tasks(
     arguments: Sequence[tuple[Any, ...]],
     parallel: ParallelConfig,
     on_result: Callable[[int, Any], None],
+    on_failure: Callable[[int, Exception], None] | None = None,
 ) -> None:
     """Run ``function(*arguments[k])`` as Ray tasks, at most ``parallel.workers`` at a time, and
     call ``on_result(k, result)`` in this process as each finishes (in the order they finish).
 
     A task that raises or whose worker dies is retried up to ``parallel.max_retries`` times; a
-    task that still fails raises here, after the results that came before it were handed on.
+    task that still fails raises here, after the results that came before it were handed on,
+    or, given ``on_failure``, is handed to ``on_failure(k, error)`` and the others go on.
     """
     import ray
 
@@ -345,4 +378,227 @@ def run_tasks(
             running[remote.remote(*args)] = k
         done, _ = ray.wait(list(running), num_returns=1)
         for ref in done:
-            on_result(running.pop(ref), ray.get(ref))
+            k = running.pop(ref)
+            try:
+                result = ray.get(ref)
+            except Exception as error:  # noqa: BLE001 - Ray's task and worker errors, past their retries
+                if on_failure is None:
+                    raise
+                on_failure(k, error)
+                continue
+            on_result(k, result)
+
+
+@dataclass
+class PartitionReport:
+    """How a partitioned mapping went (``summary.json``'s ``partition`` entry)."""
+
+    clusters: list[dict[str, Any]]  # name, core and overlap sizes, models, seconds, kept, error
+    merge: MergeReport
+    failed: list[str]  # clusters that gave no model
+    retried: list[str]  # images of failed clusters tried once more against the merged model
+    recovered: list[str]  # ... and registered there
+    seconds: dict[str, float]  # partition, clusters, merge, retry
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain data (JSON)."""
+        return {**self.__dict__, "merge": self.merge.to_json()}
+
+
+def partition_wanted(config: MapperConfig, num_images: int) -> bool:
+    """Whether ``mapper.partition`` asks for partitioned mapping of ``num_images`` images."""
+    return config.partition == "on" or (config.partition == "auto" and num_images > config.partition_auto_min_images)
+
+
+def map_partitioned(
+    database_path: Path,
+    image_dir: Path | None,
+    config: MapperConfig,
+    parallel: ParallelConfig,
+    keep_dir: Path,
+    observers: Sequence[Any] = (),
+    *,
+    task: Callable[..., dict[str, Any]] | None = None,
+) -> tuple[list[pycolmap.Reconstruction], PartitionReport]:
+    """Partitioned mapping: :func:`partition.partition_database`, :func:`map_clusters` (kept in
+    ``keep_dir``), :func:`mapper.merge_models`; the images still unregistered (those of clusters
+    that gave no model among them) are then tried once more against the largest merged model
+    (:func:`mapper.retry_images`). Returns the models (largest first) and the report; ``observers`` receive the
+    merge's and the retry's events (the clusters' own stay on their workers).
+    """
+    from .mapper import MergeReport, merge_models, retry_images
+
+    seconds: dict[str, float] = {}
+    start = time.perf_counter()
+    clusters = partition_database(
+        database_path, config.partition_max_images, config.partition_overlap, config.min_num_matches
+    )
+    seconds["partition"] = time.perf_counter() - start
+    logger.info(
+        "%d cluster(s) of %s images (+ overlap %s)",
+        len(clusters),
+        "/".join(str(len(c.core)) for c in clusters),
+        "/".join(str(len(c.overlap)) for c in clusters),
+    )
+    start = time.perf_counter()
+    outcomes = map_clusters(database_path, image_dir, config, clusters, parallel, keep_dir, task=task)
+    seconds["clusters"] = time.perf_counter() - start
+    failed = [o for o in outcomes if not o.models]
+    for outcome in failed:
+        logger.warning("%s gave no model: %s", outcome.cluster.name, outcome.error or "too few images registered")
+    named = [(f"{o.cluster.name}/{k}", model) for o in outcomes for k, model in enumerate(o.models)]
+    start = time.perf_counter()
+    models, merge = merge_models(database_path, named, config, observers, image_dir) if named else ([], MergeReport())
+    seconds["merge"] = time.perf_counter() - start
+    start = time.perf_counter()
+    # Images a cluster did not register (or that failed with its cluster) may register against
+    # the merged model, which sees more of their neighbours.
+    registered = {m.images[i].name for m in models for i in m.reg_image_ids()}
+    retried = sorted({name for cluster in clusters for name in cluster.images} - registered)
+    models, recovered = retry_images(database_path, image_dir, config, models, retried, observers)
+    seconds["retry"] = time.perf_counter() - start
+    report = PartitionReport(
+        clusters=[
+            {
+                "name": o.cluster.name,
+                "core": len(o.cluster.core),
+                "overlap": len(o.cluster.overlap),
+                "models": [m.num_reg_images() for m in o.models],
+                "seconds": round(o.seconds, 2),
+                "kept": o.kept,
+                "error": o.error,
+            }
+            for o in outcomes
+        ],
+        merge=merge,
+        failed=[o.cluster.name for o in failed],
+        retried=retried,
+        recovered=recovered,
+        seconds={k: round(v, 2) for k, v in seconds.items()},
+    )
+    return models, report
+
+
+@dataclass
+class ClusterOutcome:
+    """What mapping one cluster gave: its models (largest first), or the error it failed with."""
+
+    cluster: Cluster
+    models: list[pycolmap.Reconstruction]
+    seconds: float = 0.0  # the task's own mapping time (0 for a kept model)
+    kept: bool = False  # read from the output folder, mapped by an earlier run
+    error: str = ""
+
+
+def map_clusters(
+    database_path: Path,
+    image_dir: Path | None,
+    config: MapperConfig,
+    clusters: Sequence[Cluster],
+    parallel: ParallelConfig,
+    keep_dir: Path,
+    *,
+    task: Callable[..., dict[str, Any]] | None = None,
+) -> list[ClusterOutcome]:
+    """Each cluster mapped by :func:`mapper.run_mapper` on its images, as a Ray task; outcomes in
+    the order of ``clusters``.
+
+    A cluster's models are kept in ``keep_dir/<name>-<key>/`` (:func:`map_cluster`); a cluster
+    found there is read, not mapped again. Each task gets ``config.num_threads`` shared among the
+    workers (at least one thread). ``task`` replaces :func:`map_cluster` (for tests).
+    """
+    keep_dir = Path(keep_dir)
+    keep_dir.mkdir(parents=True, exist_ok=True)
+    for leftover in keep_dir.glob("*.tmp-*"):  # a task killed while writing
+        shutil.rmtree(leftover, ignore_errors=True)
+    outcomes: dict[int, ClusterOutcome] = {}
+    missing = []
+    for k, cluster in enumerate(clusters):
+        folder = cluster_folder(keep_dir, cluster)
+        if (folder / "cluster.json").is_file():
+            seconds = json.loads((folder / "cluster.json").read_text())["seconds"]
+            outcomes[k] = ClusterOutcome(cluster, _read_models(folder), seconds, kept=True)
+        else:
+            missing.append(k)
+    logger.info("%d cluster(s) kept, %d to map on Ray", len(clusters) - len(missing), len(missing))
+    threads = max(1, (config.num_threads if config.num_threads > 0 else os.cpu_count() or 1) // parallel.workers)
+    task_config = replace(config, num_threads=threads)
+
+    def land(j: int, report: dict[str, Any]) -> None:
+        cluster = clusters[missing[j]]
+        models = [] if report["error"] else _read_models(cluster_folder(keep_dir, cluster))
+        outcomes[missing[j]] = ClusterOutcome(cluster, models, report["seconds"], error=report["error"])
+        logger.info(
+            "%s: %s in %.1f s", cluster.name, "+".join(str(m.num_reg_images()) for m in models), report["seconds"]
+        )
+
+    def fail(j: int, error: Exception) -> None:
+        cluster = clusters[missing[j]]
+        logger.warning("%s failed after its retries: %s", cluster.name, error)
+        outcomes[missing[j]] = ClusterOutcome(cluster, [], error=f"{type(error).__name__}: {error}")
+
+    run_tasks(
+        task or map_cluster,
+        [(Path(database_path), image_dir, task_config, clusters[k], keep_dir) for k in missing],
+        parallel,
+        land,
+        fail,
+    )
+    return [outcomes[k] for k in range(len(clusters))]
+
+
+def cluster_folder(keep_dir: Path, cluster: Cluster) -> Path:
+    """Where a cluster's models are kept: its name and the digest of its images."""
+    return Path(keep_dir) / f"{cluster.name}-{cluster.key}"
+
+
+def map_cluster(
+    database_path: Path, image_dir: Path | None, config: MapperConfig, cluster: Cluster, keep_dir: Path
+) -> dict[str, Any]:
+    """The work of one mapping task: the cluster's models written to ``<folder>/<k>/`` beside a
+    ``cluster.json`` (written last), all in a scratch folder renamed into place.
+
+    A mapping error is the cluster's (retrying the task would repeat it): it is returned as
+    ``error`` and nothing is kept, so that a rerun tries again. Returns ``cluster.json``'s content.
+    """
+    from .mapper import run_mapper
+
+    start = time.perf_counter()
+    error = ""
+    try:
+        # On a copy of its own: pycolmap opens a database for writing, and tasks opening the
+        # shared one at the same moment failed now and then ("No registered database factory
+        # succeeded").
+        with tempfile.TemporaryDirectory(prefix="p35p-mapping-") as scratch:
+            database = Path(scratch) / "database.db"
+            _backup(database_path, database)
+            models = run_mapper(database, image_dir, config, image_names=cluster.images)
+    except Exception as failure:  # noqa: BLE001 - any failure of the mapper is this cluster's, reported by name
+        models, error = [], f"{type(failure).__name__}: {failure}"
+    models.sort(key=lambda m: -m.num_reg_images())
+    report = {
+        "name": cluster.name,
+        "images": list(cluster.images),
+        "models": [m.num_reg_images() for m in models],
+        "seconds": round(time.perf_counter() - start, 3),
+        "error": error,
+    }
+    if error:
+        return report
+    target = cluster_folder(keep_dir, cluster)
+    scratch = target.with_name(f"{target.name}.tmp-{uuid.uuid4().hex[:8]}")
+    scratch.mkdir(parents=True)
+    for k, model in enumerate(models):
+        (scratch / str(k)).mkdir()
+        model.write(scratch / str(k))
+    (scratch / "cluster.json").write_text(json.dumps(report, indent=1))
+    try:
+        scratch.rename(target)
+    except OSError:  # another attempt of this task landed first: its models are as good
+        shutil.rmtree(scratch, ignore_errors=True)
+    return report
+
+
+def _read_models(folder: Path) -> list[pycolmap.Reconstruction]:
+    folders = sorted((path for path in folder.iterdir() if path.is_dir()), key=lambda path: int(path.name))
+    return [load_model(path) for path in folders]

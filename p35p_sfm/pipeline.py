@@ -4,6 +4,8 @@ Steps: features → matching → mapper → outputs. Output layout of ``OUT_DIR`
 
     database.db              features, matches, two-view geometries (reused by later runs)
     sparse/<k>/              COLMAP binary model k (largest first) and its points.ply
+    clusters/<name>-<key>/   partitioned mapping (``mapper.partition``): each cluster's models,
+                             kept so that a rerun maps only the clusters missing
     summary.json             images registered, per-image focal and inliers, timings per stage
 
 Every model, point cloud and report is written under a temporary name, and ``sparse/``
@@ -18,7 +20,7 @@ import logging
 import shutil
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +33,13 @@ from .export import write_model_set
 from .features import Progress, holds_keypoints_only, keypoint_counts, list_images
 from .io import atomic_outputs, json_text, recover_interrupted
 from .mapper import FocalReport, run_mapper
-from .parallel import extract_features_parallel, match_features_parallel, ray_session
+from .parallel import (
+    extract_features_parallel,
+    map_partitioned,
+    match_features_parallel,
+    partition_wanted,
+    ray_session,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -84,6 +92,7 @@ class ReconstructionSummary:
     #: Attempts to join two models (build indices, joined or why not, correspondences, Sim(3)).
     joined: list[dict[str, Any]] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+    partition: dict[str, Any] | None = None  # partitioned mapping's clusters and merge (PartitionReport)
 
     @property
     def num_registered(self) -> int:
@@ -167,7 +176,16 @@ def reconstruct(
 
     log = RegistrationLog()
     start = time.perf_counter()
-    models = run_mapper(database_path, image_dir, config.mapper, [log, *observers])
+    partition = None
+    if partition_wanted(config.mapper, len(names)):
+        # The clusters run on Ray whatever parallel.backend says: a session started here ends here.
+        with ray_session(replace(config.parallel, backend="ray")):
+            models, report = map_partitioned(
+                database_path, image_dir, config.mapper, config.parallel, output_dir / "clusters", [log, *observers]
+            )
+        partition = report.to_json()
+    else:
+        models = run_mapper(database_path, image_dir, config.mapper, [log, *observers])
     timings["mapping"] = time.perf_counter() - start
     if not models:
         raise PipelineError(
@@ -185,6 +203,7 @@ def reconstruct(
         skipped=sorted(set(list_images(image_dir, database_path)) - set(names)),
         joined=log.joins,
         timings=timings,
+        partition=partition,
     )
     # The models and their summary replace the previous ones together.
     with atomic_outputs() as outputs:
@@ -239,6 +258,28 @@ def _has_features(database_path: Path, output_dir: Path) -> bool:
         return False
 
 
+def _partition_lines(partition: dict[str, Any]) -> list[str]:
+    """The partitioned mapping's account: clusters, what was left apart, focal disagreements."""
+    clusters = partition["clusters"]
+    lines = [
+        f"partitioned: {len(clusters)} clusters ("
+        + ", ".join(f"{c['name']} {'+'.join(map(str, c['models'])) or 'failed'}" for c in clusters)
+        + f"), {len(partition['merge']['joined'])} joined"
+    ]
+    lines += [f"  left apart: {entry['model']} ({entry['reason']})" for entry in partition["merge"]["apart"]]
+    if partition["failed"]:
+        lines.append(
+            f"  failed: {', '.join(partition['failed'])}; {len(partition['recovered'])} of their "
+            f"{len(partition['retried'])} images registered against the merged model"
+        )
+    for d in partition["merge"]["focal_disagreements"]:
+        lines.append(
+            f"  focal of {d['image']}: {d['focal_kept']:.1f} ({d['kept_from']}) kept, "
+            f"{d['focal_other']:.1f} ({d['other']}) differs by {100 * d['relative']:.1f} %"
+        )
+    return lines
+
+
 def format_summary(summary: ReconstructionSummary) -> str:
     """A one-screen account of a reconstruction."""
     lines = [
@@ -272,6 +313,8 @@ def format_summary(summary: ReconstructionSummary) -> str:
             if join["joined"]
             else f"models {models} left apart: {join['reason']}"
         )
+    if summary.partition:
+        lines.extend(_partition_lines(summary.partition))
     if summary.unregistered:
         lines.append(f"not registered: {', '.join(summary.unregistered)}")
     if summary.skipped:

@@ -10,6 +10,19 @@ their features and matching R times each (the median is reported, every round's 
 
     .venv/bin/python scripts/bench_scale.py --sizes 100 300 --out build/bench_scale
 
+With ``--mapping-only`` the scenes are the same strip's feature/match databases written
+directly (``synthetic.synthesize_strip_database``: no pictures, features or matching), and only
+the mapping is compared, on one database per size: ``ours`` (``p35p-sfm reconstruct`` on the
+database, one process, ``mapper.num_threads=2``), ``ours-partitioned`` (``mapper.partition=on``,
+embedded Ray, 2 workers of one thread each), ``stock-hierarchical`` (``pycolmap.hierarchical_mapping``,
+2 workers, its clusters as large as ours) and ``stock-global`` (``pycolmap.global_mapping``,
+2 threads). Each record has the share of images in the largest model, the rotation / centre /
+focal errors of that model against the truth (medians and maxima, after a Sim(3) on the camera
+centres), the peak memory of the largest single process beside the process tree's, and for the
+partitioned run the per-cluster task times with an estimate for 8 and 32 workers (``_estimate``).
+
+    .venv/bin/python scripts/bench_scale.py --mapping-only --sizes 300 --out build/bench_partition
+
 Variants: ``ours`` (``p35p-sfm features|matching|reconstruct``, matching "auto"), ``ours-ray``
 (the same with ``--backend ray --workers 2``: features and matching; its mapping is the local
 code on the same database, checked equal), ``stock-exhaustive`` and ``stock-vocabtree``
@@ -23,6 +36,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -71,34 +85,211 @@ sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
 """
 
 
-def _tree_rss(pid: int) -> int:
+STOCK_HIERARCHICAL = """
+import json, pycolmap, sys
+from pathlib import Path
+db, images, out, leaf, overlap = sys.argv[1], sys.argv[2], Path(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+out.mkdir(parents=True, exist_ok=True)
+options = pycolmap.HierarchicalPipelineOptions()
+options.num_workers, options.num_threads = 2, 2
+options.clustering_options.leaf_max_num_images, options.clustering_options.image_overlap = leaf, overlap
+models = sorted(pycolmap.hierarchical_mapping(db, images, out, options).values(), key=lambda m: -m.num_reg_images())
+if models:
+    (out / "largest").mkdir(exist_ok=True)
+    models[0].write(out / "largest")
+(out / "models.json").write_text(json.dumps([m.num_reg_images() for m in models]))
+"""
+
+STOCK_GLOBAL = """
+import json, pycolmap, sys
+from pathlib import Path
+db, images, out = sys.argv[1], sys.argv[2], Path(sys.argv[3])
+out.mkdir(parents=True, exist_ok=True)
+options = pycolmap.GlobalPipelineOptions()
+options.num_threads = 2
+models = sorted(pycolmap.global_mapping(db, images, out, options).values(), key=lambda m: -m.num_reg_images())
+if models:
+    (out / "largest").mkdir(exist_ok=True)
+    models[0].write(out / "largest")
+(out / "models.json").write_text(json.dumps([m.num_reg_images() for m in models]))
+"""
+
+MAPPING_VARIANTS = ["ours", "ours-partitioned", "stock-hierarchical", "stock-global"]
+
+
+def _errors(model_dir: Path, truth) -> dict[str, float]:
+    """Rotation (°), centre (share of the strip's length) and relative focal errors of the model
+    in ``model_dir`` against ``truth``: medians and maxima. Centres after a Sim(3) on the camera
+    centres; rotations up to the one rotation that fits them best, since the centres of a strip
+    lie near a line and leave a turn about it to the Sim(3) (stock hierarchical's at 600 images:
+    30° median after the Sim(3) alone)."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(model_dir))
+    centres = np.array([truth.images[i].projection_center() for i in truth.reg_image_ids()])
+    length = float(np.ptp(centres[:, 0]))
+    sim = pycolmap.align_reconstructions_via_proj_centers(rec, truth, max_proj_center_error=0.05 * length)
+    if sim is None:
+        return {}
+    rec.transform(sim)
+    deltas, centre, focal = [], [], []
+    for image_id in rec.reg_image_ids():
+        image = rec.images[image_id]
+        true = truth.images[truth.find_image_with_name(image.name).image_id]
+        # The world turn that takes the truth's orientation to the model's.
+        deltas.append(image.cam_from_world().rotation.matrix().T @ true.cam_from_world().rotation.matrix())
+        centre.append(float(np.linalg.norm(image.projection_center() - true.projection_center())) / length)
+        true_focal = truth.cameras[true.camera_id].focal_length
+        focal.append(abs(rec.cameras[image.camera_id].focal_length / true_focal - 1))
+    u, _, vt = np.linalg.svd(np.sum(deltas, axis=0))
+    mean = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt  # the chordal mean of the turns
+    cosines = [(np.trace(delta @ mean.T) - 1) / 2 for delta in deltas]
+    rotation = [math.degrees(math.acos(min(1.0, max(-1.0, c)))) for c in cosines]
+    return {
+        f"{name}_{stat}": round(float(fn(values)), 6)
+        for name, values in (("rotation_deg", rotation), ("centre", centre), ("focal", focal))
+        for stat, fn in (("median", np.median), ("max", np.max))
+    }
+
+
+def _estimate(tasks: list[float], images: list[int], serial: float, n: int, overlap: int, workers: int) -> float:
+    """Mapping seconds on ``workers`` (an estimate, not a measurement): the serial part measured
+    (Ray, partition, merge, retry) plus one cluster of ``n / workers`` images and its overlap
+    from two neighbours, at the measured seconds per cluster image (the tasks grow about
+    linearly with their images on the strip)."""
+    rate = sum(tasks) / sum(images)
+    return serial + rate * (math.ceil(n / workers) + 2 * overlap)
+
+
+def bench_mapping_size(
+    n: int, variants: list[str], out: Path, seed: int, ours_set: list[str], cluster: int
+) -> list[dict]:
+    """The ``--mapping-only`` comparison on one strip database of ``n`` images (module docstring)."""
+    from p35p_sfm.synthetic import synthesize_strip_database
+
+    scene = out / f"scene{n}"
+    images = scene / "images"  # empty: the database holds keypoints only, nothing reads pictures
+    images.mkdir(parents=True, exist_ok=True)
+    database = scene / "database.db"
+    truth = synthesize_strip_database(database, num_images=n, seed=seed)
+    python = sys.executable
+    cli = str(Path(python).parent / "p35p-sfm")
+    common = ["export.write_ply=false", "mapper.extract_colors=false", "mapper.num_threads=2", *ours_set]
+    records = []
+    for variant in variants:
+        load_before = os.getloadavg()[0]
+        work = scene / variant
+        _fresh_dir(work)
+        db = work / "database.db"
+        shutil.copyfile(database, db)
+        if variant.startswith("ours"):
+            settings = list(common)
+            if variant == "ours-partitioned":
+                settings += ["mapper.partition=on", f"mapper.partition_max_images={cluster}"]
+            command = [cli, "reconstruct", str(images), str(work / "out"), "--database", str(db)]
+            command += [arg for item in settings for arg in ("--set", item)]
+            command += ["--backend", "ray", "--workers", "2"] if variant == "ours-partitioned" else []
+            seconds, tree_mb, process_mb, cpu_seconds = measure(command, work / "mapping.log")
+            summary = json.loads((work / "out" / "summary.json").read_text())
+            models = [m["num_registered"] for m in summary["models"]]
+            largest = work / "out" / "sparse" / "0"
+            extra = {"mapping_only_seconds": summary["timings"]["mapping"]}
+            partition = summary.get("partition")
+            if partition:
+                tasks = [c["seconds"] for c in partition["clusters"]]
+                extra_images = [c["core"] + c["overlap"] for c in partition["clusters"]]
+                serial = summary["timings"]["mapping"] - partition["seconds"]["clusters"]
+                extra |= {
+                    "cluster_seconds": tasks,
+                    "cluster_images": extra_images,
+                    "phase_seconds": partition["seconds"],
+                    "apart": partition["merge"]["apart"],
+                    "failed": partition["failed"],
+                    "focal_disagreements": len(partition["merge"]["focal_disagreements"]),
+                    "estimate_seconds": {
+                        w: round(_estimate(tasks, extra_images, serial, n, 50, w), 1) for w in (2, 8, 32)
+                    },
+                }
+        else:
+            script = work / "stage.py"
+            if variant == "stock-hierarchical":
+                script.write_text(textwrap.dedent(STOCK_HIERARCHICAL))
+                args = [str(db), str(images), str(work / "sparse"), str(cluster), "50"]
+            else:
+                script.write_text(textwrap.dedent(STOCK_GLOBAL))
+                args = [str(db), str(images), str(work / "sparse")]
+            seconds, tree_mb, process_mb, cpu_seconds = measure([python, str(script), *args], work / "mapping.log")
+            models = json.loads((work / "sparse" / "models.json").read_text())
+            largest = work / "sparse" / "largest"
+            extra = {}
+        record = {
+            "num_images": n,
+            "variant": variant,
+            "settings": ours_set if variant.startswith("ours") else [],
+            "stages": {
+                "mapping": {
+                    "seconds": round(seconds, 2),
+                    "cpu_seconds": round(cpu_seconds, 1),
+                    "peak_mb": round(tree_mb, 1),
+                }
+            },
+            "peak_process_mb": round(process_mb, 1),
+            "load": [round(load_before, 2), round(os.getloadavg()[0], 2)],  # 1-minute load average, before / after
+            "models": models,
+            "largest_share": round(max(models, default=0) / n, 4),
+            **(_errors(largest, truth) if models else {}),
+            **extra,
+        }
+        print(json.dumps(record), flush=True)
+        records.append(record)
+        (out / "results.json").write_text(json.dumps(_load(out) + [record], indent=1))
+    return records
+
+
+def _tree_usage(pid: int) -> dict[int, tuple[int, float]]:
+    """Resident memory (bytes) and CPU seconds (user + system) so far of process ``pid`` and of
+    each of its descendants, by pid."""
     import psutil
 
+    usage: dict[int, tuple[int, float]] = {}
     try:
         root = psutil.Process(pid)
-        total = root.memory_info().rss
-        for child in root.children(recursive=True):
-            try:
-                total += child.memory_info().rss
-            except psutil.Error:
-                pass
-        return total
+        processes = [root, *root.children(recursive=True)]
     except psutil.Error:
-        return 0
+        return usage
+    for process in processes:
+        try:
+            with process.oneshot():
+                times = process.cpu_times()
+                usage[process.pid] = (process.memory_info().rss, times.user + times.system)
+        except psutil.Error:
+            pass
+    return usage
 
 
 def run_stage(command: list[str], log: Path) -> tuple[float, float]:
     """Seconds and peak resident memory (MB, the process tree) of ``command``."""
+    return measure(command, log)[:2]
+
+
+def measure(command: list[str], log: Path) -> tuple[float, float, float, float]:
+    """Seconds, peak resident memory of the process tree and of its largest process (MB), and the
+    CPU seconds of the process tree (each process's last sample, every 0.1 s) of ``command``."""
     start = time.perf_counter()
     with log.open("w") as out:
         process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
         peak = 0
+        peak_process = 0
+        cpu: dict[int, float] = {}
         stop = threading.Event()
 
         def sample() -> None:
-            nonlocal peak
+            nonlocal peak, peak_process
             while not stop.is_set():
-                peak = max(peak, _tree_rss(process.pid))
+                usage = _tree_usage(process.pid)
+                peak = max(peak, sum(rss for rss, _ in usage.values()))
+                peak_process = max(peak_process, *(rss for rss, _ in usage.values()), 0)
+                cpu.update({pid: seconds for pid, (_, seconds) in usage.items()})
                 time.sleep(0.1)
 
         thread = threading.Thread(target=sample, daemon=True)
@@ -109,7 +300,7 @@ def run_stage(command: list[str], log: Path) -> tuple[float, float]:
     seconds = time.perf_counter() - start
     if code != 0:
         raise RuntimeError(f"{' '.join(command)} failed ({code}); see {log}")
-    return seconds, peak / 2**20
+    return seconds, peak / 2**20, peak_process / 2**20, sum(cpu.values())
 
 
 def pair_stats(database: Path, truth_pairs: set[tuple[str, str]]) -> dict:
@@ -304,11 +495,23 @@ def main() -> None:
         "--rounds", type=int, default=1, help="times our variants' features and matching run (median reported)"
     )
     parser.add_argument("--fit-only", action="store_true", help="only print the fitted growth of OUT/results.json")
+    parser.add_argument(
+        "--mapping-only",
+        action="store_true",
+        help=f"compare only the mapping, on strip databases written directly (variants {' '.join(MAPPING_VARIANTS)})",
+    )
+    parser.add_argument(
+        "--cluster-images", type=int, default=300, help="--mapping-only: images per cluster, ours and hierarchical"
+    )
     args = parser.parse_args()
     if args.rounds < 1:
         parser.error(f"--rounds must be at least 1, got {args.rounds}")
     args.out.mkdir(parents=True, exist_ok=True)
-    if not args.fit_only:
+    if args.mapping_only:
+        variants = args.variants if args.variants != parser.get_default("variants") else MAPPING_VARIANTS
+        for n in args.sizes:
+            bench_mapping_size(n, variants, args.out, args.seed, args.ours_set, args.cluster_images)
+    elif not args.fit_only:
         for n in args.sizes:
             bench_size(n, args.variants, args.out, args.seed, args.width, args.height, args.ours_set, args.rounds)
     print(json.dumps({"growth_exponents": growth(_load(args.out))}, indent=1))

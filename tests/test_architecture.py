@@ -24,6 +24,7 @@ LAYERS: dict[str, tuple[int, int]] = {
     "features": (1, 0),
     "matching": (1, 1),
     "synthetic": (1, 0),
+    "partition": (1, 0),
     "export": (1, 0),
     "viz.options": (1, 0),
     "mapper.options": (1, 0),

@@ -139,6 +139,37 @@ def test_halves_of_one_model_join_back_whole(unsplit, shared: int) -> None:
         assert after[key] <= 1.1 * before[key] + 1e-3, (key, after[key], before[key])
 
 
+@pytest.mark.parametrize("adjust", ["all", "seam"])
+def test_an_image_in_both_keeps_its_better_supported_focal_and_the_gap_is_reported(unsplit, adjust: str) -> None:
+    database, _ = unsplit
+    (whole,), _ = _map(database)
+    order = sorted(whole.reg_image_ids(), key=lambda i: whole.images[i].projection_center()[0])
+    half = len(order) // 2
+    model_a = _part(whole, set(order[: half + 4]))
+    model_b = _part(whole, set(order[half:]))
+    # Image ``weak`` is in both; A saw half of its points and got its focal 10 % too long.
+    weak = order[half + 1]
+    observed = [k for k, point in enumerate(model_a.images[weak].points2D) if point.has_point3D()]
+    for k in observed[: len(observed) // 2]:
+        model_a.delete_observation(weak, k)
+    camera_id = model_a.images[weak].camera_id
+    focal = whole.cameras[camera_id].focal_length
+    model_a.cameras[camera_id].focal_length = 1.1 * focal
+
+    result = join_models(model_a, model_b, _cache(database), CONFIG, adjust=adjust)
+    assert result.report.joined, result.report.reason
+    (entry,) = result.report.focal_disagreements
+    assert entry["image"] == whole.images[weak].name and entry["kept_from"] == "b"
+    assert entry["focal_kept"] == pytest.approx(focal) and entry["relative"] == pytest.approx(0.1)
+    joined = result.model
+    assert joined.cameras[camera_id].focal_length == pytest.approx(focal, rel=0.01)
+    # Only the seam adjusted or all of it: the whole model again.
+    against_whole = evaluate_model(joined, whole).summary()
+    assert joined.num_reg_images() == NUM_IMAGES
+    assert against_whole["rotation_error_deg_max"] < 0.2
+    assert against_whole["focal_error_max"] < 0.01
+
+
 def test_join_attempts_go_into_the_summary(tmp_path: Path) -> None:
     database = tmp_path / "database.db"
     synthesize_strip_database(database, num_images=NUM_IMAGES, cut=NUM_IMAGES // 2, seed=0)

@@ -24,8 +24,10 @@ the loop (``controllers/incremental_pipeline``); each imports only those listed 
 - :mod:`.bundle`: local and global bundle adjustment, frame filtering;
 - :mod:`.observations`: bulk reads of a model's observations;
 - :mod:`.initial_pair`: the initial pair's focal lengths and its registration;
-- :mod:`.merge`: two models of one database joined into one (:func:`join_models`);
-- :mod:`.pipeline`: the loop, one model after another (:func:`run_mapper`).
+- :mod:`.merge`: two models of one database joined into one (:func:`join_models`), and the
+  models of one database joined while any join holds (:func:`join_linked_models`);
+- :mod:`.pipeline`: the loop, one model after another (:func:`run_mapper`), and the merge of
+  models mapped apart (:func:`merge_models`: partitioned mapping's clusters).
 
 The steps the ``register`` feature reuses on an existing model are :func:`register_image`,
 :func:`adjust_local_bundle` and :func:`adjust_given_model`, all working on a
@@ -34,9 +36,9 @@ The steps the ``register`` feature reuses on an existing model are :func:`regist
 
 from .bundle import LocalBundleReport, adjust_given_model, adjust_global_bundle, adjust_local_bundle, refine_globally
 from .initial_pair import calibrate_initial_pair
-from .merge import JoinReport, JoinResult, join_models
+from .merge import JoinReport, JoinResult, join_linked_models, join_models
 from .options import EXIF_FOCAL_MODES, ExifFocal, MapperConfig
-from .pipeline import run_mapper
+from .pipeline import MergeReport, merge_models, retry_images, run_mapper
 from .registration import RegistrationResult, find_2d3d_correspondences, register_image
 from .session import MappingSession, read_keypoints
 from .uncertainty import FocalReport, focal_sigmas
@@ -50,6 +52,7 @@ __all__ = [
     "LocalBundleReport",
     "MapperConfig",
     "MappingSession",
+    "MergeReport",
     "RegistrationResult",
     "adjust_global_bundle",
     "adjust_given_model",
@@ -57,9 +60,12 @@ __all__ = [
     "calibrate_initial_pair",
     "find_2d3d_correspondences",
     "focal_sigmas",
+    "join_linked_models",
     "join_models",
+    "merge_models",
     "read_keypoints",
     "refine_globally",
     "register_image",
+    "retry_images",
     "run_mapper",
 ]

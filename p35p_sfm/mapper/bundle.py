@@ -166,13 +166,18 @@ def adjust_local_bundle(session: MappingSession, image_id: int) -> LocalBundleRe
 
 
 def adjust_global_bundle(
-    session: MappingSession, *, refine_intrinsics: bool = True, function_tolerance: float = 0.0
+    session: MappingSession,
+    *,
+    refine_intrinsics: bool = True,
+    function_tolerance: float = 0.0,
+    max_num_iterations: int | None = None,
 ) -> bool:
     """One bundle adjustment of the whole model (gauge: two camera poses). False if not possible.
 
     ``refine_intrinsics=False`` keeps every camera fixed whatever the config says.
     ``function_tolerance``: the relative cost decrease of an iteration below which Ceres stops
     (0: only the gradient and the iteration limit stop it, as in stock COLMAP).
+    ``max_num_iterations``: that limit (None: ``ba_global_max_num_iterations``).
     """
     rec = session.reconstruction
     session.observation_manager.filter_observations_with_negative_depth()
@@ -192,6 +197,8 @@ def adjust_global_bundle(
         ba_config.set_constant_cam_intrinsics(camera_id)
     options = bundle_adjustment_options(session.config, "global")
     options.ceres.solver_options.function_tolerance = function_tolerance
+    if max_num_iterations is not None:
+        options.ceres.solver_options.max_num_iterations = max_num_iterations
     if not refine_intrinsics:
         options.refine_focal_length = options.refine_extra_params = options.refine_principal_point = False
     summary = _solve(session, options, ba_config)
@@ -232,6 +239,46 @@ def adjust_given_model(session: MappingSession, image_ids: set[int]) -> int:
     return num_filtered
 
 
+def adjust_seam(session: MappingSession, frame_ids: set[int]) -> int:
+    """Adjust the poses and cameras of ``frame_ids`` and every point their images observe, the
+    other frames and cameras held (their observations of those points enter with them fixed):
+    the seam of two joined models, whose interiors each model adjusted already. Then the points
+    of the seam with large errors or small angles are filtered and the tracks there completed
+    and merged, ``ba_local_max_refinements`` rounds at most (the first with a robust loss).
+
+    Returns the number of points filtered. With no frame outside the seam, the gauge is fixed by
+    two camera poses (a global adjustment).
+    """
+    rec = session.reconstruction
+    config = session.config
+    image_ids = {data_id.id for frame_id in frame_ids for data_id in rec.frames[frame_id].image_ids}
+    num_filtered = 0
+    for round_index in range(config.ba_local_max_refinements):
+        ba_config = pycolmap.BundleAdjustmentConfig()
+        for image_id in sorted(image_ids):
+            ba_config.add_image(image_id)
+        point3D_ids = {p.point3D_id for i in image_ids for p in rec.images[i].points2D if p.has_point3D()}
+        for point3D_id in point3D_ids:
+            ba_config.add_variable_point(point3D_id)
+        if set(rec.reg_frame_ids()) <= frame_ids:
+            ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+        for camera_id in session.intrinsics_held_camera_ids() & {rec.images[i].camera_id for i in image_ids}:
+            ba_config.set_constant_cam_intrinsics(camera_id)
+        options = bundle_adjustment_options(config, "global", robust=round_index == 0)
+        _solve(session, options, ba_config)
+        filtered = session.observation_manager.filter_points3D_in_images(
+            config.filter_max_reproj_error, config.filter_min_tri_angle, image_ids
+        )
+        num_filtered += filtered
+        changed = filtered + session.mapper.complete_and_merge_tracks(session.triangulation_options)
+        if changed < config.ba_local_max_refinement_change * max(1, len(point3D_ids)):
+            break
+    session.notify(BundleAdjusted(rec, "local"))
+    if num_filtered:
+        session.notify(PointsFiltered(rec, num_filtered))
+    return num_filtered
+
+
 def _filter_frames(session: MappingSession) -> int:
     """De-register frames with implausible intrinsics or no observations left."""
     config = session.config
@@ -244,13 +291,14 @@ def _filter_frames(session: MappingSession) -> int:
     return len(frame_ids)
 
 
-def refine_globally(session: MappingSession, *, final: bool = True) -> None:
+def refine_globally(session: MappingSession, *, final: bool = True, max_num_iterations: int | None = None) -> None:
     """Complete/merge tracks, retriangulate, then alternate global BA and filtering until stable.
 
     ``final=False`` (a refinement while the model still grows) stops each adjustment once an
     iteration lowers the cost by less than ``ba_global_growth_function_tolerance``: on long
     chains of images the last tens of iterations move the cost by 1e-5 each, and the next
-    refinement continues from there anyway.
+    refinement continues from there anyway. ``max_num_iterations`` caps each adjustment (None:
+    ``ba_global_max_num_iterations``).
 
     Sends :class:`BundleAdjusted` (``"global"``) and, if points were dropped,
     :class:`PointsFiltered`.
@@ -265,7 +313,7 @@ def refine_globally(session: MappingSession, *, final: bool = True) -> None:
     for _ in range(config.ba_global_max_refinements):
         num_observations = rec.compute_num_observations()
         tolerance = 0.0 if final else config.ba_global_growth_function_tolerance
-        if not adjust_global_bundle(session, function_tolerance=tolerance):
+        if not adjust_global_bundle(session, function_tolerance=tolerance, max_num_iterations=max_num_iterations):
             break
         if not session.held_frame_ids:  # held poses keep the model's frame
             rec.normalize()

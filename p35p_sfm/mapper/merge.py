@@ -28,15 +28,15 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Collection, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pycolmap
 
 from ..events import Observer
-from .bundle import refine_globally
+from .bundle import adjust_seam, refine_globally
 from .observations import point3D_id_lookup, points3D_xyz
 from .options import MapperConfig
 from .session import MappingSession, image_not_of_database
@@ -102,6 +102,10 @@ class JoinReport:
     joint_reprojection_error: float | None = None  # the joined model's, before it was kept or not
     num_registered: int = 0  # images registered in the joined model
     num_points3D: int = 0
+    # Images both models hold whose focal lengths differ by more than focal_revisit_min_change:
+    # {image, kept_from ("a"/"b": where the image observes more points), focal_kept, focal_other,
+    # relative}; the adjustment goes on from the kept one.
+    focal_disagreements: tuple[dict[str, Any], ...] = ()
 
     def to_dict(self) -> dict:
         """Plain data (JSON)."""
@@ -280,25 +284,66 @@ def _copy_pose(rec: pycolmap.Reconstruction, source: pycolmap.Reconstruction, fr
     frame.rig_from_world = pose
 
 
+def _support(model: pycolmap.Reconstruction, frame_id: int) -> int:
+    """Observations of 3D points in a frame's images: how well the model determines its pose and cameras."""
+    return sum(model.images[data_id.id].num_points3D for data_id in model.frames[frame_id].image_ids)
+
+
+def _focal_disagreements(
+    model_a: pycolmap.Reconstruction, model_b: pycolmap.Reconstruction, frame_id: int, kept: str, min_change: float
+) -> list[dict[str, Any]]:
+    """The images of a frame both models hold whose focal lengths differ by more than ``min_change``
+    (relative to the one kept, from model ``kept``: "a" or "b")."""
+    found = []
+    for data_id in model_a.frames[frame_id].image_ids:
+        image = model_a.images[data_id.id]
+        focal_a = model_a.cameras[image.camera_id].mean_focal_length()
+        focal_b = model_b.cameras[image.camera_id].mean_focal_length()
+        focal_kept, focal_other = (focal_a, focal_b) if kept == "a" else (focal_b, focal_a)
+        relative = abs(focal_other - focal_kept) / focal_kept
+        if relative > min_change:
+            found.append(
+                {
+                    "image": image.name,
+                    "kept_from": kept,
+                    "focal_kept": focal_kept,
+                    "focal_other": focal_other,
+                    "relative": relative,
+                }
+            )
+    return found
+
+
 def _assemble(
     session: MappingSession,
     model_a: pycolmap.Reconstruction,
     model_b: pycolmap.Reconstruction,
     a_from_b: pycolmap.Sim3d,
-) -> tuple[dict[int, int], dict[int, int]]:
-    """Fill the session's (empty, loaded) model with A and the moved B: new point ids of A's and B's.
+) -> tuple[dict[int, int], dict[int, int], list[dict[str, Any]]]:
+    """Fill the session's (empty, loaded) model with A and the moved B: new point ids of A's and
+    B's, and the focal disagreements of the images both hold.
 
-    Frames both models hold keep A's pose and cameras; B's observations of 2D points A already
-    observes are left out (the track merging joins what belongs together).
+    A frame both models hold takes its pose and cameras from the model where its images observe
+    more points (A's on a tie); B's observations of 2D points A already observes are left out
+    (the track merging joins what belongs together).
     """
     rec = session.reconstruction
     manager = session.observation_manager
     frames_a = set(model_a.reg_frame_ids())
-    for frame_id in sorted(set(model_b.reg_frame_ids()) - frames_a):
-        _copy_pose(rec, model_b, frame_id, a_from_b.transform_camera_world(model_b.frames[frame_id].rig_from_world))
-        manager.register_frame(frame_id)
-    for frame_id in sorted(frames_a):
-        _copy_pose(rec, model_a, frame_id, model_a.frames[frame_id].rig_from_world)
+    frames_b = set(model_b.reg_frame_ids())
+    disagreements: list[dict[str, Any]] = []
+    for frame_id in sorted(frames_a | frames_b):
+        from_b = frame_id not in frames_a or (
+            frame_id in frames_b and _support(model_b, frame_id) > _support(model_a, frame_id)
+        )
+        if frame_id in frames_a and frame_id in frames_b:
+            min_change = session.config.focal_revisit_min_change
+            disagreements += _focal_disagreements(model_a, model_b, frame_id, "b" if from_b else "a", min_change)
+        if from_b:
+            pose = a_from_b.transform_camera_world(model_b.frames[frame_id].rig_from_world)
+            _copy_pose(rec, model_b, frame_id, pose)
+        else:
+            _copy_pose(rec, model_a, frame_id, model_a.frames[frame_id].rig_from_world)
         manager.register_frame(frame_id)
     taken: set[tuple[int, int]] = set()
     new_ids: list[dict[int, int]] = [{}, {}]
@@ -314,7 +359,7 @@ def _assemble(
             xyz = point.xyz if transform is None else transform[:, :3] @ point.xyz + transform[:, 3]
             track = pycolmap.Track([pycolmap.TrackElement(i, j) for i, j in elements])
             new_ids[index][point3D_id] = manager.add_point3D(xyz, track, point.color)
-    return new_ids[0], new_ids[1]
+    return new_ids[0], new_ids[1], disagreements
 
 
 def _merge_corresponding(
@@ -377,6 +422,7 @@ def join_models(
     observers: Sequence[Observer] = (),
     held_frame_ids: Collection[int] = (),
     held_camera_ids: Collection[int] = (),
+    adjust: Literal["all", "seam"] = "all",
 ) -> JoinResult:
     """One model of ``model_a`` and ``model_b``, two models of the database of ``database_cache``.
 
@@ -385,6 +431,10 @@ def join_models(
     ``abs_pose_min_num_inliers`` and ``join_min_inliers``); ``keypoints`` and ``observers`` as for
     :class:`MappingSession` (the global refinement's events go to the observers);
     ``held_frame_ids`` (of ``model_a``) and ``held_camera_ids`` stay fixed in the adjustments.
+    ``adjust``: "all", the mapper's global refinement of the joined model; "seam", only the
+    images along the seam (:func:`_seam_frame_ids`, :func:`bundle.adjust_seam`), each model's
+    interior held as it adjusted it: for models that a global refinement will adjust together
+    afterwards anyway (partitioned mapping's clusters).
 
     Returns a :class:`JoinResult` whose ``model`` is None, and whose report says why, when the
     models share no correspondences, their Sim(3) does not hold, or the joined model is worse.
@@ -409,26 +459,13 @@ def join_models(
     alignment, reason = _checked_alignment(correspondences, config, found)
     if alignment is None:
         return apart(reason, **found)
-    a_from_b, inliers = alignment
+    a_from_b = alignment[0]
     session = MappingSession(database_cache, config, observers, keypoints)
     session.held_frame_ids = set(held_frame_ids)
     session.held_camera_ids = set(held_camera_ids)
     rec = pycolmap.Reconstruction()
     session.begin_model(rec)
-    ids_a, ids_b = _assemble(session, model_a, model_b, a_from_b)
-    num_merged = _merge_corresponding(session, correspondences, inliers, ids_a, ids_b)
-    logger.info(
-        "joining models of %d and %d images: %d 3D-3D correspondences over %d image pairs, %d Sim(3) inliers "
-        "(median error %.1f %% of depth, scale %.3g), %d points merged",
-        *sizes,
-        len(correspondences),
-        correspondences.num_image_pairs,
-        found["num_inliers"],
-        100 * found["sim3_residual"],
-        a_from_b.scale,
-        num_merged,
-    )
-    refine_globally(session, final=True)
+    _join_into(session, model_a, model_b, correspondences, alignment, found, adjust)
     session.end_model(discard=False)
     found |= {
         "joint_reprojection_error": float(rec.compute_mean_reprojection_error()),
@@ -446,6 +483,114 @@ def join_models(
         found["joint_reprojection_error"],
     )
     return JoinResult(rec, a_from_b, JoinReport(True, "joined", sizes, reprojection_errors=errors, **found))
+
+
+def _join_into(
+    session: MappingSession,
+    model_a: pycolmap.Reconstruction,
+    model_b: pycolmap.Reconstruction,
+    correspondences: ModelCorrespondences,
+    alignment: tuple[pycolmap.Sim3d, np.ndarray],
+    found: dict[str, Any],
+    adjust: Literal["all", "seam"],
+) -> None:
+    """Fill the session's empty model with both (:func:`_assemble`), merge the Sim(3)-inlier
+    points and adjust it (:func:`join_models`' ``adjust``); the focal disagreements go to ``found``."""
+    rec = session.reconstruction
+    a_from_b, inliers = alignment
+    sizes = (model_a.num_reg_images(), model_b.num_reg_images())
+    ids_a, ids_b, disagreements = _assemble(session, model_a, model_b, a_from_b)
+    found["focal_disagreements"] = tuple(disagreements)
+    num_merged = _merge_corresponding(session, correspondences, inliers, ids_a, ids_b)
+    logger.info(
+        "joining models of %d and %d images: %d 3D-3D correspondences over %d image pairs, %d Sim(3) inliers "
+        "(median error %.1f %% of depth, scale %.3g), %d points merged",
+        *sizes,
+        len(correspondences),
+        correspondences.num_image_pairs,
+        found["num_inliers"],
+        100 * found["sim3_residual"],
+        a_from_b.scale,
+        num_merged,
+    )
+    if adjust == "seam":
+        seam = _seam_frame_ids(rec, model_a, model_b) - session.held_frame_ids
+        logger.info("adjusting the seam: %d of %d images", len(seam), rec.num_reg_images())
+        adjust_seam(session, seam)
+    else:
+        refine_globally(session, final=True)
+
+
+def _seam_frame_ids(
+    rec: pycolmap.Reconstruction, model_a: pycolmap.Reconstruction, model_b: pycolmap.Reconstruction
+) -> set[int]:
+    """Frames of the joined ``rec`` along the seam: those of the images both models hold and of
+    every image observing a point seen from both sides (an image only B holds and one it does not)."""
+    only_b = set(model_b.reg_image_ids()) - set(model_a.reg_image_ids())
+    image_ids = set(model_a.reg_image_ids()) & set(model_b.reg_image_ids())
+    for point in rec.points3D.values():
+        track = {element.image_id for element in point.track.elements}
+        if track & only_b and track - only_b:
+            image_ids |= track
+    return {rec.images[image_id].frame_id for image_id in image_ids}
+
+
+def join_linked_models(
+    models: Mapping[int, pycolmap.Reconstruction],
+    database_cache: pycolmap.DatabaseCache,
+    config: MapperConfig,
+    *,
+    keypoints: dict[int, np.ndarray] | None = None,
+    observers: Sequence[Observer] = (),
+    first_stays: bool = False,
+    held_frame_ids: Collection[int] = (),
+    held_camera_ids: Collection[int] = (),
+    adjust: Literal["all", "seam"] = "all",
+    on_attempt: Callable[[int, int, JoinResult], None] | None = None,
+) -> dict[int, pycolmap.Reconstruction]:
+    """Join the models (by key) that share images or verified matches, largest first, until no
+    join holds: :func:`join_models` on each pair once per pair of image sets.
+
+    A joined model takes the key of the larger of its two (of model 0 when ``first_stays``: a
+    continued model keeps its place and frame); ``on_attempt(a, b, result)`` hears of every
+    attempt as it ends. ``held_frame_ids`` (of model 0), ``held_camera_ids``, ``keypoints``,
+    ``observers`` and ``adjust`` as for :func:`join_models`. Returns the models left, by key.
+    """
+    indexed = dict(models)
+    held_frames = set(held_frame_ids)
+    tried: set[tuple[frozenset[int], frozenset[int]]] = set()
+    joined = True
+    while joined:
+        joined = False
+        order = sorted(indexed, key=lambda k: (k != 0 or not first_stays, -indexed[k].num_reg_images(), k))
+        linked = linked_models(indexed, database_cache.correspondence_graph)
+        pairs = [(a, b) for x, a in enumerate(order) for b in order[x + 1 :] if (min(a, b), max(a, b)) in linked]
+        for a, b in pairs:
+            model_a, model_b = indexed[a], indexed[b]
+            key = (frozenset(model_a.reg_image_ids()), frozenset(model_b.reg_image_ids()))
+            if key in tried:
+                continue
+            tried.add(key)
+            result = join_models(
+                model_a,
+                model_b,
+                database_cache,
+                config,
+                keypoints=keypoints,
+                observers=observers,
+                held_frame_ids=held_frames & set(model_a.reg_frame_ids()),
+                held_camera_ids=held_camera_ids,
+                adjust=adjust,
+            )
+            if on_attempt is not None:
+                on_attempt(a, b, result)
+            if result.model is not None:
+                logger.info("models %s and %s joined into model %s", a, b, a)
+                indexed[a] = result.model
+                del indexed[b]
+                joined = True
+                break
+    return indexed
 
 
 def _worse_than_apart(

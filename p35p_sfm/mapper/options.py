@@ -13,6 +13,13 @@ import pycolmap
 ExifFocal = Literal["trust", "soft", "ignore"]
 EXIF_FOCAL_MODES: tuple[ExifFocal, ...] = get_args(ExifFocal)
 
+#: Whether the mapping is partitioned into clusters mapped apart and merged.
+Partition = Literal["off", "auto", "on"]
+PARTITION_MODES: tuple[Partition, ...] = get_args(Partition)
+
+#: Adjustments of up to this many images use a dense solver (pycolmap's default).
+_DIRECT_DENSE_MAX_IMAGES = 50
+
 
 @dataclass(frozen=True)
 class MapperConfig:
@@ -86,6 +93,11 @@ class MapperConfig:
     # A global adjustment while the model grows stops once an iteration lowers the cost by less
     # than this (relative); the one after the last registration runs to convergence (0: always).
     ba_global_growth_function_tolerance: float = 1e-5
+    # Adjustments of up to this many images solve the reduced camera system by sparse Cholesky
+    # (Ceres' SPARSE_SCHUR), larger ones iteratively (ITERATIVE_SCHUR); COLMAP's default is 1000.
+    # On a 1200-image strip the sparse solve took a third of the time per iteration and
+    # converged where the iterative one did not (docs/log/partitioned-mapping.md).
+    ba_direct_sparse_max_images: int = 2500
     # Intrinsics priors and bounds in every bundle adjustment (mapper.priors)
     ba_priors: bool = True  # false: no priors, bounds or observability rule (stock behaviour)
     ba_distortion_prior_sigma: float = 0.1  # σ of the zero-mean prior on each distortion parameter ...
@@ -113,6 +125,12 @@ class MapperConfig:
     # false start: set aside while another initial pair is left, kept only if none grows larger.
     model_restart_size: int = 10  # 0: never
     model_restart_share: float = 0.8
+    # Partitioned mapping (p35p_sfm.partition): clusters mapped as tasks, merged along shared images
+    partition: Partition = "off"  # "auto": partition above partition_auto_min_images images
+    # One process was as fast or faster up to 1200 images on 2 workers (docs/log/partitioned-mapping.md).
+    partition_auto_min_images: int = 1200
+    partition_max_images: int = 300  # images of a cluster before it is grown by its overlap
+    partition_overlap: int = 50  # images a cluster takes from each neighbouring cluster
     # Run
     extract_colors: bool = True
     # -1: all cores. A fixed default here (all cores in [features] and [matching], whose results do
@@ -123,6 +141,7 @@ class MapperConfig:
     def __post_init__(self) -> None:
         if self.exif_focal not in EXIF_FOCAL_MODES:
             raise ValueError(f"exif_focal must be one of {EXIF_FOCAL_MODES}, got {self.exif_focal!r}")
+        self._check_partition()
         if not 0 < self.min_focal_ratio < self.max_focal_ratio:
             raise ValueError(
                 f"need 0 < min_focal_ratio < max_focal_ratio, got {self.min_focal_ratio}, {self.max_focal_ratio}"
@@ -194,6 +213,20 @@ class MapperConfig:
         if self.seed < 0:
             raise ValueError("seed must be non-negative")
 
+    def _check_partition(self) -> None:
+        """The partitioned mapping's keys, and the solver choice its large models meet."""
+        if self.partition not in PARTITION_MODES:
+            raise ValueError(f"partition must be one of {PARTITION_MODES}, got {self.partition!r}")
+        if self.partition_max_images < 2 or self.partition_auto_min_images < 2:
+            raise ValueError("partition_max_images and partition_auto_min_images must be at least 2")
+        if self.partition_overlap < 0:
+            raise ValueError(f"partition_overlap must be non-negative, got {self.partition_overlap}")
+        if self.ba_direct_sparse_max_images <= _DIRECT_DENSE_MAX_IMAGES:
+            raise ValueError(
+                f"ba_direct_sparse_max_images must be more than {_DIRECT_DENSE_MAX_IMAGES}, "
+                f"got {self.ba_direct_sparse_max_images}"
+            )
+
 
 def incremental_mapper_options(config: MapperConfig) -> pycolmap.IncrementalMapperOptions:
     """pycolmap's ``IncrementalMapper`` options (initial pair, next images, filtering) from ``config``."""
@@ -245,6 +278,8 @@ def bundle_adjustment_options(
     options.refine_principal_point = config.ba_refine_principal_point
     options.refine_extra_params = config.ba_refine_extra_params
     options.print_summary = False
+    options.ceres.max_num_images_direct_dense_cpu_solver = _DIRECT_DENSE_MAX_IMAGES
+    options.ceres.max_num_images_direct_sparse_cpu_solver = config.ba_direct_sparse_max_images
     solver = options.ceres.solver_options
     # Ceres wants a real count; -1 means all cores.
     solver.num_threads = config.num_threads if config.num_threads > 0 else (os.cpu_count() or 1)

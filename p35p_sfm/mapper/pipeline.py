@@ -8,7 +8,9 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable, Collection, Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pycolmap
@@ -17,13 +19,20 @@ from ..errors import PipelineError
 from ..events import ModelFinished, ModelsJoined, Observer, notify
 from .bundle import adjust_local_bundle, refine_globally
 from .initial_pair import InitOutcome, initialize_model
-from .merge import join_models, linked_models
+from .merge import JoinResult, join_linked_models
 from .options import MapperConfig
 from .registration import register_image, revisit_focals
 from .session import MappingSession, image_not_of_database, read_keypoints
 from .uncertainty import focal_sigmas
 
 logger = logging.getLogger(__name__)
+
+#: Iterations of each adjustment in the global refinement of merged clusters: the clusters and
+#: their seams were adjusted already, so it starts near the optimum. At 600 images 15 gave the
+#: accuracy of 50 in under half the time; stopping at a relative cost decrease of 1e-5 instead
+#: (the refinements while a model grows) lost 30 % of the rotation accuracy on a 40-image strip
+#: (docs/log/partitioned-mapping.md).
+_MERGE_MAX_NUM_ITERATIONS = 15
 
 
 class _GrowthSchedule:
@@ -171,7 +180,7 @@ def run_mapper(
     cache_options = pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches)
     if names is not None:
         cache_options.image_names = names
-    cache, keypoints = _load_database(database_path, cache_options)
+    cache, keypoints = load_database(database_path, cache_options)
     logger.info("database %s: %d images, %d cameras", database_path, cache.num_images(), cache.num_cameras())
 
     def new_session(database_cache: pycolmap.DatabaseCache) -> MappingSession:
@@ -248,7 +257,7 @@ def _join_all(
     held_frame_ids: set[int],
     held_camera_ids: Collection[int],
 ) -> list[pycolmap.Reconstruction]:
-    """Join the models that verified matches link, largest first, until no join holds.
+    """Join the models that verified matches link (:func:`merge.join_linked_models`).
 
     Each joined model replaces the larger of its two (model 0 when it is ``continued`` from an
     existing model: the joined model keeps its place and frame) and is announced by
@@ -256,47 +265,131 @@ def _join_all(
     attempt is a :class:`ModelsJoined`. ``held_frame_ids`` (model 0's) and ``held_camera_ids``
     stay fixed.
     """
-    indexed = dict(enumerate(models))
-    graph = cache.correspondence_graph
-    tried: set[tuple[frozenset[int], frozenset[int]]] = set()
-    joined = True
-    while joined:
-        joined = False
-        order = sorted(indexed, key=lambda k: (k != 0 or not continued, -indexed[k].num_reg_images(), k))
-        linked = linked_models(indexed, graph)
-        for x, a in enumerate(order):
-            for b in order[x + 1 :]:
-                model_a, model_b = indexed[a], indexed[b]
-                key = (frozenset(model_a.reg_image_ids()), frozenset(model_b.reg_image_ids()))
-                if key in tried or (min(a, b), max(a, b)) not in linked:
-                    continue
-                tried.add(key)
-                result = join_models(
-                    model_a,
-                    model_b,
-                    cache,
-                    config,
-                    keypoints=keypoints,
-                    observers=observers,
-                    held_frame_ids=held_frame_ids & set(model_a.reg_frame_ids()),
-                    held_camera_ids=held_camera_ids,
-                )
-                notify(observers, ModelsJoined(result.model, (a, b), result.report.to_dict()))
-                if result.model is None:
-                    continue
-                rec = result.model
-                logger.info("models %d and %d joined into model %d", a, b, a)
-                _announce_model(rec, a, config, cache, image_dir, observers)
-                indexed[a] = rec
-                del indexed[b]
-                joined = True
-                break
-            if joined:
-                break
+
+    def attempted(a: int, b: int, result: JoinResult) -> None:
+        notify(observers, ModelsJoined(result.model, (a, b), result.report.to_dict()))
+        if result.model is not None:
+            _announce_model(result.model, a, config, cache, image_dir, observers)
+
+    indexed = join_linked_models(
+        dict(enumerate(models)),
+        cache,
+        config,
+        keypoints=keypoints,
+        observers=observers,
+        first_stays=continued,
+        held_frame_ids=held_frame_ids,
+        held_camera_ids=held_camera_ids,
+        on_attempt=attempted,
+    )
     return [indexed[k] for k in sorted(indexed)]
 
 
-def _load_database(
+@dataclass
+class MergeReport:
+    """How models mapped apart were merged (:func:`merge_models`; ``summary.json``'s ``partition``
+    entry): the joins (``{model, into, shared_images, inliers, scale}``; ``summary.json``'s
+    ``joined`` holds their whole :class:`JoinReport`), the models left
+    apart (``{model, reason}``) and the focal disagreements of images two models held."""
+
+    joined: list[dict[str, Any]] = field(default_factory=list)
+    apart: list[dict[str, Any]] = field(default_factory=list)
+    focal_disagreements: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain data (JSON)."""
+        return asdict(self)
+
+
+def merge_models(
+    database_path: Path,
+    models: Sequence[tuple[str, pycolmap.Reconstruction]],
+    config: MapperConfig,
+    observers: Sequence[Observer] = (),
+    image_dir: Path | None = None,
+) -> tuple[list[pycolmap.Reconstruction], MergeReport]:
+    """Named models of the database at ``database_path`` (partitioned mapping's clusters) merged
+    into as few as hold together.
+
+    The models are joined by :func:`merge.join_linked_models` with only their seams adjusted,
+    then each merged model gets one global refinement with our priors (:func:`refine_globally`,
+    each adjustment capped at ``_MERGE_MAX_NUM_ITERATIONS``: it starts near the optimum) and is announced with
+    :class:`ModelFinished` (σ_f as in :func:`run_mapper`). Returns the models, largest first, and
+    the :class:`MergeReport`. The input models are not modified.
+    """
+    options = pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches)
+    cache, keypoints = load_database(Path(database_path), options)
+    ordered = sorted(models, key=lambda named: (-named[1].num_reg_images(), named[0]))
+    names = [name for name, _ in ordered]
+    report = MergeReport()
+    last_failure: dict[int, str] = {}
+
+    def attempted(a: int, b: int, result: JoinResult) -> None:
+        notify(observers, ModelsJoined(result.model, (a, b), result.report.to_dict()))
+        if result.model is None:
+            last_failure[a] = f"not joined with {names[b]}: {result.report.reason}"
+            last_failure[b] = f"not joined with {names[a]}: {result.report.reason}"
+            return
+        joined = result.report
+        report.joined.append(
+            {
+                "model": names[b],
+                "into": names[a],
+                "shared_images": joined.num_shared_images,
+                "inliers": joined.num_inliers,
+                "scale": joined.sim3_scale,
+            }
+        )
+        for entry in result.report.focal_disagreements:
+            kept, other = (names[a], names[b]) if entry["kept_from"] == "a" else (names[b], names[a])
+            report.focal_disagreements.append({**entry, "kept_from": kept, "other": other})
+
+    indexed = join_linked_models(
+        {k: model for k, (_, model) in enumerate(ordered)},
+        cache,
+        config,
+        keypoints=keypoints,
+        observers=observers,
+        adjust="seam",
+        on_attempt=attempted,
+    )
+    if len(indexed) > 1:
+        for k in sorted(indexed):
+            reason = last_failure.get(k, "shares no images or verified matches with another model")
+            report.apart.append({"model": names[k], "reason": reason})
+    merged = sorted(indexed.values(), key=lambda m: -m.num_reg_images())
+    for index, rec in enumerate(merged):
+        session = MappingSession(cache, config, observers, keypoints)
+        session.begin_model(rec)
+        refine_globally(session, max_num_iterations=_MERGE_MAX_NUM_ITERATIONS)
+        session.end_model(discard=False)
+        _announce_model(rec, index, config, cache, image_dir, observers)
+    return merged, report
+
+
+def retry_images(
+    database_path: Path,
+    image_dir: Path | None,
+    config: MapperConfig,
+    models: Sequence[pycolmap.Reconstruction],
+    image_names: Collection[str],
+    observers: Sequence[Observer] = (),
+) -> tuple[list[pycolmap.Reconstruction], list[str]]:
+    """The named images (registered in none of ``models``) tried once more against the first
+    model: :func:`run_mapper` continuing it with them (those that do not register there may
+    start a model of their own). Returns the models, largest first, and the names registered.
+    """
+    if not image_names or not models:
+        return list(models), []
+    logger.info(
+        "%d unregistered image(s) tried against the model of %d images", len(image_names), models[0].num_reg_images()
+    )
+    grown = run_mapper(database_path, image_dir, config, observers, image_names=image_names, existing_model=models[0])
+    registered = {model.images[i].name for model in grown for i in model.reg_image_ids()}
+    return sorted([*grown, *models[1:]], key=lambda m: -m.num_reg_images()), sorted(registered & set(image_names))
+
+
+def load_database(
     database_path: Path, options: pycolmap.DatabaseCacheOptions
 ) -> tuple[pycolmap.DatabaseCache, dict[int, np.ndarray]]:
     """The database's cache and keypoints, after :func:`_check_database`.
