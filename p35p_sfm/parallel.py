@@ -505,7 +505,8 @@ def map_clusters(
 
     A cluster's models are kept in ``keep_dir/<name>-<key>/`` (:func:`map_cluster`); a cluster
     found there is read, not mapped again. Each task gets ``config.num_threads`` shared among the
-    workers (at least one thread). ``task`` replaces :func:`map_cluster` (for tests).
+    workers (at least one thread), and neither σ_f nor point colours (the merge's model gets
+    them). ``task`` replaces :func:`map_cluster` (for tests).
     """
     keep_dir = Path(keep_dir)
     keep_dir.mkdir(parents=True, exist_ok=True)
@@ -522,7 +523,8 @@ def map_clusters(
             missing.append(k)
     logger.info("%d cluster(s) kept, %d to map on Ray", len(clusters) - len(missing), len(missing))
     threads = max(1, (config.num_threads if config.num_threads > 0 else os.cpu_count() or 1) // parallel.workers)
-    task_config = replace(config, num_threads=threads)
+    # σ_f and point colours come from the merged model: a cluster's own would be thrown away.
+    task_config = replace(config, num_threads=threads, focal_uncertainty=False, extract_colors=False)
 
     def land(j: int, report: dict[str, Any]) -> None:
         cluster = clusters[missing[j]]
