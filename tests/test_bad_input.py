@@ -797,6 +797,9 @@ def test_every_output_goes_through_atomic_writes() -> None:
         ("matching.py", "index.write(path)"),  # a vocabulary in the scratch directory
         ("matching.py", "pairs_path.write_text("),  # scratch directory
         ("parallel.py", "shutil.copyfile(snapshot, database)"),  # a task's scratch database
+        # A cluster's models and cluster.json go into a scratch folder renamed into place whole.
+        ("parallel.py", '(scratch / "cluster.json").write_text('),
+        ("parallel.py", "model.write(scratch / "),
         ("pipeline.py", "shutil.copyfile(database_path, copy)"),  # the mapper's scratch database
         ("foreign_database.py", "pairs_path.write_text("),  # scratch directory
         ("cli.py", "tqdm.write("),  # a log line to stderr

@@ -85,6 +85,17 @@ def test_the_overlap_takes_the_strongest_links(strip_database) -> None:
             assert weight > 0
 
 
+def test_auto_partitions_only_above_its_threshold() -> None:
+    auto = MapperConfig(partition="auto")
+    threshold = auto.partition_auto_min_images
+    assert not parallel.partition_wanted(auto, threshold)
+    assert parallel.partition_wanted(auto, threshold + 1)
+    assert parallel.partition_wanted(MapperConfig(partition="on"), 2)
+    assert not parallel.partition_wanted(MapperConfig(partition="off"), 10 * threshold)
+    with pytest.raises(ValueError, match="partition must be one of"):
+        MapperConfig(partition="yes")
+
+
 # -- mapped on Ray and merged
 
 RAY = ParallelConfig(backend="ray", workers=2, max_retries=2)
