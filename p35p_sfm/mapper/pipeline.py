@@ -180,7 +180,7 @@ def run_mapper(
     cache_options = pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches)
     if names is not None:
         cache_options.image_names = names
-    cache, keypoints = load_database(database_path, cache_options)
+    cache, keypoints = _load_database(database_path, cache_options)
     logger.info("database %s: %d images, %d cameras", database_path, cache.num_images(), cache.num_cameras())
 
     def new_session(database_cache: pycolmap.DatabaseCache) -> MappingSession:
@@ -318,7 +318,7 @@ def merge_models(
     the :class:`MergeReport`. The input models are not modified.
     """
     options = pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches)
-    cache, keypoints = load_database(Path(database_path), options)
+    cache, keypoints = _load_database(Path(database_path), options)
     ordered = sorted(models, key=lambda named: (-named[1].num_reg_images(), named[0]))
     names = [name for name, _ in ordered]
     report = MergeReport()
@@ -389,7 +389,7 @@ def retry_images(
     return sorted([*grown, *models[1:]], key=lambda m: -m.num_reg_images()), sorted(registered & set(image_names))
 
 
-def load_database(
+def _load_database(
     database_path: Path, options: pycolmap.DatabaseCacheOptions
 ) -> tuple[pycolmap.DatabaseCache, dict[int, np.ndarray]]:
     """The database's cache and keypoints, after :func:`_check_database`.
