@@ -127,8 +127,8 @@ class MapperConfig:
     model_restart_share: float = 0.8
     # Partitioned mapping (p35p_sfm.partition): clusters mapped as tasks, merged along shared images
     partition: Partition = "off"  # "auto": partition above partition_auto_min_images images
-    # One process was faster or as fast (and more accurate) at 600 and 1200 images on 2 workers;
-    # above 2400 not measured (docs/log/partitioned-mapping.md).
+    # One process was faster or as fast at 600, 1200 and 2400 images on 2 workers; above 2400
+    # not measured (docs/log/partitioned-mapping.md).
     partition_auto_min_images: int = 2400
     partition_max_images: int = 300  # images of a cluster before it is grown by its overlap
     partition_overlap: int = 50  # images a cluster takes from each neighbouring cluster
