@@ -228,3 +228,4 @@ def test_clusters_sharing_no_images_are_not_merged_and_are_reported(tmp_path: Pa
     assert report.merge.joined == [], report
     assert sorted(entry["model"] for entry in report.merge.apart) == ["cluster-00/0", "cluster-01/0"], report
     assert all("shares no images or verified matches" in entry["reason"] for entry in report.merge.apart)
+    assert all(entry["holds"] == [entry["model"]] for entry in report.merge.apart)

@@ -12,9 +12,12 @@ one database may belong together. :func:`join_models` takes any two such models:
    error is a distance relative to the point's depth, so no threshold depends on the models'
    arbitrary scales: :func:`estimate_model_alignment`), which needs ``join_min_inliers`` inliers
    holding a share of the matches;
-3. one model of both: the second's frames and points moved by the Sim(3), the corresponding
-   points merged, then the global refinement of the mapper (track completion and merging by
-   pycolmap's triangulator, retriangulation, adjustments with our intrinsics priors, filtering);
+3. one model of both: the second's frames and points moved by the Sim(3) (an image both hold
+   keeps the pose and focal of the model where it observes more points; differing focal lengths
+   are reported), the corresponding points merged, then the global refinement of the mapper
+   (track completion and merging by pycolmap's triangulator, retriangulation, adjustments with
+   our intrinsics priors, filtering), or only the seam's adjustment (``adjust="seam"``:
+   partitioned mapping's clusters, adjusted together afterwards);
 4. kept only if no image lost its registration or fell below ``abs_pose_min_num_inliers``
    observations (unless it had fewer before), ``join_min_inliers`` points are still seen from
    both models (a wrong Sim(3) leaves the models side by side, each fitting itself), and the
@@ -324,7 +327,7 @@ def _assemble(
     B's, and the focal disagreements of the images both hold.
 
     A frame both models hold takes its pose and cameras from the model where its images observe
-    more points (A's on a tie); B's observations of 2D points A already observes are left out
+    more points (A's on a tie, and for frames the session holds); B's observations of 2D points A already observes are left out
     (the track merging joins what belongs together).
     """
     rec = session.reconstruction
@@ -333,8 +336,11 @@ def _assemble(
     frames_b = set(model_b.reg_frame_ids())
     disagreements: list[dict[str, Any]] = []
     for frame_id in sorted(frames_a | frames_b):
+        # A held frame (of A) keeps its pose whatever B says.
         from_b = frame_id not in frames_a or (
-            frame_id in frames_b and _support(model_b, frame_id) > _support(model_a, frame_id)
+            frame_id in frames_b
+            and frame_id not in session.held_frame_ids
+            and _support(model_b, frame_id) > _support(model_a, frame_id)
         )
         if frame_id in frames_a and frame_id in frames_b:
             min_change = session.config.focal_revisit_min_change

@@ -289,8 +289,9 @@ def _join_all(
 class MergeReport:
     """How models mapped apart were merged (:func:`merge_models`; ``summary.json``'s ``partition``
     entry): the joins (``{model, into, shared_images, inliers, scale}``; ``summary.json``'s
-    ``joined`` holds their whole :class:`JoinReport`), the models left
-    apart (``{model, reason}``) and the focal disagreements of images two models held."""
+    ``joined`` holds their whole :class:`JoinReport`), the models left apart (``{model, holds,
+    reason}``: named after the first input model they hold), and the focal disagreements of
+    images two models held."""
 
     joined: list[dict[str, Any]] = field(default_factory=list)
     apart: list[dict[str, Any]] = field(default_factory=list)
@@ -313,8 +314,8 @@ def merge_models(
 
     The models are joined by :func:`merge.join_linked_models` with only their seams adjusted,
     then each merged model gets one global refinement with our priors (:func:`refine_globally`,
-    each adjustment capped at ``_MERGE_MAX_NUM_ITERATIONS``: it starts near the optimum) and is announced with
-    :class:`ModelFinished` (σ_f as in :func:`run_mapper`). Returns the models, largest first, and
+    each adjustment capped at ``_MERGE_MAX_NUM_ITERATIONS``: it starts near the optimum) and is
+    announced with :class:`ModelFinished` (σ_f as in :func:`run_mapper`). Returns the models, largest first, and
     the :class:`MergeReport`. The input models are not modified.
     """
     options = pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches)
@@ -323,6 +324,7 @@ def merge_models(
     names = [name for name, _ in ordered]
     report = MergeReport()
     last_failure: dict[int, str] = {}
+    members = {k: [name] for k, name in enumerate(names)}  # the input models each model holds
 
     def attempted(a: int, b: int, result: JoinResult) -> None:
         notify(observers, ModelsJoined(result.model, (a, b), result.report.to_dict()))
@@ -330,6 +332,7 @@ def merge_models(
             last_failure[a] = f"not joined with {names[b]}: {result.report.reason}"
             last_failure[b] = f"not joined with {names[a]}: {result.report.reason}"
             return
+        members[a] += members.pop(b)
         joined = result.report
         report.joined.append(
             {
@@ -356,7 +359,7 @@ def merge_models(
     if len(indexed) > 1:
         for k in sorted(indexed):
             reason = last_failure.get(k, "shares no images or verified matches with another model")
-            report.apart.append({"model": names[k], "reason": reason})
+            report.apart.append({"model": names[k], "holds": members[k], "reason": reason})
     merged = sorted(indexed.values(), key=lambda m: -m.num_reg_images())
     for index, rec in enumerate(merged):
         session = MappingSession(cache, config, observers, keypoints)
