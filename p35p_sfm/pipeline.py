@@ -4,6 +4,8 @@ Steps: features → matching → mapper → outputs. Output layout of ``OUT_DIR`
 
     database.db              features, matches, two-view geometries (reused by later runs)
     sparse/<k>/              COLMAP binary model k (largest first) and its points.ply
+    clusters/<name>-<key>/   partitioned mapping (``mapper.partition``): each cluster's models,
+                             kept so that a rerun maps only the clusters missing
     summary.json             images registered, per-image focal and inliers, timings per stage
 
 Every model, point cloud and report is written under a temporary name, and ``sparse/``
@@ -18,7 +20,7 @@ import logging
 import shutil
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +33,13 @@ from .export import write_model_set
 from .features import Progress, holds_keypoints_only, keypoint_counts, list_images
 from .io import atomic_outputs, json_text, recover_interrupted
 from .mapper import FocalReport, run_mapper
-from .parallel import extract_features_parallel, match_features_parallel, ray_session
+from .parallel import (
+    extract_features_parallel,
+    map_partitioned,
+    match_features_parallel,
+    partition_wanted,
+    ray_session,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -91,6 +99,7 @@ class ReconstructionSummary:
     #: The images no model held, tried once more against a joined model (its index, which, which registered).
     retried: list[dict[str, Any]] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+    partition: dict[str, Any] | None = None  # partitioned mapping's clusters and merge (PartitionReport)
 
     @property
     def num_registered(self) -> int:
@@ -174,7 +183,7 @@ def reconstruct(
 
     log = RegistrationLog()
     start = time.perf_counter()
-    models = run_mapper(database_path, image_dir, config.mapper, [log, *observers])
+    models, partition = _map(database_path, image_dir, output_dir, config, len(names), [log, *observers])
     timings["mapping"] = time.perf_counter() - start
     if not models:
         raise PipelineError(
@@ -193,6 +202,7 @@ def reconstruct(
         joined=log.joins,
         retried=log.retried,
         timings=timings,
+        partition=partition,
     )
     # The models and their summary replace the previous ones together.
     with atomic_outputs() as outputs:
@@ -200,6 +210,26 @@ def reconstruct(
         timings["writing"] = time.perf_counter() - start
         outputs.path(output_dir / "summary.json").write_text(json_text(summary.to_json()))
     return summary
+
+
+def _map(
+    database_path: Path,
+    image_dir: Path,
+    output_dir: Path,
+    config: Config,
+    num_images: int,
+    observers: Sequence[Observer],
+) -> tuple[list[pycolmap.Reconstruction], dict[str, Any] | None]:
+    """The models of the database, in one process or partitioned (``mapper.partition``), and the
+    partition's report (None in one process)."""
+    if not partition_wanted(config.mapper, num_images):
+        return run_mapper(database_path, image_dir, config.mapper, observers), None
+    # The clusters run on Ray whatever parallel.backend says: a session started here ends here.
+    with ray_session(replace(config.parallel, backend="ray")):
+        models, report = map_partitioned(
+            database_path, image_dir, config.mapper, config.parallel, output_dir / "clusters", observers
+        )
+    return models, report.to_json()
 
 
 def _extract_and_match(
@@ -247,6 +277,28 @@ def _has_features(database_path: Path, output_dir: Path) -> bool:
         return False
 
 
+def _partition_lines(partition: dict[str, Any]) -> list[str]:
+    """The partitioned mapping's account: clusters, what was left apart, focal disagreements."""
+    clusters = partition["clusters"]
+    lines = [
+        f"partitioned: {len(clusters)} clusters ("
+        + ", ".join(f"{c['name']} {'+'.join(map(str, c['models'])) or 'failed'}" for c in clusters)
+        + f"), {len(partition['merge']['joined'])} joined"
+    ]
+    lines += [f"  left apart: {entry['model']} ({entry['reason']})" for entry in partition["merge"]["apart"]]
+    if partition["failed"]:
+        lines.append(
+            f"  failed: {', '.join(partition['failed'])}; {len(partition['recovered'])} of their "
+            f"{len(partition['retried'])} images registered against the merged model"
+        )
+    for d in partition["merge"]["focal_disagreements"]:
+        lines.append(
+            f"  focal of {d['image']}: {d['focal_kept']:.1f} ({d['kept_from']}) kept, "
+            f"{d['focal_other']:.1f} ({d['other']}) differs by {100 * d['relative']:.1f} %"
+        )
+    return lines
+
+
 def format_summary(summary: ReconstructionSummary) -> str:
     """A one-screen account of a reconstruction."""
     lines = [
@@ -286,6 +338,8 @@ def format_summary(summary: ReconstructionSummary) -> str:
             f"images no model held, tried again against model {retry['model']}: "
             f"{len(retry['registered'])} of {len(retry['tried'])} registered"
         )
+    if summary.partition:
+        lines.extend(_partition_lines(summary.partition))
     if summary.unregistered:
         lines.append(f"not registered: {', '.join(summary.unregistered)}")
     if summary.skipped:

@@ -8,7 +8,9 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable, Collection, Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pycolmap
@@ -17,13 +19,20 @@ from ..errors import PipelineError
 from ..events import ModelFinished, ModelsJoined, Observer, UnregisteredRetried, notify
 from .bundle import adjust_local_bundle, refine_globally
 from .initial_pair import InitOutcome, initialize_model
-from .merge import join_models, linked_models
+from .merge import JoinResult, join_linked_models
 from .options import MapperConfig
 from .registration import RegistrationResult, register_image, register_image_structure_less, revisit_focals
 from .session import MappingSession, image_not_of_database, read_keypoints
 from .uncertainty import focal_sigmas
 
 logger = logging.getLogger(__name__)
+
+#: Iterations of each adjustment in the global refinement of merged clusters: the clusters and
+#: their seams were adjusted already, so it starts near the optimum. At 600 images 15 gave the
+#: accuracy of 50 in under half the time; stopping at a relative cost decrease of 1e-5 instead
+#: (the refinements while a model grows) lost 30 % of the rotation accuracy on a 40-image strip
+#: (docs/log/partitioned-mapping.md).
+_MERGE_MAX_NUM_ITERATIONS = 15
 
 
 class _GrowthSchedule:
@@ -275,44 +284,25 @@ def _join_all(
         The models left by their build index, and the indices of those that are joined models
         (not yet announced by :class:`ModelFinished`).
     """
-    indexed = dict(enumerate(models))
-    graph = cache.correspondence_graph
-    tried: set[tuple[frozenset[int], frozenset[int]]] = set()
     joined_keys: set[int] = set()
-    joined = True
-    while joined:
-        joined = False
-        order = sorted(indexed, key=lambda k: (k != 0 or not continued, -indexed[k].num_reg_images(), k))
-        linked = linked_models(indexed, graph)
-        for x, a in enumerate(order):
-            for b in order[x + 1 :]:
-                model_a, model_b = indexed[a], indexed[b]
-                key = (frozenset(model_a.reg_image_ids()), frozenset(model_b.reg_image_ids()))
-                if key in tried or (min(a, b), max(a, b)) not in linked:
-                    continue
-                tried.add(key)
-                result = join_models(
-                    model_a,
-                    model_b,
-                    cache,
-                    config,
-                    keypoints=keypoints,
-                    observers=observers,
-                    held_frame_ids=held_frame_ids & set(model_a.reg_frame_ids()),
-                    held_camera_ids=held_camera_ids,
-                )
-                notify(observers, ModelsJoined(result.model, (a, b), result.report.to_dict()))
-                if result.model is None:
-                    continue
-                logger.info("models %d and %d joined into model %d", a, b, a)
-                indexed[a] = result.model
-                del indexed[b]
-                joined_keys.discard(b)
-                joined_keys.add(a)
-                joined = True
-                break
-            if joined:
-                break
+
+    def attempted(a: int, b: int, result: JoinResult) -> None:
+        notify(observers, ModelsJoined(result.model, (a, b), result.report.to_dict()))
+        if result.model is not None:
+            joined_keys.discard(b)
+            joined_keys.add(a)
+
+    indexed = join_linked_models(
+        dict(enumerate(models)),
+        cache,
+        config,
+        keypoints=keypoints,
+        observers=observers,
+        first_stays=continued,
+        held_frame_ids=held_frame_ids,
+        held_camera_ids=held_camera_ids,
+        on_attempt=attempted,
+    )
     return indexed, joined_keys
 
 
@@ -343,6 +333,113 @@ def _register_unregistered(
     registered = sorted(rec.images[i].name for i in set(rec.reg_image_ids()) - before)
     logger.info("%d of %d unregistered image(s) registered into joined model %d", len(registered), len(left), key)
     notify(session.observers, UnregisteredRetried(rec, key, tuple(sorted(left)), tuple(registered)))
+
+
+@dataclass
+class MergeReport:
+    """How models mapped apart were merged (:func:`merge_models`; ``summary.json``'s ``partition``
+    entry): the joins (``{model, into, shared_images, inliers, scale}``; ``summary.json``'s
+    ``joined`` holds their whole :class:`JoinReport`), the models left apart (``{model, holds,
+    reason}``: named after the first input model they hold), and the focal disagreements of
+    images two models held."""
+
+    joined: list[dict[str, Any]] = field(default_factory=list)
+    apart: list[dict[str, Any]] = field(default_factory=list)
+    focal_disagreements: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain data (JSON)."""
+        return asdict(self)
+
+
+def merge_models(
+    database_path: Path,
+    models: Sequence[tuple[str, pycolmap.Reconstruction]],
+    config: MapperConfig,
+    observers: Sequence[Observer] = (),
+    image_dir: Path | None = None,
+) -> tuple[list[pycolmap.Reconstruction], MergeReport]:
+    """Named models of the database at ``database_path`` (partitioned mapping's clusters) merged
+    into as few as hold together.
+
+    The models are joined by :func:`merge.join_linked_models` with only their seams adjusted,
+    then each merged model gets one global refinement with our priors (:func:`refine_globally`,
+    each adjustment capped at ``_MERGE_MAX_NUM_ITERATIONS``: it starts near the optimum) and is
+    announced with :class:`ModelFinished` (σ_f as in :func:`run_mapper`). Returns the models, largest first, and
+    the :class:`MergeReport`. The input models are not modified.
+    """
+    options = pycolmap.DatabaseCacheOptions(min_num_matches=config.min_num_matches)
+    cache, keypoints = _load_database(Path(database_path), options)
+    ordered = sorted(models, key=lambda named: (-named[1].num_reg_images(), named[0]))
+    names = [name for name, _ in ordered]
+    report = MergeReport()
+    last_failure: dict[int, str] = {}
+    members = {k: [name] for k, name in enumerate(names)}  # the input models each model holds
+
+    def attempted(a: int, b: int, result: JoinResult) -> None:
+        notify(observers, ModelsJoined(result.model, (a, b), result.report.to_dict()))
+        if result.model is None:
+            last_failure[a] = f"not joined with {names[b]}: {result.report.reason}"
+            last_failure[b] = f"not joined with {names[a]}: {result.report.reason}"
+            return
+        members[a] += members.pop(b)
+        joined = result.report
+        report.joined.append(
+            {
+                "model": names[b],
+                "into": names[a],
+                "shared_images": joined.num_shared_images,
+                "inliers": joined.num_inliers,
+                "scale": joined.sim3_scale,
+            }
+        )
+        for entry in result.report.focal_disagreements:
+            kept, other = (names[a], names[b]) if entry["kept_from"] == "a" else (names[b], names[a])
+            report.focal_disagreements.append({**entry, "kept_from": kept, "other": other})
+
+    indexed = join_linked_models(
+        {k: model for k, (_, model) in enumerate(ordered)},
+        cache,
+        config,
+        keypoints=keypoints,
+        observers=observers,
+        adjust="seam",
+        on_attempt=attempted,
+    )
+    if len(indexed) > 1:
+        for k in sorted(indexed):
+            reason = last_failure.get(k, "shares no images or verified matches with another model")
+            report.apart.append({"model": names[k], "holds": members[k], "reason": reason})
+    merged = sorted(indexed.values(), key=lambda m: -m.num_reg_images())
+    for index, rec in enumerate(merged):
+        session = MappingSession(cache, config, observers, keypoints)
+        session.begin_model(rec)
+        refine_globally(session, max_num_iterations=_MERGE_MAX_NUM_ITERATIONS)
+        session.end_model(discard=False)
+        _announce_model(rec, index, config, cache, image_dir, observers)
+    return merged, report
+
+
+def retry_images(
+    database_path: Path,
+    image_dir: Path | None,
+    config: MapperConfig,
+    models: Sequence[pycolmap.Reconstruction],
+    image_names: Collection[str],
+    observers: Sequence[Observer] = (),
+) -> tuple[list[pycolmap.Reconstruction], list[str]]:
+    """The named images (registered in none of ``models``) tried once more against the first
+    model: :func:`run_mapper` continuing it with them (those that do not register there may
+    start a model of their own). Returns the models, largest first, and the names registered.
+    """
+    if not image_names or not models:
+        return list(models), []
+    logger.info(
+        "%d unregistered image(s) tried against the model of %d images", len(image_names), models[0].num_reg_images()
+    )
+    grown = run_mapper(database_path, image_dir, config, observers, image_names=image_names, existing_model=models[0])
+    registered = {model.images[i].name for model in grown for i in model.reg_image_ids()}
+    return sorted([*grown, *models[1:]], key=lambda m: -m.num_reg_images()), sorted(registered & set(image_names))
 
 
 def _load_database(
