@@ -99,20 +99,9 @@ class CrossObservations:
 
     def __getitem__(self, rows: slice | np.ndarray) -> CrossObservations:
         """The observations of ``rows`` (a slice or a boolean mask), with all the poses."""
-        arrays = {
-            name: getattr(self, name)[rows]
-            for name in (
-                "in_b",
-                "image_ids",
-                "point2D_idxs",
-                "point3D_ids",
-                "xyz",
-                "centres",
-                "directions",
-                "focal_lengths",
-            )
-        }
-        return CrossObservations(**arrays, poses=self.poses)
+        return dataclasses.replace(
+            self, **{f.name: getattr(self, f.name)[rows] for f in dataclasses.fields(self) if f.name != "poses"}
+        )
 
 
 @dataclass(frozen=True)

@@ -268,27 +268,34 @@ def register_image(session: MappingSession, image_id: int, *, estimate_focal: bo
 
     rec.frames[image.frame_id].set_cam_from_world(image.camera_id, cam_from_world)
     session.observation_manager.register_frame(image.frame_id)
-    if math.isfinite(result.focal_sigma_ratio) or result.estimator == "p35p":
+    _continue_tracks(session, image_id, point2D_idxs[inlier_mask], point3D_ids[inlier_mask])
+    session.mapper.triangulate_image(session.triangulation_options, image_id)
+    _record_registration(session, result, f"{result.estimator}, {result.num_inliers}/{len(inlier_mask)} inliers")
+    return result
+
+
+def _record_registration(session: MappingSession, result: RegistrationResult, described: str) -> None:
+    """The bookkeeping of a registered image (its pose, tracks and new points in the model): σ_f / f
+    of an estimated focal for the weak-focal hold and the revisits (re-estimated from scratch next
+    time), :class:`ImageRegistered`, and one log line (``described``: how it registered)."""
+    rec = session.reconstruction
+    image_id = result.image_id
+    if math.isfinite(result.focal_sigma_ratio) or result.estimator in ("p35p", "structure-less"):
         session.focal_sigma_ratio[image_id] = (
             result.focal_sigma_ratio if math.isfinite(result.focal_sigma_ratio) else math.inf
         )
-    session.focal_evidence.pop(image_id, None)  # a new registration: re-estimated next time
-    _continue_tracks(session, image_id, point2D_idxs[inlier_mask], point3D_ids[inlier_mask])
-    session.mapper.triangulate_image(session.triangulation_options, image_id)
+    session.focal_evidence.pop(image_id, None)
     result.registered = True
     notify_registered(session, result)
     logger.info(
-        "registered %s (%s, %d/%d inliers, focal %.1f ± %.1f %%): %d images, %d points",
-        image.name,
-        result.estimator,
-        result.num_inliers,
-        len(inlier_mask),
+        "registered %s (%s, focal %.1f ± %.1f %%): %d images, %d points",
+        rec.images[image_id].name,
+        described,
         result.focal_length,
         100 * result.focal_sigma_ratio,
         rec.num_reg_images(),
         rec.num_points3D(),
     )
-    return result
 
 
 def register_image_structure_less(session: MappingSession, image_id: int) -> RegistrationResult:
@@ -342,25 +349,13 @@ def register_image_structure_less(session: MappingSession, image_id: int) -> Reg
     session.mapper.triangulate_image(session.triangulation_options, image_id)
     _, point3D_ids, points2D = observations(image)
     points3D = points3D_xyz(rec, point3D_ids)
-    result.registered = True
     result.num_correspondences = result.num_inliers = len(point3D_ids)
     result.points2D, result.points3D = points2D, points3D
     result.inlier_mask = np.ones(len(point3D_ids), dtype=bool)
     result.focal_length = camera.mean_focal_length()
     # On the points it continued and triangulated: weak (held) until a revisit where they are few.
     result.focal_sigma_ratio = _focal_sigma_ratio_of(camera, points2D, points3D, image.cam_from_world())
-    session.focal_sigma_ratio[image_id] = result.focal_sigma_ratio
-    session.focal_evidence.pop(image_id, None)
-    notify_registered(session, result)
-    logger.info(
-        "registered %s (structure-less, %d observations, focal %.1f ± %.1f %%): %d images, %d points",
-        image.name,
-        result.num_inliers,
-        result.focal_length,
-        100 * result.focal_sigma_ratio,
-        rec.num_reg_images(),
-        rec.num_points3D(),
-    )
+    _record_registration(session, result, f"structure-less, {result.num_inliers} observations")
     return result
 
 
