@@ -152,6 +152,17 @@ def _errors(model_dir: Path, truth) -> dict[str, float]:
     }
 
 
+def _sigma_coverage(summary: dict, truth) -> dict[str, int]:
+    """How many images of the largest model state a σ_f within which (3 σ_f) their focal error
+    lies, of those with a σ_f (``summary.json``)."""
+    truth_focal = {image.name: image.camera.focal_length for image in truth.images.values()}
+    stated = (
+        [i for i in summary["models"][0]["images"] if i.get("focal_sigma") is not None] if summary["models"] else []
+    )
+    covered = sum(abs(i["focal_length"] - truth_focal[i["name"]]) <= 3 * i["focal_sigma"] for i in stated)
+    return {"focal_sigma_covered": covered, "focal_sigma_count": len(stated)}
+
+
 def _estimate(tasks: list[float], images: list[int], serial: float, n: int, overlap: int, workers: int) -> float:
     """Mapping seconds on ``workers`` (an estimate, not a measurement): the serial part measured
     (Ray, partition, merge, retry) plus one cluster of ``n / workers`` images and its overlap
@@ -172,6 +183,8 @@ def bench_mapping_size(
     images.mkdir(parents=True, exist_ok=True)
     database = scene / "database.db"
     truth = synthesize_strip_database(database, num_images=n, seed=seed)
+    _fresh_dir(scene / "truth")
+    truth.write(scene / "truth")  # for later looks at the models
     python = sys.executable
     cli = str(Path(python).parent / "p35p-sfm")
     common = ["export.write_ply=false", "mapper.extract_colors=false", "mapper.num_threads=2", *ours_set]
@@ -193,7 +206,7 @@ def bench_mapping_size(
             summary = json.loads((work / "out" / "summary.json").read_text())
             models = [m["num_registered"] for m in summary["models"]]
             largest = work / "out" / "sparse" / "0"
-            extra = {"mapping_only_seconds": summary["timings"]["mapping"]}
+            extra = {"mapping_only_seconds": summary["timings"]["mapping"], **_sigma_coverage(summary, truth)}
             partition = summary.get("partition")
             if partition:
                 tasks = [c["seconds"] for c in partition["clusters"]]
@@ -457,6 +470,31 @@ def bench_size(
     return records
 
 
+def print_mapping_table(records: list[dict]) -> None:
+    """The ``--mapping-only`` records of one size as a table, times also as ratios to ``ours``."""
+    ours = next((r for r in records if r["variant"] == "ours"), None)
+    print(
+        "| images | variant | mapping s (× ours) | CPU s (× ours) | largest model | rotation ° | centre % | focal % | σ_f covers |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in records:
+        stage = r["stages"]["mapping"]
+        ratio = {
+            k: f" ({stage[k] / ours['stages']['mapping'][k]:.2f}×)" if ours else "" for k in ("seconds", "cpu_seconds")
+        }
+        errors = [
+            f"{r[f'{name}_median'] * scale:.2f} ({r[f'{name}_max'] * scale:.2f})" if f"{name}_median" in r else "–"
+            for name, scale in (("rotation_deg", 1), ("centre", 100), ("focal", 100))
+        ]
+        covers = f"{r['focal_sigma_covered']}/{r['focal_sigma_count']}" if "focal_sigma_count" in r else "–"
+        print(
+            f"| {r['num_images']} | {r['variant']} | {stage['seconds']:.1f}{ratio['seconds']} | "
+            f"{stage['cpu_seconds']:.1f}{ratio['cpu_seconds']} | {100 * r['largest_share']:.1f} % | "
+            + " | ".join(errors)
+            + f" | {covers} |"
+        )
+
+
 def _load(out: Path) -> list[dict]:
     path = out / "results.json"
     return json.loads(path.read_text()) if path.exists() else []
@@ -510,7 +548,9 @@ def main() -> None:
     if args.mapping_only:
         variants = args.variants if args.variants != parser.get_default("variants") else MAPPING_VARIANTS
         for n in args.sizes:
-            bench_mapping_size(n, variants, args.out, args.seed, args.ours_set, args.cluster_images)
+            print_mapping_table(
+                bench_mapping_size(n, variants, args.out, args.seed, args.ours_set, args.cluster_images)
+            )
     elif not args.fit_only:
         for n in args.sizes:
             bench_size(n, args.variants, args.out, args.seed, args.width, args.height, args.ours_set, args.rounds)

@@ -201,3 +201,27 @@ def test_focal_bounds_hold_in_the_adjustment(tmp_path: Path) -> None:
     assert bounded.cameras[longest].focal_length == pytest.approx(upper, rel=1e-9)  # the data push it there
     free = adjust(dataclasses.replace(config, ba_priors=False))  # no bounds: it goes where the data say
     assert free.cameras[longest].focal_length == pytest.approx(true_focals[longest], rel=0.01)
+
+
+def test_tiled_focal_sigmas_match_the_whole_models(tmp_path: Path) -> None:
+    """A model cut into covisibility tiles states each focal's σ_f as its whole problem does:
+    never less (a tile holds less data), and within a few per cent when the tiles are large
+    against the reach of the images' links (each strip image sees its 8 nearest)."""
+    from p35p_sfm.mapper.uncertainty import focal_sigmas
+    from p35p_sfm.synthetic import synthesize_strip_database
+
+    database = tmp_path / "strip.db"
+    synthesize_strip_database(database, num_images=96, seed=2)
+    config = MapperConfig(focal_uncertainty=False, seed=2)
+    model = run_mapper(database, None, config)[0]
+    assert model.num_reg_images() >= 90
+    whole = focal_sigmas(model, config)
+    tiled = focal_sigmas(model, dataclasses.replace(config, focal_sigma_tile_images=48, focal_sigma_tile_overlap=20))
+    assert whole.keys() == tiled.keys() == {model.images[i].camera_id for i in model.reg_image_ids()}
+    ratios = np.array([tiled[c] / whole[c] for c in whole])
+    print(f"tiled / whole σ_f: median {np.median(ratios):.4f}, min {ratios.min():.4f}, max {ratios.max():.4f}")
+    assert ratios.min() >= 0.999
+    assert np.median(ratios) <= 1.02 and ratios.max() <= 1.1
+    # A model too small to tile is computed whole.
+    untiled = focal_sigmas(model, dataclasses.replace(config, focal_sigma_tile_images=model.num_reg_images()))
+    assert untiled == pytest.approx(whole, rel=1e-6)

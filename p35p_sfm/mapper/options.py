@@ -116,6 +116,8 @@ class MapperConfig:
     focal_uncertainty: bool = True  # σ_f per camera from the final global adjustment
     focal_sigma_flag_ratio: float = 0.02  # images with σ_f / f above this are flagged as poorly determined
     focal_sigma_principal_point: float = 0.01  # σ of the principal point in σ_f (share of max(w, h)); 0: exact
+    focal_sigma_tile_images: int = 300  # larger models get σ_f tile by tile, tiles of this many images ...
+    focal_sigma_tile_overlap: int = 50  # ... grown by this many images of each neighbouring tile
     # Filtering
     filter_max_reproj_error: float = 4.0  # pixels
     filter_min_tri_angle: float = 1.5  # degrees
@@ -217,6 +219,11 @@ class MapperConfig:
             )
         if self.seed < 0:
             raise ValueError("seed must be non-negative")
+        if self.focal_sigma_tile_images < 2 or self.focal_sigma_tile_overlap < 0:
+            raise ValueError(
+                "focal_sigma_tile_images must be at least 2 and focal_sigma_tile_overlap non-negative, got "
+                f"{self.focal_sigma_tile_images} and {self.focal_sigma_tile_overlap}"
+            )
 
     def _check_partition(self) -> None:
         """The partitioned mapping's keys, and the solver choice its large models meet."""

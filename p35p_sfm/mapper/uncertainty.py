@@ -23,6 +23,14 @@ narrow field of view, is then part of the stated uncertainty.
 Every refined focal also has a prior of relative σ 100 % in that problem: a focal the images
 leave open (a narrow view of a flat, distant wall: focal against depth) then has σ_f ≈ f
 instead of making the whole covariance undefined.
+
+The covariance is dense in the poses, so its cost grows with the cube of the images (8.5 s at
+1200). A model of more than ``focal_sigma_tile_images`` images is cut into tiles of its
+covisibility graph (:func:`partition.partition_view_graph`: METIS, each tile grown by
+``focal_sigma_tile_overlap`` neighbouring images) and each tile's core gets the σ_f of the tile's
+own problem: a focal is fixed by its image's points and near neighbours, and the neighbours
+beyond the tile add little (at 1200 images, tiles of 300 + 50 gave 1.000–1.009× the whole
+model's σ_f; never less, since a tile holds less data).
 """
 
 from __future__ import annotations
@@ -37,6 +45,7 @@ import numpy as np
 import pyceres
 import pycolmap
 
+from ..partition import ViewGraph, partition_view_graph
 from .observations import point_positions, reprojection_errors
 from .options import MapperConfig, bundle_adjustment_options
 from .priors import PriorReport, add_intrinsics_priors, intrinsics_prior
@@ -144,13 +153,76 @@ def focal_sigmas(
     *,
     constant_image_ids: set[int] | frozenset[int] = frozenset(),
 ) -> dict[int, float]:
-    """σ_f (pixels) of every camera the final adjustment refines, by camera id.
+    """σ_f (pixels) of every camera the final adjustment refines, by camera id; tile by tile for
+    a model of more than ``config.focal_sigma_tile_images`` estimated images (module docstring).
 
     ``constant_image_ids``: images whose pose and camera are held fixed (``register``: the
     model's images), so the σ_f of the others is conditional on them. Cameras the problem
     holds constant, or whose covariance cannot be computed (rank-deficient problem), have
     no entry.
     """
+    # Held poses are not in the covariance: only the images it estimates count for its cost.
+    if len(set(rec.reg_image_ids()) - constant_image_ids) > config.focal_sigma_tile_images:
+        return _tiled_focal_sigmas(rec, config, database_cache, frozenset(constant_image_ids))
+    return _whole_focal_sigmas(rec, config, database_cache, frozenset(constant_image_ids))
+
+
+def _tiled_focal_sigmas(
+    rec: pycolmap.Reconstruction,
+    config: MapperConfig,
+    database_cache: pycolmap.DatabaseCache | None,
+    constant_image_ids: frozenset[int],
+) -> dict[int, float]:
+    """:func:`focal_sigmas` tile by tile (module docstring). A camera whose images lie in several
+    tiles' cores gets the σ_f of the tile holding most of them: an upper bound."""
+    reg_image_ids = sorted(rec.reg_image_ids())
+    tiles = partition_view_graph(
+        _covisibility_graph(rec, reg_image_ids), config.focal_sigma_tile_images, config.focal_sigma_tile_overlap
+    )
+    by_name = {rec.images[i].name: i for i in reg_image_ids}
+    sigmas: dict[int, float] = {}
+    support: dict[int, int] = {}
+    for tile in tiles:
+        members = {by_name[name] for name in tile.images}
+        if {by_name[name] for name in tile.core} <= constant_image_ids:
+            continue  # nothing of its core is estimated
+        sub = pycolmap.Reconstruction(rec)
+        for image_id in reg_image_ids:
+            if image_id not in members:
+                sub.deregister_frame(sub.images[image_id].frame_id)
+        tile_sigmas = _whole_focal_sigmas(sub, config, database_cache, constant_image_ids & members)
+        core_cameras = [rec.images[by_name[name]].camera_id for name in tile.core]
+        for camera_id in set(core_cameras) & tile_sigmas.keys():
+            count = core_cameras.count(camera_id)
+            if count > support.get(camera_id, 0):
+                sigmas[camera_id], support[camera_id] = tile_sigmas[camera_id], count
+    return sigmas
+
+
+def _covisibility_graph(rec: pycolmap.Reconstruction, image_ids: list[int]) -> ViewGraph:
+    """The registered images ``image_ids`` and, per pair of them, the 3D points both observe."""
+    index = {image_id: k for k, image_id in enumerate(image_ids)}
+    by_length: dict[int, list[list[int]]] = {}
+    for point in rec.points3D.values():
+        track = sorted({index[element.image_id] for element in point.track.elements})
+        by_length.setdefault(len(track), []).append(track)
+    n = len(image_ids)
+    codes = [np.empty(0, np.int64)]
+    for length, tracks in by_length.items():  # the pairs of all tracks of one length at once
+        rows = np.asarray(tracks, dtype=np.int64)
+        first, second = np.triu_indices(length, 1)
+        codes.append((rows[:, first] * n + rows[:, second]).ravel())
+    pairs, counts = np.unique(np.concatenate(codes), return_counts=True)
+    return ViewGraph([rec.images[i].name for i in image_ids], np.stack([pairs // n, pairs % n], axis=1), counts)
+
+
+def _whole_focal_sigmas(
+    rec: pycolmap.Reconstruction,
+    config: MapperConfig,
+    database_cache: pycolmap.DatabaseCache | None,
+    constant_image_ids: frozenset[int],
+) -> dict[int, float]:
+    """:func:`focal_sigmas` from the covariance of the whole model's problem."""
     reg_image_ids = list(rec.reg_image_ids())
     if len(reg_image_ids) < 2:
         return {}
