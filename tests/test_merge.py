@@ -296,3 +296,36 @@ def test_link_without_three_3d3d_correspondences_is_joined_by_registering_an_ima
     report = join.report
     assert report["joined"], report["reason"]
     assert report["num_correspondences"] < 3 and report["num_2d3d_inliers"] >= config.join_min_inliers
+
+
+def test_the_overlap_is_posed_from_the_model_that_sees_it_better_as_a_whole(unsplit) -> None:
+    """The images both models hold take pose and camera from one model, the one whose images
+    observe more points there, even an image the other sees better: a frame's pose must fit the
+    points its observations keep, and the better-seen model's points come first (frame by frame,
+    on partitioned mapping's 2400-image strip, a frame posed from B among A's points lost its
+    observations in the seam's adjustment and a cluster of 350 images was left apart)."""
+    database, _ = unsplit
+    (whole,), _ = _map(database)
+    order = sorted(whole.reg_image_ids(), key=lambda i: whole.images[i].projection_center()[0])
+    half = len(order) // 2
+    shared = order[half : half + 6]
+    model_a = _part(whole, set(order[: half + 6]))
+    model_b = _part(whole, set(order[half:]))
+    # A sees half the points of the shared images but one, which B sees half of and whose focal
+    # B has 10 % too long.
+    strong_in_a = shared[2]
+    for model, image_ids in ((model_a, [i for i in shared if i != strong_in_a]), (model_b, [strong_in_a])):
+        for image_id in image_ids:
+            observed = [k for k, point in enumerate(model.images[image_id].points2D) if point.has_point3D()]
+            for k in observed[: len(observed) // 2]:
+                model.delete_observation(image_id, k)
+    camera_id = whole.images[strong_in_a].camera_id
+    model_b.cameras[camera_id].focal_length = 1.1 * whole.cameras[camera_id].focal_length
+
+    result = join_models(model_a, model_b, _cache(database), CONFIG, adjust="seam")
+    assert result.report.joined, result.report.reason
+    (entry,) = result.report.focal_disagreements
+    assert entry["image"] == whole.images[strong_in_a].name and entry["kept_from"] == "b"
+    assert result.model.num_reg_images() == NUM_IMAGES
+    for image_id in shared:  # each keeps what the better-seen model observed of it
+        assert result.model.images[image_id].num_points3D >= 0.9 * model_b.images[image_id].num_points3D

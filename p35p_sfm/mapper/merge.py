@@ -154,7 +154,7 @@ class JoinReport:
     num_registered: int = 0  # images registered in the joined model
     num_points3D: int = 0
     # Images both models hold whose focal lengths differ by more than focal_revisit_min_change:
-    # {image, kept_from ("a"/"b": where the image observes more points), focal_kept, focal_other,
+    # {image, kept_from ("a"/"b": the model whose overlap observes more points), focal_kept, focal_other,
     # relative}; the adjustment goes on from the kept one.
     focal_disagreements: tuple[dict[str, Any], ...] = ()
 
@@ -617,27 +617,34 @@ def _assemble(
     model_a: pycolmap.Reconstruction,
     model_b: pycolmap.Reconstruction,
     a_from_b: pycolmap.Sim3d,
+    inlier_pairs: Collection[tuple[int, int]] = (),
 ) -> tuple[dict[int, int], dict[int, int], list[dict[str, Any]]]:
     """Fill the session's (empty, loaded) model with A and the moved B: new point ids of A's and
     B's, and the focal disagreements of the images both hold.
 
-    A frame both models hold takes its pose and cameras from the model where its images observe
-    more points (A's on a tie, and for frames the session holds); B's observations of 2D points A already observes are left out
-    (the track merging joins what belongs together).
+    The frames both models hold take their poses and cameras from the model whose images observe
+    more points in them (A's on a tie, and whenever the session holds one of them), and that
+    model's points come first. One model for the whole overlap, not the better of the two frame
+    by frame: a frame's pose must fit the points its observations keep, and over a long overlap
+    the Sim(3) does not fit the other model's poses to a pixel (a frame posed from B among A's
+    points lost every observation in the seam's adjustment). A point of the second model that
+    observes a 2D point the first's already observes is the same point where the two are a
+    Sim(3) inlier pair (``inlier_pairs``: ids of A's and B's): its other observations join the
+    first's track. Otherwise the observations taken already are left out.
     """
     rec = session.reconstruction
     manager = session.observation_manager
     frames_a = set(model_a.reg_frame_ids())
     frames_b = set(model_b.reg_frame_ids())
     disagreements: list[dict[str, Any]] = []
+    shared = frames_a & frames_b
+    # A held frame (of A) keeps its pose whatever B says.
+    b_first = not shared & session.held_frame_ids and sum(_support(model_b, f) for f in shared) > sum(
+        _support(model_a, f) for f in shared
+    )
     for frame_id in sorted(frames_a | frames_b):
-        # A held frame (of A) keeps its pose whatever B says.
-        from_b = frame_id not in frames_a or (
-            frame_id in frames_b
-            and frame_id not in session.held_frame_ids
-            and _support(model_b, frame_id) > _support(model_a, frame_id)
-        )
-        if frame_id in frames_a and frame_id in frames_b:
+        from_b = frame_id not in frames_a or (frame_id in shared and b_first)
+        if frame_id in shared:
             min_change = session.config.focal_revisit_min_change
             disagreements += _focal_disagreements(model_a, model_b, frame_id, "b" if from_b else "a", min_change)
         if from_b:
@@ -646,20 +653,35 @@ def _assemble(
         else:
             _copy_pose(rec, model_a, frame_id, model_a.frames[frame_id].rig_from_world)
         manager.register_frame(frame_id)
-    taken: set[tuple[int, int]] = set()
+    pairs = {(b, a) for a, b in inlier_pairs} if b_first else set(inlier_pairs)  # (first's id, second's id)
+    claimed: dict[tuple[int, int], int] = {}  # 2D point → the new point observing it
+    first_ids: dict[int, int] = {}  # new point id → the first model's
     new_ids: list[dict[int, int]] = [{}, {}]
-    matrix = a_from_b.matrix()
-    for index, (model, transform) in enumerate(((model_a, None), (model_b, matrix))):
+    order = ((1, model_b, a_from_b.matrix()), (0, model_a, None))
+    for step, (index, model, transform) in enumerate(order if b_first else order[::-1]):
         for point3D_id, point in model.points3D.items():
-            elements = [
-                (e.image_id, e.point2D_idx) for e in point.track.elements if (e.image_id, e.point2D_idx) not in taken
-            ]
-            if len(elements) < 2:
+            elements = [(e.image_id, e.point2D_idx) for e in point.track.elements]
+            free = [element for element in elements if element not in claimed]
+            same = [claimed[e] for e in elements if e in claimed and (first_ids[claimed[e]], point3D_id) in pairs]
+            if same:
+                target = max(set(same), key=same.count)
+                images = {e.image_id for e in rec.points3D[target].track.elements}
+                for image_id, point2D_idx in free:
+                    if image_id not in images:
+                        manager.add_observation(target, pycolmap.TrackElement(image_id, point2D_idx))
+                        claimed[(image_id, point2D_idx)] = target
+                        images.add(image_id)
+                new_ids[index][point3D_id] = target
                 continue
-            taken.update(elements)
+            if len(free) < 2:
+                continue
             xyz = point.xyz if transform is None else transform[:, :3] @ point.xyz + transform[:, 3]
-            track = pycolmap.Track([pycolmap.TrackElement(i, j) for i, j in elements])
-            new_ids[index][point3D_id] = manager.add_point3D(xyz, track, point.color)
+            track = pycolmap.Track([pycolmap.TrackElement(i, j) for i, j in free])
+            new_id = manager.add_point3D(xyz, track, point.color)
+            claimed.update(dict.fromkeys(free, new_id))
+            new_ids[index][point3D_id] = new_id
+            if step == 0:
+                first_ids[new_id] = point3D_id
     return new_ids[0], new_ids[1], disagreements
 
 
@@ -678,7 +700,7 @@ def _merge_corresponding(
     for row in np.flatnonzero(inliers):
         a = ids_a.get(int(correspondences.point3D_ids_a[row]))
         b = ids_b.get(int(correspondences.point3D_ids_b[row]))
-        if a is None or b is None or a in merged or b in merged or a not in points3D or b not in points3D:
+        if a is None or b is None or a == b or a in merged or b in merged or a not in points3D or b not in points3D:
             continue
         merged.add(manager.merge_points3D(a, b))
         merged.update((a, b))
@@ -843,7 +865,11 @@ def _join_into(
     points' tracks, merge the 3D-3D inlier pairs and adjust it (:func:`join_models`' ``adjust``);
     the focal disagreements go to ``found`` (what the alignment measured)."""
     rec = session.reconstruction
-    ids_a, ids_b, disagreements = _assemble(session, model_a, model_b, alignment.a_from_b)
+    rows = np.flatnonzero(alignment.inliers)
+    inlier_pairs = set(
+        zip(correspondences.point3D_ids_a[rows].tolist(), correspondences.point3D_ids_b[rows].tolist(), strict=True)
+    )
+    ids_a, ids_b, disagreements = _assemble(session, model_a, model_b, alignment.a_from_b, inlier_pairs)
     found["focal_disagreements"] = tuple(disagreements)
     # Observations first: merging changes the points' ids. Not for a seam's adjustment: those of
     # the models' interiors would stay where the Sim(3) put them (the global refinement that
