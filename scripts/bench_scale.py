@@ -19,7 +19,9 @@ embedded Ray, 2 workers of one thread each), ``stock-hierarchical`` (``pycolmap.
 2 threads). Each record has the share of images in the largest model, the rotation / centre /
 focal errors of that model against the truth (medians and maxima, after a Sim(3) on the camera
 centres), the peak memory of the largest single process beside the process tree's, and for the
-partitioned run the per-cluster task times with an estimate for 8 and 32 workers (``_estimate``).
+partitioned run the per-cluster task times with an estimate for 8 and 32 workers (``_estimate``),
+and how many of our images' σ_f cover their focal error (3 σ_f). A table follows each size. The
+database and its truth stay in ``OUT/scene<N>/``; ``--reuse-scenes`` maps them again.
 
     .venv/bin/python scripts/bench_scale.py --mapping-only --sizes 300 --out build/bench_partition
 
@@ -173,18 +175,26 @@ def _estimate(tasks: list[float], images: list[int], serial: float, n: int, over
 
 
 def bench_mapping_size(
-    n: int, variants: list[str], out: Path, seed: int, ours_set: list[str], cluster: int
+    n: int, variants: list[str], out: Path, seed: int, ours_set: list[str], cluster: int, reuse: bool = False
 ) -> list[dict]:
-    """The ``--mapping-only`` comparison on one strip database of ``n`` images (module docstring)."""
+    """The ``--mapping-only`` comparison on one strip database of ``n`` images (module docstring);
+    ``reuse``: the database and truth a previous run wrote for the same size and seed."""
+    import pycolmap
+
     from p35p_sfm.synthetic import synthesize_strip_database
 
     scene = out / f"scene{n}"
     images = scene / "images"  # empty: the database holds keypoints only, nothing reads pictures
     images.mkdir(parents=True, exist_ok=True)
     database = scene / "database.db"
-    truth = synthesize_strip_database(database, num_images=n, seed=seed)
-    _fresh_dir(scene / "truth")
-    truth.write(scene / "truth")  # for later looks at the models
+    written = {"num_images": n, "seed": seed}
+    if reuse and (scene / "scene.json").is_file() and json.loads((scene / "scene.json").read_text()) == written:
+        truth = pycolmap.Reconstruction(scene / "truth")
+    else:
+        truth = synthesize_strip_database(database, num_images=n, seed=seed)
+        _fresh_dir(scene / "truth")
+        truth.write(scene / "truth")  # for --reuse-scenes and later looks at the models
+        (scene / "scene.json").write_text(json.dumps(written))
     python = sys.executable
     cli = str(Path(python).parent / "p35p-sfm")
     common = ["export.write_ply=false", "mapper.extract_colors=false", "mapper.num_threads=2", *ours_set]
@@ -541,6 +551,12 @@ def main() -> None:
     parser.add_argument(
         "--cluster-images", type=int, default=300, help="--mapping-only: images per cluster, ours and hierarchical"
     )
+    parser.add_argument(
+        "--reuse-scenes",
+        action="store_true",
+        help="--mapping-only: map the databases an earlier run wrote under OUT for the same size and seed "
+        "(writing the 2400-image one takes ~18 minutes)",
+    )
     args = parser.parse_args()
     if args.rounds < 1:
         parser.error(f"--rounds must be at least 1, got {args.rounds}")
@@ -548,9 +564,10 @@ def main() -> None:
     if args.mapping_only:
         variants = args.variants if args.variants != parser.get_default("variants") else MAPPING_VARIANTS
         for n in args.sizes:
-            print_mapping_table(
-                bench_mapping_size(n, variants, args.out, args.seed, args.ours_set, args.cluster_images)
+            records = bench_mapping_size(
+                n, variants, args.out, args.seed, args.ours_set, args.cluster_images, args.reuse_scenes
             )
+            print_mapping_table(records)
     elif not args.fit_only:
         for n in args.sizes:
             bench_size(n, args.variants, args.out, args.seed, args.width, args.height, args.ours_set, args.rounds)
