@@ -107,6 +107,36 @@ def test_triangulated_plane_at_half_outliers_follows_the_oracle(tilt_deg: tuple[
     assert ours >= oracle - 0.03 * trials
 
 
+def _narrow_view(seed: int, noise_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """48 matches of a distant view (focal 17 000 px at 3072 × 2048, a field of 10°), 40 true
+    ones with ``noise_px`` of noise and 8 wrong: a narrow crop of a photo resampled to full
+    size, as fountain-far's distant views in a thin database (docs/log/foreign-databases.md)."""
+    rng = np.random.default_rng(seed)
+    width, height, focal = 3072, 2048, 17000.0
+    pixels = rng.uniform([0, 0], [width, height], size=(48, 2))
+    depth = 10.0 + rng.uniform(-1.0, 1.0, size=48)
+    points3D = np.column_stack(
+        [(pixels[:, 0] - width / 2) / focal * depth, (pixels[:, 1] - height / 2) / focal * depth, depth]
+    )
+    points2D = pixels + rng.normal(scale=noise_px, size=pixels.shape)
+    points2D[rng.choice(48, 8, replace=False)] = rng.uniform([0, 0], [width, height], size=(8, 2))
+    return points2D, points3D
+
+
+def test_local_optimisation_is_not_gated_on_the_acceptance_threshold() -> None:
+    # At 4 px of noise and an 8 px threshold the true pose has ~35 of the 40 true matches
+    # within it, but a 4-point sample of a 10° field is ill-conditioned: its model counts
+    # fewer. With the local optimisation run only once a sample reached min_num_inliers (30),
+    # 23 of these 40 views found a pose; run from kMinRefineInliers (6), 36.
+    trials, found = 40, 0
+    for seed in range(trials):
+        points2D, points3D = _narrow_view(seed, noise_px=4.0)
+        options = RansacOptions(min_num_inliers=30, seed=seed, min_focal=307.2, max_focal=30720.0)
+        estimate = estimate_pose_focal(points2D, points3D, (1536.0, 1024.0), max_error=8.0, options=options)
+        found += estimate is not None and estimate.num_inliers >= 30
+    assert found >= 32, f"{found} of {trials} narrow views found a pose with 30 inliers"
+
+
 def test_seed_makes_runs_reproducible() -> None:
     problem = make_pose_focal_problem(np.random.default_rng(1), 150, outlier_ratio=0.5, noise_px=1.0)
     runs = [

@@ -374,7 +374,11 @@ struct RansacResult {
 
 RansacResult run_lo_ransac(PoseFocalEstimator& estimator, const RansacOptions& options) {
   const int n = estimator.num_points();
-  const int lo_min_inliers = std::max(options.min_num_inliers, kMinRefineInliers);
+  // Local optimisation from the first model LM can refine, not from min_num_inliers: a
+  // minimal sample's model counts fewer inliers than the model those inliers give (noisy,
+  // ill-conditioned 4-point samples of a narrow field of view), so gating LO on the
+  // acceptance threshold rejected images whose optimised model would pass it.
+  const int lo_min_inliers = kMinRefineInliers;
   std::mt19937_64 rng(options.seed);
   std::vector<CameraPoseFocal> models;
   models.reserve(10);
