@@ -127,7 +127,8 @@ def test_local_optimisation_is_not_gated_on_the_acceptance_threshold() -> None:
     # At 4 px of noise and an 8 px threshold the true pose has ~35 of the 40 true matches
     # within it, but a 4-point sample of a 10° field is ill-conditioned: its model counts
     # fewer. With the local optimisation run only once a sample reached min_num_inliers (30),
-    # 23 of these 40 views found a pose; run from kMinRefineInliers (6), 36.
+    # 23 of these 40 views found a pose; with a best model short of it optimised when the
+    # search ends, 39.
     trials, found = 40, 0
     for seed in range(trials):
         points2D, points3D = _narrow_view(seed, noise_px=4.0)

@@ -374,11 +374,7 @@ struct RansacResult {
 
 RansacResult run_lo_ransac(PoseFocalEstimator& estimator, const RansacOptions& options) {
   const int n = estimator.num_points();
-  // Local optimisation from the first model LM can refine, not from min_num_inliers: a
-  // minimal sample's model counts fewer inliers than the model those inliers give (noisy,
-  // ill-conditioned 4-point samples of a narrow field of view), so gating LO on the
-  // acceptance threshold rejected images whose optimised model would pass it.
-  const int lo_min_inliers = kMinRefineInliers;
+  const int lo_min_inliers = std::max(options.min_num_inliers, kMinRefineInliers);
   std::mt19937_64 rng(options.seed);
   std::vector<CameraPoseFocal> models;
   models.reserve(10);
@@ -405,6 +401,13 @@ RansacResult run_lo_ransac(PoseFocalEstimator& estimator, const RansacOptions& o
       required = required_iterations(best.num_inliers, n, options);
     }
   }
+  // A best model short of min_num_inliers was never optimised: a minimal sample's model can
+  // count fewer inliers than the model those inliers give (noisy, ill-conditioned 4-point
+  // samples of a narrow field of view), so it is judged after LO, as every accepted model is.
+  // Only here, after the search: optimised earlier, its inflated count would end the search
+  // before a better sample is drawn.
+  if (options.local_optimization && !best_is_optimized && best.num_inliers >= kMinRefineInliers)
+    estimator.refine_model(kLocalOptimization, estimator.tau2(), &best);
   return result;
 }
 
