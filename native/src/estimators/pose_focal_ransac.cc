@@ -401,6 +401,13 @@ RansacResult run_lo_ransac(PoseFocalEstimator& estimator, const RansacOptions& o
       required = required_iterations(best.num_inliers, n, options);
     }
   }
+  // A best model short of min_num_inliers was never optimised: a minimal sample's model can
+  // count fewer inliers than the model those inliers give (noisy, ill-conditioned 4-point
+  // samples of a narrow field of view), so it is judged after LO, as every accepted model is.
+  // Only here, after the search: optimised earlier, its inflated count would end the search
+  // before a better sample is drawn.
+  if (options.local_optimization && !best_is_optimized && best.num_inliers >= kMinRefineInliers)
+    estimator.refine_model(kLocalOptimization, estimator.tau2(), &best);
   return result;
 }
 
