@@ -339,8 +339,10 @@ def register_image_structure_less(session: MappingSession, image_id: int) -> Reg
         return result
     config = session.config
     if camera.has_bogus_params(config.min_focal_ratio, config.max_focal_ratio, config.max_extra_param):
-        # The refinement ran off (a negative or huge focal): undone now rather than filtered later.
-        result.reason = f"structure-less: implausible focal {camera.mean_focal_length():.1f}"
+        # The refinement ran off (a focal out of its bounds, or a distortion past max_extra_param):
+        # undone now rather than filtered later.
+        params = ", ".join(f"{value:.4g}" for value in camera.params)
+        result.reason = f"structure-less: implausible intrinsics ({camera.params_info}: {params})"
         session.structure_less_failed.add(attempt)
         session.observation_manager.deregister_frame(image.frame_id)
         camera.params = saved_params
