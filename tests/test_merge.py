@@ -14,7 +14,7 @@ from p35p_sfm.evaluate import evaluate_model
 from p35p_sfm.events import ModelsJoined
 from p35p_sfm.io import json_text
 from p35p_sfm.mapper import MapperConfig, join_models, run_mapper
-from p35p_sfm.mapper.merge import estimate_model_alignment, find_model_correspondences
+from p35p_sfm.mapper.merge import _support, estimate_model_alignment, find_model_correspondences
 from p35p_sfm.pipeline import ReconstructionSummary, RegistrationLog
 from p35p_sfm.synthetic import synthesize_scene_database, synthesize_strip_database
 
@@ -298,34 +298,30 @@ def test_link_without_three_3d3d_correspondences_is_joined_by_registering_an_ima
     assert report["num_correspondences"] < 3 and report["num_2d3d_inliers"] >= config.join_min_inliers
 
 
-def test_the_overlap_is_posed_from_the_model_that_sees_it_better_as_a_whole(unsplit) -> None:
-    """The images both models hold take pose and camera from one model, the one whose images
-    observe more points there, even an image the other sees better: a frame's pose must fit the
-    points its observations keep, and the better-seen model's points come first (frame by frame,
-    on partitioned mapping's 2400-image strip, a frame posed from B among A's points lost its
-    observations in the seam's adjustment and a cluster of 350 images was left apart)."""
+def test_an_image_the_join_leaves_without_support_is_dropped_not_the_join(unsplit) -> None:
+    """One shared image whose pose B has wrong (B sees it better, so the join takes B's pose)
+    keeps too few observations in the joined model: it is taken out of it and reported, and
+    the join holds; before, the whole join was refused (a cluster of 350 left apart on a
+    2400-image strip). The image can then be registered again (the mapper retries it)."""
     database, _ = unsplit
     (whole,), _ = _map(database)
     order = sorted(whole.reg_image_ids(), key=lambda i: whole.images[i].projection_center()[0])
     half = len(order) // 2
-    shared = order[half : half + 6]
-    model_a = _part(whole, set(order[: half + 6]))
+    model_a = _part(whole, set(order[: half + 4]))
     model_b = _part(whole, set(order[half:]))
-    # A sees half the points of the shared images but one, which B sees half of and whose focal
-    # B has 10 % too long.
-    strong_in_a = shared[2]
-    for model, image_ids in ((model_a, [i for i in shared if i != strong_in_a]), (model_b, [strong_in_a])):
-        for image_id in image_ids:
-            observed = [k for k, point in enumerate(model.images[image_id].points2D) if point.has_point3D()]
-            for k in observed[: len(observed) // 2]:
-                model.delete_observation(image_id, k)
-    camera_id = whole.images[strong_in_a].camera_id
-    model_b.cameras[camera_id].focal_length = 1.1 * whole.cameras[camera_id].focal_length
+    wrong = order[half + 1]
+    observed = [k for k, point in enumerate(model_a.images[wrong].points2D) if point.has_point3D()]
+    for k in observed[: len(observed) // 2]:
+        model_a.delete_observation(wrong, k)
+    frame_id = model_b.images[wrong].frame_id  # B's pose turned by 143°: a wrong registration
+    turn = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([0.0, 2.5, 0.0])), np.zeros(3))
+    model_b.frames[frame_id].rig_from_world = turn * model_b.frames[frame_id].rig_from_world
+    assert model_b.compute_mean_reprojection_error() > 0 and _support(model_b, frame_id) > _support(model_a, frame_id)
 
     result = join_models(model_a, model_b, _cache(database), CONFIG, adjust="seam")
     assert result.report.joined, result.report.reason
-    (entry,) = result.report.focal_disagreements
-    assert entry["image"] == whole.images[strong_in_a].name and entry["kept_from"] == "b"
-    assert result.model.num_reg_images() == NUM_IMAGES
-    for image_id in shared:  # each keeps what the better-seen model observed of it
-        assert result.model.images[image_id].num_points3D >= 0.9 * model_b.images[image_id].num_points3D
+    assert result.report.dropped_images == (whole.images[wrong].name,)
+    assert result.model.num_reg_images() == NUM_IMAGES - 1
+    assert not result.model.images[wrong].has_pose
+    against_whole = evaluate_model(result.model, whole).summary()
+    assert against_whole["rotation_error_deg_max"] < 0.2

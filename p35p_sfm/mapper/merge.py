@@ -50,6 +50,12 @@ from .session import MappingSession, image_not_of_database
 
 logger = logging.getLogger(__name__)
 
+#: A join may leave this share of the smaller model's images (at least one) without support:
+#: they are dropped and registered again, not a reason to refuse it (on a 2400-image strip one
+#: image of a seam, posed from the cluster that saw it better among the other's points, kept 18
+#: observations and a cluster of 350 stayed apart). A wrong Sim(3) leaves many.
+_MAX_DROPPED_SHARE = 0.02
+
 #: A 3D-3D correspondence is a Sim(3) inlier when the points lie within this share of their depth
 #: (distance to the camera that matched them) apart, in both models' scales.
 _MAX_RELATIVE_ERROR = 0.05
@@ -154,9 +160,12 @@ class JoinReport:
     num_registered: int = 0  # images registered in the joined model
     num_points3D: int = 0
     # Images both models hold whose focal lengths differ by more than focal_revisit_min_change:
-    # {image, kept_from ("a"/"b": the model whose overlap observes more points), focal_kept, focal_other,
+    # {image, kept_from ("a"/"b": where the image observes more points), focal_kept, focal_other,
     # relative}; the adjustment goes on from the kept one.
     focal_disagreements: tuple[dict[str, Any], ...] = ()
+    # Images the joined model left without support (registration lost, or fewer observations
+    # than they need), taken out of it so that they can be registered again.
+    dropped_images: tuple[str, ...] = ()
 
     def to_dict(self) -> dict:
         """Plain data (JSON)."""
@@ -617,34 +626,27 @@ def _assemble(
     model_a: pycolmap.Reconstruction,
     model_b: pycolmap.Reconstruction,
     a_from_b: pycolmap.Sim3d,
-    inlier_pairs: Collection[tuple[int, int]] = (),
 ) -> tuple[dict[int, int], dict[int, int], list[dict[str, Any]]]:
     """Fill the session's (empty, loaded) model with A and the moved B: new point ids of A's and
     B's, and the focal disagreements of the images both hold.
 
-    The frames both models hold take their poses and cameras from the model whose images observe
-    more points in them (A's on a tie, and whenever the session holds one of them), and that
-    model's points come first. One model for the whole overlap, not the better of the two frame
-    by frame: a frame's pose must fit the points its observations keep, and over a long overlap
-    the Sim(3) does not fit the other model's poses to a pixel (a frame posed from B among A's
-    points lost every observation in the seam's adjustment). A point of the second model that
-    observes a 2D point the first's already observes is the same point where the two are a
-    Sim(3) inlier pair (``inlier_pairs``: ids of A's and B's): its other observations join the
-    first's track. Otherwise the observations taken already are left out.
+    A frame both models hold takes its pose and cameras from the model where its images observe
+    more points (A's on a tie, and for frames the session holds); B's observations of 2D points A already observes are left out
+    (the track merging joins what belongs together).
     """
     rec = session.reconstruction
     manager = session.observation_manager
     frames_a = set(model_a.reg_frame_ids())
     frames_b = set(model_b.reg_frame_ids())
     disagreements: list[dict[str, Any]] = []
-    shared = frames_a & frames_b
-    # A held frame (of A) keeps its pose whatever B says.
-    b_first = not shared & session.held_frame_ids and sum(_support(model_b, f) for f in shared) > sum(
-        _support(model_a, f) for f in shared
-    )
     for frame_id in sorted(frames_a | frames_b):
-        from_b = frame_id not in frames_a or (frame_id in shared and b_first)
-        if frame_id in shared:
+        # A held frame (of A) keeps its pose whatever B says.
+        from_b = frame_id not in frames_a or (
+            frame_id in frames_b
+            and frame_id not in session.held_frame_ids
+            and _support(model_b, frame_id) > _support(model_a, frame_id)
+        )
+        if frame_id in frames_a and frame_id in frames_b:
             min_change = session.config.focal_revisit_min_change
             disagreements += _focal_disagreements(model_a, model_b, frame_id, "b" if from_b else "a", min_change)
         if from_b:
@@ -653,35 +655,20 @@ def _assemble(
         else:
             _copy_pose(rec, model_a, frame_id, model_a.frames[frame_id].rig_from_world)
         manager.register_frame(frame_id)
-    pairs = {(b, a) for a, b in inlier_pairs} if b_first else set(inlier_pairs)  # (first's id, second's id)
-    claimed: dict[tuple[int, int], int] = {}  # 2D point → the new point observing it
-    first_ids: dict[int, int] = {}  # new point id → the first model's
+    taken: set[tuple[int, int]] = set()
     new_ids: list[dict[int, int]] = [{}, {}]
-    order = ((1, model_b, a_from_b.matrix()), (0, model_a, None))
-    for step, (index, model, transform) in enumerate(order if b_first else order[::-1]):
+    matrix = a_from_b.matrix()
+    for index, (model, transform) in enumerate(((model_a, None), (model_b, matrix))):
         for point3D_id, point in model.points3D.items():
-            elements = [(e.image_id, e.point2D_idx) for e in point.track.elements]
-            free = [element for element in elements if element not in claimed]
-            same = [claimed[e] for e in elements if e in claimed and (first_ids[claimed[e]], point3D_id) in pairs]
-            if same:
-                target = max(set(same), key=same.count)
-                images = {e.image_id for e in rec.points3D[target].track.elements}
-                for image_id, point2D_idx in free:
-                    if image_id not in images:
-                        manager.add_observation(target, pycolmap.TrackElement(image_id, point2D_idx))
-                        claimed[(image_id, point2D_idx)] = target
-                        images.add(image_id)
-                new_ids[index][point3D_id] = target
+            elements = [
+                (e.image_id, e.point2D_idx) for e in point.track.elements if (e.image_id, e.point2D_idx) not in taken
+            ]
+            if len(elements) < 2:
                 continue
-            if len(free) < 2:
-                continue
+            taken.update(elements)
             xyz = point.xyz if transform is None else transform[:, :3] @ point.xyz + transform[:, 3]
-            track = pycolmap.Track([pycolmap.TrackElement(i, j) for i, j in free])
-            new_id = manager.add_point3D(xyz, track, point.color)
-            claimed.update(dict.fromkeys(free, new_id))
-            new_ids[index][point3D_id] = new_id
-            if step == 0:
-                first_ids[new_id] = point3D_id
+            track = pycolmap.Track([pycolmap.TrackElement(i, j) for i, j in elements])
+            new_ids[index][point3D_id] = manager.add_point3D(xyz, track, point.color)
     return new_ids[0], new_ids[1], disagreements
 
 
@@ -700,7 +687,7 @@ def _merge_corresponding(
     for row in np.flatnonzero(inliers):
         a = ids_a.get(int(correspondences.point3D_ids_a[row]))
         b = ids_b.get(int(correspondences.point3D_ids_b[row]))
-        if a is None or b is None or a == b or a in merged or b in merged or a not in points3D or b not in points3D:
+        if a is None or b is None or a in merged or b in merged or a not in points3D or b not in points3D:
             continue
         merged.add(manager.merge_points3D(a, b))
         merged.update((a, b))
@@ -839,6 +826,16 @@ def join_models(
         "num_registered": rec.num_reg_images(),
         "num_points3D": rec.num_points3D(),
     }
+    weak = _images_left_weak(rec, model_a, model_b, config)
+    if len(weak) > max(1, int(_MAX_DROPPED_SHARE * min(sizes))):
+        return apart(f"{len(weak)} image(s) left without support: " + ", ".join(weak.values()), **found)
+    for image_id in weak:
+        if rec.exists_image(image_id) and rec.images[image_id].has_pose:
+            rec.deregister_frame(rec.images[image_id].frame_id)
+    if weak:
+        logger.info("dropped from the joined model, to be registered again: %s", ", ".join(weak.values()))
+        found |= {"num_registered": rec.num_reg_images(), "num_points3D": rec.num_points3D()}
+    found["dropped_images"] = tuple(weak.values())
     reason = _worse_than_apart(rec, model_a, model_b, config, max(errors))
     if reason:
         return apart(reason, **found)
@@ -865,11 +862,7 @@ def _join_into(
     points' tracks, merge the 3D-3D inlier pairs and adjust it (:func:`join_models`' ``adjust``);
     the focal disagreements go to ``found`` (what the alignment measured)."""
     rec = session.reconstruction
-    rows = np.flatnonzero(alignment.inliers)
-    inlier_pairs = set(
-        zip(correspondences.point3D_ids_a[rows].tolist(), correspondences.point3D_ids_b[rows].tolist(), strict=True)
-    )
-    ids_a, ids_b, disagreements = _assemble(session, model_a, model_b, alignment.a_from_b, inlier_pairs)
+    ids_a, ids_b, disagreements = _assemble(session, model_a, model_b, alignment.a_from_b)
     found["focal_disagreements"] = tuple(disagreements)
     # Observations first: merging changes the points' ids. Not for a seam's adjustment: those of
     # the models' interiors would stay where the Sim(3) put them (the global refinement that
@@ -975,6 +968,24 @@ def join_linked_models(
     return indexed
 
 
+def _images_left_weak(
+    rec: pycolmap.Reconstruction,
+    model_a: pycolmap.Reconstruction,
+    model_b: pycolmap.Reconstruction,
+    config: MapperConfig,
+) -> dict[int, str]:
+    """Images of either model that the joined ``rec`` no longer registers, or in which they keep
+    fewer observations than ``abs_pose_min_num_inliers`` (or than they had): by id, their names."""
+    before = _observation_counts(model_b) | _observation_counts(model_a)
+    registered = set(rec.reg_image_ids())
+    threshold = config.abs_pose_min_num_inliers
+    return {
+        image_id: (model_a.images[image_id] if image_id in model_a.images else model_b.images[image_id]).name
+        for image_id, count in sorted(before.items())
+        if image_id not in registered or rec.images[image_id].num_points3D < min(count, threshold)
+    }
+
+
 def _worse_than_apart(
     rec: pycolmap.Reconstruction,
     model_a: pycolmap.Reconstruction,
@@ -982,19 +993,8 @@ def _worse_than_apart(
     config: MapperConfig,
     own_error: float,
 ) -> str:
-    """Why the joined model ``rec`` is worse than the two apart ("" if it is not)."""
-    before = _observation_counts(model_b) | _observation_counts(model_a)
-    registered = set(rec.reg_image_ids())
-    lost = sorted(set(before) - registered)
-    if lost:
-        return f"{len(lost)} image(s) lost their registration: " + ", ".join(
-            (model_a.images[i] if i in model_a.images else model_b.images[i]).name for i in lost
-        )
-    threshold = config.abs_pose_min_num_inliers
-    for image_id, count in sorted(before.items()):
-        after = rec.images[image_id].num_points3D
-        if after < min(count, threshold):
-            return f"image {rec.images[image_id].name!r} keeps {after} observations (< {min(count, threshold)})"
+    """Why the joined model ``rec`` (its weak images dropped) is worse than the two apart ("" if
+    it is not): too few points seen from both, or a larger reprojection error."""
     images_b = set(model_b.reg_image_ids()) - set(model_a.reg_image_ids())
     across = sum(
         1 for point in rec.points3D.values() if len({e.image_id in images_b for e in point.track.elements}) == 2
