@@ -14,7 +14,7 @@ from p35p_sfm.evaluate import evaluate_model
 from p35p_sfm.events import ModelsJoined
 from p35p_sfm.io import json_text
 from p35p_sfm.mapper import MapperConfig, join_models, run_mapper
-from p35p_sfm.mapper.merge import _support, estimate_model_alignment, find_model_correspondences
+from p35p_sfm.mapper.merge import estimate_model_alignment, find_model_correspondences
 from p35p_sfm.pipeline import ReconstructionSummary, RegistrationLog
 from p35p_sfm.synthetic import synthesize_scene_database, synthesize_strip_database
 
@@ -296,32 +296,3 @@ def test_link_without_three_3d3d_correspondences_is_joined_by_registering_an_ima
     report = join.report
     assert report["joined"], report["reason"]
     assert report["num_correspondences"] < 3 and report["num_2d3d_inliers"] >= config.join_min_inliers
-
-
-def test_an_image_the_join_leaves_without_support_is_dropped_not_the_join(unsplit) -> None:
-    """One shared image whose pose B has wrong (B sees it better, so the join takes B's pose)
-    keeps too few observations in the joined model: it is taken out of it and reported, and
-    the join holds; before, the whole join was refused (a cluster of 350 left apart on a
-    2400-image strip). The image can then be registered again (the mapper retries it)."""
-    database, _ = unsplit
-    (whole,), _ = _map(database)
-    order = sorted(whole.reg_image_ids(), key=lambda i: whole.images[i].projection_center()[0])
-    half = len(order) // 2
-    model_a = _part(whole, set(order[: half + 4]))
-    model_b = _part(whole, set(order[half:]))
-    wrong = order[half + 1]
-    observed = [k for k, point in enumerate(model_a.images[wrong].points2D) if point.has_point3D()]
-    for k in observed[: len(observed) // 2]:
-        model_a.delete_observation(wrong, k)
-    frame_id = model_b.images[wrong].frame_id  # B's pose turned by 143°: a wrong registration
-    turn = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([0.0, 2.5, 0.0])), np.zeros(3))
-    model_b.frames[frame_id].rig_from_world = turn * model_b.frames[frame_id].rig_from_world
-    assert model_b.compute_mean_reprojection_error() > 0 and _support(model_b, frame_id) > _support(model_a, frame_id)
-
-    result = join_models(model_a, model_b, _cache(database), CONFIG, adjust="seam")
-    assert result.report.joined, result.report.reason
-    assert result.report.dropped_images == (whole.images[wrong].name,)
-    assert result.model.num_reg_images() == NUM_IMAGES - 1
-    assert not result.model.images[wrong].has_pose
-    against_whole = evaluate_model(result.model, whole).summary()
-    assert against_whole["rotation_error_deg_max"] < 0.2

@@ -50,12 +50,6 @@ from .session import MappingSession, image_not_of_database
 
 logger = logging.getLogger(__name__)
 
-#: A join may leave this share of the smaller model's images (at least one) without support:
-#: they are dropped and registered again, not a reason to refuse it (on a 2400-image strip one
-#: image of a seam, posed from the cluster that saw it better among the other's points, kept 18
-#: observations and a cluster of 350 stayed apart). A wrong Sim(3) leaves many.
-_MAX_DROPPED_SHARE = 0.02
-
 #: A 3D-3D correspondence is a Sim(3) inlier when the points lie within this share of their depth
 #: (distance to the camera that matched them) apart, in both models' scales.
 _MAX_RELATIVE_ERROR = 0.05
@@ -163,9 +157,6 @@ class JoinReport:
     # {image, kept_from ("a"/"b": where the image observes more points), focal_kept, focal_other,
     # relative}; the adjustment goes on from the kept one.
     focal_disagreements: tuple[dict[str, Any], ...] = ()
-    # Images the joined model left without support (registration lost, or fewer observations
-    # than they need), taken out of it so that they can be registered again.
-    dropped_images: tuple[str, ...] = ()
 
     def to_dict(self) -> dict:
         """Plain data (JSON)."""
@@ -826,16 +817,6 @@ def join_models(
         "num_registered": rec.num_reg_images(),
         "num_points3D": rec.num_points3D(),
     }
-    weak = _images_left_weak(rec, model_a, model_b, config)
-    if len(weak) > max(1, int(_MAX_DROPPED_SHARE * min(sizes))):
-        return apart(f"{len(weak)} image(s) left without support: " + ", ".join(weak.values()), **found)
-    for image_id in weak:
-        if rec.exists_image(image_id) and rec.images[image_id].has_pose:
-            rec.deregister_frame(rec.images[image_id].frame_id)
-    if weak:
-        logger.info("dropped from the joined model, to be registered again: %s", ", ".join(weak.values()))
-        found |= {"num_registered": rec.num_reg_images(), "num_points3D": rec.num_points3D()}
-    found["dropped_images"] = tuple(weak.values())
     reason = _worse_than_apart(rec, model_a, model_b, config, max(errors))
     if reason:
         return apart(reason, **found)
@@ -968,24 +949,6 @@ def join_linked_models(
     return indexed
 
 
-def _images_left_weak(
-    rec: pycolmap.Reconstruction,
-    model_a: pycolmap.Reconstruction,
-    model_b: pycolmap.Reconstruction,
-    config: MapperConfig,
-) -> dict[int, str]:
-    """Images of either model that the joined ``rec`` no longer registers, or in which they keep
-    fewer observations than ``abs_pose_min_num_inliers`` (or than they had): by id, their names."""
-    before = _observation_counts(model_b) | _observation_counts(model_a)
-    registered = set(rec.reg_image_ids())
-    threshold = config.abs_pose_min_num_inliers
-    return {
-        image_id: (model_a.images[image_id] if image_id in model_a.images else model_b.images[image_id]).name
-        for image_id, count in sorted(before.items())
-        if image_id not in registered or rec.images[image_id].num_points3D < min(count, threshold)
-    }
-
-
 def _worse_than_apart(
     rec: pycolmap.Reconstruction,
     model_a: pycolmap.Reconstruction,
@@ -993,8 +956,19 @@ def _worse_than_apart(
     config: MapperConfig,
     own_error: float,
 ) -> str:
-    """Why the joined model ``rec`` (its weak images dropped) is worse than the two apart ("" if
-    it is not): too few points seen from both, or a larger reprojection error."""
+    """Why the joined model ``rec`` is worse than the two apart ("" if it is not)."""
+    before = _observation_counts(model_b) | _observation_counts(model_a)
+    registered = set(rec.reg_image_ids())
+    lost = sorted(set(before) - registered)
+    if lost:
+        return f"{len(lost)} image(s) lost their registration: " + ", ".join(
+            (model_a.images[i] if i in model_a.images else model_b.images[i]).name for i in lost
+        )
+    threshold = config.abs_pose_min_num_inliers
+    for image_id, count in sorted(before.items()):
+        after = rec.images[image_id].num_points3D
+        if after < min(count, threshold):
+            return f"image {rec.images[image_id].name!r} keeps {after} observations (< {min(count, threshold)})"
     images_b = set(model_b.reg_image_ids()) - set(model_a.reg_image_ids())
     across = sum(
         1 for point in rec.points3D.values() if len({e.image_id in images_b for e in point.track.elements}) == 2
