@@ -142,19 +142,28 @@ def test_halves_of_one_model_join_back_whole(unsplit, shared: int) -> None:
         assert after[key] <= 1.1 * before[key] + 1e-3, (key, after[key], before[key])
 
 
-@pytest.mark.parametrize("adjust", ["all", "seam"])
-def test_an_image_in_both_keeps_its_better_supported_focal_and_the_gap_is_reported(unsplit, adjust: str) -> None:
-    database, _ = unsplit
+def _halves_sharing_a_weak_image(
+    database: Path,
+) -> tuple[pycolmap.Reconstruction, pycolmap.Reconstruction, pycolmap.Reconstruction, int]:
+    """The whole model of the strip, its halves A and B sharing 4 images, and one of them
+    (``weak``) of which A saw half the points: B sees it better."""
     (whole,), _ = _map(database)
     order = sorted(whole.reg_image_ids(), key=lambda i: whole.images[i].projection_center()[0])
     half = len(order) // 2
     model_a = _part(whole, set(order[: half + 4]))
     model_b = _part(whole, set(order[half:]))
-    # Image ``weak`` is in both; A saw half of its points and got its focal 10 % too long.
     weak = order[half + 1]
     observed = [k for k, point in enumerate(model_a.images[weak].points2D) if point.has_point3D()]
     for k in observed[: len(observed) // 2]:
         model_a.delete_observation(weak, k)
+    return whole, model_a, model_b, weak
+
+
+@pytest.mark.parametrize("adjust", ["all", "seam"])
+def test_an_image_in_both_keeps_its_better_supported_focal_and_the_gap_is_reported(unsplit, adjust: str) -> None:
+    database, _ = unsplit
+    whole, model_a, model_b, weak = _halves_sharing_a_weak_image(database)
+    # A also got its focal 10 % too long.
     camera_id = model_a.images[weak].camera_id
     focal = whole.cameras[camera_id].focal_length
     model_a.cameras[camera_id].focal_length = 1.1 * focal
@@ -296,3 +305,23 @@ def test_link_without_three_3d3d_correspondences_is_joined_by_registering_an_ima
     report = join.report
     assert report["joined"], report["reason"]
     assert report["num_correspondences"] < 3 and report["num_2d3d_inliers"] >= config.join_min_inliers
+
+
+def test_an_image_posed_from_b_among_a_points_is_posed_again_from_them(unsplit) -> None:
+    """A shared image B sees better takes B's pose, but its observations are A's points: where
+    B's pose of it is off (here turned by 143°: a wrong registration in B; over a long overlap,
+    the Sim(3)'s misfit), it is posed again from those points before the seam's adjustment,
+    keeps its observations, and the join holds. Before, it kept none and the join was refused."""
+    database, _ = unsplit
+    whole, model_a, model_b, wrong = _halves_sharing_a_weak_image(database)
+    frame_id = model_b.images[wrong].frame_id
+    turn = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([0.0, 2.5, 0.0])), np.zeros(3))
+    model_b.frames[frame_id].rig_from_world = turn * model_b.frames[frame_id].rig_from_world
+
+    result = join_models(model_a, model_b, _cache(database), CONFIG, adjust="seam")
+    assert result.report.joined, result.report.reason
+    joined = result.model
+    assert joined.num_reg_images() == NUM_IMAGES
+    assert joined.images[wrong].num_points3D >= 0.9 * model_a.images[wrong].num_points3D
+    against_whole = evaluate_model(joined, whole).summary()
+    assert against_whole["rotation_error_deg_max"] < 0.2

@@ -582,6 +582,35 @@ def _copy_pose(rec: pycolmap.Reconstruction, source: pycolmap.Reconstruction, fr
     frame.rig_from_world = pose
 
 
+def _repose_shared_frames(
+    session: MappingSession, model_a: pycolmap.Reconstruction, model_b: pycolmap.Reconstruction
+) -> None:
+    """Pose again, from the points it observes in the joined model, each single-image frame both
+    models hold that took its pose from B: A's points came first, and the Sim(3) need not fit
+    B's pose of it among them to a pixel (over a long overlap, such an image kept 12–18 of its
+    observations after the seam's adjustment, and the join was refused). The pose stays where a
+    robust estimate from at least ``abs_pose_min_num_inliers`` correspondences does not hold."""
+    rec, config = session.reconstruction, session.config
+    options = pycolmap.AbsolutePoseEstimationOptions()
+    options.ransac.max_error = config.abs_pose_max_error
+    for frame_id in sorted(set(model_a.reg_frame_ids()) & set(model_b.reg_frame_ids())):
+        frame = rec.frames[frame_id]
+        data_ids = list(frame.image_ids)
+        if len(data_ids) != 1 or frame_id in session.held_frame_ids:
+            continue
+        image = rec.images[data_ids[0].id]
+        if not _support(model_b, frame_id) > _support(model_a, frame_id):
+            continue  # posed from A, among A's points
+        observed = [point for point in image.points2D if point.has_point3D()]
+        if len(observed) < config.abs_pose_min_num_inliers:
+            continue
+        points2D = np.array([point.xy for point in observed])
+        points3D = np.array([rec.points3D[point.point3D_id].xyz for point in observed])
+        estimate = pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, image.camera, options)
+        if estimate is not None and estimate["num_inliers"] >= config.abs_pose_min_num_inliers:
+            frame.rig_from_world = estimate["cam_from_world"]
+
+
 def _support(model: pycolmap.Reconstruction, frame_id: int) -> int:
     """Observations of 3D points in a frame's images: how well the model determines its pose and cameras."""
     return sum(model.images[data_id.id].num_points3D for data_id in model.frames[frame_id].image_ids)
@@ -845,6 +874,7 @@ def _join_into(
     rec = session.reconstruction
     ids_a, ids_b, disagreements = _assemble(session, model_a, model_b, alignment.a_from_b)
     found["focal_disagreements"] = tuple(disagreements)
+    _repose_shared_frames(session, model_a, model_b)
     # Observations first: merging changes the points' ids. Not for a seam's adjustment: those of
     # the models' interiors would stay where the Sim(3) put them (the global refinement that
     # follows partitioned mapping's joins completes the tracks).
