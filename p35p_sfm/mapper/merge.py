@@ -582,25 +582,22 @@ def _copy_pose(rec: pycolmap.Reconstruction, source: pycolmap.Reconstruction, fr
     frame.rig_from_world = pose
 
 
-def _repose_shared_frames(
-    session: MappingSession, model_a: pycolmap.Reconstruction, model_b: pycolmap.Reconstruction
-) -> None:
-    """Pose again, from the points it observes in the joined model, each single-image frame both
-    models hold that took its pose from B: A's points came first, and the Sim(3) need not fit
-    B's pose of it among them to a pixel (over a long overlap, such an image kept 12–18 of its
-    observations after the seam's adjustment, and the join was refused). The pose stays where a
-    robust estimate from at least ``abs_pose_min_num_inliers`` correspondences does not hold."""
+def _repose_shared_frames(session: MappingSession, frame_ids: Collection[int]) -> None:
+    """Pose again, from the points it observes in the joined model, each single-image frame of
+    ``frame_ids`` (frames both models hold that took their pose from B): A's points came first,
+    and the Sim(3) need not fit B's pose of it among them to a pixel (over a long overlap, such
+    an image kept 12–18 of its observations after the seam's adjustment, and the join was
+    refused). The pose stays where a robust estimate from at least ``abs_pose_min_num_inliers``
+    correspondences does not hold."""
     rec, config = session.reconstruction, session.config
     options = pycolmap.AbsolutePoseEstimationOptions()
     options.ransac.max_error = config.abs_pose_max_error
-    for frame_id in sorted(set(model_a.reg_frame_ids()) & set(model_b.reg_frame_ids())):
+    for frame_id in sorted(frame_ids):
         frame = rec.frames[frame_id]
         data_ids = list(frame.image_ids)
-        if len(data_ids) != 1 or frame_id in session.held_frame_ids:
+        if len(data_ids) != 1:
             continue
         image = rec.images[data_ids[0].id]
-        if not _support(model_b, frame_id) > _support(model_a, frame_id):
-            continue  # posed from A, among A's points
         observed = [point for point in image.points2D if point.has_point3D()]
         if len(observed) < config.abs_pose_min_num_inliers:
             continue
@@ -646,9 +643,10 @@ def _assemble(
     model_a: pycolmap.Reconstruction,
     model_b: pycolmap.Reconstruction,
     a_from_b: pycolmap.Sim3d,
-) -> tuple[dict[int, int], dict[int, int], list[dict[str, Any]]]:
+) -> tuple[dict[int, int], dict[int, int], list[dict[str, Any]], set[int]]:
     """Fill the session's (empty, loaded) model with A and the moved B: new point ids of A's and
-    B's, and the focal disagreements of the images both hold.
+    B's, the focal disagreements of the images both hold, and the frames both hold that took
+    their pose from B.
 
     A frame both models hold takes its pose and cameras from the model where its images observe
     more points (A's on a tie, and for frames the session holds); B's observations of 2D points A already observes are left out
@@ -659,6 +657,7 @@ def _assemble(
     frames_a = set(model_a.reg_frame_ids())
     frames_b = set(model_b.reg_frame_ids())
     disagreements: list[dict[str, Any]] = []
+    shared_from_b: set[int] = set()
     for frame_id in sorted(frames_a | frames_b):
         # A held frame (of A) keeps its pose whatever B says.
         from_b = frame_id not in frames_a or (
@@ -669,6 +668,8 @@ def _assemble(
         if frame_id in frames_a and frame_id in frames_b:
             min_change = session.config.focal_revisit_min_change
             disagreements += _focal_disagreements(model_a, model_b, frame_id, "b" if from_b else "a", min_change)
+            if from_b:
+                shared_from_b.add(frame_id)
         if from_b:
             pose = a_from_b.transform_camera_world(model_b.frames[frame_id].rig_from_world)
             _copy_pose(rec, model_b, frame_id, pose)
@@ -689,7 +690,7 @@ def _assemble(
             xyz = point.xyz if transform is None else transform[:, :3] @ point.xyz + transform[:, 3]
             track = pycolmap.Track([pycolmap.TrackElement(i, j) for i, j in elements])
             new_ids[index][point3D_id] = manager.add_point3D(xyz, track, point.color)
-    return new_ids[0], new_ids[1], disagreements
+    return new_ids[0], new_ids[1], disagreements, shared_from_b
 
 
 def _merge_corresponding(
@@ -872,9 +873,9 @@ def _join_into(
     points' tracks, merge the 3D-3D inlier pairs and adjust it (:func:`join_models`' ``adjust``);
     the focal disagreements go to ``found`` (what the alignment measured)."""
     rec = session.reconstruction
-    ids_a, ids_b, disagreements = _assemble(session, model_a, model_b, alignment.a_from_b)
+    ids_a, ids_b, disagreements, shared_from_b = _assemble(session, model_a, model_b, alignment.a_from_b)
     found["focal_disagreements"] = tuple(disagreements)
-    _repose_shared_frames(session, model_a, model_b)
+    _repose_shared_frames(session, shared_from_b)
     # Observations first: merging changes the points' ids. Not for a seam's adjustment: those of
     # the models' interiors would stay where the Sim(3) put them (the global refinement that
     # follows partitioned mapping's joins completes the tracks).

@@ -24,8 +24,8 @@ Every refined focal also has a prior of relative σ 100 % in that problem: a foc
 leave open (a narrow view of a flat, distant wall: focal against depth) then has σ_f ≈ f
 instead of making the whole covariance undefined.
 
-The covariance is dense in the poses, so its cost grows with the cube of the images (8.5 s at
-1200). A model of more than ``focal_sigma_tile_images`` images is cut into tiles of its
+The covariance is dense in the poses, so its cost grows about with the square of the images
+(6.5 CPU s at 1200). A model of more than ``focal_sigma_tile_images`` images is cut into tiles of its
 covisibility graph (:func:`partition.partition_view_graph`: METIS, each tile grown by
 ``focal_sigma_tile_overlap`` neighbouring images) and each tile's core gets the σ_f of the tile's
 own problem: a focal is fixed by its image's points and near neighbours, and the neighbours
@@ -164,7 +164,19 @@ def focal_sigmas(
     # Held poses are not in the covariance: only the images it estimates count for its cost.
     if len(set(rec.reg_image_ids()) - constant_image_ids) > config.focal_sigma_tile_images:
         return _tiled_focal_sigmas(rec, config, database_cache, frozenset(constant_image_ids))
-    return _whole_focal_sigmas(rec, config, database_cache, frozenset(constant_image_ids))
+    return _whole_focal_sigmas(_registered_copy(rec), config, database_cache, frozenset(constant_image_ids))
+
+
+def _registered_copy(rec: pycolmap.Reconstruction, image_ids: set[int] | None = None) -> pycolmap.Reconstruction:
+    """A copy of ``rec`` holding only its registered images (only those of ``image_ids``, when
+    given): estimate_ba_covariance reads the pose of every frame and fails on unregistered ones."""
+    copy = pycolmap.Reconstruction(rec)
+    if image_ids is not None:
+        for image_id in rec.reg_image_ids():
+            if image_id not in image_ids:
+                copy.deregister_frame(copy.images[image_id].frame_id)
+    copy.tear_down()
+    return copy
 
 
 def _tiled_focal_sigmas(
@@ -186,11 +198,8 @@ def _tiled_focal_sigmas(
         members = {by_name[name] for name in tile.images}
         if {by_name[name] for name in tile.core} <= constant_image_ids:
             continue  # nothing of its core is estimated
-        sub = pycolmap.Reconstruction(rec)
-        for image_id in reg_image_ids:
-            if image_id not in members:
-                sub.deregister_frame(sub.images[image_id].frame_id)
-        tile_sigmas = _whole_focal_sigmas(sub, config, database_cache, constant_image_ids & members)
+        part = _registered_copy(rec, members)
+        tile_sigmas = _whole_focal_sigmas(part, config, database_cache, constant_image_ids & members)
         core_cameras = [rec.images[by_name[name]].camera_id for name in tile.core]
         for camera_id in set(core_cameras) & tile_sigmas.keys():
             count = core_cameras.count(camera_id)
@@ -222,14 +231,11 @@ def _whole_focal_sigmas(
     database_cache: pycolmap.DatabaseCache | None,
     constant_image_ids: frozenset[int],
 ) -> dict[int, float]:
-    """:func:`focal_sigmas` from the covariance of the whole model's problem."""
+    """:func:`focal_sigmas` from the covariance of the whole problem of ``rec``, a copy of the
+    model that holds only its registered images (:func:`_registered_copy`)."""
     reg_image_ids = list(rec.reg_image_ids())
     if len(reg_image_ids) < 2:
         return {}
-    # estimate_ba_covariance reads the pose of every frame (it fails on unregistered ones):
-    # work on a copy holding only the registered images.
-    rec = pycolmap.Reconstruction(rec)
-    rec.tear_down()
     options = bundle_adjustment_options(config, "global")
     ba_config = pycolmap.BundleAdjustmentConfig()
     for image_id in reg_image_ids:
